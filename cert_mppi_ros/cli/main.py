@@ -1,0 +1,51 @@
+"""``cert-mppi``: the umbrella command. ``cert-mppi <command> --help`` documents each command.
+
+Exit status: 0 success; 1 a negative answer the command documents (e.g. an infeasible certificate);
+2 bad input or another error (the message names the field and the value).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from ..core.errors import CertMppiError
+
+# name -> module with register(subparsers). Add a line here to add a command.
+COMMANDS: dict[str, str] = {
+    "simulate": "cert_mppi_ros.cli.simulate",
+    "dataset": "cert_mppi_ros.cli.dataset",
+    "train": "cert_mppi_ros.cli.train",
+    "bench": "cert_mppi_ros.cli.bench",
+}
+
+
+def build_parser(commands: dict[str, str] | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cert-mppi",
+        description="Certified data-driven models and ICODE-MPPI path tracking (cert_mppi_ros).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in (commands or COMMANDS).values():
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        status = args.func(args)
+    except CertMppiError as exc:
+        print(f"cert-mppi {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cert-mppi {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(status or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

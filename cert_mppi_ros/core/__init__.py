@@ -1,0 +1,1 @@
+"""Numerical core shared by every model, plant and controller (numpy and torch, never rclpy)."""

@@ -1,0 +1,154 @@
+"""Reference paths: the double lane change and user waypoint files, as arc-length-parameterized polylines.
+
+The double lane change follows the smooth ISO 3888-1 equivalent used by Falcone et al. (2007,
+"Predictive active steering control for autonomous vehicle systems", IEEE TCST 15(3)):
+
+    y(x) = dy1/2 (1 + tanh z1) - dy2/2 (1 + tanh z2),
+    z1 = 2.4/25 (x - 27.19) - 1.2,   z2 = 2.4/21.95 (x - 56.46) - 1.2,   dy1 = 4.05 m, dy2 = 5.7 m,
+
+which moves 4.05 m to the left between x ~ 15 m and 45 m, then 5.7 m back to the right between
+x ~ 45 m and 75 m, ending at y = -1.65 m (the lane offsets of Falcone's track).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path as FilePath
+
+import numpy as np
+
+from .errors import PathError
+
+
+@dataclass(frozen=True)
+class ReferencePath:
+    """A planar path sampled densely; all arrays have shape (P,).
+
+    Attributes: ``x``, ``y`` [m]; ``s`` cumulative arc length [m] (strictly increasing, s[0] = 0);
+    ``heading`` [rad] (unwrapped); ``curvature`` [1/m].
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    s: np.ndarray
+    heading: np.ndarray
+    curvature: np.ndarray
+
+    @classmethod
+    def from_waypoints(cls, points: np.ndarray, spacing: float = 0.25) -> ReferencePath:
+        """Build a path from (P, 2) waypoints [m], resampled every ``spacing`` metres of arc length."""
+        points = np.asarray(points, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 2:
+            raise PathError(f"waypoints: expected shape (P, 2), got {points.shape}")
+        if len(points) < 2:
+            raise PathError(f"waypoints: need at least 2 points, got {len(points)}")
+        if not np.isfinite(points).all():
+            row = int(np.argwhere(~np.isfinite(points))[0][0])
+            raise PathError(f"waypoints: non-finite coordinate in row {row}: {points[row].tolist()}")
+        seg = np.hypot(*np.diff(points, axis=0).T)
+        if np.any(seg <= 1e-9):
+            row = int(np.argmax(seg <= 1e-9))
+            raise PathError(f"waypoints: rows {row} and {row + 1} coincide at {points[row].tolist()}")
+        s_knots = np.concatenate([[0.0], np.cumsum(seg)])
+        s = np.arange(0.0, s_knots[-1], spacing)
+        s = np.append(s, s_knots[-1]) if s_knots[-1] - s[-1] > 1e-9 else s
+        x = np.interp(s, s_knots, points[:, 0])
+        y = np.interp(s, s_knots, points[:, 1])
+        return cls._from_samples(x, y)
+
+    @classmethod
+    def _from_samples(cls, x: np.ndarray, y: np.ndarray) -> ReferencePath:
+        dx, dy = np.gradient(x), np.gradient(y)
+        heading = np.unwrap(np.arctan2(dy, dx))
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+        curvature = np.gradient(heading, s) if len(s) > 2 else np.zeros_like(s)
+        return cls(x=x, y=y, s=s, heading=heading, curvature=curvature)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def sample(self, s: np.ndarray | float) -> np.ndarray:
+        """Pose ``[x, y, heading]`` at arc length(s) ``s`` [m] (clamped to the path), shape (..., 3)."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        return np.stack(
+            [np.interp(s, self.s, self.x), np.interp(s, self.s, self.y), np.interp(s, self.s, self.heading)],
+            -1,
+        )
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest-point projection of (B, 2) points: arc length s (B,) and signed lateral error (B,) [m].
+
+        The lateral error is positive when the point lies to the left of the path direction.
+        """
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        p0 = np.stack([self.x[:-1], self.y[:-1]], -1)  # (P-1, 2)
+        seg = np.stack([np.diff(self.x), np.diff(self.y)], -1)
+        seg_len2 = np.einsum("ij,ij->i", seg, seg)
+        rel = points[:, None, :] - p0[None]  # (B, P-1, 2)
+        t = np.clip(np.einsum("bij,ij->bi", rel, seg) / seg_len2, 0.0, 1.0)
+        closest = p0[None] + t[..., None] * seg[None]
+        dist2 = np.sum((points[:, None, :] - closest) ** 2, -1)
+        idx = np.argmin(dist2, axis=1)
+        rows = np.arange(len(points))
+        s = self.s[idx] + t[rows, idx] * np.sqrt(seg_len2[idx])
+        cross = seg[idx, 0] * rel[rows, idx, 1] - seg[idx, 1] * rel[rows, idx, 0]
+        return s, np.sign(cross) * np.sqrt(dist2[rows, idx])
+
+    def to_csv(self, file: str | FilePath) -> None:
+        """Write the path as a ``x,y`` waypoint CSV with a header."""
+        with open(file, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["x", "y"])
+            writer.writerows(np.stack([self.x, self.y], -1).tolist())
+
+
+def double_lane_change(length: float = 120.0, spacing: float = 0.25) -> ReferencePath:
+    """The smooth double lane change of Falcone et al. (2007) from x = 0 to ``length`` metres."""
+    x = np.arange(0.0, length + 1e-9, spacing)
+    z1 = 2.4 / 25.0 * (x - 27.19) - 1.2
+    z2 = 2.4 / 21.95 * (x - 56.46) - 1.2
+    y = 4.05 / 2.0 * (1.0 + np.tanh(z1)) - 5.7 / 2.0 * (1.0 + np.tanh(z2))
+    return ReferencePath._from_samples(x, y)
+
+
+def load_waypoints_csv(file: str | FilePath, spacing: float = 0.25) -> ReferencePath:
+    """Read a waypoint CSV (columns ``x,y`` in metres; a header row is optional; '#' starts a comment).
+
+    Raises
+    ------
+    PathError
+        naming the file, the line number and the offending text for any malformed row.
+    """
+    file = FilePath(file)
+    if not file.is_file():
+        raise PathError(f"waypoint file {str(file)!r} does not exist")
+    rows: list[tuple[float, float]] = []
+    with open(file, newline="") as handle:
+        for lineno, row in enumerate(csv.reader(handle), start=1):
+            cells = [c.strip() for c in row]
+            if not cells or not any(cells) or cells[0].startswith("#"):
+                continue
+            if lineno == 1 and not _is_number(cells[0]):
+                continue  # header
+            if len(cells) < 2:
+                raise PathError(f"{file}:{lineno}: expected 2 columns x,y, got {row!r}")
+            try:
+                x, y = float(cells[0]), float(cells[1])
+            except ValueError:
+                raise PathError(f"{file}:{lineno}: not a number in {row!r}") from None
+            if not (np.isfinite(x) and np.isfinite(y)):
+                raise PathError(f"{file}:{lineno}: non-finite coordinate in {row!r}")
+            rows.append((x, y))
+    if len(rows) < 2:
+        raise PathError(f"{file}: need at least 2 waypoints, found {len(rows)}")
+    return ReferencePath.from_waypoints(np.array(rows), spacing=spacing)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -1,0 +1,108 @@
+"""Batched open-loop simulation and the lockstep closed loop every tracking run uses."""
+
+from __future__ import annotations
+
+import time as wallclock
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..plants import Plant
+from .arrays import check_finite, check_shape
+from .dynamics import rk4_step
+from .errors import ConfigError
+from .scenario import TrackingScenario
+
+
+def simulate_batch(
+    plant: Plant,
+    initial_state: np.ndarray,
+    controls: np.ndarray,
+    extrinsic: np.ndarray,
+    dt: float,
+    t0: float = 0.0,
+) -> np.ndarray:
+    """Integrate ``B`` trajectories at once with RK4 (zero-order hold on control and xi).
+
+    Parameters
+    ----------
+    initial_state : (B, n) ; controls : (B, T, m) ; extrinsic : (B, T, k) ; dt : step [s] ; t0 : start [s]
+
+    Returns
+    -------
+    (B, T + 1, n) states, ``states[:, 0] == initial_state``.
+    """
+    initial_state = check_finite("initial_state", np.asarray(initial_state, dtype=float))
+    batch = initial_state.shape[0]
+    check_shape("initial_state", initial_state, (batch, plant.state_dim))
+    steps = controls.shape[1]
+    check_shape("controls", controls, (batch, steps, plant.control_dim))
+    check_shape("extrinsic", extrinsic, (batch, steps, plant.extrinsic_dim))
+    check_finite("controls", controls)
+    check_finite("extrinsic", extrinsic)
+    states = np.empty((batch, steps + 1, plant.state_dim))
+    states[:, 0] = initial_state
+    for k in range(steps):
+        states[:, k + 1] = rk4_step(plant, t0 + k * dt, states[:, k], controls[:, k], extrinsic[:, k], dt)
+    return states
+
+
+class Controller(Protocol):
+    """What the closed loop asks of a controller (MPPI, pure pursuit, ...)."""
+
+    def reset(self) -> None: ...
+
+    def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+        """Control (m,) to hold from ``time`` [s], given the state (n,) and the measured xi (k,)."""
+        ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """A closed-loop run: ``times`` (T+1,), ``states`` (T+1, n), ``controls`` (T, m), ``extrinsic`` (T, k),
+    ``reference`` (T+1, n), ``compute_ms`` per controller call (C,)."""
+
+    times: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    extrinsic: np.ndarray
+    reference: np.ndarray
+    compute_ms: np.ndarray
+
+
+def run_closed_loop(
+    plant: Plant, scenario: TrackingScenario, controller: Controller, control_rate: float = 20.0
+) -> EpisodeResult:
+    """Lockstep closed loop: the plant advances at ``1/scenario.dt`` Hz; the controller is called at the
+    first plant step at or after each multiple of ``1/control_rate`` seconds (20 Hz on a 50 Hz plant: steps
+    0, 3, 5, 8, 10, ...) and its command is held in between. Deterministic: no wall clock enters."""
+    plant_rate = 1.0 / scenario.dt
+    if not (np.isfinite(control_rate) and 0 < control_rate <= plant_rate):
+        raise ConfigError(f"control_rate={control_rate!r} Hz must be in (0, {plant_rate:g}] (the plant rate)")
+    steps = scenario.steps
+    call_steps = set(
+        np.unique(np.ceil(np.arange(0.0, scenario.duration, 1.0 / control_rate) * plant_rate - 1e-9))
+        .astype(int)
+        .tolist()
+    )
+    times = np.arange(steps + 1) * scenario.dt
+    states = np.empty((steps + 1, plant.state_dim))
+    states[0] = scenario.initial_state
+    controls = np.empty((steps, plant.control_dim))
+    extrinsic = scenario.extrinsic.at(times[:-1])
+    compute_ms = []
+    controller.reset()
+    command = np.zeros(plant.control_dim)
+    for k in range(steps):
+        if k in call_steps:
+            start = wallclock.perf_counter()
+            command = np.asarray(controller.command(float(times[k]), states[k].copy(), extrinsic[k].copy()))
+            compute_ms.append((wallclock.perf_counter() - start) * 1e3)
+        controls[k] = plant.clip_control(command)
+        states[k + 1] = rk4_step(
+            plant, times[k], states[k][None], controls[k][None], extrinsic[k][None], scenario.dt
+        )[0]
+    return EpisodeResult(
+        times, states, controls, extrinsic, scenario.reference(times), np.asarray(compute_ms)
+    )

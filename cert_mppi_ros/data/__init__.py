@@ -1,0 +1,1 @@
+"""Data and bag I/O: dataset shards with manifests (no rclpy)."""

@@ -1,0 +1,304 @@
+"""Trajectory datasets on disk: seeded generation in shards, a manifest with content hashes, and a
+streaming reader.
+
+Layout of a dataset directory::
+
+    manifest.json          written last; its presence marks the dataset complete
+    shard_00000.npz        states (S, T+1, n), controls (S, T, m), extrinsic (S, T, k), float32
+    shard_00001.npz        ...
+
+Generation happens in a sibling ``.<name>.partial`` directory that is renamed into place only after every
+shard and the manifest are written, so an interrupted run never leaves a dataset that looks complete.
+Shard ``i`` draws from ``numpy.random.default_rng([seed, i])``: the same seed gives bit-identical shards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from tqdm import tqdm
+
+from ..core.arrays import check_positive
+from ..core.dynamics import rk4_step
+from ..core.errors import ConfigError, DatasetError
+from ..core.scenario import DT
+from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant
+from ..plants.bicycle import FRICTION_RANGE, WIND_LIMIT
+from ..plants.duffing import AMPLITUDE_RANGE
+
+FORMAT = "cert_mppi_ros.dataset"
+GENERATOR_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What to generate. Ranges bound the randomized extrinsic schedules (checked against the plant's).
+
+    ``mu_range`` and ``wind_max`` apply to the bicycle, ``amplitude_range`` (a_w) to Duffing;
+    ``switch_interval`` is the mean time between steps of those piecewise-constant schedules [s].
+    """
+
+    benchmark: str
+    trajectories: int
+    duration: float
+    seed: int = 0
+    dt: float = DT
+    shard_size: int = 250
+    mu_range: tuple[float, float] = FRICTION_RANGE
+    wind_max: float = WIND_LIMIT
+    amplitude_range: tuple[float, float] = AMPLITUDE_RANGE
+    switch_interval: float = 8.0
+
+    def __post_init__(self) -> None:
+        if self.benchmark not in BENCHMARKS:
+            raise ConfigError(f"benchmark={self.benchmark!r} is unknown; expected one of {BENCHMARKS}")
+        for name in ("trajectories", "shard_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
+                raise ConfigError(f"{name}={value!r} must be an integer > 0")
+        check_positive("duration", self.duration)
+        check_positive("dt", self.dt)
+        check_positive("switch_interval", self.switch_interval)
+        if round(self.duration / self.dt) < 1:
+            raise ConfigError(f"duration={self.duration!r} is shorter than one step dt={self.dt!r}")
+        lo, hi = (float(v) for v in self.mu_range)
+        if not (FRICTION_RANGE[0] <= lo <= hi <= FRICTION_RANGE[1]):
+            raise ConfigError(f"mu_range=({lo}, {hi}) must lie inside the friction range {FRICTION_RANGE}")
+        if not (0.0 <= self.wind_max <= WIND_LIMIT):
+            raise ConfigError(f"wind_max={self.wind_max!r} must be in [0, {WIND_LIMIT}] m/s")
+        lo, hi = (float(v) for v in self.amplitude_range)
+        if not (AMPLITUDE_RANGE[0] <= lo <= hi <= AMPLITUDE_RANGE[1]):
+            raise ConfigError(f"amplitude_range=({lo}, {hi}) must lie inside {AMPLITUDE_RANGE}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
+            raise ConfigError(f"seed={self.seed!r} must be an integer >= 0")
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+
+class Shard(NamedTuple):
+    """One shard: states (S, T+1, n), controls (S, T, m), extrinsic (S, T, k)."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    extrinsic: np.ndarray
+
+
+def _piecewise_constant(
+    rng: np.random.Generator,
+    batch: int,
+    steps: int,
+    mean_hold_steps: float,
+    low: np.ndarray,
+    high: np.ndarray,
+) -> np.ndarray:
+    """Random piecewise-constant signals (batch, steps, len(low)), holds geometric with the given mean."""
+    width = len(low)
+    switch = rng.random((batch, steps, width)) < 1.0 / max(mean_hold_steps, 1.0)
+    switch[:, 0] = True
+    index = np.cumsum(switch, axis=1) - 1
+    values = rng.uniform(low, high, size=(batch, steps, width))
+    return np.take_along_axis(values, index, axis=1)
+
+
+def _extrinsic_schedules(spec: DatasetSpec, rng: np.random.Generator, batch: int) -> np.ndarray:
+    hold = spec.switch_interval / spec.dt
+    if spec.benchmark == "bicycle":
+        low = np.array([spec.mu_range[0], -spec.wind_max])
+        high = np.array([spec.mu_range[1], spec.wind_max])
+    else:
+        low, high = np.array([spec.amplitude_range[0]]), np.array([spec.amplitude_range[1]])
+    return _piecewise_constant(rng, batch, spec.steps, hold, low, high)
+
+
+def _generate_shard(spec: DatasetSpec, plant: Plant, index: int, size: int) -> Shard:
+    """Simulate ``size`` trajectories of shard ``index`` with exciting inputs (vectorized over the shard)."""
+    rng = np.random.default_rng([spec.seed, index])
+    steps, dt = spec.steps, spec.dt
+    extrinsic = _extrinsic_schedules(spec, rng, size)
+    states = np.empty((size, steps + 1, plant.state_dim))
+    controls = np.empty((size, steps, plant.control_dim))
+    if isinstance(plant, KinematicBicycle):
+        states[:, 0] = np.stack(
+            [
+                rng.uniform(-5, 5, size),
+                rng.uniform(-5, 5, size),
+                rng.uniform(-np.pi, np.pi, size),
+                rng.uniform(2.0, 14.0, size),
+            ],
+            -1,
+        )
+        # Steering: piecewise-constant levels (mean hold 0.6 s) through a 0.15 s first-order lag;
+        # acceleration: a speed loop towards piecewise-constant target speeds, plus a dither.
+        steer_levels = _piecewise_constant(rng, size, steps, 0.6 / dt, np.array([-0.45]), np.array([0.45]))[
+            ..., 0
+        ]
+        target_speed = _piecewise_constant(rng, size, steps, 4.0 / dt, np.array([2.0]), np.array([15.0]))[
+            ..., 0
+        ]
+        dither = _piecewise_constant(rng, size, steps, 0.5 / dt, np.array([-1.5]), np.array([1.5]))[..., 0]
+        steer = np.zeros(size)
+        alpha = dt / 0.15
+        for k in range(steps):
+            steer += alpha * (steer_levels[:, k] - steer)
+            accel = 1.0 * (target_speed[:, k] - states[:, k, 3]) + dither[:, k]
+            controls[:, k] = plant.clip_control(np.stack([steer, accel], -1))
+            states[:, k + 1] = rk4_step(plant, k * dt, states[:, k], controls[:, k], extrinsic[:, k], dt)
+    else:
+        assert isinstance(plant, Duffing)
+        states[:, 0] = rng.uniform(-2.0, 2.0, size=(size, 2))
+        limit = plant.params.control_limit
+        levels = _piecewise_constant(
+            rng, size, steps, 1.0 / dt, np.array([-0.7 * limit]), np.array([0.7 * limit])
+        )
+        off = rng.random((size, 1)) < 0.15  # some unforced trajectories
+        controls[:] = np.where(off[..., None], 0.0, levels)
+        for k in range(steps):
+            states[:, k + 1] = rk4_step(plant, k * dt, states[:, k], controls[:, k], extrinsic[:, k], dt)
+    if not np.isfinite(states).all():
+        raise DatasetError(f"shard {index}: simulation produced non-finite states (seed {spec.seed})")
+    return Shard(states.astype(np.float32), controls.astype(np.float32), extrinsic.astype(np.float32))
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def generate_dataset(
+    spec: DatasetSpec, out_dir: str | Path, overwrite: bool = False, progress: bool = True
+) -> Path:
+    """Generate the dataset described by ``spec`` into ``out_dir`` shard by shard (bounded memory).
+
+    Returns the dataset directory. Raises :class:`DatasetError` if ``out_dir`` exists and ``overwrite`` is
+    false; nothing is left at ``out_dir`` if generation fails.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise DatasetError(
+            f"out_dir {str(out_dir)!r} already exists (pass overwrite=True / --force to replace it)"
+        )
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    partial = out_dir.parent / f".{out_dir.name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir()
+    plant = make_plant(spec.benchmark)
+    sizes = [
+        min(spec.shard_size, spec.trajectories - start)
+        for start in range(0, spec.trajectories, spec.shard_size)
+    ]
+    shards = []
+    try:
+        for index, size in enumerate(
+            tqdm(sizes, desc=f"dataset {spec.benchmark}", unit="shard", disable=not progress)
+        ):
+            shard = _generate_shard(spec, plant, index, size)
+            file = partial / f"shard_{index:05d}.npz"
+            np.savez(file, **shard._asdict())
+            shards.append({"file": file.name, "trajectories": size, "sha256": _sha256(file)})
+        manifest = {
+            "format": FORMAT,
+            "generator_version": GENERATOR_VERSION,
+            "spec": asdict(spec),
+            "benchmark": spec.benchmark,
+            "trajectories": spec.trajectories,
+            "steps": spec.steps,
+            "dt": spec.dt,
+            "seed": spec.seed,
+            "state_names": list(plant.state_names),
+            "control_names": list(plant.control_names),
+            "extrinsic_names": list(plant.extrinsic_names),
+            "shapes": {
+                "states": [spec.trajectories, spec.steps + 1, plant.state_dim],
+                "controls": [spec.trajectories, spec.steps, plant.control_dim],
+                "extrinsic": [spec.trajectories, spec.steps, plant.extrinsic_dim],
+            },
+            "dtype": "float32",
+            "shards": shards,
+            "content_hash": hashlib.sha256("".join(s["sha256"] for s in shards).encode()).hexdigest(),
+        }
+        (partial / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(partial, out_dir)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return out_dir
+
+
+class Dataset:
+    """Read-only view of a dataset directory; shards are loaded one at a time.
+
+    ``Dataset(path)`` validates the manifest; :meth:`shards` verifies each shard's sha256 as it loads it.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        manifest_file = self.path / MANIFEST
+        if not manifest_file.is_file():
+            raise DatasetError(f"{str(self.path)!r} is not a complete dataset: {MANIFEST} is missing")
+        raw = manifest_file.read_bytes()
+        try:
+            manifest = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"{manifest_file}: invalid JSON ({exc})") from None
+        if manifest.get("format") != FORMAT:
+            raise DatasetError(f"{manifest_file}: format={manifest.get('format')!r}, expected {FORMAT!r}")
+        self.manifest: dict = manifest
+        self.manifest_hash = hashlib.sha256(raw).hexdigest()
+        self.benchmark: str = manifest["benchmark"]
+        self.dt: float = float(manifest["dt"])
+        self.steps: int = int(manifest["steps"])
+        self.trajectories: int = int(manifest["trajectories"])
+
+    @property
+    def content_hash(self) -> str:
+        return self.manifest["content_hash"]
+
+    def shards(self, verify: bool = True) -> Iterator[Shard]:
+        """Yield each :class:`Shard` in order (float32 arrays), checking its hash and shapes."""
+        for entry in self.manifest["shards"]:
+            file = self.path / entry["file"]
+            if not file.is_file():
+                raise DatasetError(f"{self.path}: shard {entry['file']} is missing")
+            if verify and _sha256(file) != entry["sha256"]:
+                raise DatasetError(f"{file}: sha256 does not match the manifest (corrupt or modified)")
+            with np.load(file, allow_pickle=False) as data:
+                shard = Shard(data["states"], data["controls"], data["extrinsic"])
+            n = entry["trajectories"]
+            expected = (n, self.steps + 1, self.manifest["shapes"]["states"][2])
+            if shard.states.shape != expected:
+                raise DatasetError(f"{file}: states shape {shard.states.shape}, manifest says {expected}")
+            yield shard
+
+    def load(self, max_trajectories: int | None = None) -> Shard:
+        """Concatenate shards into memory (for small sets), optionally only the first ``max_trajectories``."""
+        parts: list[Shard] = []
+        count = 0
+        for shard in self.shards():
+            parts.append(shard)
+            count += len(shard.states)
+            if max_trajectories is not None and count >= max_trajectories:
+                break
+        out = Shard(*(np.concatenate(arrays) for arrays in zip(*parts, strict=True)))
+        if max_trajectories is not None:
+            out = Shard(*(a[:max_trajectories] for a in out))
+        return out
+
+    def times(self) -> np.ndarray:
+        """Sample times (T+1,) [s]; every trajectory starts at t = 0."""
+        return np.arange(self.steps + 1) * self.dt

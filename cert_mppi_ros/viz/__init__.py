@@ -1,0 +1,1 @@
+"""Plots (matplotlib, Agg backend). The core returns trajectories; only this package draws them."""

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Set everything up, then run the whole test suite (ruff, then pytest). Extra args go to pytest.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+scripts/setup.sh
+.venv/bin/ruff check cert_mppi_ros test scripts
+exec .venv/bin/python -m pytest -q "$@" test

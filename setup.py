@@ -1,0 +1,32 @@
+"""ament_python packaging for cert_mppi_ros (colcon build, and pip install -e . in a venv)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "cert_mppi_ros"
+
+# Executables: `ros2 run cert_mppi_ros <name>` after colcon build; on PATH in a venv.
+CONSOLE_SCRIPTS = [
+    "cert-mppi = cert_mppi_ros.cli.main:main",
+]
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    package_data={PACKAGE: ["models/*/*", "models/*"]},
+    include_package_data=True,
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=False,
+    maintainer="cert_mppi_ros maintainers",
+    maintainer_email="maintainers@cert-mppi-ros.invalid",
+    description="Certified data-driven models and ICODE-MPPI path tracking for ROS 2 Jazzy.",
+    license="Apache-2.0",
+    entry_points={"console_scripts": CONSOLE_SCRIPTS},
+)
