@@ -6,8 +6,10 @@ The double lane change follows the smooth ISO 3888-1 equivalent used by Falcone 
     y(x) = dy1/2 (1 + tanh z1) - dy2/2 (1 + tanh z2),
     z1 = 2.4/25 (x - 27.19) - 1.2,   z2 = 2.4/21.95 (x - 56.46) - 1.2,   dy1 = 4.05 m, dy2 = 5.7 m,
 
-which moves 4.05 m to the left between x ~ 15 m and 45 m, then 5.7 m back to the right between
-x ~ 45 m and 75 m, ending at y = -1.65 m (the lane offsets of Falcone's track).
+whose two tanh steps overlap: the path rises to y ~ 3.5 m near x ~ 53 m, then moves right and settles
+at y = 4.05 - 5.7 = -1.65 m beyond x ~ 100 m. Its peak curvature is about 0.027 1/m, i.e. 2.7 m/s^2 of
+lateral acceleration at 10 m/s: close to the mu = 0.3 limit (2.94 m/s^2), so after a friction drop the
+tyres work near saturation.
 """
 
 from __future__ import annotations

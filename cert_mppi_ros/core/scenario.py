@@ -108,7 +108,7 @@ class TrackingScenario:
         if bad.any():
             row, col = np.argwhere(bad)[0]
             raise ConfigError(
-                f"{plant.extrinsic_names[col]}={self.extrinsic.values[row, col]!r} at t={self.extrinsic.times[row]} "
+                f"{plant.extrinsic_names[col]}={float(self.extrinsic.values[row, col])!r} at t={float(self.extrinsic.times[row])} "
                 f"is outside [{low[col]}, {high[col]}]"
             )
         if self.benchmark == "bicycle" and self.path is None:

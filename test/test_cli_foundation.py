@@ -1,0 +1,61 @@
+"""The foundation's commands: simulate writes a plot, dataset writes a manifest, bad input exits 2."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cert_mppi_ros.cli.main import main
+
+CLI = [sys.executable, "-m", "cert_mppi_ros.cli.main"]
+
+
+def test_simulate_writes_plot_and_reports_errors(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "lateral RMSE" in out and "position RMSE" in out
+    png = tmp_path / "simulate.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rmse = float(out.split("lateral RMSE ")[1].split()[0])
+    assert 0.0 < rmse < 1.0  # pure pursuit stays within a lane width
+
+
+def test_dataset_command_writes_manifest(tmp_path):
+    out = tmp_path / "ds"
+    args = ["dataset", "--benchmark", "duffing", "--trajectories", "3", "--duration", "1", "--seed", "4", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["seed"] == 4 and manifest["shapes"]["states"] == [3, 51, 2]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--benchmark", "boat", "--trajectories", "2"], "benchmark='boat'"),
+        (["--benchmark", "bicycle", "--trajectories", "0"], "trajectories=0"),
+        (["--benchmark", "bicycle", "--mu-range", "0.1", "0.9"], "mu_range"),
+    ],
+)
+def test_dataset_bad_input_exits_2_with_named_value(tmp_path, args, message):
+    result = subprocess.run(
+        [*CLI, "dataset", *args, "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_help_everywhere():
+    for args in (["--help"], ["simulate", "--help"], ["dataset", "--help"], ["train", "--help"], ["bench", "--help"]):
+        result = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0 and "usage" in result.stdout, args
+
+
+def test_core_imports_no_rclpy():
+    code = (
+        "import sys, cert_mppi_ros.core.simulate, cert_mppi_ros.data.dataset, cert_mppi_ros.plants, "
+        "cert_mppi_ros.control.baseline; assert 'rclpy' not in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
