@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "dataset": "cert_mppi_ros.cli.dataset",
     "train": "cert_mppi_ros.cli.train",
     "bench": "cert_mppi_ros.cli.bench",
+    "echo": "cert_mppi_ros.cli.echo",
 }
 
 

@@ -9,7 +9,9 @@ import argparse
 import importlib
 
 # model name -> module with register(subparsers). Add a line here to add a trainer.
-TRAINERS: dict[str, str] = {}
+TRAINERS: dict[str, str] = {
+    **{kind: "cert_mppi_ros.cli.train_neural" for kind in ("node", "csode", "icode", "residual")},
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

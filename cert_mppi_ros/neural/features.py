@@ -22,6 +22,18 @@ Duffing (:class:`DuffingFrame`), state ``[q, q']``:
   (the known harmonic whose amplitude is the extrinsic input; the same signal the Koopman ``E w`` term uses);
 * ``r`` is ``dx/dt`` directly.
 
+Latent models (CSODE, ICODE) also use
+
+* ``coordinates(state, reference)``: the modelled coordinates ``y`` (B, n), scaled to O(1). Duffing:
+  ``y = [q / 2, q' / 3]``. Bicycle: the state in the body frame of ``reference`` (the rollout's initial
+  state), ``y = [R(-psi_0)(p - p_0) / 10, psi - psi_0, v / 10]``, so the prediction is exactly invariant to
+  translation and equivariant to rotation; ``from_coordinates`` inverts it;
+* ``control_features(y, control)``: the input the linear ``B u`` term sees. Duffing: ``u / 3``. Bicycle: the
+  known input transformation ``[a_lat,cmd / 10, a / 4]`` (``a_lat,cmd`` needs the speed, read from ``y``):
+  the kinematic bicycle is not affine in the steering angle, and without this ``B u`` could not turn it;
+* ``raw_inputs(state, control)``: the unstructured input of the vanilla NODE. Bicycle:
+  ``[sin psi, cos psi, v / 10, delta / 0.5, a / 4]`` (positions never enter); Duffing as ``phi``.
+
 Controls are clipped to the plant's limits first, as the plant does.
 """
 
@@ -54,6 +66,30 @@ class Frame:
 
     def to_derivative(self, state: torch.Tensor, out: torch.Tensor) -> torch.Tensor:  # pragma: no cover
         raise NotImplementedError
+
+    raw_input_dim: int
+    coordinate_low: tuple[float, ...]
+    coordinate_high: tuple[float, ...]
+    control_feature_dim: int
+    node_output_scale: tuple[float, ...]
+
+    def raw_inputs(self, state: torch.Tensor, control: torch.Tensor) -> torch.Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    def coordinates(self, state: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    def from_coordinates(self, coords: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError  # pragma: no cover
+
+    def control_features(self, coords: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError  # pragma: no cover
+
+    def environment(self, extrinsic: torch.Tensor) -> torch.Tensor:
+        """The extrinsic input scaled affinely to [-1, 1]^k over the plant's box (the bundle's base point)."""
+        low = torch.as_tensor(self.plant.extrinsic_low, dtype=extrinsic.dtype, device=extrinsic.device)
+        high = torch.as_tensor(self.plant.extrinsic_high, dtype=extrinsic.dtype, device=extrinsic.device)
+        return (2.0 * extrinsic - (low + high)) / (high - low)
 
 
 class BicycleFrame(Frame):
@@ -93,6 +129,49 @@ class BicycleFrame(Frame):
         yaw = r_acc / v.abs().clamp_min(self._min_speed)
         return torch.stack([c * r_long - s * r_lat, s * r_long + c * r_lat, yaw, r_v], -1)
 
+    raw_input_dim = 5
+    # box of the modelled coordinates y used by the dense sector check (|p| <= 20 m, any heading, 0-16 m/s)
+    coordinate_low = (-2.0, -2.0, -math.pi, 0.0)
+    coordinate_high = (2.0, 2.0, math.pi, 1.6)
+    control_feature_dim = 2
+    node_output_scale = (10.0, 10.0, 2.0, 4.0)
+
+    def raw_inputs(self, state: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        psi, v = state[..., 2], state[..., 3]
+        delta = control[..., 0].clamp(-self._steer, self._steer)
+        accel = control[..., 1].clamp(*self._accel)
+        return torch.stack([torch.sin(psi), torch.cos(psi), v * 0.1, delta / self._steer, accel * 0.25], -1)
+
+    def coordinates(self, state: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        psi0 = reference[..., 2:3]
+        c, s = torch.cos(psi0), torch.sin(psi0)
+        dx = state[..., 0:1] - reference[..., 0:1]
+        dy = state[..., 1:2] - reference[..., 1:2]
+        return torch.cat(
+            [(c * dx + s * dy) * 0.1, (c * dy - s * dx) * 0.1, state[..., 2:3] - psi0, state[..., 3:4] * 0.1], -1
+        )
+
+    def from_coordinates(self, coords: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        psi0 = reference[..., 2:3]
+        c, s = torch.cos(psi0), torch.sin(psi0)
+        ex, ey = coords[..., 0:1] * 10.0, coords[..., 1:2] * 10.0
+        return torch.cat(
+            [
+                reference[..., 0:1] + c * ex - s * ey,
+                reference[..., 1:2] + s * ex + c * ey,
+                coords[..., 2:3] + psi0,
+                coords[..., 3:4] * 10.0,
+            ],
+            -1,
+        )
+
+    def control_features(self, coords: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        v = coords[..., 3] * 10.0
+        delta = control[..., 0].clamp(-self._steer, self._steer)
+        accel = control[..., 1].clamp(*self._accel)
+        lateral_cmd = v * v * torch.tan(delta) * self._inv_wheelbase
+        return torch.stack([lateral_cmd * 0.1, accel * 0.25], -1)
+
 
 class DuffingFrame(Frame):
     benchmark = "duffing"
@@ -118,6 +197,28 @@ class DuffingFrame(Frame):
     def to_derivative(self, state: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
         del state
         return out
+
+    raw_input_dim = 3
+    # box of y: |q| <= 3 m, |q'| <= 6 m/s
+    coordinate_low = (-1.5, -2.0)
+    coordinate_high = (1.5, 2.0)
+    control_feature_dim = 1
+    node_output_scale = (3.0, 5.0)
+
+    def raw_inputs(self, state: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        return self.inputs(state, control)
+
+    def coordinates(self, state: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        del reference
+        return torch.stack([state[..., 0] * 0.5, state[..., 1] * (1.0 / 3.0)], -1)
+
+    def from_coordinates(self, coords: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        del reference
+        return torch.stack([coords[..., 0] * 2.0, coords[..., 1] * 3.0], -1)
+
+    def control_features(self, coords: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        del coords
+        return control[..., :1].clamp(-self._limit, self._limit) * (1.0 / 3.0)
 
 
 def make_frame(plant: Plant) -> Frame:

@@ -38,6 +38,7 @@ from ..core.errors import ArtifactError, ConfigError, ShapeError
 from ..plants import Plant, make_plant
 from .features import Frame, make_frame
 from .io import default_model_path, read_artifact, write_artifact
+from .rollout import Windows, rollout_continuous
 
 NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {"bicycle": (0.9, 0.0), "duffing": (0.0,)}
 
@@ -83,8 +84,8 @@ class ResidualNet(nn.Module):
         widths = (p + q, *hidden)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
         self.out = nn.Linear(widths[-1], n)
-        # ICODE coupling: N_j for each extrinsic feature j, acting on [phi; 1].
-        self.coupling = nn.Linear(q * (p + 1), n, bias=False)
+        # ICODE coupling: N_j = [weight_j, bias_j] (n, p + 1) for each extrinsic feature j, acting on [phi; 1].
+        self.coupling = nn.Linear(p, q * n)
         with torch.no_grad():
             for layer in self.layers:
                 bound = 1.0 / np.sqrt(layer.in_features)
@@ -93,6 +94,7 @@ class ResidualNet(nn.Module):
             self.out.weight.normal_(0.0, self.init_scale, generator=generator)
             self.out.bias.zero_()
             self.coupling.weight.normal_(0.0, self.init_scale, generator=generator)
+            self.coupling.bias.normal_(0.0, self.init_scale, generator=generator)
         self.register_buffer("scale", torch.tensor(OUTPUT_SCALE[benchmark], dtype=torch.float32))
 
     @property
@@ -103,7 +105,8 @@ class ResidualNet(nn.Module):
         """The ICODE matrices ``N_j`` as a (q, n, p + 1) tensor (before the output scale and frame)."""
         q, p = self.frame.extrinsic_feature_dim, self.frame.feature_dim
         n = self.frame.state_dim
-        return self.coupling.weight.detach().reshape(n, q, p + 1).permute(1, 0, 2)
+        weight = self.coupling.weight.detach().reshape(q, n, p)
+        return torch.cat([weight, self.coupling.bias.detach().reshape(q, n, 1)], -1)
 
     def forward(
         self, time: torch.Tensor | float, state: torch.Tensor, control: torch.Tensor, extrinsic: torch.Tensor
@@ -114,9 +117,9 @@ class ResidualNet(nn.Module):
         h = torch.cat([phi, s], -1)
         for layer in self.layers:
             h = torch.tanh(layer(h))
-        one = torch.ones_like(phi[..., :1])
-        bilinear = (s.unsqueeze(-1) * torch.cat([phi, one], -1).unsqueeze(-2)).flatten(-2)
-        out = (self.out(h) + self.coupling(bilinear)) * self.scale
+        coupled = self.coupling(phi).unflatten(-1, (s.shape[-1], -1))  # (B, q, n): N_j [phi; 1]
+        bilinear = (s.unsqueeze(-1) * coupled).sum(-2)
+        out = (self.out(h) + bilinear) * self.scale
         return self.frame.to_derivative(state, out)
 
 
@@ -206,6 +209,19 @@ class ResidualDynamics:
     def derivative(self, time: Array | float, state: Array, control: Array, extrinsic: Array) -> Array:
         """``dx/dt`` (B, n) for time (B,) or scalar [s], state (B, n), control (B, m), extrinsic (B, k)."""
         return self.nominal_derivative(time, state, control) + self.residual(time, state, control, extrinsic)
+
+    def rollout(
+        self, time0: torch.Tensor, state0: torch.Tensor, controls: torch.Tensor, extrinsic: torch.Tensor, dt: float
+    ) -> torch.Tensor:
+        """RK4 rollout (B, H+1, n) from state0 (B, n) under controls (B, H, m) and extrinsic (B, H, k)."""
+        return rollout_continuous(self, time0, state0, controls, extrinsic, dt)
+
+    def forward_train(self, batch: Windows, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Training hook of :func:`~cert_mppi_ros.neural.training.fit`: the rollout and no extra terms."""
+        return self.rollout(batch.time0, batch.states[:, 0], batch.controls, batch.extrinsic, dt), {}
+
+    def architecture(self) -> dict[str, Any]:
+        return residual_metadata(self.net, self.nominal_extrinsic)["architecture"]
 
 
 def _as_tensor(time: Array | float, dtype: torch.dtype) -> torch.Tensor | float:

@@ -1,0 +1,284 @@
+"""The one training loop of the neural models, and its configuration.
+
+Every model exposes ``forward_train(windows, dt) -> (prediction (B, H+1, n), extras)``: the open-loop RK4
+rollout over a window and its unweighted extra losses (reconstruction, bundle, sector, omega, contraction).
+The loss is
+
+    L = mean_{k, i} ((x_hat_k,i - x_k,i) / sigma_i)^2 + sum_name w_name * extras[name]
+
+with ``sigma_i`` the standard deviation of the state change over a window in the training data (so each
+state counts in its own units). Adam with a cosine learning-rate decay, gradient clipping, early stopping on
+the validation rollout loss (the weights of the best epoch are restored), a tqdm bar, and seeded shuffling.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..core.errors import ConfigError
+from .rollout import Windows
+
+EXTRA_WEIGHTS = ("reconstruction", "bundle", "sector", "omega", "contraction")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training configuration (one flat record; each model reads the fields it uses).
+
+    Loop: ``seed``, ``epochs``, ``batch_size``, ``learning_rate`` (Adam, cosine decay to
+    ``learning_rate * lr_final_fraction``), ``grad_clip`` (global norm), ``horizon`` / ``stride`` (window
+    length and spacing, in samples), ``val_fraction`` (trajectories held out), ``patience`` (epochs without
+    a relative improvement of ``min_delta`` before stopping), ``max_trajectories`` (cap on the data read),
+    ``eval_horizon`` (samples of the long-horizon metric), ``threads`` (torch CPU threads).
+    Models: ``hidden``, ``latent_dim``, ``lift_hidden``, ``kappa`` (sector bound), ``init_scale``
+    (residual), ``omega_margin``, ``contraction_target``. Loss weights: ``*_weight``.
+    """
+
+    seed: int = 0
+    epochs: int = 40
+    batch_size: int = 256
+    learning_rate: float = 3e-3
+    lr_final_fraction: float = 0.1
+    grad_clip: float = 1.0
+    horizon: int = 10
+    stride: int = 5
+    val_fraction: float = 0.2
+    patience: int = 6
+    min_delta: float = 1e-3
+    max_trajectories: int | None = None
+    eval_horizon: int = 50
+    threads: int = 1
+    hidden: tuple[int, ...] = (32, 32)
+    latent_dim: int = 8
+    lift_hidden: tuple[int, ...] = (32,)
+    kappa: float = 1.0
+    init_scale: float = 0.01
+    omega_margin: float = 0.05
+    contraction_target: float = 0.1
+    reconstruction_weight: float = 1.0
+    bundle_weight: float = 1.0
+    sector_weight: float = 1.0
+    omega_weight: float = 0.0
+    contraction_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "horizon", "stride", "patience", "eval_horizon", "threads", "latent_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"TrainConfig.{name}={value!r} must be an integer >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"TrainConfig.seed={self.seed!r} must be an integer >= 0")
+        for name in ("learning_rate", "grad_clip", "kappa"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
+                raise ConfigError(f"TrainConfig.{name}={value!r} must be a finite number > 0")
+        for name in ("lr_final_fraction", "min_delta", "init_scale", "omega_margin", "contraction_target") + tuple(
+            f"{w}_weight" for w in EXTRA_WEIGHTS
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):
+                raise ConfigError(f"TrainConfig.{name}={value!r} must be a finite number >= 0")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"TrainConfig.val_fraction={self.val_fraction!r} must be in (0, 1)")
+        if self.max_trajectories is not None and (
+            not isinstance(self.max_trajectories, int) or self.max_trajectories < 2
+        ):
+            raise ConfigError(f"TrainConfig.max_trajectories={self.max_trajectories!r} must be None or >= 2")
+        for name in ("hidden", "lift_hidden"):
+            value = getattr(self, name)
+            if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in value):
+                raise ConfigError(f"TrainConfig.{name}={value!r} must be a list of integers >= 1")
+
+    def weights(self) -> dict[str, float]:
+        return {name: float(getattr(self, f"{name}_weight")) for name in EXTRA_WEIGHTS}
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["hidden"], out["lift_hidden"] = list(self.hidden), list(self.lift_hidden)
+        return out
+
+
+def config_from_mapping(values: dict[str, Any], source: str = "config") -> TrainConfig:
+    """Build a :class:`TrainConfig` from a mapping, naming ``source`` and the key on an unknown field."""
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{source}: unknown training option(s) {unknown}; known: {sorted(known)}")
+    values = dict(values)
+    for name in ("hidden", "lift_hidden"):
+        if name in values:
+            raw = values[name]
+            if not isinstance(raw, list | tuple):
+                raise ConfigError(f"{source}: {name}={raw!r} must be a list of integers")
+            values[name] = tuple(raw)
+    for name in ("learning_rate", "lr_final_fraction", "grad_clip", "kappa", "min_delta", "init_scale"):
+        if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
+            values[name] = float(values[name])
+    return TrainConfig(**values)
+
+
+def load_config(path: str | Path | None, model: str, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Read a YAML training configuration for ``model``: its ``common`` section updated by its ``model``
+    section, then by ``overrides``. ``path=None`` gives the :class:`TrainConfig` defaults plus overrides."""
+    values: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        import yaml
+
+        source = str(path)
+        try:
+            raw = yaml.safe_load(Path(path).read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{source}: cannot read the training configuration ({exc})") from None
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{source}: expected a mapping with 'common' and per-model sections")
+        for section in ("common", model):
+            part = raw.get(section) or {}
+            if not isinstance(part, dict):
+                raise ConfigError(f"{source}: section {section!r} must be a mapping, got {type(part).__name__}")
+            values.update(part)
+    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return config_from_mapping(values, source)
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` did: validation losses, the history per epoch, timing."""
+
+    initial_val_loss: float
+    best_val_loss: float
+    best_epoch: int
+    epochs_run: int
+    stopped_early: bool
+    seconds: float
+    state_scale: list[float]
+    history: list[dict[str, float]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def state_scale(windows: Windows) -> torch.Tensor:
+    """Per-state std (n,) of ``x_k - x_0`` over the windows' steps (floor 1e-3): the loss normalization."""
+    delta = windows.states[:, 1:] - windows.states[:, :1]
+    return delta.reshape(-1, delta.shape[-1]).std(0).clamp_min(1e-3)
+
+
+def _losses(
+    model: Any, batch: Windows, dt: float, scale: torch.Tensor, weights: dict[str, float]
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    prediction, extras = model.forward_train(batch, dt)
+    rollout = ((prediction[:, 1:] - batch.states[:, 1:]) / scale).square().mean()
+    total = rollout
+    for name, value in extras.items():
+        if name not in weights:
+            raise ConfigError(f"model returned an extra loss {name!r} with no weight; known: {sorted(weights)}")
+        if weights[name] > 0:
+            total = total + weights[name] * value
+    return total, rollout, extras
+
+
+def evaluate_loss(model: Any, windows: Windows, dt: float, scale: torch.Tensor, batch_size: int = 2048) -> dict[str, float]:
+    """Mean rollout loss and extras over ``windows`` without gradients."""
+    sums: dict[str, float] = {}
+    with torch.no_grad():
+        for start in range(0, len(windows), batch_size):
+            index = torch.arange(start, min(start + batch_size, len(windows)))
+            batch = windows.select(index)
+            prediction, extras = model.forward_train(batch, dt)
+            values = {"rollout": ((prediction[:, 1:] - batch.states[:, 1:]) / scale).square().mean()}
+            values.update(extras)
+            for name, value in values.items():
+                sums[name] = sums.get(name, 0.0) + float(value) * len(index)
+    return {name: value / len(windows) for name, value in sums.items()}
+
+
+def fit(
+    model: Any,
+    train: Windows,
+    val: Windows,
+    config: TrainConfig,
+    dt: float,
+    module: torch.nn.Module | None = None,
+    progress: bool = True,
+    description: str = "train",
+) -> FitResult:
+    """Train ``model`` in place on ``train`` windows with early stopping on ``val``; see the module doc.
+
+    ``module`` holds the parameters (defaults to ``model`` itself, which must then be a ``torch.nn.Module``).
+    The best epoch's weights are restored before returning.
+    """
+    module = module if module is not None else model
+    if not isinstance(module, torch.nn.Module):
+        raise ConfigError(f"fit: {type(module).__name__} holds no parameters; pass module=the torch module")
+    if len(train) == 0 or len(val) == 0:
+        raise ConfigError(f"fit: need training and validation windows, got {len(train)} and {len(val)}")
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    weights = config.weights()
+    scale = state_scale(train)
+    optimizer = torch.optim.Adam(module.parameters(), lr=config.learning_rate)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=config.epochs, eta_min=config.learning_rate * config.lr_final_fraction
+    )
+    start = time.perf_counter()
+    module.eval()
+    initial = evaluate_loss(model, val, dt, scale)
+    best_val, best_epoch, best_state = initial["rollout"], 0, copy.deepcopy(module.state_dict())
+    history: list[dict[str, float]] = []
+    stale, stopped_early, epoch = 0, False, 0
+    bar = tqdm(range(1, config.epochs + 1), desc=description, unit="epoch", disable=not progress)
+    for epoch in bar:
+        module.train()
+        order = torch.randperm(len(train), generator=generator)
+        running, batches = 0.0, 0
+        for first in range(0, len(train), config.batch_size):
+            batch = train.select(order[first : first + config.batch_size])
+            total, rollout, _ = _losses(model, batch, dt, scale, weights)
+            if not torch.isfinite(total):
+                raise ConfigError(
+                    f"{description}: the loss became non-finite at epoch {epoch} (lower learning_rate="
+                    f"{config.learning_rate} or the horizon)"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip)
+            optimizer.step()
+            running += float(rollout.detach())
+            batches += 1
+        schedule.step()
+        module.eval()
+        val_losses = evaluate_loss(model, val, dt, scale)
+        record = {"epoch": epoch, "train_rollout": running / max(batches, 1)}
+        record.update({f"val_{k}": v for k, v in val_losses.items()})
+        history.append(record)
+        bar.set_postfix(train=f"{record['train_rollout']:.3g}", val=f"{val_losses['rollout']:.3g}")
+        if val_losses["rollout"] < best_val * (1.0 - config.min_delta):
+            best_val, best_epoch, stale = val_losses["rollout"], epoch, 0
+            best_state = copy.deepcopy(module.state_dict())
+        else:
+            stale += 1
+            if stale >= config.patience:
+                stopped_early = True
+                break
+    bar.close()
+    module.load_state_dict(best_state)
+    module.eval()
+    return FitResult(
+        initial_val_loss=float(initial["rollout"]),
+        best_val_loss=float(best_val),
+        best_epoch=best_epoch,
+        epochs_run=epoch,
+        stopped_early=stopped_early,
+        seconds=time.perf_counter() - start,
+        state_scale=scale.tolist(),
+        history=history,
+    )

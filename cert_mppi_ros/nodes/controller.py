@@ -1,0 +1,346 @@
+"""``controller`` node: ICODE-MPPI on the state estimate, the reference path and xi.
+
+Inputs: ``/estimator/odom`` (nav_msgs/Odometry), ``/plant/extrinsic`` (xi, Vector3Stamped),
+``/reference/path`` (nav_msgs/Path, latched; bicycle), ``/certificate/status`` (DiagnosticStatus, latched).
+An estimate and the xi of the same stamp form one step (:class:`~cert_mppi_ros.nodes.gate.StampSync`);
+at steps on the controller grid (20 Hz on the 50 Hz plant grid) the controller publishes the command
+stamped like the estimate on ``/controller/command`` (Vector3Stamped: bicycle x = steering angle delta
+[rad], y = longitudinal acceleration a [m/s^2]; Duffing x = u), the optimal predicted trajectory on
+``/controller/optimal_path`` (nav_msgs/Path) and sampled rollouts on ``/controller/rollouts``
+(visualization_msgs/MarkerArray). Modes (nominal / safe / stop) are those of
+:mod:`cert_mppi_ros.nodes.supervisor`; the mode and the compute time per control step are on
+``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time as wallclock
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.node import Node
+from visualization_msgs.msg import MarkerArray
+
+from ..control.baseline import DuffingPD, PurePursuit
+from ..core.errors import CertMppiError
+from ..core.paths import ReferencePath
+from ..core.scenario import Schedule, TrackingScenario
+from ..plants import make_plant
+from . import qos, topics
+from .conversions import (
+    array_from_vector,
+    path_from_states,
+    points_from_path,
+    rollout_markers,
+    seconds_to_ns,
+    stamp_to_ns,
+    state_from_odometry,
+    status_level,
+    unwrap_to,
+    vector_from_array,
+)
+from .diagnostics import DiagnosticsReporter
+from .gate import InputGate, StampSync, is_call_stamp, reason_kind
+from .params import ParamSpec, declare
+from .supervisor import NOMINAL, STOP, Supervisor
+
+DESCRIPTION = """Track the reference with ICODE-MPPI on the state estimate and the extrinsic input xi; publish the
+command (geometry_msgs/Vector3Stamped: bicycle x = steering angle [rad], y = acceleration [m/s^2];
+Duffing x = u), the optimal trajectory (nav_msgs/Path) and sampled rollouts
+(visualization_msgs/MarkerArray). Falls back to the documented safe mode (pure pursuit at reduced speed)
+when the certificate monitor reports ERROR or the model cannot be loaded, and to a stop command when its
+inputs are stale."""
+
+SPECS = (
+    ParamSpec("benchmark", "bicycle", "plant being controlled", choices=("bicycle", "duffing")),
+    ParamSpec("algorithm", "mppi", "nominal controller", choices=("mppi", "pure_pursuit")),
+    ParamSpec("predictor", "residual", "MPPI rollout model (see cert_mppi_ros.mppi)"),
+    ParamSpec("model_path", "", "model file for the predictor; empty: the shipped default"),
+    ParamSpec("samples", 1500, "MPPI rollouts per step M", low=1),
+    ParamSpec("horizon", 2.0, "MPPI horizon T [s]", low=0.02, high=10.0),
+    ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
+    ParamSpec("control_rate", 20.0, "control rate [Hz] on the plant grid", low=0.1),
+    ParamSpec("plant_rate", 50.0, "plant rate [Hz] (stamps are multiples of 1/plant_rate)", low=1.0),
+    ParamSpec("reference_speed", 10.0, "bicycle: speed along the reference path [m/s]", low=0.1, high=40.0),
+    ParamSpec("ref_amplitude", 1.0, "duffing: q_ref = A sin(omega t), A [m]", low=0.0),
+    ParamSpec("ref_omega", 0.5, "duffing: omega [rad/s]", low=0.0),
+    ParamSpec("safe_speed_scale", 0.5, "safe mode: fraction of the reference speed", low=0.0, high=1.0),
+    ParamSpec("brake_accel", -2.0, "stop command: acceleration [m/s^2]", low=-4.0, high=0.0),
+    ParamSpec("require_certificate", False, "stay in safe mode until the monitor has reported OK or WARN"),
+    ParamSpec(
+        "stale_timeout", 0.5, "publish the stop command after this long without inputs [s wall]", low=0.01
+    ),
+    ParamSpec("startup_grace", 10.0, "no stop command before this long after start-up [s wall]", low=0.0),
+    ParamSpec("max_age", 1.0, "drop an estimate older than this relative to /clock [s]", low=0.0),
+    ParamSpec("frame_id", "odom", "frame_id the estimate and the path must carry"),
+    ParamSpec("command_frame_id", "base_link", "frame_id of the published command"),
+    ParamSpec("rollouts_shown", 16, "sampled rollouts published as markers (0: none)", low=0),
+    ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
+)
+
+
+def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> object:
+    """The nominal tracking controller for ``scenario`` (raises on a missing or corrupt model)."""
+    if values["algorithm"] == "pure_pursuit":
+        if values["benchmark"] == "bicycle":
+            return PurePursuit(plant, scenario)
+        return DuffingPD(plant, scenario)
+    from .mppi_adapter import build_mppi
+
+    return build_mppi(values, plant, scenario)
+
+
+class ControllerNode(Node):
+    """The controller as a ROS node (topics in the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__("controller")
+        v = self.values = declare(self, SPECS)
+        self.benchmark = v["benchmark"]
+        self.plant = make_plant(self.benchmark)
+        self.dt = 1.0 / v["plant_rate"]
+        stop = np.zeros(self.plant.control_dim)
+        if self.benchmark == "bicycle":
+            stop[1] = v["brake_accel"]
+        self.supervisor = Supervisor(safe=_Unready(), stop_command=stop)
+        self.supervisor.certificate_ok = not v["require_certificate"]
+        self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
+        self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
+        self.scenario: TrackingScenario | None = None
+        if self.benchmark == "duffing":
+            self.set_scenario(None)
+        self.gate = InputGate(
+            frame_ids={topics.ESTIMATE: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
+        )
+        self.sync = StampSync([topics.ESTIMATE, topics.EXTRINSIC])
+        self.last_heading: float | None = None
+        self.last_command_stamp = -1
+        self.compute_ms: list[float] = []
+        self.deadline_misses = 0
+        self.mode = ""
+        self.mode_reason = ""
+
+        self.pub_command = self.create_publisher(Vector3Stamped, topics.COMMAND, qos.STREAM)
+        self.pub_path = self.create_publisher(PathMsg, topics.OPTIMAL_PATH, qos.VISUAL)
+        self.pub_rollouts = self.create_publisher(MarkerArray, topics.ROLLOUTS, qos.VISUAL)
+        self.create_subscription(PathMsg, topics.REFERENCE_PATH, self.on_path, qos.LATCHED)
+        self.create_subscription(
+            DiagnosticStatus, topics.CERTIFICATE_STATUS, self.on_certificate, qos.LATCHED
+        )
+        self.create_subscription(Odometry, topics.ESTIMATE, self.on_estimate, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        self.started = wallclock.monotonic()
+        self.last_input = None
+        self.create_timer(0.1, self.watchdog)
+        self.report()
+
+    # -- reference ---------------------------------------------------------------------------
+    def set_scenario(self, path: ReferencePath | None) -> None:
+        """(Re)build the safe and nominal controllers for a new reference."""
+        v = self.values
+        if self.benchmark == "bicycle":
+            assert path is not None
+            scenario = TrackingScenario(
+                benchmark="bicycle",
+                duration=max(path.length / v["reference_speed"], self.dt),
+                extrinsic=Schedule.constant([0.9, 0.0]),
+                initial_state=np.array([path.x[0], path.y[0], path.heading[0], v["reference_speed"]]),
+                path=path,
+                speed=v["reference_speed"],
+                name="reference",
+            )
+            safe = PurePursuit(self.plant, scenario, speed_scale=v["safe_speed_scale"])
+        else:
+            scenario = TrackingScenario(
+                benchmark="duffing",
+                duration=1e6,
+                extrinsic=Schedule.constant([0.0]),
+                initial_state=np.zeros(2),
+                ref_amplitude=v["ref_amplitude"],
+                ref_omega=v["ref_omega"],
+                name="reference",
+            )
+            safe = DuffingPD(self.plant, scenario)
+        self.scenario = scenario
+        self.supervisor.safe = safe
+        try:
+            self.supervisor.nominal = build_nominal(v, self.plant, scenario)
+            self.supervisor.nominal_error = ""
+        except (CertMppiError, OSError, ImportError, RuntimeError) as exc:
+            self.supervisor.nominal = None
+            self.supervisor.nominal_error = f"{type(exc).__name__}: {exc}"
+            self.get_logger().error(f"nominal controller unavailable, safe mode: {exc}")
+        self.supervisor.reset()
+
+    def on_path(self, msg: PathMsg) -> None:
+        if self.benchmark != "bicycle":
+            return
+        if msg.header.frame_id != self.values["frame_id"]:
+            self.diag.drop(
+                "frame_id",
+                f"{topics.REFERENCE_PATH}: frame_id {msg.header.frame_id!r}, "
+                f"expected {self.values['frame_id']!r}",
+            )
+            return
+        try:
+            path = ReferencePath.from_waypoints(points_from_path(msg))
+        except CertMppiError as exc:
+            self.diag.drop("bad_path", f"{topics.REFERENCE_PATH}: {exc}")
+            return
+        self.set_scenario(path)
+        self.report()
+
+    def on_certificate(self, msg: DiagnosticStatus) -> None:
+        level = status_level(msg)
+        self.supervisor.certificate_ok = level in ("OK", "WARN")
+        self.supervisor.certificate_reason = (
+            "" if self.supervisor.certificate_ok else f"{level}: {msg.message}"
+        )
+        self.report()
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def on_estimate(self, msg: Odometry) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        reason = self.gate.check(topics.ESTIMATE, stamp, msg.header.frame_id, self.now_ns())
+        if reason is not None:
+            self.diag.drop(reason_kind(reason), reason)
+            return
+        try:
+            state = state_from_odometry(msg, self.benchmark)
+        except CertMppiError as exc:
+            self.gate.last_stamp.pop(topics.ESTIMATE, None)
+            self.diag.drop("non_finite", f"{topics.ESTIMATE}: {exc}")
+            return
+        if self.benchmark == "bicycle":
+            if self.last_heading is not None:
+                state[2] = unwrap_to(state[2], self.last_heading)
+            self.last_heading = float(state[2])
+        self.last_input = wallclock.monotonic()
+        self.process(self.sync.add(topics.ESTIMATE, stamp, state))
+
+    def on_extrinsic(self, msg: Vector3Stamped) -> None:
+        try:
+            xi = array_from_vector(msg, self.plant.extrinsic_dim)
+        except CertMppiError as exc:
+            self.diag.drop("non_finite", f"{topics.EXTRINSIC}: {exc}")
+            return
+        self.process(self.sync.add(topics.EXTRINSIC, stamp_to_ns(msg.header.stamp), xi))
+
+    # -- control ----------------------------------------------------------------------------------
+    def process(self, ready: list) -> None:
+        for stamp, inputs in ready:
+            if is_call_stamp(stamp, self.dt, self.values["control_rate"]) and stamp > self.last_command_stamp:
+                self.control(stamp, inputs[topics.ESTIMATE], inputs[topics.EXTRINSIC])
+
+    def control(self, stamp: int, state: np.ndarray, xi: np.ndarray) -> None:
+        if self.scenario is None:
+            decision = self.supervisor.stop("no reference path received yet")
+        else:
+            start = wallclock.perf_counter()
+            decision = self.supervisor.command(stamp * 1e-9, state, xi)
+            elapsed = (wallclock.perf_counter() - start) * 1e3
+            self.compute_ms.append(elapsed)
+            if elapsed > 1e3 / self.values["control_rate"]:
+                self.deadline_misses += 1
+        self.publish_command(stamp, decision.command)
+        if decision.mode == NOMINAL:
+            self.publish_visuals(stamp)
+        if decision.mode != self.mode or decision.reason:
+            self.mode = decision.mode
+            self.mode_reason = decision.reason
+            self.report()
+
+    def publish_command(self, stamp: int, command: np.ndarray) -> None:
+        self.pub_command.publish(vector_from_array(command, stamp, self.values["command_frame_id"]))
+        self.last_command_stamp = stamp
+
+    def publish_visuals(self, stamp: int) -> None:
+        nominal = self.supervisor.nominal
+        trajectory = getattr(nominal, "last_trajectory", None)
+        if trajectory is not None:
+            self.pub_path.publish(
+                path_from_states(np.asarray(trajectory), stamp, self.benchmark, self.values["frame_id"])
+            )
+        shown = self.values["rollouts_shown"]
+        rollouts = getattr(nominal, "last_rollouts", None)
+        if shown and rollouts is not None:
+            rollouts = np.asarray(rollouts)[:shown, :, :2]
+            self.pub_rollouts.publish(rollout_markers(rollouts, stamp, self.values["frame_id"]))
+
+    def watchdog(self) -> None:
+        now = wallclock.monotonic()
+        since = now - (self.last_input if self.last_input is not None else self.started)
+        in_grace = self.last_input is None and now - self.started < self.values["startup_grace"]
+        if since > self.values["stale_timeout"] and not in_grace:
+            stamp = self.now_ns()
+            if stamp > self.last_command_stamp:
+                reason = (
+                    f"no estimate for {since:.2f} s"
+                    if self.last_input is not None
+                    else "no estimate received yet"
+                )
+                decision = self.supervisor.stop(reason)
+                self.publish_command(stamp, decision.command)
+                if self.mode != STOP:
+                    self.mode, self.mode_reason = STOP, reason
+                    self.report()
+        self.diag.update(**self.stats())
+
+    # -- diagnostics ---------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        ms = np.asarray(self.compute_ms)
+        out = {
+            "calls": len(ms),
+            "deadline_misses": self.deadline_misses,
+            **{f"steps_{k}": n for k, n in self.supervisor.counts.items()},
+        }
+        if len(ms):
+            out.update(
+                compute_ms_median=float(np.median(ms)),
+                compute_ms_p95=float(np.percentile(ms, 95)),
+                compute_ms_max=float(ms.max()),
+            )
+        return out
+
+    def report(self) -> None:
+        sup = self.supervisor
+        mode = self.mode or "waiting"
+        reason = self.mode_reason
+        if mode == STOP:
+            level, message = "WARN", f"stop command: {reason}"
+        elif mode == "safe" or sup.nominal is None or not sup.certificate_ok:
+            level = "ERROR" if sup.nominal is None else "WARN"
+            why = reason or sup.nominal_error or sup.certificate_reason
+            message = f"safe mode: {why}" if mode == "safe" else f"will use safe mode: {why}"
+        elif mode == "waiting":
+            level, message = "OK", "waiting for inputs"
+        else:
+            level, message = "OK", f"{self.values['algorithm']} running"
+        self.diag.report(level, message, mode=mode, algorithm=self.values["algorithm"], **self.stats())
+
+
+class _Unready:
+    """Placeholder safe controller before the reference arrives (the supervisor then only stops)."""
+
+    def reset(self) -> None:
+        pass
+
+    def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+        raise CertMppiError("no reference yet")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .runtime import run_node
+
+    return run_node(ControllerNode, "controller", DESCRIPTION, SPECS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,311 @@
+"""Messages <-> arrays, for both benchmarks (the only place that knows the field layout; ``docs/ros.md``).
+
+State in ``nav_msgs/Odometry`` (``header.frame_id`` = world frame, ``child_frame_id`` = body frame):
+
+=========  ==========================================  =============================================
+benchmark  state                                       fields
+=========  ==========================================  =============================================
+bicycle    [p_x, p_y, psi, v]  (m, m, rad, m/s)         pose.position.x, .y; yaw of pose.orientation;
+                                                       twist.linear.x (body-frame forward speed)
+duffing    [q, q_dot]  (m, m/s)                         pose.position.x; twist.linear.x
+=========  ==========================================  =============================================
+
+Covariance: the (n, n) state covariance is split over ``pose.covariance`` (6x6 row-major over x, y, z,
+roll, pitch, yaw) and ``twist.covariance`` (over vx, vy, vz, wx, wy, wz): bicycle p_x, p_y, psi -> pose
+rows 0, 1, 5 and v -> twist row 0; duffing q -> pose row 0 and q_dot -> twist row 0. Cross-covariances
+between a pose and a twist entry have no place in Odometry and are dropped; unused diagonal entries are 0.
+
+Vectors (control, extrinsic input, residual) travel as ``geometry_msgs/Vector3Stamped``: components
+x, y, z hold the first up-to-three entries (bicycle control [delta rad, a m/s^2], xi [mu, wind m/s];
+duffing control [u], xi [a_w]); unused components are 0. Jazzy's common interfaces have no Ackermann
+message; Vector3Stamped is stamped (needed for lockstep and staleness checks) and neutral.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped, Vector3Stamped
+from nav_msgs.msg import Odometry, Path
+from visualization_msgs.msg import Marker, MarkerArray
+
+from ..core.errors import ConfigError, NonFiniteError, ShapeError
+
+# benchmark -> (state entries mapped to pose rows, state entries mapped to twist rows)
+_POSE_ROWS = {"bicycle": {0: 0, 1: 1, 2: 5}, "duffing": {0: 0}}
+_TWIST_ROWS = {"bicycle": {3: 0}, "duffing": {1: 0}}
+STATE_DIM = {"bicycle": 4, "duffing": 2}
+
+LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
+LEVEL_NAMES = {v: k for k, v in LEVELS.items()}
+
+
+def _benchmark(benchmark: str) -> str:
+    if benchmark not in STATE_DIM:
+        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {tuple(STATE_DIM)}")
+    return benchmark
+
+
+# -- time -----------------------------------------------------------------------------------------
+def stamp_to_ns(stamp: Time) -> int:
+    """``builtin_interfaces/Time`` -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    """Integer nanoseconds (>= 0) -> ``builtin_interfaces/Time``."""
+    ns = int(ns)
+    if ns < 0:
+        raise ConfigError(f"stamp {ns} ns must be >= 0")
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Seconds -> nanoseconds, rounded to the nearest nanosecond (so 50 Hz steps stay exact)."""
+    return int(round(float(seconds) * 1e9))
+
+
+# -- angles ----------------------------------------------------------------------------------------
+def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by ``yaw`` [rad] about z."""
+    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+
+
+def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
+    """Yaw [rad] in (-pi, pi] of a quaternion (need not be normalized, must not be zero)."""
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise NonFiniteError(f"orientation quaternion ({x}, {y}, {z}, {w}) is zero or non-finite")
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+
+
+def unwrap_to(angle: float, reference: float) -> float:
+    """``angle`` shifted by a multiple of 2 pi to lie within pi of ``reference`` [rad]."""
+    return reference + (angle - reference + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# -- odometry -------------------------------------------------------------------------------------
+def state_from_odometry(msg: Odometry, benchmark: str) -> np.ndarray:
+    """The state (n,) an Odometry message carries (layout in the module docstring).
+
+    Raises :class:`NonFiniteError` naming the field when a used field is NaN or inf. The bicycle's
+    heading comes back in (-pi, pi]; :func:`unwrap_to` makes it continuous.
+    """
+    pose, twist = msg.pose.pose, msg.twist.twist
+    if _benchmark(benchmark) == "bicycle":
+        q = pose.orientation
+        values = {
+            "pose.position.x": pose.position.x,
+            "pose.position.y": pose.position.y,
+            "pose.orientation": q.x + q.y + q.z + q.w,
+            "twist.linear.x": twist.linear.x,
+        }
+        _check_fields(values)
+        yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
+        return np.array([pose.position.x, pose.position.y, yaw, twist.linear.x])
+    values = {"pose.position.x": pose.position.x, "twist.linear.x": twist.linear.x}
+    _check_fields(values)
+    return np.array([pose.position.x, twist.linear.x])
+
+
+def covariance_from_odometry(msg: Odometry, benchmark: str) -> np.ndarray:
+    """The (n, n) state covariance an Odometry message carries (cross pose/twist terms are 0)."""
+    n = STATE_DIM[_benchmark(benchmark)]
+    pose_cov = np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)
+    twist_cov = np.asarray(msg.twist.covariance, dtype=float).reshape(6, 6)
+    cov = np.zeros((n, n))
+    for rows, block in ((_POSE_ROWS[benchmark], pose_cov), (_TWIST_ROWS[benchmark], twist_cov)):
+        for i, ri in rows.items():
+            for j, rj in rows.items():
+                cov[i, j] = block[ri, rj]
+    return cov
+
+
+def odometry_from_state(
+    state: np.ndarray,
+    stamp_ns: int,
+    benchmark: str,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+    covariance: np.ndarray | None = None,
+) -> Odometry:
+    """An Odometry message for state (n,) at ``stamp_ns``, with an optional (n, n) covariance."""
+    n = STATE_DIM[_benchmark(benchmark)]
+    state = np.asarray(state, dtype=float).reshape(-1)
+    if state.shape != (n,):
+        raise ShapeError(f"{benchmark} state: expected shape ({n},), got {state.shape}")
+    if not np.isfinite(state).all():
+        raise NonFiniteError(f"{benchmark} state {state.tolist()} is not finite")
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child_frame_id
+    pose, twist = msg.pose.pose, msg.twist.twist
+    pose.orientation.w = 1.0
+    if benchmark == "bicycle":
+        pose.position.x, pose.position.y = float(state[0]), float(state[1])
+        qx, qy, qz, qw = yaw_to_quaternion(float(state[2]))
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = qx, qy, qz, qw
+        twist.linear.x = float(state[3])
+    else:
+        pose.position.x = float(state[0])
+        twist.linear.x = float(state[1])
+    if covariance is not None:
+        cov = np.asarray(covariance, dtype=float)
+        if cov.shape != (n, n):
+            raise ShapeError(f"{benchmark} covariance: expected shape ({n}, {n}), got {cov.shape}")
+        if not np.isfinite(cov).all():
+            raise NonFiniteError(f"{benchmark} covariance is not finite")
+        pose_cov, twist_cov = np.zeros((6, 6)), np.zeros((6, 6))
+        for rows, block in ((_POSE_ROWS[benchmark], pose_cov), (_TWIST_ROWS[benchmark], twist_cov)):
+            for i, ri in rows.items():
+                for j, rj in rows.items():
+                    block[ri, rj] = cov[i, j]
+        msg.pose.covariance = pose_cov.reshape(-1)
+        msg.twist.covariance = twist_cov.reshape(-1)
+    return msg
+
+
+def _check_fields(values: dict[str, float]) -> None:
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise NonFiniteError(f"field {name} is {value!r}")
+
+
+# -- vectors ----------------------------------------------------------------------------------------
+def vector_from_array(values: np.ndarray, stamp_ns: int, frame_id: str = "") -> Vector3Stamped:
+    """A Vector3Stamped holding up to 3 finite values in x, y, z (the rest 0)."""
+    values = np.asarray(values, dtype=float).reshape(-1)
+    if not 1 <= values.size <= 3:
+        raise ShapeError(f"vector: expected 1 to 3 values, got shape {values.shape}")
+    if not np.isfinite(values).all():
+        raise NonFiniteError(f"vector {values.tolist()} is not finite")
+    padded = np.zeros(3)
+    padded[: values.size] = values
+    msg = Vector3Stamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in padded)
+    return msg
+
+
+def array_from_vector(msg: Vector3Stamped, dim: int) -> np.ndarray:
+    """The first ``dim`` (1 to 3) components of a Vector3Stamped; :class:`NonFiniteError` if non-finite."""
+    if not 1 <= dim <= 3:
+        raise ShapeError(f"vector dim={dim}: expected 1 to 3")
+    values = np.array([msg.vector.x, msg.vector.y, msg.vector.z][:dim])
+    for name, value in zip("xyz", values, strict=False):
+        if not math.isfinite(value):
+            raise NonFiniteError(f"field vector.{name} is {float(value)!r}")
+    return values
+
+
+# -- paths ------------------------------------------------------------------------------------------
+def path_from_points(
+    points: np.ndarray, stamp_ns: int, frame_id: str = "odom", headings: np.ndarray | None = None
+) -> Path:
+    """A nav_msgs/Path through (P, 2) points [m]; ``headings`` (P,) [rad] default to the chord directions."""
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ShapeError(f"path points: expected shape (P, 2), got {points.shape}")
+    if headings is None:
+        d = np.diff(points, axis=0)
+        headings = np.arctan2(d[:, 1], d[:, 0]) if len(points) > 1 else np.zeros(1)
+        headings = np.append(headings, headings[-1]) if len(points) > 1 else headings
+    msg = Path()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    poses = []
+    for (x, y), yaw in zip(points, np.asarray(headings, dtype=float), strict=True):
+        pose = PoseStamped()
+        pose.header = msg.header
+        pose.pose.position.x, pose.pose.position.y = float(x), float(y)
+        qx, qy, qz, qw = yaw_to_quaternion(float(yaw))
+        pose.pose.orientation.x, pose.pose.orientation.y = qx, qy
+        pose.pose.orientation.z, pose.pose.orientation.w = qz, qw
+        poses.append(pose)
+    msg.poses = poses
+    return msg
+
+
+def points_from_path(msg: Path) -> np.ndarray:
+    """The (P, 2) positions of a nav_msgs/Path; :class:`NonFiniteError` if any is NaN or inf."""
+    points = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses], dtype=float).reshape(-1, 2)
+    if not np.isfinite(points).all():
+        row = int(np.argwhere(~np.isfinite(points))[0][0])
+        raise NonFiniteError(f"path pose {row} has a non-finite position {points[row].tolist()}")
+    return points
+
+
+def path_from_states(states: np.ndarray, stamp_ns: int, benchmark: str, frame_id: str = "odom") -> Path:
+    """A predicted trajectory (T, n) as a Path: bicycle (p_x, p_y) with heading psi; duffing (q, q_dot)."""
+    states = np.asarray(states, dtype=float)
+    if _benchmark(benchmark) == "bicycle":
+        return path_from_points(states[:, :2], stamp_ns, frame_id, headings=states[:, 2])
+    return path_from_points(states[:, :2], stamp_ns, frame_id, headings=np.zeros(len(states)))
+
+
+def rollout_markers(
+    rollouts: np.ndarray, stamp_ns: int, frame_id: str = "odom", namespace: str = "rollouts"
+) -> MarkerArray:
+    """Sampled rollouts (K, T, 2) of planar points as K LINE_STRIP markers (ids 0..K-1, replaced each time)."""
+    rollouts = np.asarray(rollouts, dtype=float)
+    if rollouts.ndim != 3 or rollouts.shape[2] != 2:
+        raise ShapeError(f"rollouts: expected shape (K, T, 2), got {rollouts.shape}")
+    from geometry_msgs.msg import Point
+
+    stamp = ns_to_stamp(stamp_ns)
+    markers = []
+    for k, line in enumerate(rollouts):
+        marker = Marker()
+        marker.header.stamp = stamp
+        marker.header.frame_id = frame_id
+        marker.ns = namespace
+        marker.id = k
+        marker.type = Marker.LINE_STRIP
+        marker.action = Marker.ADD
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = 0.03
+        marker.color.r, marker.color.g, marker.color.b, marker.color.a = 0.2, 0.5, 1.0, 0.25
+        marker.points = [
+            Point(x=float(x), y=float(y), z=0.0) for x, y in line if np.isfinite(x) and np.isfinite(y)
+        ]
+        markers.append(marker)
+    return MarkerArray(markers=markers)
+
+
+# -- diagnostics ---------------------------------------------------------------------------------
+def make_status(
+    name: str, level: str, message: str, values: dict[str, object] | None = None, hardware_id: str = ""
+) -> DiagnosticStatus:
+    """A DiagnosticStatus with ``level`` one of OK, WARN, ERROR, STALE and string key-values."""
+    if level not in LEVELS:
+        raise ConfigError(f"diagnostic level={level!r}: expected one of {tuple(LEVELS)}")
+    status = DiagnosticStatus()
+    status.level = bytes([LEVELS[level]])
+    status.name = name
+    status.message = message
+    status.hardware_id = hardware_id
+    status.values = [KeyValue(key=str(k), value=_format_value(v)) for k, v in (values or {}).items()]
+    return status
+
+
+def status_level(status: DiagnosticStatus) -> str:
+    """'OK', 'WARN', 'ERROR' or 'STALE' of a DiagnosticStatus (rclpy gives the level as one byte)."""
+    level = status.level
+    value = level[0] if isinstance(level, bytes | bytearray) else int(level)
+    return LEVEL_NAMES.get(value, f"UNKNOWN({value})")
+
+
+def status_values(status: DiagnosticStatus) -> dict[str, str]:
+    """The key-values of a DiagnosticStatus as a dict."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+def _format_value(value: object) -> str:
+    if isinstance(value, float | np.floating):
+        return f"{float(value):.6g}"
+    return str(value)

@@ -1,0 +1,73 @@
+"""The ``/diagnostics`` reporter every node uses: a current status plus counted drop reasons.
+
+``report(level, message, **values)`` sets the node's status (published at once when the level changes,
+else every ``period`` seconds); ``drop(reason)`` counts a refused message and reports it as WARN with the
+reason, so a malformed input is visible on ``/diagnostics`` while the node carries on.
+"""
+
+from __future__ import annotations
+
+import time as wallclock
+from collections import Counter
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray
+
+from . import qos, topics
+from .conversions import make_status
+
+
+class DiagnosticsReporter:
+    """Publish ``diagnostic_msgs/DiagnosticArray`` for one node (status name = ``node.get_name()``)."""
+
+    def __init__(self, node: Any, period: float = 1.0, hardware_id: str = "cert_mppi_ros") -> None:
+        self.node = node
+        self.name = f"cert_mppi_ros/{node.get_name()}"
+        self.hardware_id = hardware_id
+        self.publisher = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
+        self.level = "OK"
+        self.message = "starting"
+        self.values: dict[str, Any] = {}
+        self.drops: Counter = Counter()
+        self.last_drop = ""
+        self._last_drop_wall = 0.0
+        self.timer = node.create_timer(period, self.publish)
+
+    def report(self, level: str, message: str, **values: Any) -> None:
+        """Set the status; publish now if the level or the message changed."""
+        changed = level != self.level or message != self.message
+        self.level, self.message = level, message
+        self.values.update(values)
+        if changed:
+            self.publish()
+
+    def update(self, **values: Any) -> None:
+        """Update key-values without changing the level (published with the next period)."""
+        self.values.update(values)
+
+    def drop(self, kind: str, reason: str) -> None:
+        """Count a refused input of ``kind`` and publish the reason (at most 10 times a second)."""
+        self.drops[kind] += 1
+        self.last_drop = reason
+        self.node.get_logger().warning(f"dropped input: {reason}", throttle_duration_sec=1.0)
+        now = wallclock.monotonic()
+        if now - self._last_drop_wall > 0.1:
+            self._last_drop_wall = now
+            self.publish(extra_level="WARN", extra_message=f"dropped input: {reason}")
+
+    def publish(self, extra_level: str | None = None, extra_message: str | None = None) -> None:
+        values = dict(self.values)
+        values.update({f"dropped_{k}": v for k, v in sorted(self.drops.items())})
+        if self.last_drop:
+            values["last_drop"] = self.last_drop
+        level, message = self.level, self.message
+        if extra_level is not None and _rank(extra_level) > _rank(level):
+            level, message = extra_level, extra_message or message
+        array = DiagnosticArray()
+        array.header.stamp = self.node.get_clock().now().to_msg()
+        array.status = [make_status(self.name, level, message, values, self.hardware_id)]
+        self.publisher.publish(array)
+
+
+def _rank(level: str) -> int:
+    return {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}.get(level, 0)

@@ -1,0 +1,134 @@
+"""Input checks and stamp synchronization for the nodes (pure Python, no rclpy; unit-tested alone).
+
+A node never dies on a bad message: :class:`InputGate` says why a message must be dropped (wrong frame,
+stale or out-of-order stamp), the conversions raise on NaN/inf, and the node reports the reason on
+``/diagnostics``. :class:`StampSync` groups messages of several topics that carry the same stamp, so a
+lockstep run processes step ``k`` only once all of its inputs are there, whatever order DDS delivered them
+in: that is what makes a lockstep run (and its replay) deterministic.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from ..core.errors import ConfigError
+
+
+@dataclass
+class InputGate:
+    """Accept or refuse a message by its header.
+
+    ``frame_ids`` maps topic -> the frame its messages must carry (missing: any frame). A stamp older than
+    ``max_age_ns`` relative to the node's clock is stale (``max_age_ns <= 0`` disables the check; so does a
+    clock at 0, i.e. no ``/clock`` yet); a stamp not later than the last accepted one of the same topic is
+    out of order. ``drops`` counts the reasons.
+    """
+
+    frame_ids: dict[str, str] = field(default_factory=dict)
+    max_age_ns: int = 0
+    last_stamp: dict[str, int] = field(default_factory=dict)
+    drops: Counter = field(default_factory=Counter)
+
+    def check(self, topic: str, stamp_ns: int, frame_id: str, now_ns: int) -> str | None:
+        """None to accept (and remember the stamp), else the reason the message is dropped."""
+        want = self.frame_ids.get(topic)
+        reason = None
+        if want is not None and frame_id != want:
+            reason = f"{topic}: frame_id {frame_id!r}, expected {want!r}"
+        elif topic in self.last_stamp and stamp_ns <= self.last_stamp[topic]:
+            reason = (
+                f"{topic}: stamp {stamp_ns / 1e9:.3f} s is not after the last accepted "
+                f"{self.last_stamp[topic] / 1e9:.3f} s (out of order or repeated)"
+            )
+        elif self.max_age_ns > 0 and now_ns > 0 and now_ns - stamp_ns > self.max_age_ns:
+            reason = (
+                f"{topic}: stamp {stamp_ns / 1e9:.3f} s is stale: {(now_ns - stamp_ns) / 1e9:.3f} s old "
+                f"> max age {self.max_age_ns / 1e9:.3f} s"
+            )
+        if reason is not None:
+            self.drops[reason_kind(reason)] += 1
+            return reason
+        self.last_stamp[topic] = stamp_ns
+        return None
+
+    def reset(self) -> None:
+        self.last_stamp.clear()
+
+
+def reason_kind(reason: str) -> str:
+    """The short kind of an :class:`InputGate` reason: frame_id, out_of_order, stale or other."""
+    for kind in ("frame_id", "out of order", "stale"):
+        if kind in reason:
+            return kind.replace(" ", "_")
+    return "other"
+
+
+class StampSync:
+    """Collect one message per topic for each stamp; release complete sets in stamp order.
+
+    ``add(topic, stamp_ns, value)`` returns the list of ``(stamp_ns, {topic: value})`` sets that became
+    complete, oldest first. A complete set at stamp ``s`` discards incomplete sets older than ``s`` (they
+    can no longer complete in order); :attr:`discarded` counts them. At most ``max_pending`` stamps wait.
+    """
+
+    def __init__(self, topics: tuple[str, ...] | list[str], max_pending: int = 500) -> None:
+        if not topics:
+            raise ConfigError("StampSync needs at least one topic")
+        self.topics = tuple(topics)
+        self.max_pending = int(max_pending)
+        self.pending: dict[int, dict[str, object]] = {}
+        self.discarded = 0
+
+    def add(self, topic: str, stamp_ns: int, value: object) -> list[tuple[int, dict[str, object]]]:
+        if topic not in self.topics:
+            raise ConfigError(f"StampSync: topic {topic!r} is not one of {self.topics}")
+        self.pending.setdefault(int(stamp_ns), {})[topic] = value
+        ready = []
+        for stamp in sorted(self.pending):
+            entry = self.pending[stamp]
+            if len(entry) == len(self.topics):
+                older = [s for s in self.pending if s < stamp]
+                for s in older:
+                    del self.pending[s]
+                self.discarded += len(older)
+                ready.append((stamp, self.pending.pop(stamp)))
+        while len(self.pending) > self.max_pending:
+            del self.pending[min(self.pending)]
+            self.discarded += 1
+        return ready
+
+    def clear(self) -> None:
+        self.pending.clear()
+
+
+def call_steps(steps: int, dt: float, control_rate: float) -> frozenset[int]:
+    """Plant steps at which the controller is called: the first step at or after each multiple of
+    ``1 / control_rate`` seconds (20 Hz on 50 Hz: 0, 3, 5, 8, 10, ...), exactly as
+    :func:`cert_mppi_ros.core.simulate.run_closed_loop` calls it."""
+    plant_rate = 1.0 / dt
+    if not (np.isfinite(control_rate) and 0 < control_rate <= plant_rate):
+        raise ConfigError(f"control_rate={control_rate!r} Hz must be in (0, {plant_rate:g}] (the plant rate)")
+    duration = steps * dt
+    return frozenset(
+        np.unique(np.ceil(np.arange(0.0, duration, 1.0 / control_rate) * plant_rate - 1e-9))
+        .astype(int)
+        .tolist()
+    )
+
+
+def is_call_stamp(stamp_ns: int, dt: float, control_rate: float) -> bool:
+    """Whether the plant step stamped ``stamp_ns`` (a multiple of ``dt``) is a controller call step."""
+    k = int(round(stamp_ns * 1e-9 / dt))
+    size = 1024
+    while size <= k:
+        size *= 2
+    return k in _grid(size, float(dt), float(control_rate))
+
+
+@lru_cache(maxsize=16)
+def _grid(steps: int, dt: float, control_rate: float) -> frozenset[int]:
+    return call_steps(steps, dt, control_rate)

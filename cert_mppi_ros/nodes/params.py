@@ -1,0 +1,149 @@
+"""Node parameters as data: one :class:`ParamSpec` per parameter, declared with a descriptor.
+
+A node lists its specs; :func:`declare` declares them (type, description, range, read-only flag) and
+returns their values; the same list prints the ``--help`` table without starting ROS. Values come from
+``--ros-args -p name:=value`` or ``--ros-args --params-file config/<node>.yaml``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from ..core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """A declared parameter. ``low``/``high`` bound numbers (inclusive), ``choices`` strings."""
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] | None = None
+    read_only: bool = True
+    array_of: str | None = None  # element type of a list parameter: "string", "double", "integer", "bool"
+
+    def check(self, value: Any) -> str | None:
+        """None if ``value`` is acceptable, else the reason (naming the parameter and the value)."""
+        if isinstance(self.default, bool):
+            if not isinstance(value, bool):
+                return f"{self.name}={value!r} must be true or false"
+            return None
+        if isinstance(self.default, int | float) and not isinstance(self.default, bool):
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                return f"{self.name}={value!r} must be a number"
+            if value != value or value in (float("inf"), float("-inf")):
+                return f"{self.name}={value!r} must be finite"
+            if self.low is not None and value < self.low:
+                return f"{self.name}={value!r} is below its minimum {self.low}"
+            if self.high is not None and value > self.high:
+                return f"{self.name}={value!r} is above its maximum {self.high}"
+        if self.choices is not None and value not in self.choices:
+            return f"{self.name}={value!r} is not one of {self.choices}"
+        return None
+
+
+def help_text(prog: str, description: str, specs: Sequence[ParamSpec]) -> str:
+    """``--help`` output: usage, description and the parameter table."""
+    lines = [
+        f"usage: {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] ...]",
+        "",
+        description.strip(),
+        "",
+        "parameters (set with --ros-args -p NAME:=VALUE or --params-file):",
+    ]
+    for spec in specs:
+        extra = []
+        if spec.choices:
+            extra.append("one of " + "|".join(spec.choices))
+        if spec.low is not None or spec.high is not None:
+            extra.append(
+                f"range [{'' if spec.low is None else spec.low}, {'' if spec.high is None else spec.high}]"
+            )
+        if not spec.read_only:
+            extra.append("settable at run time")
+        suffix = f" ({'; '.join(extra)})" if extra else ""
+        lines.append(f"  {spec.name} (default {spec.default!r}): {spec.description}{suffix}")
+    return "\n".join(lines) + "\n"
+
+
+def declare(
+    node: Any, specs: Sequence[ParamSpec], on_change: Callable[[str, Any], None] | None = None
+) -> dict:
+    """Declare ``specs`` on an rclpy node with descriptors; return ``{name: value}``.
+
+    Raises :class:`ConfigError` naming the parameter when a supplied value is out of range. Parameters
+    that are not read-only are validated when set at run time (the set is refused with the reason) and
+    ``on_change(name, value)`` is called for accepted changes.
+    """
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+
+    values = {}
+    by_name = {spec.name: spec for spec in specs}
+    for spec in specs:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+        if spec.choices:
+            descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
+        if isinstance(spec.default, float) and (spec.low is not None or spec.high is not None):
+            descriptor.floating_point_range = [
+                FloatingPointRange(
+                    from_value=float(-1e300 if spec.low is None else spec.low),
+                    to_value=float(1e300 if spec.high is None else spec.high),
+                    step=0.0,
+                )
+            ]
+        elif isinstance(spec.default, int) and not isinstance(spec.default, bool) and spec.low is not None:
+            descriptor.integer_range = [
+                IntegerRange(
+                    from_value=int(spec.low),
+                    to_value=int(2**62 if spec.high is None else spec.high),
+                    step=1,
+                )
+            ]
+        default = spec.default
+        if isinstance(default, list | tuple) and not default:
+            from rclpy.parameter import Parameter
+
+            kinds = {
+                "string": Parameter.Type.STRING_ARRAY,
+                "double": Parameter.Type.DOUBLE_ARRAY,
+                "integer": Parameter.Type.INTEGER_ARRAY,
+                "bool": Parameter.Type.BOOL_ARRAY,
+            }
+            if spec.array_of not in kinds:
+                raise ConfigError(
+                    f"parameter {spec.name}: an empty list default needs array_of in {tuple(kinds)}"
+                )
+            default = kinds[spec.array_of]
+        elif isinstance(default, tuple):
+            default = list(default)
+        try:
+            value = node.declare_parameter(spec.name, default, descriptor).value
+        except Exception as exc:  # rclpy raises InvalidParameterValueException and friends
+            raise ConfigError(f"parameter {spec.name}: {exc}") from None
+        if isinstance(spec.default, list | tuple):
+            value = [] if value is None else list(value)  # rclpy may hand back an array.array
+        reason = spec.check(value)
+        if reason is not None:
+            raise ConfigError(f"parameter {reason}")
+        values[spec.name] = value
+
+    def _on_set(parameters: list) -> Any:
+        for parameter in parameters:
+            spec = by_name.get(parameter.name)
+            if spec is None:
+                continue
+            reason = spec.check(parameter.value)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
+        for parameter in parameters:
+            if parameter.name in by_name and on_change is not None:
+                on_change(parameter.name, parameter.value)
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(_on_set)
+    return values

@@ -1,0 +1,416 @@
+"""``plant`` node: simulates a benchmark at 50 Hz and publishes its state, measurements, xi and ``/clock``.
+
+Each step ``k`` (time ``t_k = k dt``) publishes, all stamped ``t_k``: ``/clock``; ``/plant/odom_true`` (the
+true state); ``/plant/odom_measured`` (state plus seeded Gaussian noise, the noise covariance in the
+message); ``/plant/extrinsic`` (xi over ``[t_k, t_k+1)``); ``/plant/control_applied`` (the clipped control
+that was applied over ``[t_k-1, t_k)``, zeros at k = 0). The reference path is latched on
+``/reference/path`` (bicycle). Commands arrive on ``/controller/command``.
+
+Modes: ``lockstep`` (deterministic: at each controller call step, see
+:func:`~cert_mppi_ros.nodes.gate.call_steps`, the plant waits for the command stamped ``t_k``; between
+calls it holds the last command, as :func:`cert_mppi_ros.core.simulate.run_closed_loop` does) and
+``realtime`` (a wall-clock timer at the plant rate applies the newest command; late ticks count as
+deadline misses on ``/diagnostics``). The simulation is the same RK4 step of the same plant class as
+every offline experiment.
+"""
+
+from __future__ import annotations
+
+import time as wallclock
+from pathlib import Path
+
+import numpy as np
+from geometry_msgs.msg import Vector3Stamped
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from ..core.dynamics import rk4_step
+from ..core.errors import CertMppiError, ConfigError
+from ..core.paths import load_waypoints_csv
+from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
+from ..plants import make_plant
+from . import qos, topics
+from .conversions import (
+    array_from_vector,
+    ns_to_stamp,
+    odometry_from_state,
+    path_from_points,
+    seconds_to_ns,
+    stamp_to_ns,
+    vector_from_array,
+)
+from .diagnostics import DiagnosticsReporter
+from .gate import call_steps
+from .params import ParamSpec, declare
+
+DESCRIPTION = """Simulate a benchmark plant (kinematic bicycle or Duffing) at the plant rate and publish its true
+and noisy state as nav_msgs/Odometry, the extrinsic input xi and the applied control as
+geometry_msgs/Vector3Stamped, /clock, and the latched reference path; apply commands from
+/controller/command (lockstep: deterministic, waits for the command of each controller step;
+realtime: wall-clock timer)."""
+
+DEFAULT_NOISE = {"bicycle": [0.05, 0.05, 0.01, 0.05], "duffing": [0.005, 0.01]}
+
+SPECS = (
+    ParamSpec("benchmark", "bicycle", "plant to simulate", choices=("bicycle", "duffing")),
+    ParamSpec("mode", "lockstep", "lockstep (deterministic) or realtime", choices=("lockstep", "realtime")),
+    ParamSpec("rate", 50.0, "plant rate [Hz] (dt = 1/rate)", low=1.0, high=1000.0),
+    ParamSpec("control_rate", 20.0, "controller call rate [Hz] on the plant grid (lockstep)", low=0.1),
+    ParamSpec("duration", 12.0, "episode length [s]; the plant stops stepping after it", low=0.02),
+    ParamSpec("speed", 10.0, "bicycle: initial and reference speed [m/s]", low=0.1, high=40.0),
+    ParamSpec("mu_before", 0.9, "bicycle: friction before drop_time", low=0.3, high=0.9),
+    ParamSpec("mu_after", 0.3, "bicycle: friction after drop_time", low=0.3, high=0.9),
+    ParamSpec("drop_time", 5.0, "bicycle: time of the friction step [s]", low=0.0),
+    ParamSpec("wind", 3.0, "bicycle: lateral wind [m/s]", low=-6.0, high=6.0),
+    ParamSpec("amplitude_w", 0.5, "duffing: disturbance amplitude a_w", low=0.0, high=1.0),
+    ParamSpec(
+        "extrinsic_schedule",
+        "",
+        "override xi as 't0:v,v;t1:v,v' (e.g. '0:0.9,3;5:0.3,3'); empty: from the parameters above",
+    ),
+    ParamSpec(
+        "waypoints_csv", "", "bicycle: reference path from an x,y CSV instead of the double lane change"
+    ),
+    ParamSpec("initial_state", [], "initial state (n values); empty: the scenario's", array_of="double"),
+    ParamSpec(
+        "noise_std", [], "measurement noise std per state entry; empty: benchmark default", array_of="double"
+    ),
+    ParamSpec("seed", 0, "seed of the measurement noise", low=0),
+    ParamSpec("frame_id", "odom", "world frame of the odometry and the path"),
+    ParamSpec("child_frame_id", "base_link", "body frame of the odometry"),
+    ParamSpec("command_frame_id", "base_link", "frame_id a command must carry"),
+    ParamSpec(
+        "wait_for", [], "wait before step 0 until 'topic:count' subscribers are matched", array_of="string"
+    ),
+    ParamSpec(
+        "wait_timeout", 30.0, "give up waiting for wait_for after this many seconds (then start)", low=0.0
+    ),
+    ParamSpec("start_delay", 0.0, "wall seconds to wait before step 0 (after wait_for)", low=0.0),
+    ParamSpec(
+        "lockstep_warn_after", 2.0, "lockstep: WARN when a command is awaited longer [s wall]", low=0.01
+    ),
+    ParamSpec("command_timeout", 0.25, "realtime: WARN when the newest command is older [s sim]", low=0.0),
+)
+
+
+class PlantSimulation:
+    """The plant side of the closed loop, without ROS: state, step, noisy measurement.
+
+    ``step(control)`` applies the (clipped) control over one ``dt`` with RK4 and zero-order hold on
+    control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`.
+    """
+
+    def __init__(self, scenario: TrackingScenario, dt: float, noise_std: np.ndarray, seed: int) -> None:
+        self.plant = make_plant(scenario.benchmark)
+        self.scenario = scenario
+        self.dt = float(dt)
+        self.noise_std = np.asarray(noise_std, dtype=float)
+        if self.noise_std.shape != (self.plant.state_dim,) or np.any(self.noise_std < 0):
+            raise ConfigError(
+                f"noise_std={self.noise_std.tolist()} must be {self.plant.state_dim} numbers >= 0 "
+                f"({', '.join(self.plant.state_names)})"
+            )
+        self.rng = np.random.default_rng(seed)
+        self.steps = int(round(scenario.duration / self.dt))
+        self.k = 0
+        self.state = scenario.initial_state.copy()
+        self.applied = np.zeros(self.plant.control_dim)
+
+    @property
+    def time(self) -> float:
+        return self.k * self.dt
+
+    @property
+    def extrinsic(self) -> np.ndarray:
+        return self.scenario.extrinsic.at(self.time)
+
+    def measure(self) -> np.ndarray:
+        return self.state + self.noise_std * self.rng.standard_normal(self.state.shape)
+
+    def step(self, control: np.ndarray) -> None:
+        control = self.plant.clip_control(np.asarray(control, dtype=float).reshape(-1))
+        self.state = rk4_step(
+            self.plant, self.time, self.state[None], control[None], self.extrinsic[None], self.dt
+        )[0]
+        self.applied = control
+        self.k += 1
+
+
+def build_scenario(values: dict) -> TrackingScenario:
+    """The plant's scenario from its parameters (default episodes of :mod:`cert_mppi_ros.core.scenario`)."""
+    benchmark = values["benchmark"]
+    if benchmark == "bicycle":
+        base = double_lane_change_scenario(
+            speed=values["speed"],
+            mu_before=values["mu_before"],
+            mu_after=values["mu_after"],
+            drop_time=values["drop_time"],
+            wind=values["wind"],
+            duration=values["duration"],
+        )
+        path = base.path
+        if values["waypoints_csv"]:
+            path = load_waypoints_csv(Path(values["waypoints_csv"]))
+    else:
+        base = duffing_scenario(amplitude_w=values["amplitude_w"], duration=values["duration"])
+        path = None
+    width = base.extrinsic.values.shape[1]
+    extrinsic = (
+        Schedule.parse(values["extrinsic_schedule"], width)
+        if values["extrinsic_schedule"]
+        else base.extrinsic
+    )
+    initial = (
+        np.asarray(values["initial_state"], dtype=float) if values["initial_state"] else base.initial_state
+    )
+    if benchmark == "bicycle" and values["waypoints_csv"] and not values["initial_state"]:
+        assert path is not None
+        initial = np.array([path.x[0], path.y[0], path.heading[0], values["speed"]])
+    return TrackingScenario(
+        benchmark=benchmark,
+        duration=values["duration"],
+        extrinsic=extrinsic,
+        initial_state=initial,
+        path=path,
+        speed=values["speed"] if benchmark == "bicycle" else base.speed,
+        ref_amplitude=base.ref_amplitude,
+        ref_omega=base.ref_omega,
+        name=base.name,
+    )
+
+
+class PlantNode(Node):
+    """The plant as a ROS node (topics and modes in the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__("plant")
+        self.values = declare(self, SPECS)
+        v = self.values
+        self.scenario = build_scenario(v)
+        benchmark = v["benchmark"]
+        noise = v["noise_std"] or DEFAULT_NOISE[benchmark]
+        self.sim = PlantSimulation(self.scenario, 1.0 / v["rate"], np.asarray(noise), v["seed"])
+        self.noise_cov = np.diag(np.asarray(noise, dtype=float) ** 2)
+        self.lockstep = v["mode"] == "lockstep"
+        self.calls = call_steps(self.sim.steps + 1, self.sim.dt, v["control_rate"])
+        self.wait_for = [_parse_wait(item) for item in v["wait_for"]]
+        self.started = False
+        self.commands: dict[int, np.ndarray] = {}  # stamp -> command (lockstep)
+        self.latest: tuple[int, np.ndarray] | None = None  # (stamp, command) (realtime)
+        self.held = np.zeros(self.sim.plant.control_dim)
+        self.waiting_since: float | None = None
+        self.created = wallclock.monotonic()
+        self.deadline_misses = 0
+        self.ticks = 0
+        self.max_lateness = 0.0
+        self.rt_start: float | None = None
+        self.finished_logged = False
+
+        self.pub_clock = self.create_publisher(Clock, topics.CLOCK, qos.CLOCK)
+        self.pub_true = self.create_publisher(Odometry, topics.ODOM_TRUE, qos.STREAM)
+        self.pub_measured = self.create_publisher(Odometry, topics.ODOM_MEASURED, qos.STREAM)
+        self.pub_extrinsic = self.create_publisher(Vector3Stamped, topics.EXTRINSIC, qos.STREAM)
+        self.pub_applied = self.create_publisher(Vector3Stamped, topics.CONTROL_APPLIED, qos.STREAM)
+        self.pub_path = self.create_publisher(PathMsg, topics.REFERENCE_PATH, qos.LATCHED)
+        self.publishers_by_topic = {
+            topics.CLOCK: self.pub_clock,
+            topics.ODOM_TRUE: self.pub_true,
+            topics.ODOM_MEASURED: self.pub_measured,
+            topics.EXTRINSIC: self.pub_extrinsic,
+            topics.CONTROL_APPLIED: self.pub_applied,
+            topics.REFERENCE_PATH: self.pub_path,
+        }
+        self.create_subscription(Vector3Stamped, topics.COMMAND, self.on_command, qos.STREAM)
+        self.diag = DiagnosticsReporter(self)
+        self.diag.report("OK", "waiting to start", mode=v["mode"], benchmark=benchmark, steps=self.sim.steps)
+        if self.scenario.path is not None:
+            path = self.scenario.path
+            points = np.stack([path.x, path.y], -1)
+            self.pub_path.publish(path_from_points(points, 0, v["frame_id"], headings=path.heading))
+        self.start_timer = self.create_timer(0.05, self.try_start)
+        self.watch_timer = self.create_timer(0.5, self.watch)
+        self.rt_timer = None
+
+    # -- start-up ------------------------------------------------------------------------
+    def try_start(self) -> None:
+        waited = wallclock.monotonic() - self.created
+        missing = []
+        for topic, count in self.wait_for:
+            publisher = self.publishers_by_topic.get(topic)
+            have = (
+                publisher.get_subscription_count() if publisher is not None else self.count_subscribers(topic)
+            )
+            if have < count:
+                missing.append(f"{topic} ({have}/{count})")
+        if missing and waited < self.values["wait_timeout"]:
+            self.diag.report("OK", "waiting for subscribers: " + ", ".join(missing))
+            return
+        if missing:
+            self.diag.report("WARN", "started without subscribers: " + ", ".join(missing))
+        if waited < self.values["start_delay"]:
+            return
+        self.start_timer.cancel()
+        self.started = True
+        if self.diag.level == "OK":
+            self.diag.report("OK", "running")
+        self.publish_step()
+        if self.lockstep:
+            self.advance()
+        else:
+            self.rt_start = wallclock.monotonic()
+            self.rt_timer = self.create_timer(self.sim.dt, self.realtime_tick)
+
+    # -- publishing ------------------------------------------------------------------------
+    def publish_step(self) -> None:
+        v, sim = self.values, self.sim
+        stamp = seconds_to_ns(sim.time)
+        clock = Clock()
+        clock.clock = ns_to_stamp(stamp)
+        self.pub_clock.publish(clock)
+        bench = v["benchmark"]
+        self.pub_true.publish(
+            odometry_from_state(sim.state, stamp, bench, v["frame_id"], v["child_frame_id"])
+        )
+        self.pub_measured.publish(
+            odometry_from_state(
+                sim.measure(), stamp, bench, v["frame_id"], v["child_frame_id"], self.noise_cov
+            )
+        )
+
+        self.pub_extrinsic.publish(vector_from_array(sim.extrinsic, stamp, "extrinsic"))
+        self.pub_applied.publish(vector_from_array(sim.applied, stamp, v["command_frame_id"]))
+        self.diag.update(time=f"{sim.time:.2f}", step=sim.k)
+        if sim.k >= sim.steps:
+            self.finish()
+
+    def finish(self) -> None:
+        if not self.finished_logged:
+            self.finished_logged = True
+            extra = {}
+            if not self.lockstep:
+                extra = {
+                    "deadline_misses": self.deadline_misses,
+                    "ticks": self.ticks,
+                    "max_lateness_ms": self.max_lateness * 1e3,
+                }
+            self.diag.report("OK", "finished", **extra)
+            if self.rt_timer is not None:
+                self.rt_timer.cancel()
+
+    # -- commands --------------------------------------------------------------------------
+    def on_command(self, msg: Vector3Stamped) -> None:
+        if self.done_stepping():
+            return
+        stamp = stamp_to_ns(msg.header.stamp)
+        if msg.header.frame_id != self.values["command_frame_id"]:
+            self.diag.drop(
+                "frame_id",
+                f"{topics.COMMAND}: frame_id {msg.header.frame_id!r}, expected "
+                f"{self.values['command_frame_id']!r}",
+            )
+            return
+        try:
+            command = array_from_vector(msg, self.sim.plant.control_dim)
+        except CertMppiError as exc:
+            self.diag.drop("non_finite", f"{topics.COMMAND}: {exc}")
+            return
+        now = seconds_to_ns(self.sim.time)
+        if self.lockstep:
+            if stamp < now or (stamp == now and not self.awaiting()):
+                self.diag.drop(
+                    "stale",
+                    f"{topics.COMMAND}: stamp {stamp / 1e9:.3f} s is past (plant at {now / 1e9:.3f} s)",
+                )
+                return
+            self.commands[stamp] = command
+            self.advance()
+        else:
+            if self.latest is not None and stamp <= self.latest[0]:
+                self.diag.drop(
+                    "out_of_order",
+                    f"{topics.COMMAND}: stamp {stamp / 1e9:.3f} s is not after {self.latest[0] / 1e9:.3f} s",
+                )
+                return
+            self.latest = (stamp, command)
+
+    def awaiting(self) -> bool:
+        return self.started and not self.done_stepping() and self.sim.k in self.calls
+
+    def done_stepping(self) -> bool:
+        return self.sim.k >= self.sim.steps
+
+    def advance(self) -> None:
+        """Lockstep: step while the command the current step needs is there."""
+        sim = self.sim
+        while self.started and not self.done_stepping():
+            if sim.k in self.calls:
+                stamp = seconds_to_ns(sim.time)
+                if stamp not in self.commands:
+                    if self.waiting_since is None:
+                        self.waiting_since = wallclock.monotonic()
+                    return
+                self.held = self.commands.pop(stamp)
+                self.waiting_since = None
+                for s in [s for s in self.commands if s < stamp]:
+                    del self.commands[s]
+            sim.step(self.held)
+            self.publish_step()
+
+    def realtime_tick(self) -> None:
+        sim = self.sim
+        if self.done_stepping():
+            return
+        assert self.rt_start is not None
+        lateness = wallclock.monotonic() - (self.rt_start + (self.ticks + 1) * sim.dt)
+        self.ticks += 1
+        self.max_lateness = max(self.max_lateness, lateness)
+        if lateness > sim.dt:
+            self.deadline_misses += 1
+        if self.latest is not None:
+            stamp, command = self.latest
+            age = sim.time - stamp / 1e9
+            if age > self.values["command_timeout"]:
+                self.diag.report("WARN", f"newest command is {age:.3f} s old; holding it")
+            elif self.diag.level == "WARN":
+                self.diag.report("OK", "running")
+            self.held = command
+        sim.step(self.held)
+        self.publish_step()
+        self.diag.update(
+            deadline_misses=self.deadline_misses, ticks=self.ticks, max_lateness_ms=self.max_lateness * 1e3
+        )
+
+    def watch(self) -> None:
+        if self.waiting_since is not None and self.started and not self.done_stepping():
+            waited = wallclock.monotonic() - self.waiting_since
+            if waited > self.values["lockstep_warn_after"]:
+                self.diag.report(
+                    "WARN", f"lockstep: waiting {waited:.1f} s for the command of t={self.sim.time:.2f} s"
+                )
+        elif self.diag.level == "WARN" and self.diag.message.startswith("lockstep"):
+            self.diag.report("OK", "running")
+
+
+def _parse_wait(item: str) -> tuple[str, int]:
+    topic, _, count = item.rpartition(":")
+    try:
+        n = int(count)
+    except ValueError:
+        raise ConfigError(f"wait_for entry {item!r} must look like '/topic:count'") from None
+    if not topic or n < 0:
+        raise ConfigError(f"wait_for entry {item!r} must look like '/topic:count'")
+    return topic, n
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .runtime import run_node
+
+    return run_node(PlantNode, "plant", DESCRIPTION, SPECS, argv)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
