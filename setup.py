@@ -9,6 +9,11 @@ PACKAGE = "cert_mppi_ros"
 # Executables: `ros2 run cert_mppi_ros <name>` after colcon build; on PATH in a venv.
 CONSOLE_SCRIPTS = [
     "cert-mppi = cert_mppi_ros.cli.main:main",
+    "plant = cert_mppi_ros.nodes.plant:main",
+    "estimator = cert_mppi_ros.nodes.estimator:main",
+    "controller = cert_mppi_ros.nodes.controller:main",
+    "certificate_monitor = cert_mppi_ros.nodes.certificate_monitor:main",
+    "recorder = cert_mppi_ros.nodes.recorder:main",
 ]
 
 setup(

@@ -47,7 +47,9 @@ def test_round_trip_rosbags_and_mcap_readers(tmp_path):
         decoded = [m.data for _, _, _, m in reader.iter_decoded_messages()]
         assert reader.get_summary().statistics.message_count == 50
     assert decoded == texts
-    assert [m.data for m in read_bag(tmp_path / "b", ["/b"])][:1] == [bag.serialize(String(data="m1"), STRING)]
+    assert [m.data for m in read_bag(tmp_path / "b", ["/b"])][:1] == [
+        bag.serialize(String(data="m1"), STRING)
+    ]
     assert bag_info(tmp_path / "b").custom_data == {"k": "v"}
 
 

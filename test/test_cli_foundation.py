@@ -24,7 +24,20 @@ def test_simulate_writes_plot_and_reports_errors(tmp_path, capsys):
 
 def test_dataset_command_writes_manifest(tmp_path):
     out = tmp_path / "ds"
-    args = ["dataset", "--benchmark", "duffing", "--trajectories", "3", "--duration", "1", "--seed", "4", "--out", str(out), "--quiet"]
+    args = [
+        "dataset",
+        "--benchmark",
+        "duffing",
+        "--trajectories",
+        "3",
+        "--duration",
+        "1",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert main(args) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["seed"] == 4 and manifest["shapes"]["states"] == [3, 51, 2]
@@ -48,7 +61,13 @@ def test_dataset_bad_input_exits_2_with_named_value(tmp_path, args, message):
 
 
 def test_help_everywhere():
-    for args in (["--help"], ["simulate", "--help"], ["dataset", "--help"], ["train", "--help"], ["bench", "--help"]):
+    for args in (
+        ["--help"],
+        ["simulate", "--help"],
+        ["dataset", "--help"],
+        ["train", "--help"],
+        ["bench", "--help"],
+    ):
         result = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
         assert result.returncode == 0 and "usage" in result.stdout, args
 

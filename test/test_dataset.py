@@ -20,7 +20,9 @@ def test_same_seed_gives_bit_identical_shards(tmp_path, benchmark):
     assert a.content_hash == b.content_hash
     for name in [s["file"] for s in a.manifest["shards"]]:
         assert (a.path / name).read_bytes() == (b.path / name).read_bytes()
-    other = Dataset(generate_dataset(DatasetSpec(benchmark, 9, 2.0, seed=8, shard_size=4), tmp_path / "c", progress=False))
+    other = Dataset(
+        generate_dataset(DatasetSpec(benchmark, 9, 2.0, seed=8, shard_size=4), tmp_path / "c", progress=False)
+    )
     assert other.content_hash != a.content_hash
 
 

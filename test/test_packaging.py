@@ -34,7 +34,15 @@ def test_package_xml_declares_ament_python_and_depends():
     assert root.findtext("name") == PACKAGE
     assert root.find("export/build_type").text == "ament_python"
     deps = {e.text for e in root.findall("exec_depend")}
-    wanted = {"rclpy", "std_msgs", "geometry_msgs", "nav_msgs", "diagnostic_msgs", "visualization_msgs", "rosgraph_msgs"}
+    wanted = {
+        "rclpy",
+        "std_msgs",
+        "geometry_msgs",
+        "nav_msgs",
+        "diagnostic_msgs",
+        "visualization_msgs",
+        "rosgraph_msgs",
+    }
     assert wanted <= deps
 
 
@@ -45,17 +53,26 @@ def colcon_install(tmp_path_factory) -> Path:
         pytest.fail(f"colcon is not installed next to {sys.executable}; run scripts/setup.sh")
     ws = tmp_path_factory.mktemp("ws")
     src = ws / "src" / PACKAGE
-    files = subprocess.run(
-        ["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"],
-        cwd=ROOT, check=True, capture_output=True,
-    ).stdout.decode().split("\0")
+    files = (
+        subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+        )
+        .stdout.decode()
+        .split("\0")
+    )
     for rel in filter(None, files):
         if (ROOT / rel).is_file():
             (src / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / rel, src / rel)
     result = subprocess.run(
         [str(colcon), "build", "--base-paths", "src", "--event-handlers", "console_direct-"],
-        cwd=ws, capture_output=True, text=True, timeout=300,
+        cwd=ws,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     return ws / "install"

@@ -50,7 +50,9 @@ def test_friction_limit_binds_in_hard_turn():
 
 def test_longitudinal_acceleration_limited_by_friction():
     plant = KinematicBicycle(BicycleParams(drag=0.0))
-    deriv = plant.derivative(0.0, np.array([[0, 0, 0, 10.0]]), np.array([[0.0, -4.0]]), np.array([[0.3, 0.0]]))
+    deriv = plant.derivative(
+        0.0, np.array([[0, 0, 0, 10.0]]), np.array([[0.0, -4.0]]), np.array([[0.3, 0.0]])
+    )
     # asked for -4 m/s^2, got mu g tanh(-4 / (mu g)) = -2.58 m/s^2, inside the friction limit
     assert -0.3 * 9.81 < deriv[0, 3] < -0.8 * 0.3 * 9.81
 
@@ -59,7 +61,8 @@ def test_controls_are_clipped_to_limits():
     plant = KinematicBicycle()
     s, xi = np.array([[0, 0, 0, 10.0]]), np.array([[0.9, 0.0]])
     np.testing.assert_array_equal(
-        plant.derivative(0, s, np.array([[3.0, 10.0]]), xi), plant.derivative(0, s, np.array([[0.5, 3.0]]), xi)
+        plant.derivative(0, s, np.array([[3.0, 10.0]]), xi),
+        plant.derivative(0, s, np.array([[0.5, 3.0]]), xi),
     )
 
 

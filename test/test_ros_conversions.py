@@ -51,7 +51,7 @@ def test_odometry_round_trip_with_covariance(benchmark, n):
 def test_non_finite_fields_are_named():
     msg = cv.odometry_from_state(np.zeros(4), 0, "bicycle")
     msg.twist.twist.linear.x = float("nan")
-    with pytest.raises(NonFiniteError, match="twist.linear.x"):
+    with pytest.raises(NonFiniteError, match=r"twist\.linear\.x"):
         cv.state_from_odometry(msg, "bicycle")
     msg = cv.odometry_from_state(np.zeros(4), 0, "bicycle")
     msg.pose.pose.orientation.w = 0.0
@@ -59,7 +59,7 @@ def test_non_finite_fields_are_named():
         cv.state_from_odometry(msg, "bicycle")
     vec = cv.vector_from_array([0.1, 0.2], 5)
     vec.vector.y = float("inf")
-    with pytest.raises(NonFiniteError, match="vector.y"):
+    with pytest.raises(NonFiniteError, match=r"vector\.y"):
         cv.array_from_vector(vec, 2)
     with pytest.raises(NonFiniteError):
         cv.odometry_from_state(np.array([0, np.nan, 0, 0]), 0, "bicycle")

@@ -242,7 +242,7 @@ class DictionarySpec:
         for k, row in enumerate(self.monomials):
             cols = [1 + i * max_deg + (e - 1) for i, e in enumerate(row) if e]
             factors[k, : len(cols)] = cols
-        centers = np.asarray(self.rbf_centers, dtype=float).reshape(len(self.rbf_centers), -1)
+        centers = np.asarray(self.rbf_centers, dtype=float).reshape(len(self.rbf_centers), len(self.rbf_variables))
         return {
             "max_deg": np.array(max_deg),
             "nb": np.array(nb),

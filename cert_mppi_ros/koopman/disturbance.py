@@ -121,7 +121,7 @@ class DisturbanceMap:
     def describe(self) -> str:
         if self.kind == "affine":
             parts = [
-                f"({n.split('=')[0]} - {o:g}) / {s:g}"
+                f"({n} - {o:g}) / {s:g}"
                 for n, o, s in zip(self.names, self.offset, self.scale, strict=True)
             ]
             return "w = [" + ", ".join(parts) + "]"

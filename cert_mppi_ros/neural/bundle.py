@@ -7,8 +7,9 @@ input scaled to [-1, 1]^k, :meth:`~cert_mppi_ros.neural.features.Frame.environme
     encoder  z = Phi(y, e) = L y + E_theta(y, e)        (B, r), r >= n
     decoder  y = Psi(z)    = M z + D_theta(z)           (B, n)
 
-with ``E_theta``, ``D_theta`` small ``tanh`` MLPs and ``L``, ``M`` linear skips (``M L = I`` at
-initialization, so an untrained lifting is already invertible on its range).
+with ``E_theta``, ``D_theta`` small ``tanh`` MLPs and ``L``, ``M`` linear skips. At initialization
+``L = [I; 0]``, ``M = [I, 0]`` and the MLPs' output layers are zero, so an untrained lifting is the exact
+embedding ``z = [y; 0]`` (reconstruction error zero); training then shapes the extra latent coordinates.
 
 **The fiber.** The bundle is ``pi: Z -> E`` over the environment box ``E = [-1, 1]^k``; the fiber over ``e``
 is the image of the encoder at that environment,
@@ -89,8 +90,8 @@ class BundleLift(nn.Module):
             eye = torch.eye(latent_dim, coord_dim)
             self.lift.weight.copy_(eye)
             self.project.weight.copy_(eye.T)
-        self.encoder_net = mlp((coord_dim + env_dim, *hidden, latent_dim), generator, out_scale=0.1)
-        self.decoder_net = mlp((latent_dim, *hidden, coord_dim), generator, out_scale=0.1)
+        self.encoder_net = mlp((coord_dim + env_dim, *hidden, latent_dim), generator, out_scale=0.0)
+        self.decoder_net = mlp((latent_dim, *hidden, coord_dim), generator, out_scale=0.0)
 
     def encode(self, coords: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
         """``z = Phi(y, e)``: (B, n), (B, k) -> (B, r)."""

@@ -68,7 +68,7 @@ class CSODE(LatentODE):
         self.hidden = tuple(int(h) for h in hidden)
         self.omega_margin = float(omega_margin)
         r, q = self.latent_dim, self.frame.extrinsic_feature_dim
-        self.A = nn.Parameter(-torch.eye(r) + 0.05 * torch.randn(r, r, generator=self.generator))
+        self.A = nn.Parameter(0.05 * torch.randn(r, r, generator=self.generator))
         self.phi_net = mlp((r + q, *self.hidden, r), self.generator, out_scale=0.1)
         self.log_lambda = nn.Parameter(torch.zeros(()))
 

@@ -39,12 +39,12 @@ def condition_masks(benchmark: str, windows: Windows) -> dict[str, torch.Tensor]
     return {"strong_forcing": (amplitude > 0.6).all(1), "weak_forcing": (amplitude < 0.2).all(1)}
 
 
-def _nominal_rollout(model: ResidualDynamics):  # noqa: ANN202
+def _nominal_rollout(model: ResidualDynamics):
     class _Nominal:
         state_dim, control_dim, extrinsic_dim = model.state_dim, model.control_dim, model.extrinsic_dim
 
         @staticmethod
-        def derivative(time, state, control, extrinsic):  # noqa: ANN001, ANN205
+        def derivative(time, state, control, extrinsic):
             del extrinsic
             return model.nominal_derivative(time, state, control)
 

@@ -29,8 +29,9 @@ Latent models (CSODE, ICODE) also use
   state), ``y = [R(-psi_0)(p - p_0) / 10, psi - psi_0, v / 10]``, so the prediction is exactly invariant to
   translation and equivariant to rotation; ``from_coordinates`` inverts it;
 * ``control_features(y, control)``: the input the linear ``B u`` term sees. Duffing: ``u / 3``. Bicycle: the
-  known input transformation ``[a_lat,cmd / 10, a / 4]`` (``a_lat,cmd`` needs the speed, read from ``y``):
-  the kinematic bicycle is not affine in the steering angle, and without this ``B u`` could not turn it;
+  known input transformation ``[v tan(delta) / L, a / 4]`` (the commanded yaw rate in rad/s, which needs the
+  speed, read from ``y``): the kinematic bicycle is not affine in the steering angle, and without this
+  ``B u`` could not turn it;
 * ``raw_inputs(state, control)``: the unstructured input of the vanilla NODE. Bicycle:
   ``[sin psi, cos psi, v / 10, delta / 0.5, a / 4]`` (positions never enter); Duffing as ``phi``.
 
@@ -169,8 +170,8 @@ class BicycleFrame(Frame):
         v = coords[..., 3] * 10.0
         delta = control[..., 0].clamp(-self._steer, self._steer)
         accel = control[..., 1].clamp(*self._accel)
-        lateral_cmd = v * v * torch.tan(delta) * self._inv_wheelbase
-        return torch.stack([lateral_cmd * 0.1, accel * 0.25], -1)
+        yaw_rate_cmd = v * torch.tan(delta) * self._inv_wheelbase
+        return torch.stack([yaw_rate_cmd, accel * 0.25], -1)
 
 
 class DuffingFrame(Frame):

@@ -60,7 +60,7 @@ class ICODE(LatentODE):
         r, q = self.latent_dim, self.frame.extrinsic_feature_dim
         self.hidden = tuple(int(h) for h in hidden)
         self.contraction_target = float(contraction_target)
-        self.A0 = nn.Parameter(-torch.eye(r) + 0.05 * torch.randn(r, r, generator=self.generator))
+        self.A0 = nn.Parameter(0.05 * torch.randn(r, r, generator=self.generator))
         self.N = nn.Parameter(0.01 * torch.randn(q, r, r, generator=self.generator))
         self.g_net = mlp((r + q, *self.hidden, r), self.generator, out_scale=0.1)
         self.register_buffer("_vertices", torch.as_tensor(box_vertices(q), dtype=torch.float32))

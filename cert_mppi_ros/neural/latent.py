@@ -38,7 +38,7 @@ class _LatentField:
     def __init__(self, model: LatentODE) -> None:
         self.model = model
 
-    def derivative(self, time, state, control, extrinsic):  # noqa: ANN001, ANN201 (core signature)
+    def derivative(self, time, state, control, extrinsic):
         return self.model.latent_derivative(time, state, control, extrinsic)
 
 

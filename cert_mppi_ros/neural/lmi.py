@@ -186,7 +186,7 @@ class ContractionCertificate:
         return out
 
 
-def _contraction_problem(A0, N, lipschitz, rate, solver, t_max, margin):  # noqa: ANN001, ANN202
+def _contraction_problem(A0, N, lipschitz, rate, solver, t_max, margin):
     import cvxpy as cp
 
     r = A0.shape[0]

@@ -46,6 +46,7 @@ from .conversions import (
 from .diagnostics import DiagnosticsReporter
 from .gate import InputGate, StampSync, is_call_stamp, reason_kind
 from .params import ParamSpec, declare
+from .runtime import wall_timer
 from .supervisor import NOMINAL, STOP, Supervisor
 
 DESCRIPTION = """Track the reference with ICODE-MPPI on the state estimate and the extrinsic input xi; publish the
@@ -135,7 +136,7 @@ class ControllerNode(Node):
         self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
         self.started = wallclock.monotonic()
         self.last_input = None
-        self.create_timer(0.1, self.watchdog)
+        wall_timer(self, 0.1, self.watchdog)
         self.report()
 
     # -- reference ---------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from . import qos, topics
 from .conversions import make_status
+from .runtime import wall_timer
 
 
 class DiagnosticsReporter:
@@ -31,7 +32,7 @@ class DiagnosticsReporter:
         self.drops: Counter = Counter()
         self.last_drop = ""
         self._last_drop_wall = 0.0
-        self.timer = node.create_timer(period, self.publish)
+        self.timer = wall_timer(node, period, self.publish)
 
     def report(self, level: str, message: str, **values: Any) -> None:
         """Set the status; publish now if the level or the message changed."""

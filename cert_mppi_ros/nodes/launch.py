@@ -118,7 +118,7 @@ class Launch:
             command += ["--params-file", str(file)]
         if params:
             file = self.log_dir / f"{name}.params.yaml"
-            file.write_text(yaml.safe_dump({node: {"ros__parameters": params}}), "utf8")
+            file.write_text(yaml.safe_dump({name: {"ros__parameters": params}}), "utf8")
             command += ["--params-file", str(file)]
         if name != node:
             command += ["-r", f"__node:={name}"]

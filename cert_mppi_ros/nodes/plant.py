@@ -44,6 +44,7 @@ from .conversions import (
 from .diagnostics import DiagnosticsReporter
 from .gate import call_steps
 from .params import ParamSpec, declare
+from .runtime import wall_timer
 
 DESCRIPTION = """Simulate a benchmark plant (kinematic bicycle or Duffing) at the plant rate and publish its true
 and noisy state as nav_msgs/Odometry, the extrinsic input xi and the applied control as
@@ -229,8 +230,8 @@ class PlantNode(Node):
             path = self.scenario.path
             points = np.stack([path.x, path.y], -1)
             self.pub_path.publish(path_from_points(points, 0, v["frame_id"], headings=path.heading))
-        self.start_timer = self.create_timer(0.05, self.try_start)
-        self.watch_timer = self.create_timer(0.5, self.watch)
+        self.start_timer = wall_timer(self, 0.05, self.try_start)
+        self.watch_timer = wall_timer(self, 0.5, self.watch)
         self.rt_timer = None
 
     # -- start-up ------------------------------------------------------------------------
@@ -260,7 +261,7 @@ class PlantNode(Node):
             self.advance()
         else:
             self.rt_start = wallclock.monotonic()
-            self.rt_timer = self.create_timer(self.sim.dt, self.realtime_tick)
+            self.rt_timer = wall_timer(self, self.sim.dt, self.realtime_tick)
 
     # -- publishing ------------------------------------------------------------------------
     def publish_step(self) -> None:

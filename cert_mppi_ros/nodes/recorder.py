@@ -27,6 +27,7 @@ from ..data.bag import PARAMS_KEY, BagWriter, bag_info, repair_bag
 from . import qos, topics
 from .diagnostics import DiagnosticsReporter
 from .params import ParamSpec, declare
+from .runtime import wall_timer
 
 DESCRIPTION = """Record topics to a rosbag2-compatible MCAP bag directory (metadata.yaml + .mcap) that rosbags,
 the mcap readers, ros2 bag and Foxglove open. SIGINT/SIGTERM finalize the bag; a crash leaves everything
@@ -83,8 +84,8 @@ class RecorderNode(Node):
         self.diag = DiagnosticsReporter(self)
         self.diag.report("OK", f"recording to {self.writer.path}", output=str(self.writer.path))
         self.discover()
-        self.create_timer(v["discovery_period"], self.discover)
-        self.create_timer(v["flush_period"], self.flush)
+        wall_timer(self, v["discovery_period"], self.discover)
+        wall_timer(self, v["flush_period"], self.flush)
 
     def discover(self) -> None:
         graph = dict(self.get_topic_names_and_types())

@@ -79,3 +79,11 @@ def run_node(
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return status
+
+
+def wall_timer(node: Any, period: float, callback: Callable[[], None]) -> Any:
+    """A timer on the steady (wall) clock: it fires even when ``use_sim_time`` is on and /clock stands still
+    (watchdogs, diagnostics, flushing must not wait for simulated time)."""
+    from rclpy.clock import Clock, ClockType
+
+    return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))

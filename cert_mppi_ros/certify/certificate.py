@@ -1,0 +1,403 @@
+r"""ISS certificates of Koopman models: what they are about, how they are computed, stored and re-checked.
+
+Subjects (``Certificate.subject``):
+
+``model``
+    the identified predictor itself, ``z+ = A z + B u + E w`` (paper eq. 7 on ``(A_K, E_K)``): gamma bounds
+    the l2 gain from the disturbance w (see :mod:`cert_mppi_ros.koopman.disturbance`) to the lifted state.
+    Meaningful for Duffing. A lifted bicycle model cannot pass: its positions and heading integrate
+    (eigenvalues at 1), so it is not ISS in any coordinates that contain them.
+``estimator``
+    the error dynamics of the steady-state lifted Kalman filter,
+    ``e+ = (I - K C) A e + [I - K C, -K] [r; v]`` (see :mod:`cert_mppi_ros.koopman.estimator`): gamma
+    bounds the l2 gain from the model residual and measurement noise to the estimation error, i.e. the
+    paper's third objective ("the map from w to the state error e = x - x_hat is ISS"). Meaningful for
+    both benchmarks; the shipped bicycle certificate is of this kind.
+
+A certificate is computed by :func:`certify_model` (exact gamma* by the pencil method, the SDP, then a numpy
+re-verification of the SDP's P), written as JSON beside the model by :func:`write_certificate` (with the
+model file's sha256) and read back by :func:`load_certificate`, which refuses a certificate whose model hash
+does not match. :func:`verify_certificate` is the monitor's online check.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.errors import ArtifactError, ConfigError
+from ..koopman.estimator import (
+    ResidualBound,
+    error_system,
+    innovation_bound,
+    measurement_matrix,
+    scaled_measurement_cov,
+    steady_state_filter,
+)
+from ..koopman.model import KoopmanModel, sha256_file
+from .hinf import exact_gain
+from .lmi import LmiCheck, gain_of, verify_lmi
+from .sdp import DEFAULT_MARGIN, solve_iss_sdp
+
+FORMAT = "cert_mppi_ros.koopman_certificate/1"
+SUBJECTS = ("model", "estimator")
+SUBJECT_TEXT = {
+    "model": "Koopman predictor z+ = A z + B u + E w (eq. 7 on (A_K, E_K)); gain from w to z",
+    "estimator": "steady-state lifted Kalman filter error e+ = (I-KC)A e + [I-KC, -K][r; v]; gain from "
+    "(model residual r, measurement noise v) to estimation error e",
+}
+
+
+def certificate_path(model_path: str | Path, subject: str) -> Path:
+    """``MODEL.npz`` -> ``MODEL.<subject>.cert.json`` (beside the model)."""
+    check_subject(subject)
+    model_path = Path(model_path)
+    return model_path.with_name(f"{model_path.stem}.{subject}.cert.json")
+
+
+def check_subject(subject: str) -> str:
+    if subject not in SUBJECTS:
+        raise ConfigError(f"subject={subject!r} is unknown; expected one of {SUBJECTS}")
+    return subject
+
+
+@dataclass(frozen=True)
+class SubjectSystem:
+    """The linear system ``x+ = A x + E w`` a certificate is about, plus the estimator data when relevant."""
+
+    A: np.ndarray
+    E: np.ndarray
+    gain: np.ndarray | None = None
+    posterior_cov: np.ndarray | None = None
+    measurement_cov: np.ndarray | None = None
+
+
+def subject_system(model: KoopmanModel, subject: str, gain: np.ndarray | None = None) -> SubjectSystem:
+    """``(A, E)`` of ``subject`` for ``model``. For 'estimator' the steady-state Kalman gain is computed from
+    the model's Q and R unless ``gain`` (N, n) is given (as a stored certificate does)."""
+    check_subject(subject)
+    if subject == "model":
+        return SubjectSystem(model.A, model.E)
+    c = measurement_matrix(model)
+    r = scaled_measurement_cov(model)
+    if gain is None:
+        steady = steady_state_filter(model.A, c, model.Q, r)
+        gain, post = steady.gain, steady.posterior_cov
+    else:
+        gain = np.asarray(gain, dtype=np.float64)
+        if gain.shape != (model.lifted_dim, model.state_dim):
+            raise ArtifactError(
+                f"certificate estimator gain has shape {gain.shape}, the model needs "
+                f"{(model.lifted_dim, model.state_dim)}"
+            )
+        post = None
+    a_e, e_e = error_system(model.A, c, gain)
+    return SubjectSystem(a_e, e_e, gain, post, r)
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """An ISS certificate (see the module docstring). ``gamma`` is the certified gain (None if infeasible);
+    ``P`` the Lyapunov matrix; ``check`` the numpy re-verification at creation."""
+
+    subject: str
+    feasible: bool
+    gamma: float | None
+    P: np.ndarray | None
+    check: dict[str, Any]
+    exact: dict[str, Any]
+    sdp: dict[str, Any]
+    spectral_radius: float
+    margin: float
+    message: str
+    system: dict[str, Any]
+    estimator: dict[str, Any] | None = None
+    residual_bound: dict[str, float] | None = None
+    prediction: dict[str, Any] | None = None
+    procedure: list[dict[str, Any]] | None = None
+    model_file: str | None = None
+    model_sha256: str | None = None
+    dictionary_sha256: str | None = None
+    data_manifest_sha256: str | None = None
+    data_content_hash: str | None = None
+    created: str = field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
+    created_by: str = ""
+
+    @property
+    def gamma_exact(self) -> float | None:
+        return self.exact.get("gamma")
+
+    @property
+    def relative_difference(self) -> float | None:
+        """``(gamma_sdp - gamma_exact) / gamma_exact`` (None unless both exist)."""
+        g_sdp, g_ex = self.sdp.get("gamma"), self.gamma_exact
+        if g_sdp is None or g_ex is None or g_ex == 0:
+            return None
+        return (g_sdp - g_ex) / g_ex
+
+    def residual(self) -> ResidualBound:
+        """The innovation :class:`ResidualBound` of an estimator certificate."""
+        if self.subject != "estimator" or self.residual_bound is None or not self.feasible:
+            raise ConfigError(
+                f"a residual bound needs a feasible 'estimator' certificate; this one is "
+                f"subject={self.subject!r}, feasible={self.feasible}"
+            )
+        return ResidualBound(**self.residual_bound)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["P"] = None if self.P is None else np.asarray(self.P).tolist()
+        out = {
+            "format": FORMAT,
+            "subject": self.subject,
+            "subject_description": SUBJECT_TEXT[self.subject],
+            "feasible": self.feasible,
+            "gamma": self.gamma,
+            "gamma_exact": self.gamma_exact,
+            "gamma_exact_bracket": [self.exact.get("lower"), self.exact.get("upper")],
+            "gamma_sweep_lower_bound": self.exact.get("sweep_lower_bound"),
+            "gamma_sdp": self.sdp.get("gamma"),
+            "relative_difference": self.relative_difference,
+            "margins": {
+                "lmi_strictness": self.margin,
+                "max_eig_psi": self.check.get("max_eig_psi"),
+                "min_eig_p": self.check.get("min_eig_p"),
+                "verify_tolerance": self.check.get("tolerance"),
+            },
+            "solver": self.sdp.get("solver"),
+            "solver_status": self.sdp.get("status"),
+            "method": f"SDP ({self.sdp.get('formulation')}, cvxpy/{self.sdp.get('solver')}) verified in numpy; "
+            f"exact gamma* by {self.exact.get('method')}",
+        }
+        out.update({k: v for k, v in d.items() if k not in out})
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(_sanitize(self.to_dict()), indent=1, allow_nan=False) + "\n"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Certificate:
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            got = data.get("format") if isinstance(data, dict) else type(data).__name__
+            raise ArtifactError(f"certificate: format={got!r}, expected {FORMAT!r}")
+        names = {f.name for f in cls.__dataclass_fields__.values()}
+        try:
+            kwargs = {k: data[k] for k in names if k in data}
+            if kwargs.get("P") is not None:
+                kwargs["P"] = np.asarray(kwargs["P"], dtype=np.float64)
+            cert = cls(**kwargs)
+        except (TypeError, ValueError) as exc:
+            raise ArtifactError(f"certificate: malformed ({exc})") from None
+        check_subject(cert.subject)
+        if cert.feasible:
+            n = cert.system.get("dim")
+            if cert.P is None or cert.P.shape != (n, n) or not np.isfinite(cert.P).all():
+                shape = None if cert.P is None else cert.P.shape
+                raise ArtifactError(f"certificate: feasible but P has shape {shape}, expected {(n, n)} finite")
+            if cert.gamma is None or not (np.isfinite(cert.gamma) and cert.gamma > 0):
+                raise ArtifactError(f"certificate: feasible but gamma={cert.gamma!r}")
+        return cert
+
+
+def _sanitize(obj: Any) -> Any:
+    """Non-finite floats -> None, numpy -> Python, recursively (certificates are strict JSON)."""
+    if isinstance(obj, dict):
+        return {k: _sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_sanitize(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _sanitize(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def certify_system(
+    A: np.ndarray, E: np.ndarray, margin: float = DEFAULT_MARGIN, solver: str | None = None, formulation: str = "auto"
+) -> tuple[bool, float | None, np.ndarray | None, LmiCheck, dict, dict, str]:
+    """Exact gamma*, SDP, numpy verification for one (A, E). Returns
+    ``(feasible, gamma, P, check, exact_dict, sdp_dict, message)``.
+
+    If the SDP's P fails the numpy check at the SDP's gamma but its (1,1) block is negative definite, the
+    gamma certified by that P (:func:`~cert_mppi_ros.certify.lmi.gain_of`, times 1 + margin) is used and
+    the message says so; a certificate is feasible only if the numpy check passes.
+    """
+    exact = exact_gain(A, E)
+    sdp = solve_iss_sdp(A, E, margin=margin, solver=solver, formulation=formulation)
+    nan = float("nan")
+    if not sdp.feasible or sdp.P is None or sdp.gamma is None:
+        check = LmiCheck(False, nan, nan, nan, nan)
+        msg = f"infeasible: SDP status {sdp.status}; {sdp.message}"
+        if exact.stable:
+            msg += f" (but the exact method finds gamma*={exact.gamma:.6g}: solver failure)"
+        return False, None, None, check, exact.to_dict(), sdp.to_dict(), msg
+    gamma = sdp.gamma
+    check = verify_lmi(sdp.P, A, E, gamma)
+    msg = "feasible: SDP solution verified in numpy"
+    if not check.ok:
+        g_p = gain_of(sdp.P, A, E)
+        if np.isfinite(g_p):
+            gamma = g_p * (1.0 + margin)
+            check = verify_lmi(sdp.P, A, E, gamma)
+            msg = f"SDP P failed the check at the SDP's gamma; certified at the gamma of P ({gamma:.8g})"
+        if not check.ok:
+            return False, None, sdp.P, check, exact.to_dict(), sdp.to_dict(), "infeasible: SDP P fails the numpy check"
+    return True, float(gamma), sdp.P, check, exact.to_dict(), sdp.to_dict(), msg
+
+
+def certify_model(
+    model: KoopmanModel,
+    subject: str,
+    margin: float = DEFAULT_MARGIN,
+    solver: str | None = None,
+    formulation: str = "auto",
+    created_by: str = "",
+) -> Certificate:
+    """Certify ``subject`` of ``model`` (module docstring). The result is not yet bound to a file: use
+    :func:`write_certificate`. A DARE failure for 'estimator' gives an infeasible certificate."""
+    check_subject(subject)
+    t0 = time.perf_counter()
+    try:
+        system = subject_system(model, subject)
+    except ConfigError as exc:
+        nan = float("nan")
+        return Certificate(
+            subject, False, None, None, LmiCheck(False, nan, nan, nan, nan).to_dict(), {}, {}, float("nan"),
+            margin, f"infeasible: {exc}", _system_info(model, subject, None), created_by=created_by,
+            **_model_hashes(model),
+        )
+    feasible, gamma, P, check, exact, sdp, msg = certify_system(system.A, system.E, margin, solver, formulation)
+    estimator = bound = None
+    if subject == "estimator":
+        estimator = {
+            "gain": system.gain.tolist(),
+            "measurement_cov_scaled": system.measurement_cov.tolist(),
+            "note": "steady-state Kalman gain from the model's Q (training residual covariance) and R",
+        }
+        if feasible:
+            c = measurement_matrix(model)
+            r_bar = float(model.metadata.get("residual_norm_rms", np.sqrt(max(np.trace(model.Q), 0.0))))
+            v_bar = float(np.sqrt(np.trace(system.measurement_cov)))
+            rb = innovation_bound(gamma, model.A, c, np.hypot(r_bar, v_bar), P, system.posterior_cov)
+            bound = asdict(rb)
+    rho = float(np.max(np.abs(np.linalg.eigvals(system.A))))
+    exact = dict(exact, total_time_s=time.perf_counter() - t0)
+    return Certificate(
+        subject=subject,
+        feasible=feasible,
+        gamma=gamma,
+        P=P if feasible else None,
+        check=check.to_dict(),
+        exact=exact,
+        sdp=sdp,
+        spectral_radius=rho,
+        margin=margin,
+        message=msg,
+        system=_system_info(model, subject, system),
+        estimator=estimator,
+        residual_bound=bound,
+        prediction=model.metadata.get("prediction_summary"),
+        created_by=created_by,
+        **_model_hashes(model),
+    )
+
+
+def _system_info(model: KoopmanModel, subject: str, system: SubjectSystem | None) -> dict[str, Any]:
+    info: dict[str, Any] = {
+        "dim": model.lifted_dim,
+        "lifted_dim": model.lifted_dim,
+        "disturbance": model.disturbance_map.describe(),
+        "benchmark": model.benchmark,
+    }
+    if system is not None:
+        info["input_dim"] = int(system.E.shape[1])
+    info["w"] = (
+        model.disturbance_map.describe()
+        if subject == "model"
+        else "d = [r; v]: lifted one-step model residual (N) and scaled measurement noise (n)"
+    )
+    return info
+
+
+def _model_hashes(model: KoopmanModel) -> dict[str, str | None]:
+    data = model.metadata.get("data", {})
+    return {
+        "dictionary_sha256": model.dictionary.sha256,
+        "data_manifest_sha256": data.get("manifest_sha256"),
+        "data_content_hash": data.get("content_hash"),
+    }
+
+
+def write_certificate(cert: Certificate, model_path: str | Path, path: str | Path | None = None) -> Path:
+    """Bind ``cert`` to the model file (sha256, file name) and write it (default: beside the model)."""
+    model_path = Path(model_path)
+    if not model_path.is_file():
+        raise ArtifactError(f"model file {str(model_path)!r} does not exist")
+    cert = replace(cert, model_file=model_path.name, model_sha256=sha256_file(model_path))
+    path = Path(path) if path is not None else certificate_path(model_path, cert.subject)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(cert.to_json())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_certificate(path: str | Path, model_path: str | Path) -> Certificate:
+    """Read a certificate and check it belongs to ``model_path``.
+
+    Raises
+    ------
+    ArtifactError
+        if the file is missing or malformed, or the sha256 of ``model_path`` differs from the one recorded
+        (a certificate of another or a modified model is never accepted).
+    """
+    path, model_path = Path(path), Path(model_path)
+    if not path.is_file():
+        raise ArtifactError(f"certificate {str(path)!r} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"{path}: invalid certificate JSON ({exc})") from None
+    try:
+        cert = Certificate.from_dict(data)
+    except ConfigError as exc:
+        raise ArtifactError(f"{path}: {exc}") from None
+    except ArtifactError as exc:
+        raise ArtifactError(f"{path}: {exc}") from None
+    if not model_path.is_file():
+        raise ArtifactError(f"model file {str(model_path)!r} does not exist")
+    actual = sha256_file(model_path)
+    if cert.model_sha256 != actual:
+        raise ArtifactError(
+            f"{path}: certificate is for a model with sha256 {cert.model_sha256}, but {model_path} has "
+            f"sha256 {actual} (different or modified model)"
+        )
+    return cert
+
+
+def verify_certificate(cert: Certificate, model: KoopmanModel, rtol: float | None = None) -> LmiCheck:
+    """Re-verify ``cert``'s P and gamma against ``model`` in numpy (infeasible certificates give ok=False)."""
+    nan = float("nan")
+    if not cert.feasible or cert.P is None or cert.gamma is None:
+        return LmiCheck(False, nan, nan, nan, nan)
+    gain = None if cert.estimator is None else np.asarray(cert.estimator["gain"], dtype=np.float64)
+    system = subject_system(model, cert.subject, gain=gain)
+    if cert.P.shape != system.A.shape:
+        raise ArtifactError(f"certificate P has shape {cert.P.shape}, the model's system is {system.A.shape}")
+    kwargs = {} if rtol is None else {"rtol": rtol}
+    return verify_lmi(cert.P, system.A, system.E, cert.gamma, **kwargs)

@@ -1,0 +1,54 @@
+"""``cert-mppi replay BAG``: replay a recorded episode through fresh estimator and controller processes in
+lockstep and compare their outputs with the recorded ones (exit 0 same, 1 a readable diff, 2 error)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "replay",
+        help="feed a bag's inputs to the estimator and controller and diff their outputs against the bag",
+        description="Start the estimator and controller with the node parameters stored in BAG (recorded by "
+        "`cert-mppi demo`), feed them the recorded measurements, applied controls, xi, reference path and "
+        "certificate status step by step in lockstep, and compare the estimate, the estimator residual and "
+        "the command of every step with the recorded ones. Exit 0 when all agree within the tolerances, 1 "
+        "with a diff naming the first diverging step (a changed model or controller), 2 on bad input.",
+    )
+    parser.add_argument("bag", help="bag directory")
+    parser.add_argument("--steps", type=int, default=0, help="replay only the first N plant steps (0: all)")
+    parser.add_argument(
+        "--tol-state", type=float, default=1e-6, help="estimate state tolerance (default 1e-6)"
+    )
+    parser.add_argument(
+        "--tol-cov", type=float, default=1e-8, help="estimate covariance tolerance (default 1e-8)"
+    )
+    parser.add_argument("--tol-residual", type=float, default=1e-6, help="residual tolerance (default 1e-6)")
+    parser.add_argument("--tol-command", type=float, default=1e-5, help="command tolerance (default 1e-5)")
+    parser.add_argument("--logs", default="", help="directory for the node logs (default: beside the bag)")
+    parser.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (default: from the pid)")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+
+    from ..nodes.replay import Tolerances, replay_bag
+
+    report = replay_bag(
+        args.bag,
+        Tolerances(args.tol_state, args.tol_cov, args.tol_residual, args.tol_command),
+        log_dir=args.logs or None,
+        domain_id=args.domain_id or None,
+        max_steps=args.steps or None,
+    )
+    if args.json:
+        out = dataclasses.asdict(report)
+        out["ok"] = report.ok
+        print(json.dumps(out, indent=2))
+    else:
+        print(report.text())
+    return 0 if report.ok else 1

@@ -1,0 +1,69 @@
+r"""Seeded Gaussian control perturbations ``du ~ N(0, Sigma_u)`` (eq. 8), drawn into a preallocated buffer.
+
+The buffer is time-major and column-wise, (H, m, M), so the rollout step ``k`` reads one contiguous (m, M)
+slab (one column per rollout). A diagonal ``Sigma_u`` is applied as an element-wise scale; a full one
+through its Cholesky factor ``L`` (``du = L z`` with ``z ~ N(0, I)``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..core.errors import ConfigError
+
+
+class GaussianNoise:
+    """Perturbation generator with its own ``torch.Generator`` (reproducible from ``seed``).
+
+    Parameters
+    ----------
+    covariance : (m, m) symmetric positive definite ``Sigma_u``
+    samples, steps : M and H of the buffer
+    seed : generator seed
+    dtype : torch dtype of the draws
+    zero_first : keep sample 0 at zero (the warm-started nominal sequence is then rollout 0)
+    """
+
+    def __init__(
+        self,
+        covariance: np.ndarray,
+        samples: int,
+        steps: int,
+        seed: int,
+        dtype: torch.dtype = torch.float32,
+        zero_first: bool = True,
+    ) -> None:
+        cov = np.asarray(covariance, dtype=float)
+        m = cov.shape[0]
+        try:
+            chol = np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError:
+            raise ConfigError(f"noise covariance {cov.tolist()} is not positive definite") from None
+        self.control_dim = m
+        self.samples = int(samples)
+        self.steps = int(steps)
+        self.seed = int(seed)
+        self.dtype = dtype
+        self.zero_first = bool(zero_first)
+        self.diagonal = bool(np.count_nonzero(cov - np.diag(np.diag(cov))) == 0)
+        self.std = torch.as_tensor(np.sqrt(np.diag(cov)), dtype=dtype)[:, None]
+        self.chol = torch.as_tensor(chol, dtype=dtype)
+        self.inverse = torch.as_tensor(np.linalg.inv(cov), dtype=dtype)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self._standard = torch.empty(self.steps, m, self.samples, dtype=dtype)
+
+    def reset(self) -> None:
+        """Restart the generator from ``seed``."""
+        self.generator.manual_seed(self.seed)
+
+    def sample(self, out: torch.Tensor) -> torch.Tensor:
+        """Fill ``out`` (H, m, M) with fresh perturbations and return it."""
+        torch.randn(self._standard.shape, generator=self.generator, dtype=self.dtype, out=self._standard)
+        if self.diagonal:
+            torch.mul(self._standard, self.std, out=out)
+        else:
+            torch.matmul(self.chol, self._standard, out=out)
+        if self.zero_first:
+            out[:, :, 0].zero_()
+        return out

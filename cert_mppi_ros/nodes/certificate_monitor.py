@@ -1,0 +1,225 @@
+"""``certificate_monitor`` node: re-verify every model's certificate and watch the online residual.
+
+At start-up and every ``reverify_period`` seconds each model's certificate is re-verified in numpy
+(:mod:`cert_mppi_ros.nodes.certificates`). Online, the estimator's one-step prediction residual
+(``/estimator/residual``, x = ``||nu||`` in the filter's scaled units) is compared with what the Koopman
+estimator certificate allows (:mod:`cert_mppi_ros.nodes.koopman_adapter`): the RMS of the last ``window``
+residuals must stay below ``ResidualBound.bound(window)``; ``violations`` consecutive steps above it are a
+violation. Steps where the estimator re-initialized (z = 1) restart the window.
+
+Published: ``/diagnostics`` (one status per model with gamma, margins and model hash, plus the overall
+status) and the overall status on the latched ``/certificate/status`` (diagnostic_msgs/DiagnosticStatus;
+``cert-mppi echo /certificate/status`` prints it). Levels: ERROR if a gating certificate fails or the data
+leave its bound (the controller then falls back to its safe mode); WARN if an informational certificate
+fails, or no residual has arrived for ``residual_timeout`` seconds; OK otherwise.
+"""
+
+from __future__ import annotations
+
+import sys
+import time as wallclock
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+
+from ..core.errors import CertMppiError
+from . import qos, topics
+from .certificates import CheckResult, load_checks
+from .conversions import array_from_vector, make_status, stamp_to_ns
+from .params import ParamSpec, declare
+from .runtime import wall_timer
+
+DESCRIPTION = """Load every model's certificate, re-verify it at start-up and on a timer (numpy check of P), watch the
+estimator's one-step prediction residual against the ISS bound, and publish diagnostic_msgs/DiagnosticArray
+on /diagnostics (OK/WARN/ERROR with gamma, margins, residual and model hash) and the overall status on the
+latched /certificate/status topic. ERROR makes the controller fall back to its safe mode."""
+
+SPECS = (
+    ParamSpec(
+        "benchmark",
+        "bicycle",
+        "benchmark whose shipped models are checked by default",
+        choices=("bicycle", "duffing"),
+    ),
+    ParamSpec(
+        "models",
+        [],
+        "gating model files (ERROR on failure); empty: the shipped Koopman model",
+        array_of="string",
+    ),
+    ParamSpec(
+        "info_models",
+        [],
+        "informational model files (WARN on failure); empty: shipped CSODE/ICODE/residual",
+        array_of="string",
+    ),
+    ParamSpec("reverify_period", 1.0, "re-verify every certificate this often [s wall]", low=0.01),
+    ParamSpec("window", 50, "residual RMS window T [steps] (50 = 1 s at 50 Hz)", low=1),
+    ParamSpec("violations", 3, "consecutive residual steps above the bound that make an ERROR", low=1),
+    ParamSpec("residual_timeout", 2.0, "WARN when no residual arrives for this long [s wall]", low=0.01),
+    ParamSpec("watch_residual", True, "compare the estimator residual with the ISS bound"),
+    ParamSpec("latch_error", True, "once ERROR from a residual violation, stay ERROR until restarted"),
+    ParamSpec("status_period", 1.0, "period of /diagnostics [s]", low=0.05),
+)
+
+
+def default_models(benchmark: str) -> tuple[list[Path], list[Path]]:
+    """(gating, informational) shipped model files of ``benchmark`` that exist in the package."""
+    models = Path(__file__).resolve().parent.parent / "models"
+    gating = [p for p in [models / f"koopman_{benchmark}.npz"] if p.is_file()]
+    info = [
+        p for p in (models / f"{k}_{benchmark}.json" for k in ("csode", "icode", "residual")) if p.is_file()
+    ]
+    return gating, info
+
+
+class CertificateMonitorNode(Node):
+    """The certificate monitor as a ROS node (behaviour in the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__("certificate_monitor")
+        v = self.values = declare(self, SPECS)
+        gating, info = default_models(v["benchmark"])
+        gating = [Path(p) for p in v["models"]] or gating
+        info = [Path(p) for p in v["info_models"]] if v["info_models"] else info
+        self.checks = [(c, True) for p in gating for c in load_checks(p)]
+        self.checks += [(c, False) for p in info for c in load_checks(p)]
+        self.results: list[tuple[CheckResult, bool]] = []
+        self.bound = next(
+            (c.residual_bound for c, g in self.checks if g and c.residual_bound is not None), None
+        )
+        self.recent: deque[float] = deque(maxlen=v["window"])
+        self.drops = 0
+        self.over = 0
+        self.residual_error = ""
+        self.last_residual: tuple[float, float] | None = None  # (residual, bound)
+        self.max_ratio = 0.0
+        self.residual_count = 0
+        self.last_residual_wall: float | None = None
+        self.started = wallclock.monotonic()
+        self.last_status: tuple[str, str] | None = None
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
+        self.pub_status = self.create_publisher(DiagnosticStatus, topics.CERTIFICATE_STATUS, qos.LATCHED)
+        self.create_subscription(Vector3Stamped, topics.RESIDUAL, self.on_residual, qos.STREAM)
+        self.reverify()
+        wall_timer(self, v["reverify_period"], self.reverify)
+        wall_timer(self, v["status_period"], self.publish)
+
+    # -- certificates ---------------------------------------------------------------------------
+    def reverify(self) -> None:
+        self.results = [(check.verify(), gating) for check, gating in self.checks]
+        self.publish()
+
+    # -- residual -------------------------------------------------------------------------------
+    def on_residual(self, msg: Vector3Stamped) -> None:
+        try:
+            residual, _, reset = array_from_vector(msg, 3)
+        except CertMppiError as exc:
+            self.drops += 1
+            self.get_logger().warning(f"dropped input: {topics.RESIDUAL}: {exc}", throttle_duration_sec=1.0)
+            return
+        self.last_residual_wall = wallclock.monotonic()
+        if self.bound is None or not self.values["watch_residual"]:
+            return
+        if reset:
+            self.recent.clear()
+            return
+        self.recent.append(float(residual))
+        rms = float(np.sqrt(np.mean(np.square(self.recent))))
+        bound = float(self.bound.bound(len(self.recent)))
+        stamp = stamp_to_ns(msg.header.stamp)
+        self.residual_count += 1
+        self.last_residual = (rms, bound)
+        self.max_ratio = max(self.max_ratio, rms / bound if bound > 0 else np.inf)
+        self.over = self.over + 1 if rms > bound else 0
+        if self.over >= self.values["violations"] and not self.residual_error:
+            self.residual_error = (
+                f"residual RMS {rms:.4g} over {len(self.recent)} steps above the ISS bound {bound:.4g} "
+                f"for {self.over} steps (t={stamp * 1e-9:.2f} s)"
+            )
+            self.publish()
+        elif self.residual_error and not self.values["latch_error"] and self.over == 0:
+            self.residual_error = ""
+            self.publish()
+
+    # -- status -----------------------------------------------------------------------------------
+    def overall(self) -> tuple[str, str, dict]:
+        failed_gating = [r for r, g in self.results if g and not r.ok]
+        failed_info = [r for r, g in self.results if not g and not r.ok]
+        values: dict[str, object] = {
+            "certificates": len(self.results),
+            "failed": ",".join(r.name for r in failed_gating + failed_info) or "-",
+        }
+        gating = [r for r, g in self.results if g]
+        if gating and gating[0].gamma is not None:
+            values["gamma"] = gating[0].gamma
+        for r in gating:
+            values.update(
+                {
+                    f"{r.name}.{k}": v
+                    for k, v in r.values().items()
+                    if k.startswith("margin") or k == "model_hash"
+                }
+            )
+        if self.last_residual is not None:
+            values.update(
+                residual_rms=self.last_residual[0],
+                bound=self.last_residual[1],
+                max_ratio=self.max_ratio,
+                residual_steps=self.residual_count,
+            )
+        if self.drops:
+            values["dropped_residuals"] = self.drops
+        if not gating:
+            return "ERROR", "no gating certificate configured or shipped", values
+        if failed_gating:
+            r = failed_gating[0]
+            return "ERROR", f"certificate {r.name} failed: {r.message}", values
+        if self.residual_error:
+            return "ERROR", self.residual_error, values
+        if failed_info:
+            r = failed_info[0]
+            return "WARN", f"informational certificate {r.name} failed: {r.message}", values
+        if self.values["watch_residual"] and self.bound is not None:
+            last = self.last_residual_wall if self.last_residual_wall is not None else self.started
+            silent = wallclock.monotonic() - last
+            if silent > self.values["residual_timeout"]:
+                values["residual_silent_s"] = silent
+                return "WARN", "certificates hold; no estimator residual", values
+        return (
+            "OK",
+            "certificates hold" + (", residual within the ISS bound" if self.last_residual else ""),
+            values,
+        )
+
+    def publish(self) -> None:
+        level, message, values = self.overall()
+        name = "cert_mppi_ros/certificate_monitor"
+        status = make_status(name, level, message, values, "cert_mppi_ros")
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status] + [
+            make_status(
+                f"{name}/{r.name}", "OK" if r.ok else ("ERROR" if g else "WARN"), r.message, r.values()
+            )
+            for r, g in self.results
+        ]
+        self.pub_diag.publish(array)
+        self.pub_status.publish(status)  # latched: the newest values for late joiners
+        if self.last_status != (level, message):
+            self.last_status = (level, message)
+            self.get_logger().info(f"certificate status {level}: {message}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .runtime import run_node
+
+    return run_node(CertificateMonitorNode, "certificate_monitor", DESCRIPTION, SPECS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

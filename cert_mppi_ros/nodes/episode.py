@@ -1,0 +1,322 @@
+"""Run a whole closed-loop episode as separate node processes, and summarize a bag of one.
+
+:func:`run_demo` is ``cert-mppi demo``; :func:`summarize_bag` reads a recorded episode back (tracking
+RMSE, estimator error, compute time per control step, the monitor's final status) and is what the demo
+prints. The node parameters of the run are stored in the bag (``custom_data``), so a bag is
+self-describing and ``cert-mppi replay`` can restart the estimator and controller exactly as they ran.
+"""
+
+from __future__ import annotations
+
+import json
+import time as wallclock
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ..core.errors import ConfigError
+from ..data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
+from . import topics
+from .launch import NODE_MODULES, Launch, domain_id_for, load_params
+
+START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "plant")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What :func:`run_demo` runs; ``overrides`` maps node -> {param: value} (applied last)."""
+
+    benchmark: str = "bicycle"
+    mode: str = "lockstep"
+    duration: float = 12.0
+    algorithm: str = "mppi"
+    config_dir: Path | None = None
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    bag: Path = Path("bags/demo")
+    timeout: float = 170.0
+    domain_id: int | None = None
+    plot: bool = True
+
+    def __post_init__(self) -> None:
+        if self.benchmark not in ("bicycle", "duffing"):
+            raise ConfigError(f"benchmark={self.benchmark!r}: expected bicycle or duffing")
+        if self.mode not in ("lockstep", "realtime"):
+            raise ConfigError(f"mode={self.mode!r}: expected lockstep or realtime")
+        if not (np.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError(f"duration={self.duration!r} must be > 0 seconds")
+        unknown = set(self.overrides) - set(NODE_MODULES)
+        if unknown:
+            raise ConfigError(
+                f"overrides for unknown nodes {sorted(unknown)}; nodes are {sorted(NODE_MODULES)}"
+            )
+
+
+def find_config_dir(given: Path | None = None) -> Path | None:
+    """``given``, else ./config, else the source tree's config/ (None if none has the node files)."""
+    candidates = (
+        [given] if given is not None else [Path("config"), Path(__file__).resolve().parents[2] / "config"]
+    )
+    for candidate in candidates:
+        if candidate is not None and (candidate / "plant.yaml").is_file():
+            return candidate
+    if given is not None:
+        raise ConfigError(f"config directory {str(given)!r} has no plant.yaml")
+    return None
+
+
+def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
+    """The parameters of every node for ``config``: YAML files, then the demo's settings, then overrides."""
+    directory = find_config_dir(config.config_dir)
+    params: dict[str, dict[str, Any]] = {}
+    for node in START_ORDER:
+        files = (
+            [directory / f"{node}.yaml"]
+            if directory is not None and (directory / f"{node}.yaml").is_file()
+            else []
+        )
+        params[node] = load_params(files, node)
+    for node in ("plant", "estimator", "controller", "certificate_monitor"):
+        params[node]["benchmark"] = config.benchmark
+    for node in ("estimator", "controller", "certificate_monitor"):
+        params[node]["use_sim_time"] = True
+    params["plant"].update(mode=config.mode, duration=float(config.duration))
+    params["controller"]["algorithm"] = config.algorithm
+    for node, values in config.overrides.items():
+        params[node].update(values)
+    # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller,
+    # monitor), plus a second for the remaining edges to be discovered
+    params["plant"]["wait_for"] = [
+        f"{topics.ODOM_MEASURED}:2",
+        f"{topics.EXTRINSIC}:4",
+        f"{topics.CONTROL_APPLIED}:2",
+        f"{topics.ODOM_TRUE}:1",
+        f"{topics.CLOCK}:3",
+    ]
+    params["plant"].setdefault("start_delay", 1.5)
+    params["recorder"]["output"] = str(config.bag)
+    return params
+
+
+def run_demo(config: DemoConfig) -> dict[str, Any]:
+    """Run the episode; return the summary (``text`` is what the demo prints, ``ok`` its verdict)."""
+    from .probe import Probe
+
+    start = wallclock.monotonic()
+    bag = Path(config.bag)
+    if bag.exists():
+        raise ConfigError(f"bag {str(bag)!r} exists already; choose another --name")
+    bag.parent.mkdir(parents=True, exist_ok=True)
+    params = node_parameters(config)
+    params_file = bag.parent / f"{bag.name}.params.yaml"
+    params_file.write_text(yaml.safe_dump({n: {"ros__parameters": p} for n, p in params.items()}), "utf8")
+    params["recorder"]["params_file"] = str(params_file)
+    domain = config.domain_id or domain_id_for()
+    logs = bag.parent / f"{bag.name}.logs"
+    finished = False
+    failure = ""
+    codes: dict[str, int] = {}
+    with Launch(domain, logs) as launch, Probe(domain, name="demo_driver") as probe:
+        diags = probe.subscribe(topics.DIAGNOSTICS)
+        for node in START_ORDER:
+            launch.start(node, params[node])
+            if node == "recorder":  # the recorder must be up before anything it records is published
+                probe.spin_until(lambda: _recording(diags), 30, launch.check_alive)
+        deadline = start + config.timeout
+        try:
+            finished = probe.spin_until(
+                lambda: _plant_finished(diags), max(1.0, deadline - wallclock.monotonic()), launch.check_alive
+            )
+            if not finished:
+                failure = f"the episode did not finish within {config.timeout:.0f} s"
+            probe.spin(1.0)  # the last command and diagnostics reach the recorder
+        except ConfigError as exc:
+            failure = str(exc)
+        codes = launch.stop_all()
+    bad = {name: code for name, code in codes.items() if code != 0}
+    if bad and not failure:
+        failure = f"nodes exited with non-zero codes: {bad} (logs in {logs})"
+    summary = summarize_bag(bag)
+    summary["wall_s"] = wallclock.monotonic() - start
+    summary["ok"] = bool(finished and not failure)
+    summary["failure"] = failure
+    summary["logs"] = str(logs)
+    if config.plot and summary.get("arrays"):
+        from ..viz.episode import plot_episode
+
+        summary["plot"] = str(plot_episode(summary["arrays"], bag.parent / f"{bag.name}.png"))
+    summary["text"] = format_summary(summary)
+    arrays = summary.pop("arrays", None)
+    (bag.parent / f"{bag.name}.summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    summary["arrays"] = arrays
+    return summary
+
+
+def _statuses(diags: list, name: str) -> list:
+    return [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{name}"]
+
+
+def _recording(diags: list) -> bool:
+    return any(s.message.startswith("recording") for s in _statuses(diags, "recorder"))
+
+
+def _plant_finished(diags: list) -> bool:
+    return any(s.message == "finished" for s in _statuses(diags, "plant"))
+
+
+# -- reading a recorded episode -----------------------------------------------------------------------
+def _messages(bag: Path, topic: str) -> list:
+    return [deserialize(m.data, m.msgtype) for m in read_bag(bag, [topic])]
+
+
+def _stamp(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _state(msg: Any, benchmark: str) -> np.ndarray:
+    p, t = msg.pose.pose, msg.twist.twist
+    if benchmark == "bicycle":
+        q = p.orientation
+        yaw = np.arctan2(2.0 * (q.w * q.z + q.x * q.y), q.w * q.w + q.x * q.x - q.y * q.y - q.z * q.z)
+        return np.array([p.position.x, p.position.y, yaw, t.linear.x])
+    return np.array([p.position.x, t.linear.x])
+
+
+def recorded_parameters(bag: Path) -> dict[str, dict[str, Any]]:
+    """The node parameters a bag's run used (from ``custom_data``), ``{}`` if it holds none."""
+    text = bag_info(bag).custom_data.get(PARAMS_KEY)
+    if not text:
+        return {}
+    data = yaml.safe_load(text) or {}
+    return {node: (section or {}).get("ros__parameters", {}) for node, section in data.items()}
+
+
+def _last_values(statuses: list) -> dict[str, str]:
+    return {kv.key: kv.value for kv in statuses[-1].values} if statuses else {}
+
+
+def summarize_bag(bag: str | Path) -> dict[str, Any]:
+    """Tracking, estimation and timing figures of a recorded episode (the demo's printout)."""
+    bag = Path(bag)
+    info = bag_info(bag)
+    params = recorded_parameters(bag)
+    benchmark = params.get("plant", {}).get("benchmark", "bicycle")
+    true_msgs = _messages(bag, topics.ODOM_TRUE)
+    out: dict[str, Any] = {
+        "bag": str(bag),
+        "benchmark": benchmark,
+        "complete": info.complete,
+        "messages": info.message_count,
+        "steps": len(true_msgs),
+    }
+    if not true_msgs:
+        return out
+    times = np.array([_stamp(m) for m in true_msgs]) * 1e-9
+    states = np.array([_state(m, benchmark) for m in true_msgs])
+    arrays: dict[str, Any] = {"benchmark": benchmark, "times": times, "states": states}
+    if benchmark == "bicycle":
+        states[:, 2] = np.unwrap(states[:, 2])
+        from ..core.paths import ReferencePath
+
+        paths = _messages(bag, topics.REFERENCE_PATH)
+        if paths:
+            points = np.array([[p.pose.position.x, p.pose.position.y] for p in paths[-1].poses])
+            path = ReferencePath.from_waypoints(points)
+            _, lateral = path.project(states[:, :2])
+            out["lateral_rmse_m"] = float(np.sqrt(np.mean(lateral**2)))
+            out["lateral_max_m"] = float(np.abs(lateral).max())
+            arrays.update(path=np.stack([path.x, path.y], -1), lateral=lateral)
+    else:
+        plant = params.get("controller", {})
+        amplitude, omega = float(plant.get("ref_amplitude", 1.0)), float(plant.get("ref_omega", 0.5))
+        error = states[:, 0] - amplitude * np.sin(omega * times)
+        out["q_rmse"] = float(np.sqrt(np.mean(error**2)))
+        arrays.update(q_error=error)
+    estimates = {_stamp(m): _state(m, benchmark) for m in _messages(bag, topics.ESTIMATE)}
+    if estimates:
+        common = [i for i, m in enumerate(true_msgs) if _stamp(m) in estimates]
+        est = np.array([estimates[_stamp(true_msgs[i])] for i in common])
+        err = est - states[common]
+        if benchmark == "bicycle":
+            err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        out["estimate_rmse"] = np.sqrt(np.mean(err**2, axis=0)).tolist()
+        arrays.update(estimate_times=times[common], estimate_error=err)
+    diags = _messages(bag, topics.DIAGNOSTICS)
+    controller = _last_values(_statuses([(0, a) for a in diags], "controller"))
+    plant_diag = _last_values(_statuses([(0, a) for a in diags], "plant"))
+    out["controller"] = {
+        k: controller[k]
+        for k in (
+            "mode",
+            "algorithm",
+            "calls",
+            "compute_ms_median",
+            "compute_ms_p95",
+            "compute_ms_max",
+            "deadline_misses",
+            "steps_nominal",
+            "steps_safe",
+            "steps_stop",
+        )
+        if k in controller
+    }
+    if "deadline_misses" in plant_diag:
+        out["plant"] = {
+            k: plant_diag[k] for k in ("deadline_misses", "ticks", "max_lateness_ms") if k in plant_diag
+        }
+    statuses = _messages(bag, topics.CERTIFICATE_STATUS)
+    if statuses:
+        last = statuses[-1]
+        level = last.level[0] if isinstance(last.level, bytes | bytearray) else int(last.level)
+        out["monitor"] = {
+            "level": {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}.get(level, str(level)),
+            "message": last.message,
+            "values": {kv.key: kv.value for kv in last.values},
+        }
+    out["arrays"] = arrays
+    return out
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The demo's printout."""
+    lines = [
+        f"bag: {summary['bag']} ({summary.get('messages', 0)} messages, complete={summary.get('complete')})"
+    ]
+    if summary.get("failure"):
+        lines.append(f"FAILED: {summary['failure']}")
+    if "lateral_rmse_m" in summary:
+        lines.append(
+            f"tracking: lateral RMSE {summary['lateral_rmse_m']:.3f} m, max {summary['lateral_max_m']:.3f} m "
+            f"over {summary['steps']} plant steps"
+        )
+    if "q_rmse" in summary:
+        lines.append(f"tracking: q RMSE {summary['q_rmse']:.4f} m over {summary['steps']} plant steps")
+    if "estimate_rmse" in summary:
+        lines.append("estimator: RMSE per state " + ", ".join(f"{v:.4f}" for v in summary["estimate_rmse"]))
+    c = summary.get("controller", {})
+    if "compute_ms_median" in c:
+        lines.append(
+            f"controller ({c.get('algorithm')}): compute per control step median {float(c['compute_ms_median']):.2f} ms, "
+            f"p95 {float(c['compute_ms_p95']):.2f} ms, max {float(c['compute_ms_max']):.2f} ms over {c.get('calls')} "
+            f"steps; modes nominal/safe/stop {c.get('steps_nominal')}/{c.get('steps_safe')}/{c.get('steps_stop')}; "
+            f"deadline misses {c.get('deadline_misses')}"
+        )
+    if "plant" in summary:
+        p = summary["plant"]
+        lines.append(
+            f"plant (real time): deadline misses {p.get('deadline_misses')} of {p.get('ticks')} ticks, "
+            f"max lateness {float(p.get('max_lateness_ms', 0)):.1f} ms"
+        )
+    m = summary.get("monitor")
+    if m:
+        gamma = m["values"].get("gamma")
+        lines.append(
+            f"certificate monitor: {m['level']}: {m['message']}" + (f" (gamma {gamma})" if gamma else "")
+        )
+    if "wall_s" in summary:
+        lines.append(f"wall time {summary['wall_s']:.1f} s")
+    if summary.get("plot"):
+        lines.append(f"plot: {summary['plot']}")
+    return "\n".join(lines)

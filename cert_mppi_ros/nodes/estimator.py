@@ -1,0 +1,217 @@
+"""``estimator`` node: the certified Koopman predictor as a Kalman filter in lifted coordinates.
+
+Inputs, synchronized by stamp (:class:`~cert_mppi_ros.nodes.gate.StampSync`): ``/plant/odom_measured``
+(the noisy state y_k, nav_msgs/Odometry), ``/plant/control_applied`` (u over [t_k-1, t_k)) and
+``/plant/extrinsic`` (xi over [t_k, t_k+1)). Step k predicts with u and the disturbance
+``w = model.disturbance(t_k-1, xi_k-1)`` of the previous step, then updates with y_k
+(:class:`cert_mppi_ros.koopman.estimator.LiftedKalmanFilter`); the first step (or one after a gap)
+initializes the filter at the measurement.
+
+Outputs, stamped t_k: ``/estimator/odom`` (nav_msgs/Odometry, the estimate with its n x n covariance,
+layout in :mod:`cert_mppi_ros.nodes.conversions`) and ``/estimator/residual`` (Vector3Stamped: x = the
+one-step prediction residual ``||nu / scale||`` in the filter's scaled units, the quantity the ISS
+residual bound is about; y = ``||nu||`` in state units; z = 1 if the filter was re-initialized at this
+step, else 0). A missing or corrupt model file leaves the node up with ERROR on ``/diagnostics`` and no
+estimate (so the controller's inputs go stale and it stops).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+from geometry_msgs.msg import Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+
+from ..core.errors import CertMppiError
+from . import qos, topics
+from .conversions import (
+    array_from_vector,
+    covariance_from_odometry,
+    odometry_from_state,
+    seconds_to_ns,
+    stamp_to_ns,
+    state_from_odometry,
+    vector_from_array,
+)
+from .diagnostics import DiagnosticsReporter
+from .gate import InputGate, StampSync, reason_kind
+from .params import ParamSpec, declare
+
+DESCRIPTION = """State estimator: a Kalman filter on the certified Koopman model (lifted coordinates), fed with the
+noisy measured odometry, the applied control and xi. Publishes the estimate as nav_msgs/Odometry with
+covariance on /estimator/odom and the one-step prediction residual on /estimator/residual (watched by
+the certificate monitor)."""
+
+SPECS = (
+    ParamSpec("benchmark", "bicycle", "plant being estimated", choices=("bicycle", "duffing")),
+    ParamSpec("model_path", "", "Koopman model .npz; empty: the shipped koopman_<benchmark>.npz"),
+    ParamSpec(
+        "steady_state", True, "constant steady-state gain (the system the estimator certificate is about)"
+    ),
+    ParamSpec("use_message_covariance", True, "measurement noise R from the measured odometry's covariance"),
+    ParamSpec(
+        "plant_rate", 50.0, "plant rate [Hz]; a stamp gap other than 1/plant_rate re-initializes", low=1.0
+    ),
+    ParamSpec("frame_id", "odom", "frame_id the measured odometry must carry"),
+    ParamSpec("child_frame_id", "base_link", "child_frame_id of the published estimate"),
+    ParamSpec("max_age", 1.0, "drop a measurement older than this relative to /clock [s]", low=0.0),
+    ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
+)
+
+
+def default_model_path(benchmark: str) -> Path:
+    return Path(__file__).resolve().parent.parent / "models" / f"koopman_{benchmark}.npz"
+
+
+class EstimatorNode(Node):
+    """The estimator as a ROS node (topics in the module docstring)."""
+
+    def __init__(self) -> None:
+        super().__init__("estimator")
+        v = self.values = declare(self, SPECS)
+        self.benchmark = v["benchmark"]
+        self.dt_ns = seconds_to_ns(1.0 / v["plant_rate"])
+        self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
+        self.model = None
+        self.filter = None
+        self.model_error = ""
+        self.model_hash = ""
+        path = Path(v["model_path"]) if v["model_path"] else default_model_path(self.benchmark)
+        try:
+            from ..koopman.model import KoopmanModel, sha256_file
+
+            self.model = KoopmanModel.load(path)
+            self.model_hash = sha256_file(path)
+            if self.model.benchmark not in (None, self.benchmark):
+                raise CertMppiError(f"{path} is a {self.model.benchmark} model, not {self.benchmark}")
+            self.filter = self._make_filter(None)
+        except (CertMppiError, OSError, ValueError) as exc:
+            self.model_error = f"{type(exc).__name__}: {exc}"
+            self.get_logger().error(f"no estimator model, publishing nothing: {self.model_error}")
+        self.model_path = path
+        self.gate = InputGate(
+            frame_ids={topics.ODOM_MEASURED: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
+        )
+        self.sync = StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
+        self.previous: tuple[int, np.ndarray] | None = None  # (stamp, xi) of the last processed step
+        self.measurement_cov: np.ndarray | None = None
+        self.steps = 0
+        self.resets = 0
+        self.last_residual = float("nan")
+        self.pub_estimate = self.create_publisher(Odometry, topics.ESTIMATE, qos.STREAM)
+        self.pub_residual = self.create_publisher(Vector3Stamped, topics.RESIDUAL, qos.STREAM)
+        self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_measured, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.CONTROL_APPLIED, self.on_control, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        self.report()
+
+    def _make_filter(self, measurement_cov: np.ndarray | None) -> object:
+        from ..koopman.estimator import LiftedKalmanFilter
+
+        return LiftedKalmanFilter(
+            self.model, measurement_cov=measurement_cov, steady_state=self.values["steady_state"]
+        )
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def on_measured(self, msg: Odometry) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        reason = self.gate.check(
+            topics.ODOM_MEASURED, stamp, msg.header.frame_id, self.get_clock().now().nanoseconds
+        )
+        if reason is not None:
+            self.diag.drop(reason_kind(reason), reason)
+            return
+        try:
+            y = state_from_odometry(msg, self.benchmark)
+            cov = covariance_from_odometry(msg, self.benchmark)
+        except CertMppiError as exc:
+            self.gate.last_stamp.pop(topics.ODOM_MEASURED, None)
+            self.diag.drop("non_finite", f"{topics.ODOM_MEASURED}: {exc}")
+            return
+        self.process(self.sync.add(topics.ODOM_MEASURED, stamp, (y, cov)))
+
+    def on_control(self, msg: Vector3Stamped) -> None:
+        self._vector(topics.CONTROL_APPLIED, msg, 2 if self.benchmark == "bicycle" else 1)
+
+    def on_extrinsic(self, msg: Vector3Stamped) -> None:
+        self._vector(topics.EXTRINSIC, msg, 2 if self.benchmark == "bicycle" else 1)
+
+    def _vector(self, topic: str, msg: Vector3Stamped, dim: int) -> None:
+        try:
+            value = array_from_vector(msg, dim)
+        except CertMppiError as exc:
+            self.diag.drop("non_finite", f"{topic}: {exc}")
+            return
+        self.process(self.sync.add(topic, stamp_to_ns(msg.header.stamp), value))
+
+    # -- filtering ------------------------------------------------------------------------------
+    def process(self, ready: list) -> None:
+        if self.sync.discarded:
+            self.diag.update(incomplete_steps=self.sync.discarded)
+        for stamp, inputs in ready:
+            if self.filter is None:
+                continue
+            y, cov = inputs[topics.ODOM_MEASURED]
+            try:
+                self.step(stamp, y, cov, inputs[topics.CONTROL_APPLIED], inputs[topics.EXTRINSIC])
+            except CertMppiError as exc:  # e.g. a covariance that is not positive definite
+                self.previous = None
+                self.diag.drop("rejected", f"step t={stamp * 1e-9:.3f} s: {exc}")
+
+    def step(self, stamp: int, y: np.ndarray, cov: np.ndarray, control: np.ndarray, xi: np.ndarray) -> None:
+        if self.values["use_message_covariance"] and np.any(np.diag(cov) > 0):
+            if self.measurement_cov is None or not np.array_equal(cov, self.measurement_cov):
+                self.filter = self._make_filter(cov)
+                self.measurement_cov = cov.copy()
+                self.previous = None
+        reset = self.previous is None or stamp - self.previous[0] != self.dt_ns
+        if reset:
+            if self.previous is not None:
+                self.diag.report(
+                    "WARN", f"gap in the measurements before t={stamp * 1e-9:.3f} s; re-initialized"
+                )
+            estimate = self.filter.reset(y)
+            self.resets += 1
+        else:
+            previous_stamp, previous_xi = self.previous
+            w = self.model.disturbance(previous_stamp * 1e-9, previous_xi[None])[0]
+            self.filter.predict(control, w)
+            estimate = self.filter.update(y)
+        self.previous = (stamp, xi)
+        self.steps += 1
+        frame, child = self.values["frame_id"], self.values["child_frame_id"]
+        self.pub_estimate.publish(
+            odometry_from_state(estimate.state, stamp, self.benchmark, frame, child, estimate.covariance)
+        )
+        residual = 0.0 if reset else estimate.residual_norm
+        innovation = 0.0 if reset else float(np.linalg.norm(estimate.innovation))
+        self.pub_residual.publish(vector_from_array([residual, innovation, float(reset)], stamp, "estimator"))
+        self.last_residual = residual
+        if not reset and self.diag.level == "WARN" and self.diag.message.startswith("gap"):
+            self.report()
+        self.diag.update(steps=self.steps, resets=self.resets, residual=residual, time=f"{stamp * 1e-9:.2f}")
+
+    def report(self) -> None:
+        if self.filter is None:
+            self.diag.report("ERROR", f"no model: {self.model_error}", model=str(self.model_path))
+        else:
+            self.diag.report(
+                "OK",
+                "filtering",
+                model=str(self.model_path.name),
+                model_hash=self.model_hash[:16],
+                lifted_dim=self.model.lifted_dim,
+            )
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .runtime import run_node
+
+    return run_node(EstimatorNode, "estimator", DESCRIPTION, SPECS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

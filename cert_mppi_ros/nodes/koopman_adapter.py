@@ -1,0 +1,83 @@
+"""The Koopman ISS certificates as monitor checks (:mod:`cert_mppi_ros.certify`), no ROS.
+
+A Koopman model ``MODEL.npz`` carries its certificates beside it, ``MODEL.<subject>.cert.json`` with
+subject ``estimator`` (the lifted Kalman filter's error dynamics: what the estimator node runs) and/or
+``model`` (the predictor itself). Each is loaded with :func:`~cert_mppi_ros.certify.certificate.load_certificate`
+(refused if its recorded model sha256 differs from the file's) and re-verified with
+:func:`~cert_mppi_ros.certify.certificate.verify_certificate` (Psi_K < 0 and P > 0 in numpy, rebuilt from
+the loaded model). The estimator certificate also gives the residual bound the monitor compares the
+estimator's one-step prediction residual with: the RMS of ``||nu||`` over a window of T updates must stay
+below :meth:`~cert_mppi_ros.koopman.estimator.ResidualBound.bound` ``(T)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..core.errors import ArtifactError
+from .certificates import CertificateCheck, FailedLoad
+
+SUBJECTS = ("estimator", "model")
+
+
+class KoopmanCheck(CertificateCheck):
+    """One Koopman certificate of one model file."""
+
+    kind = "koopman"
+
+    def __init__(self, path: Path, subject: str) -> None:
+        super().__init__(path)
+        from ..certify.certificate import certificate_path, load_certificate
+        from ..koopman.model import KoopmanModel, sha256_file
+
+        self.subject = subject
+        self.name = f"{self.path.stem}.{subject}"
+        self.model = KoopmanModel.load(self.path)
+        self.model_hash = sha256_file(self.path)
+        self.certificate = load_certificate(certificate_path(self.path, subject), self.path)
+        self.gamma = self.certificate.gamma
+        if subject == "estimator" and self.certificate.feasible and self.certificate.residual_bound:
+            self.residual_bound = self.certificate.residual()
+
+    def _verify(self) -> tuple[bool, str, dict[str, float]]:
+        from ..certify.certificate import verify_certificate
+
+        cert = self.certificate
+        if not cert.feasible:
+            return False, f"certificate infeasible: {cert.message}", {}
+        try:
+            check = verify_certificate(cert, self.model)
+        except ArtifactError as exc:
+            return False, f"certificate does not match its model: {exc}", {}
+        margins = {"max_eig_psi": check.max_eig_psi, "neg_min_eig_p": -check.min_eig_p}
+        if check.ok:
+            return True, f"Psi_K < 0 and P > 0 (re-verified, gamma {cert.gamma:.4g})", margins
+        return False, "Psi_K or P fails the numpy re-check", margins
+
+
+def koopman_checks(path: Path) -> list[CertificateCheck]:
+    """Every certificate beside ``path`` as a check; a model without any is a failed check."""
+    from ..certify.certificate import certificate_path
+    from ..core.errors import CertMppiError
+
+    path = Path(path)
+    found = [s for s in SUBJECTS if certificate_path(path, s).is_file()]
+    if not path.is_file():
+        return [FailedLoad(path, "koopman", f"model file {str(path)!r} does not exist")]
+    if not found:
+        return [
+            FailedLoad(
+                path,
+                "koopman",
+                f"no certificate beside {path.name} (expected {path.stem}.<subject>.cert.json)",
+            )
+        ]
+    checks: list[CertificateCheck] = []
+    for subject in found:
+        try:
+            checks.append(KoopmanCheck(path, subject))
+        except (CertMppiError, OSError, KeyError, TypeError, ValueError) as exc:
+            failed = FailedLoad(path, "koopman", f"{type(exc).__name__}: {exc}")
+            failed.name = f"{path.stem}.{subject}"
+            checks.append(failed)
+    return checks

@@ -1,0 +1,23 @@
+# controller node: ICODE-MPPI (M = 1500 rollouts, T = 2 s) with the safe mode of docs/ros.md.
+controller:
+  ros__parameters:
+    use_sim_time: true
+    benchmark: bicycle
+    algorithm: mppi           # mppi | pure_pursuit
+    predictor: residual       # nominal bicycle + the shipped ICODE residual network
+    model_path: ""            # empty: the shipped default of the predictor
+    samples: 1500
+    horizon: 2.0              # s
+    seed: 0
+    control_rate: 20.0        # Hz
+    plant_rate: 50.0          # Hz
+    reference_speed: 10.0     # m/s
+    safe_speed_scale: 0.5     # safe mode: pure pursuit at half the reference speed
+    brake_accel: -2.0         # m/s^2, the stop command when inputs are stale
+    require_certificate: true # safe mode until the certificate monitor has reported OK/WARN
+    stale_timeout: 0.5        # s wall
+    startup_grace: 10.0       # s wall
+    max_age: 1.0              # s
+    frame_id: odom
+    command_frame_id: base_link
+    rollouts_shown: 16

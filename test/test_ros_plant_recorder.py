@@ -1,0 +1,171 @@
+"""Plant and recorder as real processes over DDS: lockstep determinism, bags, SIGINT/SIGKILL, bad input."""
+
+from __future__ import annotations
+
+import itertools
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from cert_mppi_ros.core.scenario import double_lane_change_scenario
+from cert_mppi_ros.core.simulate import run_closed_loop
+from cert_mppi_ros.data.bag import bag_info, deserialize, read_bag, repair_bag
+from cert_mppi_ros.nodes import topics
+from cert_mppi_ros.nodes.conversions import (
+    stamp_to_ns,
+    state_from_odometry,
+    status_level,
+    status_values,
+    vector_from_array,
+)
+from cert_mppi_ros.nodes.gate import is_call_stamp
+from cert_mppi_ros.nodes.launch import Launch, domain_id_for
+from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.plants import make_plant
+
+pytestmark = pytest.mark.ros
+_offsets = itertools.count(11)
+COMMAND = np.array([0.04, 0.5])
+
+
+@pytest.fixture
+def ros(tmp_path):
+    domain = domain_id_for(offset=next(_offsets) * 7)
+    with Launch(domain, tmp_path / "logs") as launch, Probe(domain) as probe:
+        yield launch, probe
+
+
+def _statuses(diags, name):
+    return [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{name}"]
+
+
+def _answer_calls(probe, command=COMMAND):
+    """Act as a controller: answer every call-step state with ``command``."""
+    pub = probe.publisher(topics.COMMAND)
+
+    def on_state(msg):
+        stamp = stamp_to_ns(msg.header.stamp)
+        if is_call_stamp(stamp, 0.02, 20.0):
+            pub.publish(vector_from_array(command, stamp, "base_link"))
+
+    probe.node.create_subscription(
+        topics.message_class(topics.TYPES[topics.ODOM_TRUE]), topics.ODOM_TRUE, on_state, 200
+    )
+
+
+def test_lockstep_plant_matches_offline_closed_loop_and_records_a_bag(ros, tmp_path):
+    launch, probe = ros
+    truth = probe.subscribe(topics.ODOM_TRUE)
+    _answer_calls(probe)
+    bag_dir = tmp_path / "bag"
+    launch.start("recorder", {"output": str(bag_dir), "flush_period": 0.2})
+    launch.start(
+        "plant",
+        {"duration": 2.0, "wait_for": ["/plant/odom_true:2", "/plant/odom_measured:1"], "start_delay": 0.5},
+    )
+    assert probe.spin_until(
+        lambda: truth and stamp_to_ns(truth[-1][1].header.stamp) >= 2_000_000_000, 40, launch.check_alive
+    ), "the lockstep plant did not finish"
+    probe.spin(0.5)
+    states = np.array([state_from_odometry(m, "bicycle") for _, m in truth])
+
+    class Constant:
+        def reset(self):
+            pass
+
+        def command(self, time, state, extrinsic):
+            return COMMAND
+
+    offline = run_closed_loop(make_plant("bicycle"), double_lane_change_scenario(duration=2.0), Constant())
+    assert states.shape == offline.states.shape
+    states[:, 2] = np.unwrap(states[:, 2])
+    np.testing.assert_allclose(states, offline.states, atol=1e-9)
+
+    assert launch.stop("recorder") == 0  # SIGINT finalizes the bag
+    info = bag_info(bag_dir)
+    assert info.complete
+    assert info.count(topics.ODOM_TRUE) == 101 and info.count(topics.ODOM_MEASURED) == 101
+    assert info.count(topics.REFERENCE_PATH) == 1
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag_dir) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts[topics.CONTROL_APPLIED] == 101
+    applied = [deserialize(m.data, m.msgtype) for m in read_bag(bag_dir, [topics.CONTROL_APPLIED])]
+    assert applied[0].vector.x == 0.0 and applied[-1].vector.x == pytest.approx(COMMAND[0])
+    measured = [deserialize(m.data, m.msgtype) for m in read_bag(bag_dir, [topics.ODOM_MEASURED])]
+    assert measured[10].pose.covariance[0] == pytest.approx(0.05**2)
+
+
+def test_recorder_sigterm_finalizes_and_sigkill_leaves_a_readable_bag(ros, tmp_path):
+    launch, probe = ros
+    pub = probe.publisher(topics.EXTRINSIC)
+    for name, sig in (("term", signal.SIGTERM), ("kill", signal.SIGKILL)):
+        bag_dir = tmp_path / name
+        rec = launch.start(
+            "recorder",
+            {"output": str(bag_dir), "flush_period": 0.2, "topics": [topics.EXTRINSIC]},
+            name=f"rec_{name}",
+        )
+        assert probe.wait_for_subscribers(topics.EXTRINSIC, 1, 20), launch.nodes[f"rec_{name}"].log()
+        sent = 0
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            pub.publish(vector_from_array([0.9, 1.0], sent * 20_000_000))
+            sent += 1
+            probe.spin(0.01)
+        probe.spin(0.6)  # > flush_period: everything sent is flushed
+        rec.signal(sig)
+        rec.process.wait(10)
+        if sig == signal.SIGTERM:
+            assert rec.process.returncode == 0
+            info = bag_info(bag_dir)
+            assert info.complete and info.count(topics.EXTRINSIC) == sent
+        else:
+            info = bag_info(bag_dir)
+            assert not info.complete
+            got = [deserialize(m.data, m.msgtype).header.stamp for m in read_bag(bag_dir)]
+            assert len(got) == sent, f"SIGKILL lost flushed messages: {len(got)} of {sent}"
+            assert repair_bag(bag_dir).complete
+            from rosbags.rosbag2 import Reader
+
+            with Reader(bag_dir) as reader:
+                assert reader.message_count == sent
+
+
+def test_plant_drops_bad_commands_and_stays_up(ros):
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    truth = probe.subscribe(topics.ODOM_TRUE)
+    pub = probe.publisher(topics.COMMAND)
+    launch.start("plant", {"duration": 1.0, "wait_for": ["/plant/odom_true:1"]})
+    assert probe.spin_until(lambda: len(truth) >= 1, 20, launch.check_alive)  # step 0, awaiting command 0
+    probe.wait_for_subscribers(topics.COMMAND, 1, 10)
+    bad = [
+        vector_from_array([0.0, 0.0], 0, "map"),  # wrong frame
+        vector_from_array([0.0, 0.0], 0, "base_link"),
+    ]
+    bad[1].vector.y = float("nan")
+    for msg in bad:
+        pub.publish(msg)
+    assert probe.spin_until(
+        lambda: any(
+            "dropped_frame_id" in status_values(s) and "dropped_non_finite" in status_values(s)
+            for s in _statuses(diags, "plant")
+        ),
+        10,
+        launch.check_alive,
+    ), "the plant did not report the dropped commands"
+    assert len(truth) == 1, "a bad command advanced the lockstep plant"
+    pub.publish(vector_from_array([0.0, 0.0], 0, "base_link"))
+    assert probe.spin_until(lambda: len(truth) >= 4, 10, launch.check_alive)  # steps 1, 2 and 3 follow
+    pub.publish(vector_from_array([0.0, 0.0], 0, "base_link"))  # step 0 is past now: stale
+    assert probe.spin_until(
+        lambda: any("dropped_stale" in status_values(s) for s in _statuses(diags, "plant")),
+        10,
+        launch.check_alive,
+    )
+    assert launch.nodes["plant"].alive()
+    assert any(status_level(s) == "WARN" for s in _statuses(diags, "plant"))
