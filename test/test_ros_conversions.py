@@ -148,3 +148,12 @@ def test_param_spec_checks_and_help():
     assert "true or false" in ParamSpec("flag", False, "").check(1)
     text = help_text("plant", "Simulate.", [spec])
     assert "rate (default 50.0): plant rate (range [1.0, 100.0])" in text
+
+
+def test_input_gate_reject_restores_the_previous_stamp():
+    gate = InputGate()
+    assert gate.check("/x", 10, "", 0) is None
+    assert gate.check("/x", 20, "", 0) is None
+    gate.reject("/x")  # the message at 20 was malformed after all
+    assert gate.check("/x", 10, "", 0) is not None  # still out of order w.r.t. 10
+    assert gate.check("/x", 15, "", 0) is None

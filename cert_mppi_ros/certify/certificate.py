@@ -201,7 +201,9 @@ class Certificate:
             n = cert.system.get("dim")
             if cert.P is None or cert.P.shape != (n, n) or not np.isfinite(cert.P).all():
                 shape = None if cert.P is None else cert.P.shape
-                raise ArtifactError(f"certificate: feasible but P has shape {shape}, expected {(n, n)} finite")
+                raise ArtifactError(
+                    f"certificate: feasible but P has shape {shape}, expected {(n, n)} finite"
+                )
             if cert.gamma is None or not (np.isfinite(cert.gamma) and cert.gamma > 0):
                 raise ArtifactError(f"certificate: feasible but gamma={cert.gamma!r}")
         return cert
@@ -223,7 +225,11 @@ def _sanitize(obj: Any) -> Any:
 
 
 def certify_system(
-    A: np.ndarray, E: np.ndarray, margin: float = DEFAULT_MARGIN, solver: str | None = None, formulation: str = "auto"
+    A: np.ndarray,
+    E: np.ndarray,
+    margin: float = DEFAULT_MARGIN,
+    solver: str | None = None,
+    formulation: str = "auto",
 ) -> tuple[bool, float | None, np.ndarray | None, LmiCheck, dict, dict, str]:
     """Exact gamma*, SDP, numpy verification for one (A, E). Returns
     ``(feasible, gamma, P, check, exact_dict, sdp_dict, message)``.
@@ -251,7 +257,15 @@ def certify_system(
             check = verify_lmi(sdp.P, A, E, gamma)
             msg = f"SDP P failed the check at the SDP's gamma; certified at the gamma of P ({gamma:.8g})"
         if not check.ok:
-            return False, None, sdp.P, check, exact.to_dict(), sdp.to_dict(), "infeasible: SDP P fails the numpy check"
+            return (
+                False,
+                None,
+                sdp.P,
+                check,
+                exact.to_dict(),
+                sdp.to_dict(),
+                "infeasible: SDP P fails the numpy check",
+            )
     return True, float(gamma), sdp.P, check, exact.to_dict(), sdp.to_dict(), msg
 
 
@@ -272,11 +286,23 @@ def certify_model(
     except ConfigError as exc:
         nan = float("nan")
         return Certificate(
-            subject, False, None, None, LmiCheck(False, nan, nan, nan, nan).to_dict(), {}, {}, float("nan"),
-            margin, f"infeasible: {exc}", _system_info(model, subject, None), created_by=created_by,
+            subject,
+            False,
+            None,
+            None,
+            LmiCheck(False, nan, nan, nan, nan).to_dict(),
+            {},
+            {},
+            float("nan"),
+            margin,
+            f"infeasible: {exc}",
+            _system_info(model, subject, None),
+            created_by=created_by,
             **_model_hashes(model),
         )
-    feasible, gamma, P, check, exact, sdp, msg = certify_system(system.A, system.E, margin, solver, formulation)
+    feasible, gamma, P, check, exact, sdp, msg = certify_system(
+        system.A, system.E, margin, solver, formulation
+    )
     estimator = bound = None
     if subject == "estimator":
         estimator = {

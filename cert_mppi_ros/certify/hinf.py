@@ -109,7 +109,9 @@ def exact_gain(A: np.ndarray, E: np.ndarray, rtol: float = 1e-9, max_tests: int 
     rho = float(np.max(np.abs(np.linalg.eigvals(A))))
     if rho >= 1.0:
         inf = float("inf")
-        return GainResult(inf, inf, inf, float("nan"), inf, 0, rho, False, "unstable", time.perf_counter() - start)
+        return GainResult(
+            inf, inf, inf, float("nan"), inf, 0, rho, False, "unstable", time.perf_counter() - start
+        )
     omegas = sweep_frequencies(A)
     values = sigma_max(A, E, omegas)
     k = int(np.argmax(values))

@@ -76,7 +76,9 @@ class LmiCheck:
         }
 
 
-def verify_lmi(P: np.ndarray, A: np.ndarray, E: np.ndarray, gamma: float, rtol: float | None = None) -> LmiCheck:
+def verify_lmi(
+    P: np.ndarray, A: np.ndarray, E: np.ndarray, gamma: float, rtol: float | None = None
+) -> LmiCheck:
     """Re-verify a certificate ``(P, gamma)`` for ``(A, E)`` in numpy (the certificate monitor's check).
 
     Parameters

@@ -130,6 +130,7 @@ def _loss(first: dict[str, Any], last: dict[str, Any]) -> dict[str, Any]:
     for key in a:
         if key in b:
             out[key] = {
-                name: (b[key][name] / a[key][name] if a[key][name] not in (0, None) else None) for name in a[key]
+                name: (b[key][name] / a[key][name] if a[key][name] not in (0, None) else None)
+                for name in a[key]
             }
     return out

@@ -38,7 +38,9 @@ variables, which the reduced dual makes small); Clarabel and SCS also work.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,6 +85,33 @@ class SteinSolver:
         if info < 0:
             raise ConfigError(f"SteinSolver: LAPACK trsyl rejected argument {-info}")
         return self._u @ (y / scale) @ self._u.T
+
+
+@contextlib.contextmanager
+def _fast_cvxopt_conversion() -> Iterator[None]:
+    """cvxpy hands its constraint matrix to CVXOPT as triplets (``cvxopt.spmatrix(data, rows, cols)``),
+    which took 1.8 s of a 3 s solve at N = 70 (741k non-zeros, a dense block); converting such a dense
+    matrix through ``cvxopt.sparse(cvxopt.matrix(dense))`` takes 15 ms. For the duration of one solve,
+    dense-ish matrices go that way (the same matrix reaches the same solver); the original function is
+    restored afterwards."""
+    import cvxopt
+    import cvxpy.interface as intf
+    import scipy.sparse as sp
+
+    original = intf.sparse2cvxopt
+
+    def convert(value: Any) -> Any:
+        if sp.issparse(value):
+            rows, cols = value.shape
+            if rows * cols <= 20_000_000 and value.nnz >= 0.05 * rows * cols:
+                return cvxopt.sparse(cvxopt.matrix(np.asarray(value.toarray(), dtype=np.float64)), tc="d")
+        return original(value)
+
+    intf.sparse2cvxopt = convert
+    try:
+        yield
+    finally:
+        intf.sparse2cvxopt = original
 
 
 @dataclass(frozen=True)
@@ -247,8 +276,17 @@ def solve_iss_sdp(
         raise ConfigError(f"the reduced dual needs a Schur-stable A; spectral radius is {rho:.6g}")
     if chosen == "none":
         return SdpResult(
-            False, None, None, "infeasible", "none", "spectral test", margin, 1.0, 0,
-            time.perf_counter() - start, 0.0,
+            False,
+            None,
+            None,
+            "infeasible",
+            "none",
+            "spectral test",
+            margin,
+            1.0,
+            0,
+            time.perf_counter() - start,
+            0.0,
             f"spectral radius {rho:.6g} >= 1: no P > 0 satisfies A^T P A - P + I < 0",
         )
     # margin: solve the margin-free problem for A/sqrt(1-eps), E/sqrt(1-eps), output weight (1+eps)/(1-eps)
@@ -257,8 +295,17 @@ def solve_iss_sdp(
     rho_m = rho * shrink
     if chosen == "reduced-dual" and rho_m >= 1.0:
         return SdpResult(
-            False, None, None, "infeasible", "none", "spectral test", margin, 1.0, 0,
-            time.perf_counter() - start, 0.0,
+            False,
+            None,
+            None,
+            "infeasible",
+            "none",
+            "spectral test",
+            margin,
+            1.0,
+            0,
+            time.perf_counter() - start,
+            0.0,
             f"spectral radius {rho:.9g} >= sqrt(1 - margin): infeasible within the strictness margin",
         )
     scale = _input_scale(a_m, e_m) if rho_m < 1.0 else 1.0
@@ -267,17 +314,30 @@ def solve_iss_sdp(
     setup = time.perf_counter() - start
     t0 = time.perf_counter()
     try:
-        prob.solve(solver=solver, verbose=verbose)
+        with _fast_cvxopt_conversion() if solver == "CVXOPT" else contextlib.nullcontext():
+            prob.solve(solver=solver, verbose=verbose)
         status = str(prob.status)
     except cp.error.SolverError as exc:
         status = f"solver_error: {exc}"
     solve_time = time.perf_counter() - t0
     if status not in ("optimal", "optimal_inaccurate"):
         msg = f"spectral radius {rho:.6g}" + (" >= 1" if rho >= 1 else "")
-        return SdpResult(False, None, None, status, solver, chosen, margin, scale, nvars, setup, solve_time, msg)
+        return SdpResult(
+            False, None, None, status, solver, chosen, margin, scale, nvars, setup, solve_time, msg
+        )
     g, P = extract()
     gamma = float(np.sqrt(max(g * (1.0 - margin), 0.0))) * scale / shrink
     return SdpResult(
-        bool(np.isfinite(P).all()), gamma, P, status, solver, chosen, margin, scale, nvars, setup, solve_time,
+        bool(np.isfinite(P).all()),
+        gamma,
+        P,
+        status,
+        solver,
+        chosen,
+        margin,
+        scale,
+        nvars,
+        setup,
+        solve_time,
         f"spectral radius {rho:.6g}",
     )

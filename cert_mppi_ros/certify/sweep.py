@@ -51,7 +51,9 @@ class SweepRow:
     stable: bool
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in self.__dict__.items()}
+        return {
+            k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in self.__dict__.items()
+        }
 
 
 def _degree(row: tuple[int, ...]) -> int:
@@ -134,11 +136,15 @@ def dictionary_sweep(
         gain = exact_gain(system.A, system.E)
         rows.append(
             SweepRow(
-                family, label, sub.size,
+                family,
+                label,
+                sub.size,
                 float(np.sqrt(np.sum(np.asarray(tr["per_feature"][:n]) ** 2))),
                 float(np.sqrt(np.sum(np.asarray(te["per_feature"][:n]) ** 2))),
                 float(te["relative"]),
-                gain.spectral_radius, gain.gamma, gain.stable,
+                gain.spectral_radius,
+                gain.gamma,
+                gain.stable,
             )
         )
     setup = {

@@ -9,7 +9,10 @@ import argparse
 import importlib
 
 # benchmark name -> module with register(subparsers). Add a line here to add a benchmark.
-BENCHES: dict[str, str] = {}
+BENCHES: dict[str, str] = {
+    "mppi": "cert_mppi_ros.cli.bench_mppi",
+    "koopman": "cert_mppi_ros.cli.bench_koopman",
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -19,7 +19,12 @@ COMMANDS: dict[str, str] = {
     "dataset": "cert_mppi_ros.cli.dataset",
     "train": "cert_mppi_ros.cli.train",
     "bench": "cert_mppi_ros.cli.bench",
+    "track": "cert_mppi_ros.cli.track",
     "echo": "cert_mppi_ros.cli.echo",
+    "replay": "cert_mppi_ros.cli.replay",
+    "demo": "cert_mppi_ros.cli.demo",
+    "certify": "cert_mppi_ros.cli.certify",
+    "dictionary-sweep": "cert_mppi_ros.cli.dictionary_sweep",
 }
 
 

@@ -11,6 +11,7 @@ import importlib
 # model name -> module with register(subparsers). Add a line here to add a trainer.
 TRAINERS: dict[str, str] = {
     **{kind: "cert_mppi_ros.cli.train_neural" for kind in ("node", "csode", "icode", "residual")},
+    "koopman": "cert_mppi_ros.cli.train_koopman",
 }
 
 

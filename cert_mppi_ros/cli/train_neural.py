@@ -31,8 +31,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         parser.add_argument("--benchmark", required=True, help="bicycle or duffing")
         parser.add_argument("--data", required=True, help="dataset directory made by `cert-mppi dataset`")
         parser.add_argument("--out", required=True, help="output directory of the artifact")
-        parser.add_argument("--config", default=None, help="YAML training configuration (config/train_quick.yaml)")
-        parser.add_argument("--test-data", default=None, help="held-out dataset for the metrics (default: val split)")
+        parser.add_argument(
+            "--config", default=None, help="YAML training configuration (config/train_quick.yaml)"
+        )
+        parser.add_argument(
+            "--test-data", default=None, help="held-out dataset for the metrics (default: val split)"
+        )
         parser.add_argument("--seed", type=int, default=None, help="override the configuration's seed")
         parser.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
         parser.add_argument("--name", default=None, help="artifact stem (default {model}_{benchmark})")
@@ -59,8 +63,22 @@ def _command(args: argparse.Namespace) -> list[str]:
 def dataset_command(manifest: dict, out: str) -> list[str]:
     """The ``cert-mppi dataset`` command that regenerates a dataset with ``manifest``'s spec."""
     spec = manifest["spec"]
-    argv = ["cert-mppi", "dataset", "--benchmark", spec["benchmark"], "--trajectories", str(spec["trajectories"])]
-    argv += ["--duration", f"{spec['duration']:g}", "--seed", str(spec["seed"]), "--shard-size", str(spec["shard_size"])]
+    argv = [
+        "cert-mppi",
+        "dataset",
+        "--benchmark",
+        spec["benchmark"],
+        "--trajectories",
+        str(spec["trajectories"]),
+    ]
+    argv += [
+        "--duration",
+        f"{spec['duration']:g}",
+        "--seed",
+        str(spec["seed"]),
+        "--shard-size",
+        str(spec["shard_size"]),
+    ]
     if spec["benchmark"] == "bicycle":
         argv += ["--mu-range", *(f"{v:g}" for v in spec["mu_range"]), "--wind-max", f"{spec['wind_max']:g}"]
     else:
@@ -102,17 +120,27 @@ def run(args: argparse.Namespace) -> int:
     model = build_model(args.model, args.benchmark, config)
     module = model.net if args.model == "residual" else model
     result = fit(
-        model, train, val, config, dt, module=module, progress=not args.quiet, description=f"{args.model} {args.benchmark}"
+        model,
+        train,
+        val,
+        config,
+        dt,
+        module=module,
+        progress=not args.quiet,
+        description=f"{args.model} {args.benchmark}",
     )
     if args.test_data is not None:
         test_set = Dataset(args.test_data)
-        eval_shard, eval_source = load_shard(test_set, args.benchmark), {
-            "path": str(args.test_data),
-            "manifest_hash": test_set.manifest_hash,
-            "content_hash": test_set.content_hash,
-            "spec": test_set.manifest["spec"],
-            "command": dataset_command(test_set.manifest, str(args.test_data)),
-        }
+        eval_shard, eval_source = (
+            load_shard(test_set, args.benchmark),
+            {
+                "path": str(args.test_data),
+                "manifest_hash": test_set.manifest_hash,
+                "content_hash": test_set.content_hash,
+                "spec": test_set.manifest["spec"],
+                "command": dataset_command(test_set.manifest, str(args.test_data)),
+            },
+        )
     else:
         eval_shard, eval_source = val_shard, {"split": "validation trajectories of --data"}
     eval_horizon = min(config.eval_horizon, eval_shard.controls.shape[1])
@@ -164,7 +192,9 @@ def run(args: argparse.Namespace) -> int:
                 f" Omega feasible={omega['feasible']} gamma_NN={omega['gamma_nn']} ({omega['message']})"
             )
         else:
-            print(f"  contraction: {cert['message']} (max rate {cert['max_rate']:.4g} 1/s, L_g {cert['lipschitz']:.3g})")
+            print(
+                f"  contraction: {cert['message']} (max rate {cert['max_rate']:.4g} 1/s, L_g {cert['lipschitz']:.3g})"
+            )
     if "bundle_loss" in metrics:
         print(f"  bundle loss {metrics['bundle_loss']:.3g} (delta_b {metrics['delta_b']:.3g})")
     print(f"wrote {path}")

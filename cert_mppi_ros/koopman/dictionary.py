@@ -78,22 +78,32 @@ class DictionarySpec:
         if n == 0:
             raise ConfigError("dictionary: state_names is empty")
         if len(self.scale) != n:
-            raise ConfigError(f"dictionary: scale has {len(self.scale)} entries, expected {n} (one per state)")
+            raise ConfigError(
+                f"dictionary: scale has {len(self.scale)} entries, expected {n} (one per state)"
+            )
         for name, s in zip(self.state_names, self.scale, strict=True):
             if not (np.isfinite(s) and s > 0):
                 raise ConfigError(f"dictionary: scale of {name!r} is {s!r}; expected a finite number > 0")
         if len(set(self.angles)) != len(self.angles) or any(not 0 <= a < n for a in self.angles):
-            raise ConfigError(f"dictionary: angles={list(self.angles)} must be distinct state indices in [0, {n})")
+            raise ConfigError(
+                f"dictionary: angles={list(self.angles)} must be distinct state indices in [0, {n})"
+            )
         if self.kind not in KINDS:
             raise ConfigError(f"dictionary: kind={self.kind!r} is unknown; expected one of {KINDS}")
         nb = self.base_dim
         if len(self.monomials) < n:
-            raise ConfigError(f"dictionary: {len(self.monomials)} monomials; the first {n} must be the states")
+            raise ConfigError(
+                f"dictionary: {len(self.monomials)} monomials; the first {n} must be the states"
+            )
         for i, row in enumerate(self.monomials):
             if len(row) != nb:
-                raise ConfigError(f"dictionary: monomial {i} has {len(row)} exponents, expected {nb} (base dim)")
+                raise ConfigError(
+                    f"dictionary: monomial {i} has {len(row)} exponents, expected {nb} (base dim)"
+                )
             if min(row) < 0 or sum(row) < 1:
-                raise ConfigError(f"dictionary: monomial {i} exponents {list(row)} must be >= 0 with degree >= 1")
+                raise ConfigError(
+                    f"dictionary: monomial {i} exponents {list(row)} must be >= 0 with degree >= 1"
+                )
             if i < n and row != tuple(int(j == i) for j in range(nb)):
                 raise ConfigError(
                     f"dictionary: monomial {i} is {list(row)}; the first {n} monomials must be the unit "
@@ -201,7 +211,9 @@ class DictionarySpec:
                 raise
             raise ConfigError(f"dictionary: malformed spec ({type(exc).__name__}: {exc})") from None
         if "size" in data and data["size"] != spec.size:
-            raise ConfigError(f"dictionary: size field says {data['size']}, the spec has {spec.size} features")
+            raise ConfigError(
+                f"dictionary: size field says {data['size']}, the spec has {spec.size} features"
+            )
         return spec
 
     @classmethod
@@ -216,7 +228,9 @@ class DictionarySpec:
     def sha256(self) -> str:
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
-    def subset(self, monomials: Sequence[int], rbfs: Sequence[int], kind: str | None = None) -> DictionarySpec:
+    def subset(
+        self, monomials: Sequence[int], rbfs: Sequence[int], kind: str | None = None
+    ) -> DictionarySpec:
         """The dictionary made of the given monomial and RBF indices (the first n monomials are kept)."""
         mono = list(range(self.state_dim)) + [i for i in monomials if i >= self.state_dim]
         return DictionarySpec(
@@ -237,12 +251,14 @@ class DictionarySpec:
         nb = self.base_dim
         max_deg = max((max(r) for r in self.monomials), default=1)
         width = max(sum(1 for e in r if e) for r in self.monomials)
-        # flat power table column of b_i^d is 1 + i * max_deg + (d - 1); column 0 holds ones
+        # flat power table column of b_i^d is 1 + (d - 1) * nb + i; column 0 holds ones
         factors = np.zeros((len(self.monomials), width), dtype=np.int64)
         for k, row in enumerate(self.monomials):
-            cols = [1 + i * max_deg + (e - 1) for i, e in enumerate(row) if e]
+            cols = [1 + (e - 1) * nb + i for i, e in enumerate(row) if e]
             factors[k, : len(cols)] = cols
-        centers = np.asarray(self.rbf_centers, dtype=float).reshape(len(self.rbf_centers), len(self.rbf_variables))
+        centers = np.asarray(self.rbf_centers, dtype=float).reshape(
+            len(self.rbf_centers), len(self.rbf_variables)
+        )
         return {
             "max_deg": np.array(max_deg),
             "nb": np.array(nb),
@@ -270,15 +286,19 @@ class DictionarySpec:
         return plan
 
     def base(self, state: Array) -> Array:
-        """Base variables (..., n_base) of states (..., n)."""
+        """Base variables (B, n_base) of states (B, n)."""
         xp = namespace(state)
         plan = self._plan if xp is np else self._torch_plan(state)
         scaled = state * plan["inv_scale"]
         if not self.angles:
             return scaled
-        ang = state[..., plan["angles"]]
-        trig = xp.stack([xp.cos(ang), xp.sin(ang)], -1).reshape(*ang.shape[:-1], 2 * len(self.angles))
-        return xp.concatenate([scaled, trig], -1) if xp is np else xp.cat([scaled, trig], -1)
+        if xp is np:
+            ang = state[:, plan["angles"]]
+            trig = np.stack([np.cos(ang), np.sin(ang)], -1).reshape(len(state), 2 * len(self.angles))
+            return np.concatenate([scaled, trig], 1)
+        ang = state.index_select(1, plan["angles"])
+        trig = xp.stack([xp.cos(ang), xp.sin(ang)], -1).reshape(state.shape[0], 2 * len(self.angles))
+        return xp.cat([scaled, trig], 1)
 
     def lift(self, state: Array) -> Array:
         """Lifted state ``z = g(x)`` of shape (B, N) for states (B, n); numpy or torch (same dtype).
@@ -296,20 +316,23 @@ class DictionarySpec:
         plan = self._plan if is_np else self._torch_plan(state)
         b = self.base(state)
         max_deg = int(plan["max_deg"])
-        powers = [b]
+        powers = [b[:, :1] * 0 + 1, b]
         for _ in range(max_deg - 1):
             powers.append(powers[-1] * b)
-        ones = b[:, :1] * 0 + 1
-        # columns: ones, then for each base variable i its powers 1..max_deg
-        stacked = xp.stack(powers, -1).reshape(b.shape[0], -1)
-        table = np.concatenate([ones, stacked], 1) if is_np else xp.cat([ones, stacked], 1)
         factors = plan["factors"]
-        feats = table[:, factors[:, 0]]
-        for j in range(1, factors.shape[1]):
-            feats = feats * table[:, factors[:, j]]
+        if is_np:
+            table = np.concatenate(powers, 1)
+            feats = table[:, factors[:, 0]]
+            for j in range(1, factors.shape[1]):
+                feats = feats * table[:, factors[:, j]]
+        else:
+            table = xp.cat(powers, 1)
+            feats = table.index_select(1, factors[:, 0])
+            for j in range(1, factors.shape[1]):
+                feats = feats * table.index_select(1, factors[:, j])
         if not self.rbf_centers:
             return feats
-        v = b[:, plan["rbf_vars"]]
+        v = b[:, plan["rbf_vars"]] if is_np else b.index_select(1, plan["rbf_vars"])
         sq = (v * v).sum(-1, keepdims=True) if is_np else (v * v).sum(-1, keepdim=True)
         sq = sq - 2.0 * (v @ plan["centers"].T) + plan["centers_sq"]
         sq = np.maximum(sq, 0.0) if is_np else sq.clamp_min(0.0)

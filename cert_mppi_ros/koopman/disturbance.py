@@ -121,8 +121,7 @@ class DisturbanceMap:
     def describe(self) -> str:
         if self.kind == "affine":
             parts = [
-                f"({n} - {o:g}) / {s:g}"
-                for n, o, s in zip(self.names, self.offset, self.scale, strict=True)
+                f"({n} - {o:g}) / {s:g}" for n, o, s in zip(self.names, self.offset, self.scale, strict=True)
             ]
             return "w = [" + ", ".join(parts) + "]"
         return f"w = xi[{self.index}] * cos({self.omega:g} t)"

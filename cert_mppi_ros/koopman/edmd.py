@@ -10,7 +10,8 @@ needs only ``G = sum X X^T`` (d, d), ``H = sum X Y^T`` (d, N) and ``YY = sum Y Y
 chunk by chunk (:class:`Moments`), so memory is bounded by one chunk whatever the number of pairs. ``lambda``
 is relative: ``g_bar = trace(G) / d`` makes it independent of the number of pairs and the feature scale.
 Residuals of any fit follow from the same moments:
-``sum r r^T = YY - H^T Theta - Theta^T H + Theta^T G Theta``.
+``sum r r^T = YY - H^T Theta - Theta^T H + Theta^T G Theta``. That difference cancels: residuals below
+about ``sqrt(eps) * RMS(Y)`` (~1e-8 relative) are not resolved, which is far below any residual of a real fit.
 """
 
 from __future__ import annotations
@@ -120,7 +121,9 @@ def fit_edmd(moments: Moments, regularization: float = 1e-8) -> EdmdFit:
     m, p = moments.control_dim, moments.disturbance_dim
     at = theta.T
     return EdmdFit(
-        A=at[:, :n].copy(), B=at[:, n : n + m].copy(), E=at[:, n + m : n + m + p].copy(),
+        A=at[:, :n].copy(),
+        B=at[:, n : n + m].copy(),
+        E=at[:, n + m : n + m + p].copy(),
         regularization=float(regularization),
     )
 

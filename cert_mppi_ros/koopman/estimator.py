@@ -81,7 +81,9 @@ def steady_state_filter(
     try:
         s = sla.solve_discrete_are(A.T, C.T, qf, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
-        raise ConfigError(f"steady-state Kalman filter: the DARE has no stabilizing solution ({exc})") from None
+        raise ConfigError(
+            f"steady-state Kalman filter: the DARE has no stabilizing solution ({exc})"
+        ) from None
     s = 0.5 * (s + s.T)
     gain = s @ C.T @ np.linalg.inv(C @ s @ C.T + R)
     ikc = np.eye(n) - gain @ C
@@ -114,7 +116,12 @@ class ResidualBound:
 
 
 def innovation_bound(
-    gamma: float, A: np.ndarray, C: np.ndarray, disturbance_rms: float, P: np.ndarray, posterior_cov: np.ndarray
+    gamma: float,
+    A: np.ndarray,
+    C: np.ndarray,
+    disturbance_rms: float,
+    P: np.ndarray,
+    posterior_cov: np.ndarray,
 ) -> ResidualBound:
     """The :class:`ResidualBound` of the module docstring for an estimator certificate ``(P, gamma)``."""
     if not (np.isfinite(gamma) and gamma > 0):

@@ -113,7 +113,9 @@ class KoopmanModel:
         self.disturbance_map = disturbance
         self.dt = float(dt)
         self.C = dictionary.map_back()
-        self.Q = np.zeros((n_lift, n_lift)) if process_cov is None else np.array(process_cov, dtype=np.float64)
+        self.Q = (
+            np.zeros((n_lift, n_lift)) if process_cov is None else np.array(process_cov, dtype=np.float64)
+        )
         self.R = 1e-4 * np.eye(n) if measurement_cov is None else np.array(measurement_cov, dtype=np.float64)
         check_shape("KoopmanModel process_cov", self.Q, (n_lift, n_lift))
         check_shape("KoopmanModel measurement_cov", self.R, (n, n))
@@ -124,7 +126,9 @@ class KoopmanModel:
         check_shape("KoopmanModel control_low", low, (m,))
         check_shape("KoopmanModel control_high", high, (m,))
         if np.any(low > high):
-            raise ConfigError(f"KoopmanModel: control_low {low.tolist()} exceeds control_high {high.tolist()}")
+            raise ConfigError(
+                f"KoopmanModel: control_low {low.tolist()} exceeds control_high {high.tolist()}"
+            )
         self.control_low, self.control_high = low, high
         self.metadata: dict[str, Any] = dict(metadata or {})
         self.state_dim = n
@@ -179,7 +183,9 @@ class KoopmanModel:
         """``x+ = C (A g(x) + B clip(u) + E w(time, xi))``: (B, n) for state (B, n), control (B, m),
         extrinsic (B, k); numpy or torch. ``dt`` must equal the model's sample period."""
         if abs(float(dt) - self.dt) > 1e-9 * self.dt:
-            raise ConfigError(f"KoopmanModel.step: dt={dt!r} s, but the model was identified at dt={self.dt} s")
+            raise ConfigError(
+                f"KoopmanModel.step: dt={dt!r} s, but the model was identified at dt={self.dt} s"
+            )
         if getattr(control, "ndim", None) != 2 or control.shape[-1] != self.control_dim:
             raise ShapeError(
                 f"KoopmanModel.step: control expected shape (*, {self.control_dim}), "
@@ -292,7 +298,9 @@ class KoopmanModel:
         if texts["format"] != FORMAT:
             raise ArtifactError(f"{path}: format={texts['format']!r}, expected {FORMAT!r}")
         if _digest(arrays, texts) != digest:
-            raise ArtifactError(f"{path}: content digest does not match (the file was modified or is corrupt)")
+            raise ArtifactError(
+                f"{path}: content digest does not match (the file was modified or is corrupt)"
+            )
         try:
             dictionary = DictionarySpec.from_json(texts["dictionary"])
             disturbance = DisturbanceMap.from_dict(json.loads(texts["disturbance"]))

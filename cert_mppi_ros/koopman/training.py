@@ -77,11 +77,22 @@ class KoopmanConfig:
     def __post_init__(self) -> None:
         if self.dictionary not in DICTIONARIES:
             raise ConfigError(f"dictionary={self.dictionary!r} is unknown; expected one of {DICTIONARIES}")
-        for name in ("degree", "sindy_degree", "eval_trajectories", "eval_horizon", "eval_stride", "chunk_pairs"):
+        for name in (
+            "degree",
+            "sindy_degree",
+            "eval_trajectories",
+            "eval_horizon",
+            "eval_stride",
+            "chunk_pairs",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
                 raise ConfigError(f"{name}={v!r} must be an integer >= 1")
-        if isinstance(self.rbf_count, bool) or not isinstance(self.rbf_count, int | np.integer) or self.rbf_count < 0:
+        if (
+            isinstance(self.rbf_count, bool)
+            or not isinstance(self.rbf_count, int | np.integer)
+            or self.rbf_count < 0
+        ):
             raise ConfigError(f"rbf_count={self.rbf_count!r} must be an integer >= 0")
         if not (np.isfinite(self.regularization) and self.regularization >= 0):
             raise ConfigError(f"regularization={self.regularization!r} must be finite and >= 0")
@@ -138,7 +149,9 @@ class KoopmanFitter:
                     f"test dataset is {self.test_dataset.benchmark!r}, training dataset is {self.benchmark!r}"
                 )
             if abs(self.test_dataset.dt - self.dataset.dt) > 1e-12:
-                raise DatasetError(f"test dt={self.test_dataset.dt} differs from training dt={self.dataset.dt}")
+                raise DatasetError(
+                    f"test dt={self.test_dataset.dt} differs from training dt={self.dataset.dt}"
+                )
         self.plant = make_plant(self.benchmark)
         self.dt = self.dataset.dt
         self.disturbance = default_disturbance(self.benchmark)
@@ -162,7 +175,9 @@ class KoopmanFitter:
         self.selection_: dict[str, Any] = {}
         if dictionary is not None:
             if dictionary.state_dim != self.plant.state_dim:
-                raise ConfigError(f"dictionary has {dictionary.state_dim} states; {self.benchmark} has {self.plant.state_dim}")
+                raise ConfigError(
+                    f"dictionary has {dictionary.state_dim} states; {self.benchmark} has {self.plant.state_dim}"
+                )
             self.dictionary_ = dictionary
             self.selection_ = {"kind": dictionary.kind, "given": True}
         else:
@@ -197,7 +212,9 @@ class KoopmanFitter:
             rows = len(states)
             z = dictionary.lift(states.reshape(-1, n)).reshape(rows, t1, -1)
             u = shard.controls[lo : lo + per].astype(np.float64).reshape(rows * t, -1)
-            w = trajectory_disturbance(self.disturbance, shard.extrinsic[lo : lo + per], self.dt).reshape(rows * t, -1)
+            w = trajectory_disturbance(self.disturbance, shard.extrinsic[lo : lo + per], self.dt).reshape(
+                rows * t, -1
+            )
             big = z.shape[-1]
             yield z[:, :-1].reshape(-1, big), u, w, z[:, 1:].reshape(-1, big)
 
@@ -208,16 +225,25 @@ class KoopmanFitter:
             self.selection_ = {"kind": "polynomial", "degree": cfg.degree}
             return polynomial_dictionary(base, cfg.degree)
         # SINDy: regress base-variable derivatives on candidate monomials and the inputs (first shard)
-        cand = DictionarySpec(base.state_names, base.scale, base.angles, tuple(candidate_monomials(base, cfg.sindy_degree)))
+        cand = DictionarySpec(
+            base.state_names, base.scale, base.angles, tuple(candidate_monomials(base, cfg.sindy_degree))
+        )
         n = len(base.state_names)
         s, t1, _ = first.states.shape
         states = first.states.astype(np.float64)
         feats = cand.lift(states.reshape(-1, n)).reshape(s, t1, -1)
         b = cand.base(states.reshape(-1, n)).reshape(s, t1, -1)
         targets = ((b[:, 1:] - b[:, :-1]) / self.dt).reshape(-1, b.shape[-1])
-        w = trajectory_disturbance(self.disturbance, first.extrinsic, self.dt).reshape(-1, self.disturbance.dim)
+        w = trajectory_disturbance(self.disturbance, first.extrinsic, self.dt).reshape(
+            -1, self.disturbance.dim
+        )
         lib = np.concatenate(
-            [feats[:, :-1].reshape(-1, feats.shape[-1]), first.controls.reshape(-1, self.plant.control_dim), w], 1
+            [
+                feats[:, :-1].reshape(-1, feats.shape[-1]),
+                first.controls.reshape(-1, self.plant.control_dim),
+                w,
+            ],
+            1,
         )
         xi = stlsq(lib.T @ lib, lib.T @ targets, cfg.sindy_threshold)
         k = len(cand.monomials)
@@ -227,7 +253,11 @@ class KoopmanFitter:
         nonlin = b[:, :, list(base.nonlinear)].reshape(-1, len(base.nonlinear))
         rng = np.random.default_rng(cfg.seed)
         pool = nonlin[rng.choice(len(nonlin), min(5000, len(nonlin)), replace=False)]
-        centers = farthest_point_centers(pool, cfg.rbf_count, cfg.seed) if cfg.rbf_count else np.zeros((0, len(base.nonlinear)))
+        centers = (
+            farthest_point_centers(pool, cfg.rbf_count, cfg.seed)
+            if cfg.rbf_count
+            else np.zeros((0, len(base.nonlinear)))
+        )
         width = cfg.rbf_width if cfg.rbf_width is not None else median_width(pool, cfg.seed)
         self.selection_ = {
             "kind": "sindy-rbf",
@@ -270,13 +300,17 @@ class KoopmanFitter:
                 eval_parts.append(Shard(*(a[:need] for a in shard)))
                 need -= min(need, len(shard.states))
 
-        sources: list[tuple[Dataset, int, int, Moments]] = [(self.dataset, 0, self.train_count_, self.train_moments_)]
+        sources: list[tuple[Dataset, int, int, Moments]] = [
+            (self.dataset, 0, self.train_count_, self.train_moments_)
+        ]
         if self.test_dataset is None:
             sources.append((self.dataset, self.train_count_, self.total_, self.test_moments_))
         else:
             sources.append((self.test_dataset, 0, self.test_dataset.trajectories, self.test_moments_))
         shards_total = sum(len(ds.manifest["shards"]) for ds in {id(s[0]): s[0] for s in sources}.values())
-        bar = tqdm(total=shards_total, desc=f"koopman EDMD {self.benchmark}", unit="shard", disable=not self.progress)
+        bar = tqdm(
+            total=shards_total, desc=f"koopman EDMD {self.benchmark}", unit="shard", disable=not self.progress
+        )
         try:
             if self.test_dataset is None:
                 # one pass: split each shard by global index
@@ -312,8 +346,12 @@ class KoopmanFitter:
         self.eval_ = Shard(*(np.concatenate(a) for a in zip(*eval_parts, strict=True)))
 
     # ------------------------------------------------------------------------------------------ fitting
-    def fit(self, regularization: float | None = None, moments: Moments | None = None,
-            dictionary: DictionarySpec | None = None) -> KoopmanModel:
+    def fit(
+        self,
+        regularization: float | None = None,
+        moments: Moments | None = None,
+        dictionary: DictionarySpec | None = None,
+    ) -> KoopmanModel:
         """Fit ``z+ = A z + B u + E w`` with relative Tikhonov ``regularization`` (default: the config's)."""
         lam = self.config.regularization if regularization is None else float(regularization)
         moments = moments or self.train_moments_
@@ -325,7 +363,12 @@ class KoopmanFitter:
             raise ConfigError(f"measurement_std has {len(std)} entries, expected {self.plant.state_dim}")
         meta = self._metadata(fit, spec)
         return KoopmanModel(
-            fit.A, fit.B, fit.E, spec, self.disturbance, self.dt,
+            fit.A,
+            fit.B,
+            fit.E,
+            spec,
+            self.disturbance,
+            self.dt,
             process_cov=q,
             measurement_cov=np.diag(np.asarray(std, dtype=float) ** 2),
             control_low=self.plant.control_low,
@@ -348,7 +391,9 @@ class KoopmanFitter:
             "dictionary_kind": spec.kind,
             "dictionary_size": spec.size,
             "dictionary_sha256": spec.sha256,
-            "selection": self.selection_ if spec is self.dictionary_ else {"kind": spec.kind, "subset_of": self.dictionary_.sha256},
+            "selection": self.selection_
+            if spec is self.dictionary_
+            else {"kind": spec.kind, "subset_of": self.dictionary_.sha256},
             "train_pairs": int(self.train_moments_.count),
             "test_pairs": int(self.test_moments_.count),
             "data": {
@@ -375,7 +420,9 @@ class KoopmanFitter:
         }
 
     # ------------------------------------------------------------------------------------------ evaluation
-    def evaluate(self, model: KoopmanModel, moments: Moments | None = None, multistep: bool = True) -> dict[str, Any]:
+    def evaluate(
+        self, model: KoopmanModel, moments: Moments | None = None, multistep: bool = True
+    ) -> dict[str, Any]:
         """Prediction metrics of ``model`` on the test data (state units).
 
         ``one_step``: RMSE per state of ``x_{k+1} - C (A g(x_k) + B u_k + E w_k)`` over all test pairs,
@@ -395,12 +442,21 @@ class KoopmanFitter:
                 "rmse": dict(zip(model.dictionary.state_names, per_state, strict=True)),
                 "lifted_residual_rms": stats["norm_rms"],
                 "lifted_relative_residual": stats["relative"],
-                "state_residual_rms_scaled": float(np.sqrt(np.sum(np.asarray(stats["per_feature"][:n]) ** 2))),
+                "state_residual_rms_scaled": float(
+                    np.sqrt(np.sum(np.asarray(stats["per_feature"][:n]) ** 2))
+                ),
             }
         }
         if multistep:
             out["multi_step"] = {
-                kind: multistep_rmse(model, self.eval_, self.dt, self.config.eval_horizon, self.config.eval_stride, kind == "relifted")
+                kind: multistep_rmse(
+                    model,
+                    self.eval_,
+                    self.dt,
+                    self.config.eval_horizon,
+                    self.config.eval_stride,
+                    kind == "relifted",
+                )
                 for kind in ("lifted", "relifted")
             }
         return out

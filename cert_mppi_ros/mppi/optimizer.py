@@ -89,33 +89,34 @@ def make_step(
     low: torch.Tensor,
     high: torch.Tensor,
     rate_step: torch.Tensor | None,
+    keep: int,
 ) -> StepFn:
-    """The fused rollout step ``(t, x, u_prev, proposal, r_next, cost, xi) -> (x_next, u, cost)``.
+    """The fused rollout step ``(t, x, u_prev, proposal, r_next, cost, xi, u_out, x_out) -> (x_next, u)``.
 
     ``u = sat(proposal)`` (box and, if ``rate_step`` is given, ``|u - u_prev| <= rate_step``);
-    ``x_next = predictor.step(t, x, u, xi)``; ``cost += dt ||x_next - r_next||_Q^2 + dt ||u||_R^2``.
-    Column layout (one column per rollout): x (n, M), u_prev and proposal (m, M), xi (k, M), r_next (n,),
-    cost (M,), t a 0-d tensor; ``low``, ``high``, ``rate_step`` are (m, 1). The predictor itself sees the
-    usual (M, .) batches, as transposed views. Options are resolved here, so the returned function has no
-    branches (and compiles to one graph).
+    ``x_next = predictor.step(t, x, u, xi)``; ``cost += dt ||x_next - r_next||_Q^2 + dt ||u||_R^2`` in
+    place; ``u`` is written to ``u_out`` and the first ``keep`` columns of ``x_next`` to ``x_out``.
+    Column layout (one column per rollout): x (n, M), u_prev, proposal and u_out (m, M), xi (k, M),
+    x_out (n, keep), r_next (n,), cost (M,), t a 0-d tensor; ``low``, ``high``, ``rate_step`` are (m, 1).
+    The predictor itself sees the usual (M, .) batches as transposed views. Options are resolved here, so
+    the returned function has no branches (and compiles to one graph whose kernels write the buffers).
     """
-    if rate_step is None:
 
-        def step(time, state, previous, proposal, reference, cost, extrinsic):  # type: ignore[no-untyped-def]
-            control = torch.minimum(torch.maximum(proposal, low), high)
-            state = predictor.step(time, state.T, control.T, extrinsic.T).T
-            cost = control_cost(tracking(cost, state, reference), control)
-            return state, control, cost
+    def saturate(previous: torch.Tensor, proposal: torch.Tensor) -> torch.Tensor:
+        if rate_step is None:
+            return torch.minimum(torch.maximum(proposal, low), high)
+        lower = torch.maximum(previous - rate_step, low)
+        upper = torch.minimum(previous + rate_step, high)
+        return torch.minimum(torch.maximum(proposal, lower), upper)
 
-    else:
-
-        def step(time, state, previous, proposal, reference, cost, extrinsic):  # type: ignore[no-untyped-def]
-            lower = torch.maximum(previous - rate_step, low)
-            upper = torch.minimum(previous + rate_step, high)
-            control = torch.minimum(torch.maximum(proposal, lower), upper)
-            state = predictor.step(time, state.T, control.T, extrinsic.T).T
-            cost = control_cost(tracking(cost, state, reference), control)
-            return state, control, cost
+    def step(time, state, previous, proposal, reference, cost, extrinsic, control_out, state_out):  # type: ignore[no-untyped-def]
+        control = saturate(previous, proposal)
+        state = predictor.step(time, state.T, control.T, extrinsic.T).T
+        cost.copy_(control_cost(tracking(cost, state, reference), control))
+        control_out.copy_(control)
+        if keep:
+            state_out.copy_(state[:, :keep])
+        return state, control
 
     return step
 
@@ -128,34 +129,32 @@ def evaluate_rollouts(
     proposals: torch.Tensor,
     reference: torch.Tensor,
     extrinsic: torch.Tensor,
-    cost0: torch.Tensor,
+    cost: torch.Tensor,
     controls_out: torch.Tensor,
     states_out: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Roll M proposals out and accumulate the running cost (8).
+) -> torch.Tensor:
+    """Roll M proposals out and accumulate the running cost (8) into ``cost``.
 
     Parameters
     ----------
     step : from :func:`make_step`
     times : (H,) rollout times [s]; state0 : (n, M); previous : (m, M) last applied command
     proposals : (H, m, M) ``U_nom + du`` before saturation; reference : (H+1, n); extrinsic : (k, M)
-    cost0 : (M,) zeros; controls_out : (H, m, M) receives the saturated controls
-    states_out : (H+1, n, K) receives the first K rollouts' states (K may be 0)
+    cost : (M,) zeros on entry, running costs on return; controls_out : (H, m, M) receives the saturated
+    controls; states_out : (H+1, n, K) receives the first K rollouts' states (K may be 0)
 
     Returns
     -------
-    final states (n, M) and running costs (M,).
+    final states (n, M).
     """
     keep = states_out.shape[2]
-    state, control, cost = state0, previous, cost0
-    if keep:
-        states_out[0].copy_(state0[:, :keep])
+    state, control = state0, previous
+    states_out[0].copy_(state0[:, :keep])
     for k in range(proposals.shape[0]):
-        state, control, cost = step(times[k], state, control, proposals[k], reference[k + 1], cost, extrinsic)
-        controls_out[k].copy_(control)
-        if keep:
-            states_out[k + 1].copy_(state[:, :keep])
-    return state, cost
+        state, control = step(
+            times[k], state, control, proposals[k], reference[k + 1], cost, extrinsic, controls_out[k], states_out[k + 1]
+        )
+    return state
 
 
 def mppi_weights(costs: torch.Tensor, temperature: float) -> tuple[torch.Tensor, float, float, float]:
@@ -284,7 +283,7 @@ class MppiController:
         self._extrinsic = torch.empty(k, M, dtype=dtype)
         self._reference = torch.empty(H + 1, n, dtype=dtype)
         self._times = torch.empty(H, dtype=dtype)
-        self._cost0 = torch.zeros(M, dtype=dtype)
+        self._costs = torch.zeros(M, dtype=dtype)
         self._offsets = torch.arange(H, dtype=torch.float64) * dt
         self._step = make_step(
             self.predictor,
@@ -293,6 +292,7 @@ class MppiController:
             self._low[:, None],
             self._high[:, None],
             None if rate is None else rate[:, None],
+            config.keep_samples,
         )
         self._compiled = False
         if config.compile:
@@ -336,10 +336,10 @@ class MppiController:
         try:
             import torch._inductor.config as inductor_config
 
-            # ATen's vectorized tanh beats inductor's on CPU; the exp-based form is faster still.
-            inductor_config.cpp.use_decompose_tanh = True
             args = self._dummy_step_args()
-            with torch.no_grad():
+            # Inductor's vectorized tanh is several times slower than its exp-based decomposition on CPU;
+            # the patch applies to this compilation only.
+            with torch.no_grad(), inductor_config.patch({"cpp.use_decompose_tanh": True}):
                 self._step(*args)  # eager first: lets models fill lazy caches outside the graph
                 compiled = torch.compile(self._step, dynamic=False)
                 for _ in range(2):
@@ -362,9 +362,11 @@ class MppiController:
             torch.zeros(m, M, dtype=self.dtype),
             self._proposals[0].zero_(),
             self._reference[1].zero_(),
-            self._cost0,
+            self._costs,
             torch.zeros(k, M, dtype=self.dtype)
             + torch.as_tensor(self._midpoint_extrinsic(), dtype=self.dtype)[:, None],
+            self._controls[0],
+            self._states[1],
         )
 
     def _midpoint_extrinsic(self) -> np.ndarray:
@@ -417,7 +419,8 @@ class MppiController:
             self._times.copy_(self._offsets + time)
             self.noise.sample(self._noise_buf)
             torch.add(self.nominal[:, :, None], self._noise_buf, out=self._proposals)
-            final, costs = evaluate_rollouts(
+            self._costs.zero_()
+            final = evaluate_rollouts(
                 self._step,
                 self._times,
                 self._state0,
@@ -425,11 +428,11 @@ class MppiController:
                 self._proposals,
                 self._reference,
                 self._extrinsic,
-                self._cost0,
+                self._costs,
                 self._controls,
                 self._states,
             )
-            costs = self._terminal(costs, final, self._reference[H])
+            costs = self._terminal(self._costs, final, self._reference[H])
             if self._perturbation is not None:
                 costs = self._perturbation(costs, self.nominal, self._controls - self.nominal[:, :, None])
             weights, variance, best, effective = mppi_weights(costs, self.config.temperature)

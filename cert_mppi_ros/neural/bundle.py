@@ -34,6 +34,7 @@ grow with the horizon; Theorem 1's ``delta_b^2`` is this mean at convergence). T
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -49,7 +50,7 @@ def mlp(widths: Sequence[int], generator: torch.Generator, out_scale: float = 1.
     and its bias starts at zero.
     """
     layers: list[nn.Module] = []
-    pairs = list(zip(widths[:-1], widths[1:], strict=True))
+    pairs = list(itertools.pairwise(widths))
     for i, (a, b) in enumerate(pairs):
         layer = nn.Linear(a, b)
         bound = 1.0 / float(a) ** 0.5

@@ -118,10 +118,14 @@ def sector_check(
     """
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        latent = model.latent_rollout(windows.time0, windows.states[:, 0], windows.controls, windows.extrinsic, dt)
+        latent = model.latent_rollout(
+            windows.time0, windows.states[:, 0], windows.controls, windows.extrinsic, dt
+        )
         horizon = windows.controls.shape[1]
         times = windows.time0.unsqueeze(1) + dt * torch.arange(1, horizon + 1, dtype=windows.time0.dtype)
-        s = model.frame.extrinsic_features(times, windows.extrinsic).reshape(-1, model.frame.extrinsic_feature_dim)
+        s = model.frame.extrinsic_features(times, windows.extrinsic).reshape(
+            -1, model.frame.extrinsic_feature_dim
+        )
         data_z = latent[:, 1:].reshape(-1, model.latent_dim)
         coords, env, box_s = model.box_samples(box_samples, generator)
         box_z = model.lift.encode(coords, env)

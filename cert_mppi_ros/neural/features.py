@@ -149,7 +149,8 @@ class BicycleFrame(Frame):
         dx = state[..., 0:1] - reference[..., 0:1]
         dy = state[..., 1:2] - reference[..., 1:2]
         return torch.cat(
-            [(c * dx + s * dy) * 0.1, (c * dy - s * dx) * 0.1, state[..., 2:3] - psi0, state[..., 3:4] * 0.1], -1
+            [(c * dx + s * dy) * 0.1, (c * dy - s * dx) * 0.1, state[..., 2:3] - psi0, state[..., 3:4] * 0.1],
+            -1,
         )
 
     def from_coordinates(self, coords: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:

@@ -179,7 +179,9 @@ def load_state(module: torch.nn.Module, tensors: dict[str, torch.Tensor], source
     own = module.state_dict()
     if set(own) != set(tensors):
         missing, extra = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
-        raise ArtifactError(f"{source}: tensors do not fit the architecture (missing {missing}, extra {extra})")
+        raise ArtifactError(
+            f"{source}: tensors do not fit the architecture (missing {missing}, extra {extra})"
+        )
     for name, tensor in tensors.items():
         if tuple(own[name].shape) != tuple(tensor.shape):
             raise ArtifactError(

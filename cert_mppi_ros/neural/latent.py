@@ -61,7 +61,9 @@ class LatentODE(nn.Module):
         self.plant: Plant = make_plant(benchmark)
         self.frame: Frame = make_frame(self.plant)
         if int(latent_dim) < self.frame.state_dim:
-            raise ConfigError(f"latent_dim={latent_dim!r} must be >= the state dimension {self.frame.state_dim}")
+            raise ConfigError(
+                f"latent_dim={latent_dim!r} must be >= the state dimension {self.frame.state_dim}"
+            )
         self.latent_dim = int(latent_dim)
         self.lift_hidden = tuple(int(h) for h in lift_hidden)
         self.seed = int(seed)
@@ -103,7 +105,12 @@ class LatentODE(nn.Module):
         return self.frame.from_coordinates(self.lift.decode(latent), reference)
 
     def latent_rollout(
-        self, time0: torch.Tensor, state0: torch.Tensor, controls: torch.Tensor, extrinsic: torch.Tensor, dt: float
+        self,
+        time0: torch.Tensor,
+        state0: torch.Tensor,
+        controls: torch.Tensor,
+        extrinsic: torch.Tensor,
+        dt: float,
     ) -> torch.Tensor:
         """Latent trajectory (B, H+1, r) from state0 (B, n), controls (B, H, m), extrinsic (B, H, k)."""
         z = self.encode(state0, state0, extrinsic[:, 0])
@@ -114,21 +121,33 @@ class LatentODE(nn.Module):
         return torch.stack(out, 1)
 
     def rollout(
-        self, time0: torch.Tensor, state0: torch.Tensor, controls: torch.Tensor, extrinsic: torch.Tensor, dt: float
+        self,
+        time0: torch.Tensor,
+        state0: torch.Tensor,
+        controls: torch.Tensor,
+        extrinsic: torch.Tensor,
+        dt: float,
     ) -> torch.Tensor:
         """Predicted states (B, H+1, n), open loop from state0 (B, n)."""
         latent = self.latent_rollout(time0, state0, controls, extrinsic, dt)
         return self.decode(latent, state0.unsqueeze(1))
 
     def step(
-        self, time: torch.Tensor | float, state: torch.Tensor, control: torch.Tensor, extrinsic: torch.Tensor, dt: float
+        self,
+        time: torch.Tensor | float,
+        state: torch.Tensor,
+        control: torch.Tensor,
+        extrinsic: torch.Tensor,
+        dt: float,
     ) -> torch.Tensor:
         """``DiscreteDynamics.step``: lift ``state`` (B, n), one latent RK4 step of ``dt``, decode (B, n)."""
         z = self.encode(state, state, extrinsic)
         z = rk4_step(self._field, time, z, control, extrinsic, dt)
         return self.decode(z, state)
 
-    def box_samples(self, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def box_samples(
+        self, count: int, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Uniform samples of the coordinate box and the extrinsic box: (coords (P, n), env (P, k), s (P, q)).
 
         ``s`` are the extrinsic features at a uniformly random time in [0, 2 pi / 1.2) s (the Duffing

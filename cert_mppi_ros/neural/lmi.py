@@ -108,7 +108,10 @@ def solve_omega(
     P = cp.Variable((r, r), symmetric=True)
     lam = cp.Variable(nonneg=True)
     omega = cp.bmat(
-        [[P @ A + A.T @ P + lam * kappa * eye + P, -lam * eye + P @ A.T], [-lam * eye + A @ P, -2.0 * lam / kappa * eye]]
+        [
+            [P @ A + A.T @ P + lam * kappa * eye + P, -lam * eye + P @ A.T],
+            [-lam * eye + A @ P, -2.0 * lam / kappa * eye],
+        ]
     )
     omega = 0.5 * (omega + omega.T)
     s = cp.Variable()
@@ -139,7 +142,9 @@ def solve_omega(
     except cp.SolverError as exc:
         return OmegaCertificate(False, "solver_error", solver, float(kappa), slack, message=str(exc))
     if P.value is None:
-        return OmegaCertificate(False, str(phase2.status), solver, float(kappa), slack, message="phase 2 failed")
+        return OmegaCertificate(
+            False, str(phase2.status), solver, float(kappa), slack, message="phase 2 failed"
+        )
     P_val, lam_val = _sym(np.asarray(P.value)), float(lam.value)
     omega_eig = float(np.linalg.eigvalsh(omega_matrix(A, P_val, lam_val, kappa)).max())
     p_eig = np.linalg.eigvalsh(P_val)
@@ -208,7 +213,9 @@ def _contraction_problem(A0, N, lipschitz, rate, solver, t_max, margin):
     return _sym(np.asarray(P.value)), str(problem.status)
 
 
-def contraction_residuals(A0: np.ndarray, N: np.ndarray, lipschitz: float, rate: float, P: np.ndarray) -> list[float]:
+def contraction_residuals(
+    A0: np.ndarray, N: np.ndarray, lipschitz: float, rate: float, P: np.ndarray
+) -> list[float]:
     """Largest eigenvalue of ``He(P A(v)) + 2 c P + 2 L ||P|| I`` at each vertex (all < 0 certifies)."""
     norm = float(np.linalg.eigvalsh(P).max())
     out = []
@@ -251,7 +258,13 @@ def solve_contraction(
     P_lo, status = _contraction_problem(A0, N, lipschitz, lo, solver, t_max, margin)
     if P_lo is None:
         return ContractionCertificate(
-            False, status, solver, float("nan"), float(lipschitz), len(vertices), message="no rate is feasible"
+            False,
+            status,
+            solver,
+            float("nan"),
+            float(lipschitz),
+            len(vertices),
+            message="no rate is feasible",
         )
     while hi - lo > tolerance * max(1.0, abs(lo)):
         mid = 0.5 * (lo + hi)

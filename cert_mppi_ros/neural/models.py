@@ -57,7 +57,11 @@ def save_model(path: str | os.PathLike[str], model: NeuralModel, extra: dict[str
     """Write ``model`` as safetensors + JSON (``extra``: training record, metrics, certificate)."""
     if isinstance(model, ResidualDynamics):
         return save_residual(path, model, extra)
-    meta: dict[str, Any] = {"model": model.kind, "benchmark": model.benchmark, "architecture": model.architecture()}
+    meta: dict[str, Any] = {
+        "model": model.kind,
+        "benchmark": model.benchmark,
+        "architecture": model.architecture(),
+    }
     for key, value in (extra or {}).items():
         if key in meta:
             raise ConfigError(f"extra metadata key {key!r} would overwrite the architecture record")
@@ -97,7 +101,9 @@ def load_model(path: str | os.PathLike[str], kind: str | None = None) -> NeuralM
         else:
             raise ArtifactError(f"{path}: model kind {meta['model']!r} is unknown")
     except (KeyError, TypeError, ConfigError) as exc:
-        raise ArtifactError(f"{path}: the {meta.get('model')!r} metadata is incomplete or invalid ({exc})") from None
+        raise ArtifactError(
+            f"{path}: the {meta.get('model')!r} metadata is incomplete or invalid ({exc})"
+        ) from None
     load_state(model, tensors, str(path))
     model.eval()
     model.metadata = meta

@@ -58,7 +58,12 @@ class NeuralODE(nn.Module):
         return self.net(features) * self.scale
 
     def rollout(
-        self, time0: torch.Tensor, state0: torch.Tensor, controls: torch.Tensor, extrinsic: torch.Tensor, dt: float
+        self,
+        time0: torch.Tensor,
+        state0: torch.Tensor,
+        controls: torch.Tensor,
+        extrinsic: torch.Tensor,
+        dt: float,
     ) -> torch.Tensor:
         return rollout_continuous(self, time0, state0, controls, extrinsic, dt)
 

@@ -24,6 +24,7 @@ Everything is batched: one call evaluates (B, n) states with no Python loop over
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -82,7 +83,7 @@ class ResidualNet(nn.Module):
         p, q, n = self.frame.feature_dim, self.frame.extrinsic_feature_dim, self.frame.state_dim
         generator = torch.Generator().manual_seed(self.seed)
         widths = (p + q, *hidden)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
         self.out = nn.Linear(widths[-1], n)
         # ICODE coupling: N_j = [weight_j, bias_j] (n, p + 1) for each extrinsic feature j, acting on [phi; 1].
         self.coupling = nn.Linear(p, q * n)
@@ -173,7 +174,9 @@ class ResidualDynamics:
     def _nominal(self, like: torch.Tensor) -> torch.Tensor:
         key = (like.dtype, like.device)
         if key not in self._nominal_cache:
-            self._nominal_cache[key] = torch.as_tensor(self.nominal_extrinsic, dtype=like.dtype, device=like.device)
+            self._nominal_cache[key] = torch.as_tensor(
+                self.nominal_extrinsic, dtype=like.dtype, device=like.device
+            )
         return self._nominal_cache[key]
 
     def to(self, device: torch.device | str) -> ResidualDynamics:
@@ -211,7 +214,12 @@ class ResidualDynamics:
         return self.nominal_derivative(time, state, control) + self.residual(time, state, control, extrinsic)
 
     def rollout(
-        self, time0: torch.Tensor, state0: torch.Tensor, controls: torch.Tensor, extrinsic: torch.Tensor, dt: float
+        self,
+        time0: torch.Tensor,
+        state0: torch.Tensor,
+        controls: torch.Tensor,
+        extrinsic: torch.Tensor,
+        dt: float,
     ) -> torch.Tensor:
         """RK4 rollout (B, H+1, n) from state0 (B, n) under controls (B, H, m) and extrinsic (B, H, k)."""
         return rollout_continuous(self, time0, state0, controls, extrinsic, dt)
@@ -261,7 +269,9 @@ def save_residual(
     return write_artifact(path, model.net.state_dict(), meta)
 
 
-def load_residual(path: str | os.PathLike[str] | None = None, benchmark: str | None = None) -> ResidualDynamics:
+def load_residual(
+    path: str | os.PathLike[str] | None = None, benchmark: str | None = None
+) -> ResidualDynamics:
     """Load a residual artifact (a stem, ``.json`` or ``.safetensors`` path), verifying its sha256.
 
     With ``path=None``, loads the shipped default of ``benchmark`` (see :func:`default_residual_path`).
@@ -280,7 +290,9 @@ def load_residual(path: str | os.PathLike[str] | None = None, benchmark: str | N
     tensors, meta = read_artifact(path, kind="residual")
     try:
         arch = meta["architecture"]
-        net = ResidualNet(meta["benchmark"], hidden=arch["hidden"], seed=arch["seed"], init_scale=arch["init_scale"])
+        net = ResidualNet(
+            meta["benchmark"], hidden=arch["hidden"], seed=arch["seed"], init_scale=arch["init_scale"]
+        )
         nominal = meta["nominal_extrinsic"]
     except (KeyError, TypeError, ConfigError) as exc:
         raise ArtifactError(f"{path}: the residual metadata is incomplete or invalid ({exc})") from None

@@ -102,7 +102,9 @@ def rollout_continuous(
 Rollout = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]
 
 
-def prediction_errors(rollout: Rollout, windows: Windows, dt: float, batch_size: int = 4096) -> dict[str, list[float]]:
+def prediction_errors(
+    rollout: Rollout, windows: Windows, dt: float, batch_size: int = 4096
+) -> dict[str, list[float]]:
     """Per-state RMSE of a predictor on ``windows``, open loop from each window's first state.
 
     Returns ``{"one_step": (n,), "final": (n,), "mean": (n,)}``: the RMSE after one step, after the whole

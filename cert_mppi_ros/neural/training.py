@@ -70,7 +70,16 @@ class TrainConfig:
     contraction_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "horizon", "stride", "patience", "eval_horizon", "threads", "latent_dim"):
+        for name in (
+            "epochs",
+            "batch_size",
+            "horizon",
+            "stride",
+            "patience",
+            "eval_horizon",
+            "threads",
+            "latent_dim",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"TrainConfig.{name}={value!r} must be an integer >= 1")
@@ -80,9 +89,13 @@ class TrainConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
                 raise ConfigError(f"TrainConfig.{name}={value!r} must be a finite number > 0")
-        for name in ("lr_final_fraction", "min_delta", "init_scale", "omega_margin", "contraction_target") + tuple(
-            f"{w}_weight" for w in EXTRA_WEIGHTS
-        ):
+        for name in (
+            "lr_final_fraction",
+            "min_delta",
+            "init_scale",
+            "omega_margin",
+            "contraction_target",
+        ) + tuple(f"{w}_weight" for w in EXTRA_WEIGHTS):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):
                 raise ConfigError(f"TrainConfig.{name}={value!r} must be a finite number >= 0")
@@ -143,7 +156,9 @@ def load_config(path: str | Path | None, model: str, overrides: dict[str, Any] |
         for section in ("common", model):
             part = raw.get(section) or {}
             if not isinstance(part, dict):
-                raise ConfigError(f"{source}: section {section!r} must be a mapping, got {type(part).__name__}")
+                raise ConfigError(
+                    f"{source}: section {section!r} must be a mapping, got {type(part).__name__}"
+                )
             values.update(part)
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})
     return config_from_mapping(values, source)
@@ -180,13 +195,17 @@ def _losses(
     total = rollout
     for name, value in extras.items():
         if name not in weights:
-            raise ConfigError(f"model returned an extra loss {name!r} with no weight; known: {sorted(weights)}")
+            raise ConfigError(
+                f"model returned an extra loss {name!r} with no weight; known: {sorted(weights)}"
+            )
         if weights[name] > 0:
             total = total + weights[name] * value
     return total, rollout, extras
 
 
-def evaluate_loss(model: Any, windows: Windows, dt: float, scale: torch.Tensor, batch_size: int = 2048) -> dict[str, float]:
+def evaluate_loss(
+    model: Any, windows: Windows, dt: float, scale: torch.Tensor, batch_size: int = 2048
+) -> dict[str, float]:
     """Mean rollout loss and extras over ``windows`` without gradients."""
     sums: dict[str, float] = {}
     with torch.no_grad():

@@ -11,7 +11,9 @@ Published: ``/diagnostics`` (one status per model with gamma, margins and model 
 status) and the overall status on the latched ``/certificate/status`` (diagnostic_msgs/DiagnosticStatus;
 ``cert-mppi echo /certificate/status`` prints it). Levels: ERROR if a gating certificate fails or the data
 leave its bound (the controller then falls back to its safe mode); WARN if an informational certificate
-fails, or no residual has arrived for ``residual_timeout`` seconds; OK otherwise.
+fails, or the estimator residual is missing (none ``residual_timeout`` wall seconds after start-up, or
+none for ``residual_timeout`` seconds of /clock time while the clock runs: a finished or paused episode
+is not a missing residual); OK otherwise.
 """
 
 from __future__ import annotations
@@ -60,7 +62,12 @@ SPECS = (
     ParamSpec("reverify_period", 1.0, "re-verify every certificate this often [s wall]", low=0.01),
     ParamSpec("window", 50, "residual RMS window T [steps] (50 = 1 s at 50 Hz)", low=1),
     ParamSpec("violations", 3, "consecutive residual steps above the bound that make an ERROR", low=1),
-    ParamSpec("residual_timeout", 2.0, "WARN when no residual arrives for this long [s wall]", low=0.01),
+    ParamSpec(
+        "residual_timeout",
+        2.0,
+        "WARN when the residual is missing this long [s] (module docstring)",
+        low=0.01,
+    ),
     ParamSpec("watch_residual", True, "compare the estimator residual with the ISS bound"),
     ParamSpec("latch_error", True, "once ERROR from a residual violation, stay ERROR until restarted"),
     ParamSpec("status_period", 1.0, "period of /diagnostics [s]", low=0.05),
@@ -99,7 +106,7 @@ class CertificateMonitorNode(Node):
         self.last_residual: tuple[float, float] | None = None  # (residual, bound)
         self.max_ratio = 0.0
         self.residual_count = 0
-        self.last_residual_wall: float | None = None
+        self.last_residual_stamp: int | None = None
         self.started = wallclock.monotonic()
         self.last_status: tuple[str, str] | None = None
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
@@ -122,7 +129,7 @@ class CertificateMonitorNode(Node):
             self.drops += 1
             self.get_logger().warning(f"dropped input: {topics.RESIDUAL}: {exc}", throttle_duration_sec=1.0)
             return
-        self.last_residual_wall = wallclock.monotonic()
+        self.last_residual_stamp = stamp_to_ns(msg.header.stamp)
         if self.bound is None or not self.values["watch_residual"]:
             return
         if reset:
@@ -185,9 +192,12 @@ class CertificateMonitorNode(Node):
             r = failed_info[0]
             return "WARN", f"informational certificate {r.name} failed: {r.message}", values
         if self.values["watch_residual"] and self.bound is not None:
-            last = self.last_residual_wall if self.last_residual_wall is not None else self.started
-            silent = wallclock.monotonic() - last
-            if silent > self.values["residual_timeout"]:
+            timeout = self.values["residual_timeout"]
+            if self.last_residual_stamp is None:
+                silent = wallclock.monotonic() - self.started
+            else:
+                silent = (self.get_clock().now().nanoseconds - self.last_residual_stamp) * 1e-9
+            if silent > timeout:
                 values["residual_silent_s"] = silent
                 return "WARN", "certificates hold; no estimator residual", values
         return (
@@ -198,7 +208,7 @@ class CertificateMonitorNode(Node):
 
     def publish(self) -> None:
         level, message, values = self.overall()
-        name = "cert_mppi_ros/certificate_monitor"
+        name = f"cert_mppi_ros/{self.get_name()}"
         status = make_status(name, level, message, values, "cert_mppi_ros")
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()

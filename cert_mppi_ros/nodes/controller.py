@@ -64,6 +64,8 @@ SPECS = (
     ParamSpec("samples", 1500, "MPPI rollouts per step M", low=1),
     ParamSpec("horizon", 2.0, "MPPI horizon T [s]", low=0.02, high=10.0),
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
+    ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0),
+    ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
     ParamSpec("control_rate", 20.0, "control rate [Hz] on the plant grid", low=0.1),
     ParamSpec("plant_rate", 50.0, "plant rate [Hz] (stamps are multiples of 1/plant_rate)", low=1.0),
     ParamSpec("reference_speed", 10.0, "bicycle: speed along the reference path [m/s]", low=0.1, high=40.0),
@@ -80,6 +82,7 @@ SPECS = (
     ParamSpec("frame_id", "odom", "frame_id the estimate and the path must carry"),
     ParamSpec("command_frame_id", "base_link", "frame_id of the published command"),
     ParamSpec("rollouts_shown", 16, "sampled rollouts published as markers (0: none)", low=0),
+    ParamSpec("visual_every", 4, "publish the optimal path and rollouts every N control steps", low=1),
     ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
 )
 
@@ -119,8 +122,10 @@ class ControllerNode(Node):
         )
         self.sync = StampSync([topics.ESTIMATE, topics.EXTRINSIC])
         self.last_heading: float | None = None
-        self.last_command_stamp = -1
+        self.last_command_stamp = -1  # stamp of the last published command (any mode)
+        self.last_answered = -1  # stamp of the last step answered by the supervisor
         self.compute_ms: list[float] = []
+        self.visual_count = 0
         self.deadline_misses = 0
         self.mode = ""
         self.mode_reason = ""
@@ -216,7 +221,7 @@ class ControllerNode(Node):
         try:
             state = state_from_odometry(msg, self.benchmark)
         except CertMppiError as exc:
-            self.gate.last_stamp.pop(topics.ESTIMATE, None)
+            self.gate.reject(topics.ESTIMATE)
             self.diag.drop("non_finite", f"{topics.ESTIMATE}: {exc}")
             return
         if self.benchmark == "bicycle":
@@ -237,10 +242,11 @@ class ControllerNode(Node):
     # -- control ----------------------------------------------------------------------------------
     def process(self, ready: list) -> None:
         for stamp, inputs in ready:
-            if is_call_stamp(stamp, self.dt, self.values["control_rate"]) and stamp > self.last_command_stamp:
+            if is_call_stamp(stamp, self.dt, self.values["control_rate"]) and stamp > self.last_answered:
                 self.control(stamp, inputs[topics.ESTIMATE], inputs[topics.EXTRINSIC])
 
     def control(self, stamp: int, state: np.ndarray, xi: np.ndarray) -> None:
+        self.last_answered = stamp
         if self.scenario is None:
             decision = self.supervisor.stop("no reference path received yet")
         else:
@@ -263,8 +269,12 @@ class ControllerNode(Node):
         self.last_command_stamp = stamp
 
     def publish_visuals(self, stamp: int) -> None:
+        self.visual_count += 1
+        if (self.visual_count - 1) % self.values["visual_every"]:
+            return
         nominal = self.supervisor.nominal
-        trajectory = getattr(nominal, "last_trajectory", None)
+        optimal = getattr(nominal, "optimal_trajectory", None)
+        trajectory = optimal() if optimal is not None else None
         if trajectory is not None:
             self.pub_path.publish(
                 path_from_states(np.asarray(trajectory), stamp, self.benchmark, self.values["frame_id"])
@@ -313,18 +323,27 @@ class ControllerNode(Node):
     def report(self) -> None:
         sup = self.supervisor
         mode = self.mode or "waiting"
-        reason = self.mode_reason
+        level, parts = "OK", []
         if mode == STOP:
-            level, message = "WARN", f"stop command: {reason}"
-        elif mode == "safe" or sup.nominal is None or not sup.certificate_ok:
-            level = "ERROR" if sup.nominal is None else "WARN"
-            why = reason or sup.nominal_error or sup.certificate_reason
-            message = f"safe mode: {why}" if mode == "safe" else f"will use safe mode: {why}"
-        elif mode == "waiting":
-            level, message = "OK", "waiting for inputs"
-        else:
-            level, message = "OK", f"{self.values['algorithm']} running"
-        self.diag.report(level, message, mode=mode, algorithm=self.values["algorithm"], **self.stats())
+            level, parts = "WARN", [f"stop command: {self.mode_reason}"]
+        elif mode == "safe":
+            level, parts = "WARN", [f"safe mode: {self.mode_reason}"]
+        if sup.nominal_error:
+            level = "ERROR"
+            if mode != "safe":
+                parts.append(f"nominal controller unavailable: {sup.nominal_error}")
+        if not sup.certificate_ok and mode != "safe":
+            level = "ERROR" if level == "ERROR" else "WARN"
+            parts.append(f"will use safe mode: {sup.certificate_reason}")
+        if not parts:
+            parts = ["waiting for inputs" if mode == "waiting" else f"{self.values['algorithm']} running"]
+        extra = {}
+        if sup.nominal is not None and getattr(sup.nominal, "model_hash", ""):
+            extra["model_hash"] = sup.nominal.model_hash[:16]
+            extra["predictor"] = self.values["predictor"]
+        self.diag.report(
+            level, "; ".join(parts), mode=mode, algorithm=self.values["algorithm"], **extra, **self.stats()
+        )
 
 
 class _Unready:

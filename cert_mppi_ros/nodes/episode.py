@@ -86,11 +86,11 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     params["controller"]["algorithm"] = config.algorithm
     for node, values in config.overrides.items():
         params[node].update(values)
-    # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller,
-    # monitor), plus a second for the remaining edges to be discovered
+    # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;
+    # /clock: the three use_sim_time nodes), plus start_delay for the remaining edges to be discovered
     params["plant"]["wait_for"] = [
         f"{topics.ODOM_MEASURED}:2",
-        f"{topics.EXTRINSIC}:4",
+        f"{topics.EXTRINSIC}:3",
         f"{topics.CONTROL_APPLIED}:2",
         f"{topics.ODOM_TRUE}:1",
         f"{topics.CLOCK}:3",

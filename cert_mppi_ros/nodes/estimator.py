@@ -51,7 +51,11 @@ SPECS = (
     ParamSpec(
         "steady_state", True, "constant steady-state gain (the system the estimator certificate is about)"
     ),
-    ParamSpec("use_message_covariance", True, "measurement noise R from the measured odometry's covariance"),
+    ParamSpec(
+        "use_message_covariance",
+        False,
+        "R from the measured odometry's covariance instead of the model's R (the certified filter uses the model's)",
+    ),
     ParamSpec(
         "plant_rate", 50.0, "plant rate [Hz]; a stamp gap other than 1/plant_rate re-initializes", low=1.0
     ),
@@ -128,7 +132,7 @@ class EstimatorNode(Node):
             y = state_from_odometry(msg, self.benchmark)
             cov = covariance_from_odometry(msg, self.benchmark)
         except CertMppiError as exc:
-            self.gate.last_stamp.pop(topics.ODOM_MEASURED, None)
+            self.gate.reject(topics.ODOM_MEASURED)
             self.diag.drop("non_finite", f"{topics.ODOM_MEASURED}: {exc}")
             return
         self.process(self.sync.add(topics.ODOM_MEASURED, stamp, (y, cov)))

@@ -32,6 +32,7 @@ class InputGate:
     max_age_ns: int = 0
     last_stamp: dict[str, int] = field(default_factory=dict)
     drops: Counter = field(default_factory=Counter)
+    _before: dict[str, int | None] = field(default_factory=dict, repr=False)
 
     def check(self, topic: str, stamp_ns: int, frame_id: str, now_ns: int) -> str | None:
         """None to accept (and remember the stamp), else the reason the message is dropped."""
@@ -52,8 +53,17 @@ class InputGate:
         if reason is not None:
             self.drops[reason_kind(reason)] += 1
             return reason
+        self._before[topic] = self.last_stamp.get(topic)
         self.last_stamp[topic] = stamp_ns
         return None
+
+    def reject(self, topic: str) -> None:
+        """Undo the last acceptance on ``topic`` (its content turned out malformed, e.g. NaN)."""
+        before = self._before.pop(topic, None)
+        if before is None:
+            self.last_stamp.pop(topic, None)
+        else:
+            self.last_stamp[topic] = before
 
     def reset(self) -> None:
         self.last_stamp.clear()

@@ -199,6 +199,7 @@ class PlantNode(Node):
         self.wait_for = [_parse_wait(item) for item in v["wait_for"]]
         self.started = False
         self.commands: dict[int, np.ndarray] = {}  # stamp -> command (lockstep)
+        self.used_stamp = -1  # stamp of the last command the lockstep plant applied
         self.latest: tuple[int, np.ndarray] | None = None  # (stamp, command) (realtime)
         self.held = np.zeros(self.sim.plant.control_dim)
         self.waiting_since: float | None = None
@@ -319,13 +320,13 @@ class PlantNode(Node):
             return
         now = seconds_to_ns(self.sim.time)
         if self.lockstep:
-            if stamp < now or (stamp == now and not self.awaiting()):
+            if stamp < now or stamp <= self.used_stamp:
                 self.diag.drop(
                     "stale",
                     f"{topics.COMMAND}: stamp {stamp / 1e9:.3f} s is past (plant at {now / 1e9:.3f} s)",
                 )
                 return
-            self.commands[stamp] = command
+            self.commands[stamp] = command  # a later command for a step not yet taken replaces an earlier one
             self.advance()
         else:
             if self.latest is not None and stamp <= self.latest[0]:
@@ -335,9 +336,6 @@ class PlantNode(Node):
                 )
                 return
             self.latest = (stamp, command)
-
-    def awaiting(self) -> bool:
-        return self.started and not self.done_stepping() and self.sim.k in self.calls
 
     def done_stepping(self) -> bool:
         return self.sim.k >= self.sim.steps

@@ -1,0 +1,227 @@
+"""``cert-mppi bench mppi``: milliseconds per ICODE-MPPI control step, and the same problem in pytorch_mppi.
+
+Both controllers roll out the same predictor object (same dynamics code, residual network and integrator),
+with the same running and terminal cost, M, T, Sigma_u, lambda_T and box limits, on the double lane change
+(friction 0.9, wind 3 m/s), the plant advancing 50 ms between calls. For cost parity our controller adds
+pytorch_mppi's perturbation term; pytorch_mppi has no rate limits, which only add work on our side.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "mppi",
+        help="ms per MPPI control step (M=1500, T=2 s, dt=0.02) and the pytorch_mppi ratio",
+        description="Times MppiController.command on the double lane change with the default ICODE residual "
+        "(--model), then the same problem through pytorch_mppi (benchmark-only dependency). Prints median and "
+        "p95 ms per control step, the pytorch_mppi figure, the ratio and the torch thread count.",
+    )
+    parser.add_argument("--samples", type=int, default=1500, help="rollouts M (default 1500)")
+    parser.add_argument("--horizon", type=float, default=2.0, help="horizon T [s] (default 2)")
+    parser.add_argument("--dt", type=float, default=0.02, help="rollout step [s] (default 0.02)")
+    parser.add_argument("--steps", type=int, default=40, help="timed control steps (default 40)")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed control steps first (default 5)")
+    parser.add_argument("--model", default="residual", help="rollout model name (default: shipped residual)")
+    parser.add_argument("--model-file", help="artifact for --model residual or file")
+    parser.add_argument("--integrator", help="rollout integrator (default: the controller's default)")
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's setting)")
+    parser.add_argument("--no-compile", action="store_true", help="time the eager rollout instead")
+    parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
+    parser.add_argument("--peer-steps", type=int, default=8, help="timed pytorch_mppi steps (default 8)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--plot", help="write a PNG of the sorted step times here")
+    parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    parser.set_defaults(func=run)
+
+
+def _stats(ms):  # noqa: ANN001, ANN202
+    import numpy as np
+
+    ms = np.asarray(ms, dtype=float)
+    return {
+        "median_ms": float(np.median(ms)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "mean_ms": float(ms.mean()),
+        "max_ms": float(ms.max()),
+        "steps": int(ms.size),
+    }
+
+
+def _drive(command, scenario, steps: int):  # noqa: ANN001, ANN202
+    """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz on the true plant; wall-clock ms per call."""
+    import time
+
+    import numpy as np
+
+    from ..core.dynamics import rk4_step
+    from ..plants import make_plant
+
+    plant = make_plant(scenario.benchmark)
+    state = scenario.initial_state.copy()
+    out = []
+    for i in range(steps):
+        t = 0.05 * i
+        xi = scenario.extrinsic.at(t)
+        start = time.perf_counter()
+        u = np.asarray(command(t, state, xi), dtype=float)
+        out.append((time.perf_counter() - start) * 1e3)
+        for j in range(5):  # hold u for 50 ms of plant time
+            state = rk4_step(plant, t + 0.01 * j, state[None], u[None], xi[None], 0.01)[0]
+    return out
+
+
+def _peer(controller, scenario, samples: int, steps: int, warmup: int):  # noqa: ANN001, ANN202
+    """pytorch_mppi on the same predictor and cost; returns (ms per call, version)."""
+    import math
+    from importlib.metadata import version
+
+    import numpy as np
+    import torch
+    from pytorch_mppi import MPPI
+
+    config, cost = controller.config, controller.cost_config
+    predictor, dtype, H = controller.predictor, controller.dtype, controller.steps
+    q = torch.tensor(cost.state_weights, dtype=dtype) * config.dt
+    r = torch.tensor(cost.control_weights, dtype=dtype) * config.dt
+    qf = torch.tensor(cost.terminal_weights, dtype=dtype)
+    mask = torch.zeros(len(cost.state_weights), dtype=dtype)
+    for i in cost.angle_states:
+        mask[i] = 1.0
+    ctx: dict[str, torch.Tensor] = {}
+
+    def wrap(error: torch.Tensor) -> torch.Tensor:
+        return error - mask * (2 * math.pi * torch.round(error / (2 * math.pi)))
+
+    def dynamics(state, u, t):  # noqa: ANN001, ANN202
+        return predictor.step(ctx["times"][t], state, u, ctx["xi"])
+
+    def running_cost(state, u, t):  # noqa: ANN001, ANN202
+        error = wrap(state - ctx["reference"][t + 1])
+        return (error * error * q).sum(-1) + (u * u * r).sum(-1)
+
+    def terminal(states, actions):  # noqa: ANN001, ANN202
+        error = wrap(states[..., -1, :] - ctx["reference"][H])
+        return (error * error * qf).sum(-1)
+
+    peer = MPPI(
+        dynamics,
+        running_cost,
+        predictor.state_dim,
+        noise_sigma=torch.tensor(config.noise_covariance, dtype=dtype),
+        num_samples=samples,
+        horizon=H,
+        lambda_=config.temperature,
+        u_min=torch.tensor(config.control_low, dtype=dtype),
+        u_max=torch.tensor(config.control_high, dtype=dtype),
+        terminal_state_cost=terminal,
+        step_dependent_dynamics=True,
+    )
+    torch.manual_seed(config.seed)
+    reference = controller.reference
+    offsets = np.arange(H + 1) * config.dt
+
+    def command(t, state, xi):  # noqa: ANN001, ANN202
+        ctx["times"] = torch.as_tensor(t + offsets[:H], dtype=dtype)
+        ctx["xi"] = torch.as_tensor(xi, dtype=dtype).expand(samples, -1)
+        ctx["reference"] = torch.as_tensor(reference(t, state, t + offsets), dtype=dtype)
+        with torch.no_grad():
+            return peer.command(torch.as_tensor(state, dtype=dtype)).numpy()
+
+    ms = _drive(command, scenario, warmup + steps)[warmup:]
+    return ms, version("pytorch-mppi")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+    import time
+
+    import torch
+
+    from ..core.scenario import double_lane_change_scenario
+    from ..mppi import MppiController, default_config, default_cost, scenario_reference
+    from ..mppi.models import load_named_model
+
+    scenario = double_lane_change_scenario()
+    model = load_named_model(args.model, "bicycle", args.model_file)
+    overrides: dict[str, object] = dict(
+        samples=args.samples,
+        horizon=args.horizon,
+        dt=args.dt,
+        seed=args.seed,
+        compile=not args.no_compile,
+        threads=args.threads,
+        keep_samples=0,
+    )
+    if args.integrator:
+        overrides["integrator"] = args.integrator
+    config = default_config("bicycle", **overrides)
+    cost = dataclasses.replace(default_cost("bicycle"), perturbation_weight=1.0)
+    start = time.perf_counter()
+    controller = MppiController(model, cost, config, reference=scenario_reference(scenario))
+    build_s = time.perf_counter() - start
+    ours = _drive(controller.command, scenario, args.warmup + args.steps)[args.warmup :]
+    report: dict[str, object] = {
+        "problem": {
+            "samples": config.samples,
+            "horizon_s": config.horizon,
+            "dt_s": config.dt,
+            "rollout_steps": config.steps,
+            "model": args.model,
+            "integrator": config.integrator,
+            "dtype": config.dtype,
+        },
+        "threads": torch.get_num_threads(),
+        "compiled": config.compile,
+        "build_s": build_s,
+        "ours": _stats(ours),
+    }
+    if not args.no_peer:
+        peer_ms, peer_version = _peer(controller, scenario, config.samples, args.peer_steps, 2)
+        report["pytorch_mppi"] = {**_stats(peer_ms), "version": peer_version, "mode": "eager"}
+        report["speedup"] = report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]  # type: ignore[index]
+    ours_stats = report["ours"]
+    report["goals"] = {
+        "median_le_8.3ms": ours_stats["median_ms"] <= 8.3,  # type: ignore[index]
+        "max_le_20ms": ours_stats["max_ms"] <= 20.0,  # type: ignore[index]
+        "speedup_ge_3x": (report["speedup"] >= 3.0) if "speedup" in report else None,  # type: ignore[operator]
+    }
+    if args.plot:
+        from ..viz.tracking import plot_bench
+
+        series = {"ICODE-MPPI": ours}
+        if not args.no_peer:
+            series["pytorch_mppi"] = peer_ms
+        plot_bench(series, args.plot, title=f"M={config.samples}, T={config.horizon:g} s, {report['threads']} threads")
+        report["plot"] = args.plot
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    s = report["ours"]
+    print(
+        f"ICODE-MPPI control step, M={config.samples}, T={config.horizon:g} s at dt={config.dt:g} s "
+        f"({config.steps} steps), model {args.model}, {config.integrator}, {config.dtype}, "
+        f"{'compiled' if config.compile else 'eager'}, torch threads {report['threads']}:"
+    )
+    print(
+        f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, max {s['max_ms']:.2f} ms "  # type: ignore[index]
+        f"over {s['steps']} steps (build {build_s:.1f} s)"  # type: ignore[index]
+    )
+    if "pytorch_mppi" in report:
+        p = report["pytorch_mppi"]
+        print(
+            f"pytorch_mppi {p['version']} (eager), same problem: median {p['median_ms']:.2f} ms, "  # type: ignore[index]
+            f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup']:.2f}x"  # type: ignore[index]
+        )
+    goals = report["goals"]
+    print(
+        "goals: median <= 8.3 ms: {}; never > 20 ms: {}; >= 3x pytorch_mppi: {}".format(
+            *("met" if g else ("n/a" if g is None else "NOT met") for g in goals.values())  # type: ignore[union-attr]
+        )
+    )
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0

@@ -1,0 +1,194 @@
+"""``cert-mppi track``: closed-loop ICODE-MPPI tracking (lockstep, seeded) with metrics and a plot."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "track",
+        help="track the double lane change, a waypoint CSV or the Duffing reference with ICODE-MPPI",
+        description="Lockstep closed loop: the plant at 50 Hz, MPPI at --rate Hz (default 20) holding its command "
+        "in between; deterministic for a given --seed. Bicycle default: the double lane change at 10 m/s, friction "
+        "0.9 dropping to 0.3 at t=5 s, 3 m/s lateral wind. Prints lateral-deviation RMSE and maximum, mean "
+        "|steering rate| and per-step compute time (Duffing: position RMSE, control rate and power).",
+    )
+    parser.add_argument("--benchmark", choices=("bicycle", "duffing"), default="bicycle")
+    parser.add_argument("--path", help="waypoint CSV (columns x,y in m) instead of the double lane change")
+    parser.add_argument("--speed", type=float, default=10.0, help="reference speed [m/s] (default 10)")
+    parser.add_argument("--duration", type=float, help="seconds (default 12 s, 15 s Duffing, path length / speed)")
+    parser.add_argument("--friction", help="friction schedule 'time:mu;time:mu', e.g. '0:0.9;5:0.3'")
+    parser.add_argument("--wind", help="lateral wind schedule 'time:m/s;...', e.g. '0:3'")
+    parser.add_argument("--amplitude", help="Duffing disturbance amplitude schedule 'time:a_w;...'")
+    parser.add_argument(
+        "--model",
+        default="residual",
+        help="rollout model: residual (default: the shipped ICODE residual), nominal, plant, file, "
+        "untrained-residual, or another registered name",
+    )
+    parser.add_argument("--model-file", help="artifact for --model residual or file")
+    parser.add_argument("--samples", type=int, default=1500, help="rollouts M (default 1500)")
+    parser.add_argument("--horizon", type=float, default=2.0, help="horizon T [s] (default 2)")
+    parser.add_argument("--temperature", type=float, help="lambda_T (default per benchmark)")
+    parser.add_argument("--integrator", help="euler, midpoint, split-midpoint, rk4 or discrete")
+    parser.add_argument("--rate", type=float, default=20.0, help="controller rate [Hz] (default 20)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the MPPI perturbations (default 0)")
+    parser.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: leave torch's setting)")
+    parser.add_argument("--plot", help="write a PNG of the episode here")
+    parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def build_scenario(args: argparse.Namespace):  # noqa: ANN201 - TrackingScenario, imported lazily
+    """The scenario described by the command-line arguments."""
+    import numpy as np
+
+    from ..core.errors import ConfigError
+    from ..core.paths import load_waypoints_csv
+    from ..core.scenario import (
+        Schedule,
+        TrackingScenario,
+        double_lane_change_scenario,
+        duffing_scenario,
+    )
+
+    if args.benchmark == "duffing":
+        if args.path or args.friction or args.wind:
+            raise ConfigError("--path, --friction and --wind apply to the bicycle, not Duffing")
+        scenario = duffing_scenario(duration=args.duration or 15.0)
+        if args.amplitude:
+            scenario = TrackingScenario(
+                benchmark="duffing",
+                duration=scenario.duration,
+                extrinsic=Schedule.parse(args.amplitude, 1),
+                initial_state=scenario.initial_state,
+                name="duffing_custom",
+            )
+        return scenario
+    if args.amplitude:
+        raise ConfigError("--amplitude applies to Duffing, not the bicycle")
+    if args.path is None:
+        base = double_lane_change_scenario(speed=args.speed, duration=args.duration or 12.0)
+        path, duration, name = base.path, base.duration, base.name
+        default_extrinsic = base.extrinsic
+    else:
+        path = load_waypoints_csv(args.path)
+        duration = args.duration or max(path.length / args.speed - 0.5, 0.5)
+        name = f"waypoints:{args.path}"
+        default_extrinsic = Schedule(np.array([0.0]), np.array([[0.9, 0.0]]))
+    friction = Schedule.parse(args.friction, 1) if args.friction else None
+    wind = Schedule.parse(args.wind, 1) if args.wind else None
+    if friction is None and wind is None:
+        extrinsic = default_extrinsic
+    else:
+        friction = friction or Schedule(default_extrinsic.times, default_extrinsic.values[:, :1])
+        wind = wind or Schedule(default_extrinsic.times, default_extrinsic.values[:, 1:])
+        times = np.union1d(friction.times, wind.times)
+        extrinsic = Schedule(times, np.concatenate([friction.at(times), wind.at(times)], -1))
+    heading = float(path.heading[0])
+    return TrackingScenario(
+        benchmark="bicycle",
+        duration=duration,
+        extrinsic=extrinsic,
+        initial_state=np.array([path.x[0], path.y[0], heading, args.speed]),
+        path=path,
+        speed=args.speed,
+        name=name,
+    )
+
+
+class _Recorder:
+    """Wrap an MppiController: count the status of every step and advance a tqdm bar."""
+
+    def __init__(self, controller, bar) -> None:  # noqa: ANN001
+        self.controller, self.bar = controller, bar
+        self.statuses: dict[str, int] = {}
+
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def command(self, time, state, extrinsic):  # noqa: ANN001, ANN201
+        out = self.controller.command(time, state, extrinsic)
+        status = self.controller.last_result.status
+        self.statuses[status] = self.statuses.get(status, 0) + 1
+        self.bar.update(1)
+        return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import math
+
+    import torch
+    from tqdm import tqdm
+
+    from ..core.simulate import run_closed_loop
+    from ..mppi import MppiController, default_config, default_cost, scenario_reference
+    from ..mppi.metrics import tracking_metrics
+    from ..mppi.models import load_named_model
+    from ..plants import make_plant
+
+    scenario = build_scenario(args)
+    plant = make_plant(args.benchmark)
+    model = load_named_model(args.model, args.benchmark, args.model_file)
+    overrides: dict[str, object] = dict(
+        samples=args.samples, horizon=args.horizon, seed=args.seed, compile=not args.no_compile, threads=args.threads
+    )
+    if args.temperature is not None:
+        overrides["temperature"] = args.temperature
+    if args.integrator is not None:
+        overrides["integrator"] = args.integrator
+    config = default_config(args.benchmark, **overrides)
+    controller = MppiController(model, default_cost(args.benchmark), config, reference=scenario_reference(scenario))
+    calls = math.ceil(scenario.duration * args.rate)
+    with tqdm(total=calls, desc=f"track {scenario.name}", unit="step", disable=args.quiet, leave=False) as bar:
+        recorder = _Recorder(controller, bar)
+        result = run_closed_loop(plant, scenario, recorder, control_rate=args.rate)
+    metrics = tracking_metrics(scenario, result)
+    metrics.update(
+        benchmark=args.benchmark,
+        scenario=scenario.name,
+        model=args.model,
+        samples=config.samples,
+        horizon_s=config.horizon,
+        control_rate_hz=args.rate,
+        seed=args.seed,
+        compiled=config.compile,
+        integrator=config.integrator,
+        statuses=recorder.statuses,
+        threads=torch.get_num_threads(),
+    )
+    if args.plot:
+        from ..viz.tracking import plot_tracking
+
+        plot_tracking({args.model: (scenario, result)}, args.plot, title=f"ICODE-MPPI, {scenario.name}")
+        metrics["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(metrics, indent=2))
+        return 0
+    if args.benchmark == "bicycle":
+        print(
+            f"{scenario.name}, model {args.model}: lateral RMSE {metrics['lateral_rmse_m']:.3f} m, "
+            f"max {metrics['lateral_max_m']:.3f} m, mean |steering rate| {metrics['steering_rate_mean_rad_s']:.3f} rad/s"
+        )
+    else:
+        print(
+            f"{scenario.name}, model {args.model}: position RMSE {metrics['position_rmse_m']:.3f} m, "
+            f"max {metrics['position_max_m']:.3f} m, mean |du/dt| {metrics['control_rate_mean']:.3f}, "
+            f"control power {metrics['control_power']:.3f}"
+        )
+    print(
+        f"compute per control step: median {metrics['compute_ms_median']:.2f} ms, "
+        f"p95 {metrics['compute_ms_p95']:.2f} ms, max {metrics['compute_ms_max']:.2f} ms over "
+        f"{metrics['controller_calls']} calls (M={config.samples}, T={config.horizon:g} s, "
+        f"{metrics['threads']} threads, {'compiled' if config.compile else 'eager'})"
+    )
+    flagged = {k: v for k, v in recorder.statuses.items() if k != "ok"}
+    if flagged:
+        print(f"flagged steps (safe command applied): {flagged}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0

@@ -1,0 +1,61 @@
+"""Tracking metrics of a closed-loop episode (numbers only; plots live in :mod:`cert_mppi_ros.viz`).
+
+Bicycle: lateral deviation ``e_lat`` is the signed distance to the path (closest-point projection), over
+every plant sample; ``steering_rate_mean`` is ``sum |delta_{i+1} - delta_i| / duration`` [rad/s], the mean
+absolute steering rate of the applied (held) commands. Duffing: ``e = q - q_ref``; ``control_rate_mean``
+likewise for ``u``; ``control_power`` is ``mean(u^2)``. Both: the controller's compute time per call.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..core.scenario import TrackingScenario
+from ..core.simulate import EpisodeResult
+
+
+def compute_stats(compute_ms: np.ndarray) -> dict[str, float]:
+    """Median, 95th percentile, mean and maximum of per-call compute times [ms]."""
+    ms = np.asarray(compute_ms, dtype=float)
+    if ms.size == 0:
+        return {"compute_ms_median": float("nan"), "compute_ms_p95": float("nan"), "compute_ms_max": float("nan")}
+    return {
+        "compute_ms_median": float(np.median(ms)),
+        "compute_ms_p95": float(np.percentile(ms, 95)),
+        "compute_ms_mean": float(ms.mean()),
+        "compute_ms_max": float(ms.max()),
+    }
+
+
+def lateral_deviation(scenario: TrackingScenario, result: EpisodeResult) -> np.ndarray:
+    """Signed lateral deviation (T+1,) [m] of the bicycle from ``scenario.path`` (left positive)."""
+    if scenario.path is None:
+        raise ValueError("lateral_deviation needs a bicycle scenario with a path")
+    _, lateral = scenario.path.project(result.states[:, :2])
+    return lateral
+
+
+def tracking_metrics(scenario: TrackingScenario, result: EpisodeResult) -> dict[str, Any]:
+    """The metrics of the module docstring as a flat dict of floats."""
+    duration = float(result.times[-1] - result.times[0])
+    if scenario.benchmark == "bicycle":
+        lateral = lateral_deviation(scenario, result)
+        metrics: dict[str, Any] = {
+            "lateral_rmse_m": float(np.sqrt(np.mean(lateral**2))),
+            "lateral_max_m": float(np.abs(lateral).max()),
+            "steering_rate_mean_rad_s": float(np.abs(np.diff(result.controls[:, 0])).sum() / duration),
+            "speed_rmse_m_s": float(np.sqrt(np.mean((result.states[:, 3] - scenario.speed) ** 2))),
+        }
+    else:
+        error = result.states[:, 0] - result.reference[:, 0]
+        metrics = {
+            "position_rmse_m": float(np.sqrt(np.mean(error**2))),
+            "position_max_m": float(np.abs(error).max()),
+            "control_rate_mean": float(np.abs(np.diff(result.controls[:, 0])).sum() / duration),
+            "control_power": float(np.mean(result.controls[:, 0] ** 2)),
+        }
+    metrics.update(compute_stats(result.compute_ms))
+    metrics["controller_calls"] = int(len(result.compute_ms))
+    return metrics

@@ -1,0 +1,114 @@
+"""The controller node's nominal controller: :class:`cert_mppi_ros.mppi.MppiController` on a predictor.
+
+Predictors (``predictor`` parameter; ``model_path`` empty = the shipped default of the benchmark):
+
+``residual``   the nominal plant at nominal xi plus the ICODE residual network (ICODE-MPPI, the default)
+``nominal``    the plant equations at the measured xi (no learned part)
+``koopman``    the Koopman predictor ``koopman_<benchmark>.npz`` (discrete steps)
+``node``, ``csode``, ``icode``   the neural ODE models of :mod:`cert_mppi_ros.neural`
+
+A missing or corrupt model file raises :class:`~cert_mppi_ros.core.errors.ArtifactError` at
+construction; the node then runs its safe mode and reports ERROR.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.errors import ConfigError
+from ..core.scenario import TrackingScenario
+
+PREDICTORS = ("residual", "nominal", "koopman", "node", "csode", "icode")
+
+
+def load_predictor_model(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
+    """(dynamics model, integrator, model sha256) for a predictor name."""
+    from ..plants import make_plant
+
+    if predictor not in PREDICTORS:
+        raise ConfigError(f"predictor={predictor!r} is unknown; expected one of {PREDICTORS}")
+    if predictor == "nominal":
+        return make_plant(benchmark), "euler", ""
+    if predictor == "koopman":
+        from ..koopman.model import KoopmanModel, sha256_file
+
+        path = (
+            Path(model_path)
+            if model_path
+            else Path(__file__).resolve().parent.parent / "models" / f"koopman_{benchmark}.npz"
+        )
+        model = KoopmanModel.load(path)
+        return model, "discrete", sha256_file(path)
+    if predictor == "residual":
+        from ..neural.residual import load_residual
+
+        model = load_residual(model_path or None, benchmark=benchmark)
+        return model, "euler", str(model.metadata.get("weights", {}).get("sha256", ""))
+    from ..neural.io import default_model_path
+    from ..neural.models import load_model
+
+    model = load_model(model_path or default_model_path(predictor, benchmark), predictor)
+    integrator = "euler" if callable(getattr(model, "derivative", None)) else "discrete"
+    return model, integrator, str(model.metadata.get("weights", {}).get("sha256", ""))
+
+
+class NodeMppi:
+    """ICODE-MPPI tracking ``scenario`` for the controller node (a ``Controller``).
+
+    After each :meth:`command`: ``last_flag`` ('' or the MPPI status when it fell back), ``last_rollouts``
+    (K, H+1, n) sampled state trajectories, :meth:`optimal_trajectory` (H+1, n), ``cost_variance``.
+    """
+
+    def __init__(self, values: dict, plant: Any, scenario: TrackingScenario) -> None:
+        from ..mppi import MppiController, default_config, default_cost, scenario_reference
+
+        benchmark = values["benchmark"]
+        model, integrator, self.model_hash = load_predictor_model(
+            values["predictor"], benchmark, values["model_path"]
+        )
+        overrides: dict[str, Any] = dict(
+            samples=int(values["samples"]),
+            horizon=float(values["horizon"]),
+            seed=int(values["seed"]),
+            keep_samples=min(int(values["rollouts_shown"]), int(values["samples"])),
+            threads=int(values["threads"]) if values["threads"] > 0 else None,
+            compile=bool(values["compile"]),
+        )
+        if integrator == "discrete":
+            overrides["integrator"] = "discrete"
+        if benchmark == "bicycle":
+            overrides["safe_command"] = (0.0, float(values["brake_accel"]))
+        self.config = default_config(benchmark, **overrides)
+        self.mppi = MppiController(model, default_cost(benchmark), self.config, scenario_reference(scenario))
+        self.last_flag = ""
+        self.last_rollouts: np.ndarray | None = None
+        self.cost_variance = float("nan")
+        self.label = (
+            f"{values['predictor']}:{self.model_hash[:12]}" if self.model_hash else values["predictor"]
+        )
+
+    def reset(self) -> None:
+        self.mppi.reset()
+
+    def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+        command = self.mppi.command(time, state, extrinsic)
+        result = self.mppi.last_result
+        self.last_flag = "" if result is None or result.ok else result.status
+        if result is not None:
+            self.cost_variance = result.cost_variance
+            keep = result.sampled_states.shape[0]
+            self.last_rollouts = result.sampled_states.numpy().copy() if keep else None
+        return command
+
+    def optimal_trajectory(self) -> np.ndarray | None:
+        """The predicted states (H+1, n) under the optimal sequence (one extra rollout; not timed)."""
+        if self.mppi.last_result is None or not self.mppi.last_result.ok:
+            return None
+        return self.mppi.predict().double().numpy()
+
+
+def build_mppi(values: dict, plant: Any, scenario: TrackingScenario) -> NodeMppi:
+    return NodeMppi(values, plant, scenario)

@@ -1,0 +1,197 @@
+"""NODE, CSODE, ICODE and the residual: each trains below its initial validation loss on a tiny set, the
+sector penalty drives violations down, the bundle lifting starts on its fibers, and every artifact
+round-trips exactly while a tampered one is refused."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cert_mppi_ros.core.errors import ArtifactError, ConfigError
+from cert_mppi_ros.data.dataset import Dataset, DatasetSpec, generate_dataset
+from cert_mppi_ros.neural.bundle import BundleLift
+from cert_mppi_ros.neural.csode import CSODE, sector_check
+from cert_mppi_ros.neural.icode import ICODE
+from cert_mppi_ros.neural.models import build_model, load_model, save_model
+from cert_mppi_ros.neural.rollout import cut_windows, split_trajectories
+from cert_mppi_ros.neural.training import TrainConfig, fit, load_config
+
+
+@pytest.fixture(scope="module")
+def duffing_windows(tmp_path_factory):
+    root = tmp_path_factory.mktemp("neural")
+    spec = DatasetSpec("duffing", trajectories=12, duration=3.0, seed=7)
+    data = Dataset(generate_dataset(spec, root / "duffing", progress=False))
+    train, val = split_trajectories(data.load(), 0.25, seed=0)
+    return cut_windows(train, 8, 8, data.dt), cut_windows(val, 8, 8, data.dt), data.dt
+
+
+@pytest.fixture(scope="module")
+def bicycle_windows(tmp_path_factory):
+    root = tmp_path_factory.mktemp("neural_bicycle")
+    spec = DatasetSpec("bicycle", trajectories=8, duration=3.0, seed=7)
+    data = Dataset(generate_dataset(spec, root / "bicycle", progress=False))
+    train, val = split_trajectories(data.load(), 0.25, seed=0)
+    return cut_windows(train, 8, 8, data.dt), cut_windows(val, 8, 8, data.dt), data.dt
+
+
+QUICK = TrainConfig(
+    epochs=10, batch_size=32, learning_rate=5e-3, patience=10, hidden=(16, 16), latent_dim=4, lift_hidden=(8,)
+)
+
+
+@pytest.mark.parametrize("kind", ["node", "csode", "icode", "residual"])
+def test_each_model_trains_below_its_initial_validation_loss(kind, duffing_windows):
+    train, val, dt = duffing_windows
+    model = build_model(kind, "duffing", QUICK)
+    module = model.net if kind == "residual" else model
+    result = fit(model, train, val, QUICK, dt, module=module, progress=False)
+    assert result.best_val_loss < 0.5 * result.initial_val_loss, (
+        kind,
+        result.initial_val_loss,
+        result.best_val_loss,
+    )
+    assert 1 <= result.best_epoch <= result.epochs_run <= QUICK.epochs
+    assert len(result.history) == result.epochs_run
+
+
+def test_training_is_seeded(duffing_windows):
+    train, val, dt = duffing_windows
+    cfg = TrainConfig(epochs=2, batch_size=32, hidden=(8,), seed=3)
+    losses = []
+    for _ in range(2):
+        model = build_model("node", "duffing", cfg)
+        losses.append(fit(model, train, val, cfg, dt, progress=False).best_val_loss)
+    assert losses[0] == losses[1]
+
+
+def test_sector_penalty_drives_violations_down(bicycle_windows):
+    train, val, dt = bicycle_windows
+    results = {}
+    for weight in (0.0, 100.0):
+        cfg = TrainConfig(
+            epochs=6,
+            batch_size=32,
+            learning_rate=1e-2,
+            hidden=(16,),
+            latent_dim=5,
+            lift_hidden=(8,),
+            sector_weight=weight,
+        )
+        model = build_model("csode", "bicycle", cfg)
+        fit(model, train, val, cfg, dt, progress=False)
+        check = sector_check(model, val, dt, box_samples=4000)
+        results[weight] = check
+    # without the penalty most of the state/xi box violates Assumption 1; with it, (almost) none does
+    off, on = results[0.0], results[100.0]
+    assert off["box_violation_fraction"] > 0.3 and off["box_worst_margin"] < 0
+    assert on["box_violation_fraction"] < 0.1 * off["box_violation_fraction"]
+    assert on["box_worst_margin"] > off["box_worst_margin"]
+    assert on["heldout_violation_fraction"] <= off["heldout_violation_fraction"]
+
+
+def test_sector_margin_and_nonlinearity_vanishes_at_zero():
+    model = CSODE("duffing", latent_dim=3, hidden=(8,), lift_hidden=(4,), kappa=2.0)
+    z = torch.randn(20, 3)
+    s = torch.rand(20, 1)
+    with torch.no_grad():
+        phi = model.nonlinearity(z, s)
+        torch.testing.assert_close(model.nonlinearity(torch.zeros_like(z), s), torch.zeros_like(z))
+        torch.testing.assert_close(model.sector_margin(z, s), (phi * (z - phi / 2.0)).sum(-1))
+
+
+def test_bundle_lift_starts_as_an_exact_embedding_and_measures_fiber_distance():
+    lift = BundleLift(2, 1, 5, (8,), torch.Generator().manual_seed(0))
+    y, e = torch.randn(10, 2), torch.rand(10, 1) * 2 - 1
+    with torch.no_grad():
+        z = lift.encode(y, e)
+        torch.testing.assert_close(z, torch.cat([y, torch.zeros(10, 3)], -1))
+        assert float(lift.reconstruction_error(y, e).max()) == 0.0
+        assert float(lift.fiber_distance(z, e).max()) == 0.0  # encoded points lie on their fiber
+        off = z + torch.tensor([0.0, 0.0, 0.3, 0.0, -0.4])
+        torch.testing.assert_close(lift.fiber_distance(off, e), torch.full((10,), 0.5))
+
+
+def test_icode_certificate_uses_vertices_and_lipschitz_bound():
+    model = ICODE("bicycle", latent_dim=4, hidden=(8,), lift_hidden=(4,))
+    with torch.no_grad():
+        model.A0.copy_(-3.0 * torch.eye(4))
+        model.N.zero_()
+        for m in model.g_net:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.mul_(0.1)
+        bound = float(model.lipschitz_bound())
+    assert model.vertex_matrices().shape == (4, 4, 4)
+    cert = model.certificate()
+    assert cert.contracting
+    assert cert.max_rate == pytest.approx(3.0 - bound, abs=5e-3)
+
+
+def test_latent_step_is_consistent_with_rollout():
+    model = ICODE("duffing", latent_dim=3, hidden=(8,), lift_hidden=(4,))
+    x0 = torch.randn(5, 2)
+    u = torch.randn(5, 1, 1)
+    xi = torch.rand(5, 1, 1)
+    t0 = torch.zeros(5)
+    with torch.no_grad():
+        one = model.step(t0, x0, u[:, 0], xi[:, 0], 0.02)
+        roll = model.rollout(t0, x0, u, xi, 0.02)
+    torch.testing.assert_close(one, roll[:, 1])
+
+
+@pytest.mark.parametrize("kind", ["node", "csode", "icode", "residual"])
+def test_artifacts_round_trip_exactly_and_refuse_tampering(kind, tmp_path):
+    model = build_model(kind, "bicycle", TrainConfig(hidden=(8, 8), latent_dim=5, lift_hidden=(4,), seed=2))
+    path = save_model(tmp_path / kind, model, {"metrics": {"x": 1.0}})
+    loaded = load_model(path, kind)
+    assert loaded.metadata["metrics"] == {"x": 1.0}
+    src = (model.net if kind == "residual" else model).state_dict()
+    dst = (loaded.net if kind == "residual" else loaded).state_dict()
+    assert src.keys() == dst.keys()
+    for name in src:
+        assert torch.equal(src[name], dst[name]), name
+    x0 = torch.tensor([[1.0, 2.0, 0.3, 8.0]])
+    u = torch.tensor([[[0.1, 0.5]]] * 1).expand(1, 3, 2)
+    xi = torch.tensor([[[0.5, 2.0]]]).expand(1, 3, 2)
+    with torch.no_grad():
+        assert torch.equal(
+            model.rollout(torch.zeros(1), x0, u, xi, 0.02), loaded.rollout(torch.zeros(1), x0, u, xi, 0.02)
+        )
+    weights = tmp_path / f"{kind}.safetensors"
+    blob = bytearray(weights.read_bytes())
+    blob[len(blob) // 2] ^= 0x01
+    weights.write_bytes(bytes(blob))
+    with pytest.raises(ArtifactError, match="sha256"):
+        load_model(path)
+    with pytest.raises(ArtifactError, match="expected"):
+        load_model(path, "node" if kind != "node" else "csode")
+
+
+def test_metadata_with_a_different_tensor_record_is_refused(tmp_path):
+    model = build_model("node", "duffing", TrainConfig(hidden=(8,)))
+    path = save_model(tmp_path / "m", model)
+    meta = json.loads(path.read_text())
+    meta["architecture"]["hidden"] = [9]  # metadata now disagrees with the weights
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match=r"do not fit|shape"):
+        load_model(path)
+
+
+def test_config_files_parse_for_every_model_and_unknown_keys_are_refused(tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "config"
+    for name in ("train_quick.yaml", "train_paper.yaml"):
+        for kind in ("node", "csode", "icode", "residual"):
+            cfg = load_config(root / name, kind)
+            assert isinstance(cfg, TrainConfig)
+    quick = load_config(root / "train_quick.yaml", "residual", {"epochs": 3})
+    assert quick.epochs == 3 and len(quick.hidden) <= 2 and max(quick.hidden) <= 32
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("common:\n  epochz: 3\n")
+    with pytest.raises(ConfigError, match="epochz"):
+        load_config(bad, "node")
+    with pytest.raises(ConfigError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    assert np.isfinite(quick.learning_rate)
