@@ -21,6 +21,8 @@ def test_monotonicity_reports_violations():
     assert not bad["monotone"] and bad["violations"] == [{"N": 3, "M": 5, "gamma_N": 5.0, "gamma_M": 7.0}]
     none = monotonicity([_row(3, 0.1, 5.0), _row(5, 0.2, 7.0)])["families"]["f"]
     assert none["premise_holds"] == 0 and not none["monotone"]  # no evidence is not a confirmation
+    unstable = monotonicity([_row(3, 0.3, np.inf), _row(5, 0.2, np.inf)])["families"]["f"]
+    assert unstable["vacuous"] == 1 and not unstable["monotone"]
 
 
 def test_sweep_on_tiny_duffing_data(tmp_path):

@@ -89,3 +89,15 @@ def test_contraction_of_an_unstable_system_is_refused():
     assert cert.max_rate == pytest.approx(-1.0, abs=5e-3)
     with pytest.raises(ConfigError, match="lipschitz"):
         solve_contraction(-np.eye(2), np.zeros((1, 2, 2)), lipschitz=-1.0)
+
+
+@pytest.mark.parametrize(
+    ("kappa", "a", "feasible"),
+    [(0.25, 0.70, False), (0.25, 0.85, True), (0.5, 1.45, False), (0.5, 1.70, True), (1.0, 10.0, False)],
+)
+def test_omega_for_scaled_identity_matches_the_analytic_boundary(kappa, a, feasible):
+    # For A = -a I, eq. (4) decouples along the eigenvectors of P; the Schur complement minimized over
+    # lambda gives p (1 - a (2 - (1 + sqrt 3) kappa)) < 0: feasible iff kappa < 2 / (1 + sqrt 3) and
+    # a > 1 / (2 - (1 + sqrt 3) kappa). kappa = 0.25 -> a > 0.759; kappa = 0.5 -> a > 1.577; kappa = 1: never.
+    cert = solve_omega(-a * np.eye(2), kappa=kappa)
+    assert cert.feasible is feasible, cert.message

@@ -157,3 +157,29 @@ def test_input_gate_reject_restores_the_previous_stamp():
     gate.reject("/x")  # the message at 20 was malformed after all
     assert gate.check("/x", 10, "", 0) is not None  # still out of order w.r.t. 10
     assert gate.check("/x", 15, "", 0) is None
+
+
+@pytest.mark.parametrize("node", ["plant", "estimator", "controller", "certificate_monitor", "recorder"])
+def test_every_node_prints_help_without_starting_ros(node, capsys):
+    import importlib
+
+    from cert_mppi_ros.nodes.launch import NODE_MODULES
+
+    module = importlib.import_module(NODE_MODULES[node])
+    assert module.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: {node} ") and "parameters (set with --ros-args" in out
+    for spec in module.SPECS:
+        assert f"  {spec.name} (default " in out
+
+
+def test_cli_commands_register():
+    from cert_mppi_ros.cli.main import build_parser
+
+    parser = build_parser({k: f"cert_mppi_ros.cli.{k}" for k in ("echo", "replay", "demo")})
+    args = parser.parse_args(["replay", "bags/x", "--steps", "5"])
+    assert args.steps == 5 and args.bag == "bags/x"
+    args = parser.parse_args(["demo", "--set", "controller.samples=200", "--duration", "3"])
+    assert args.set == ["controller.samples=200"] and args.duration == 3.0
+    args = parser.parse_args(["echo", "/certificate/status", "--once"])
+    assert args.once and args.topic == "/certificate/status"

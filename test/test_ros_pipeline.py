@@ -216,3 +216,89 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
         )
         for node in launch.nodes.values():
             assert node.alive(), node.name
+
+
+def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back(koopman, tmp_path):
+    from cert_mppi_ros.core.paths import double_lane_change
+    from cert_mppi_ros.nodes.conversions import path_from_points
+
+    domain = domain_id_for(offset=next(_offsets) * 7)
+    with Launch(domain, tmp_path / "logs") as launch, Probe(domain) as probe:
+        diags = probe.subscribe(topics.DIAGNOSTICS)
+        status = probe.subscribe(topics.CERTIFICATE_STATUS)
+        commands = probe.subscribe(topics.COMMAND)
+        launch.start(
+            "certificate_monitor",
+            {"models": [str(koopman)], "info_models": [], "window": 5, "violations": 3, "use_sim_time": True},
+        )
+        launch.start(
+            "controller", {"algorithm": "pure_pursuit", "require_certificate": True, "use_sim_time": True}
+        )
+        path = double_lane_change(100.0)
+        probe.publisher(topics.REFERENCE_PATH).publish(
+            path_from_points(np.stack([path.x, path.y], -1), 0, "odom", headings=path.heading)
+        )
+        assert probe.spin_until(
+            lambda: status and status_level(status[-1][1]) in ("OK", "WARN"), 30, launch.check_alive
+        )
+        assert probe.wait_for_subscribers(topics.RESIDUAL, 1, 10) and probe.wait_for_subscribers(
+            topics.ESTIMATE, 1, 10
+        )
+
+        def control_step(k):
+            probe.publisher(topics.EXTRINSIC).publish(
+                vector_from_array([0.9, 0.0], k * 20_000_000, "extrinsic")
+            )
+            probe.publisher(topics.ESTIMATE).publish(
+                odometry_from_state(np.array([k * 0.2, 0.0, 0.0, 8.0]), k * 20_000_000, "bicycle")
+            )
+
+        def mode():
+            found = _statuses(diags, "controller")
+            return status_values(found[-1]).get("mode") if found else None
+
+        control_step(0)
+        assert probe.spin_until(lambda: mode() == "nominal", 10, launch.check_alive), mode()
+        bound = (
+            float(status_values(status[-1][1]).get("bound", "nan"))
+            if "bound" in status_values(status[-1][1])
+            else None
+        )
+        for k in range(1, 8):  # residuals far above any bound the certificate allows
+            probe.publisher(topics.RESIDUAL).publish(
+                vector_from_array([1e9, 1e9, 0.0], k * 20_000_000, "estimator")
+            )
+        assert probe.spin_until(
+            lambda: status_level(status[-1][1]) == "ERROR" and "above the ISS bound" in status[-1][1].message,
+            10,
+            launch.check_alive,
+        ), (status[-1][1].message, bound)
+        control_step(10)
+        assert probe.spin_until(lambda: mode() == "safe", 10, launch.check_alive), mode()
+        assert commands and np.isfinite([commands[-1][1].vector.x, commands[-1][1].vector.y]).all()
+
+
+def test_realtime_mode_runs_on_the_wall_clock_and_counts_deadline_misses(koopman, tmp_path):
+    import time
+
+    start = time.monotonic()
+    summary = run_demo(
+        DemoConfig(
+            mode="realtime",
+            duration=2.0,
+            algorithm="pure_pursuit",
+            bag=tmp_path / "bags" / "rt",
+            timeout=90.0,
+            domain_id=domain_id_for(offset=next(_offsets) * 7),
+            plot=False,
+            overrides={
+                "estimator": {"model_path": str(koopman)},
+                "certificate_monitor": {"models": [str(koopman)], "info_models": []},
+            },
+        )
+    )
+    assert summary["ok"], summary["text"]
+    assert time.monotonic() - start > 2.0
+    assert summary["steps"] == 101
+    assert int(summary["plant"]["ticks"]) == 100 and int(summary["plant"]["deadline_misses"]) >= 0
+    assert "deadline misses" in summary["text"]

@@ -376,6 +376,7 @@ def write_certificate(cert: Certificate, model_path: str | Path, path: str | Pat
     try:
         with os.fdopen(fd, "w") as handle:
             handle.write(cert.to_json())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -427,3 +428,10 @@ def verify_certificate(cert: Certificate, model: KoopmanModel, rtol: float | Non
         raise ArtifactError(f"certificate P has shape {cert.P.shape}, the model's system is {system.A.shape}")
     kwargs = {} if rtol is None else {"rtol": rtol}
     return verify_lmi(cert.P, system.A, system.E, cert.gamma, **kwargs)
+
+
+def _umask() -> int:
+    """The process umask (read by setting and restoring it)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

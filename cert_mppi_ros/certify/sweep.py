@@ -162,11 +162,15 @@ def dictionary_sweep(
 
 
 def monotonicity(rows: list[SweepRow], residual: str = "train_state_residual") -> dict[str, Any]:
-    """Within each family, for all pairs N < M with ``eps_N >= eps_M``: does ``gamma_N >= gamma_M`` hold?"""
+    """Within each family, for all pairs N < M with ``eps_N >= eps_M``: does ``gamma_N >= gamma_M`` hold?
+
+    Pairs where both gains are infinite (both models unstable) are counted as ``vacuous``, not as holding;
+    ``monotone`` needs at least one informative pair and no violation.
+    """
     out: dict[str, Any] = {"residual": residual, "families": {}}
     for family in dict.fromkeys(r.family for r in rows):
         fam = sorted((r for r in rows if r.family == family), key=lambda r: r.size)
-        pairs = premise = holds = 0
+        pairs = premise = holds = vacuous = 0
         violations = []
         for a, b in itertools.combinations(fam, 2):
             if a.size >= b.size:
@@ -175,7 +179,9 @@ def monotonicity(rows: list[SweepRow], residual: str = "train_state_residual") -
             if getattr(a, residual) >= getattr(b, residual):
                 premise += 1
                 ga, gb = a.gamma, b.gamma
-                if ga >= gb or (not np.isfinite(ga) and not np.isfinite(gb)):
+                if not np.isfinite(ga) and not np.isfinite(gb):
+                    vacuous += 1
+                elif ga >= gb:
                     holds += 1
                 else:
                     violations.append({"N": a.size, "M": b.size, "gamma_N": ga, "gamma_M": gb})
@@ -183,7 +189,8 @@ def monotonicity(rows: list[SweepRow], residual: str = "train_state_residual") -
             "pairs": pairs,
             "premise_holds": premise,
             "conclusion_holds": holds,
+            "vacuous": vacuous,
             "violations": violations,
-            "monotone": premise > 0 and holds == premise,
+            "monotone": holds > 0 and not violations,
         }
     return out

@@ -85,8 +85,9 @@ def run(args: argparse.Namespace) -> int:
         for family, res in result["families"].items():
             lines.append(
                 f"- {family}, premise on the {which} residual: {res['premise_holds']} of {res['pairs']} pairs satisfy "
-                f"eps_N >= eps_M; gamma*_N >= gamma*_M holds for {res['conclusion_holds']} of them"
-                f" -> {'monotone' if res['monotone'] else 'NOT monotone'} ({len(res['violations'])} violations)"
+                f"eps_N >= eps_M; gamma*_N >= gamma*_M holds for {res['conclusion_holds']} of them, "
+                f"{res['vacuous']} vacuous (both unstable), {len(res['violations'])} violations"
+                f" -> {'monotone' if res['monotone'] else 'NOT monotone'}"
             )
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     _plot(rows, out / "sweep.png", setup)

@@ -402,6 +402,8 @@ class KoopmanFitter:
                 "content_hash": self.dataset.content_hash,
                 "trajectories_used": self.train_count_,
                 "seed": self.dataset.manifest.get("seed"),
+                "spec": self.dataset.manifest.get("spec"),
+                "generated_by": _dataset_command(self.dataset),
                 "test": (
                     {"held_out": f"trajectories [{self.train_count_}, {self.total_}) of the training set"}
                     if test is None
@@ -411,6 +413,7 @@ class KoopmanFitter:
                         "content_hash": test.content_hash,
                         "trajectories": test.trajectories,
                         "seed": test.manifest.get("seed"),
+                        "generated_by": _dataset_command(test),
                     }
                 ),
             },
@@ -460,6 +463,15 @@ class KoopmanFitter:
                 for kind in ("lifted", "relifted")
             }
         return out
+
+
+def _dataset_command(dataset: Dataset) -> str:
+    """The ``cert-mppi dataset`` command that regenerates ``dataset`` bit for bit (from its manifest)."""
+    spec = dataset.manifest.get("spec", {})
+    return (
+        f"cert-mppi dataset --benchmark {spec.get('benchmark')} --trajectories {spec.get('trajectories')} "
+        f"--duration {spec.get('duration')} --seed {spec.get('seed')} --shard-size {spec.get('shard_size')} --out DIR"
+    )
 
 
 def multistep_rmse(

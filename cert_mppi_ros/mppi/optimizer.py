@@ -332,23 +332,43 @@ class MppiController:
 
     # ------------------------------------------------------------------------------------ compilation
     def _compile(self) -> None:
-        """Compile the rollout step and run it twice so no compilation happens in a control step."""
+        """Trace the rollout step to one ATen graph and compile it with Inductor (weights frozen).
+
+        ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the step is always called
+        with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call, 5 ms per
+        control step) buy nothing. Freezing folds the network weights into prepacked constants (the
+        largest single gain on CPU); the exp-based tanh is several times faster than Inductor's
+        vectorized one. The compiled step is checked against the eager one before it is used.
+        """
         try:
             import torch._inductor.config as inductor_config
+            from torch._inductor import compile as inductor_compile
+            from torch.fx.experimental.proxy_tensor import make_fx
 
             args = self._dummy_step_args()
-            # Inductor's vectorized tanh is several times slower than its exp-based decomposition on CPU;
-            # the patch applies to this compilation only.
-            with torch.no_grad(), inductor_config.patch({"cpp.use_decompose_tanh": True}):
-                self._step(*args)  # eager first: lets models fill lazy caches outside the graph
-                compiled = torch.compile(self._step, dynamic=False)
-                for _ in range(2):
-                    compiled(*args)
-        except Exception as exc:  # noqa: BLE001 - any backend failure becomes one clear error
+            with torch.no_grad():
+                self._step(*[a.clone() for a in args])  # eager first: lets models fill lazy caches
+                graph = make_fx(self._step)(*[a.clone() for a in args])
+                options = {"cpp.use_decompose_tanh": True, "freezing": True}
+                with inductor_config.patch(options):
+                    compiled = inductor_compile(graph, [a.clone() for a in args])
+                eager_args, compiled_args = [a.clone() for a in args], [a.clone() for a in args]
+                expected = self._step(*eager_args)
+                got = compiled(*compiled_args)
+        except Exception as exc:  # noqa: BLE001 - any tracing or backend failure becomes one clear error
+            first_line = str(exc).splitlines()[0] if str(exc) else ""
             raise ConfigError(
-                f"compile=True failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
-                "torch.compile needs a working C++ compiler, or use compile=False"
+                f"compile=True failed ({type(exc).__name__}: {first_line}); the model must be traceable by "
+                "make_fx and torch._inductor needs a C++ compiler; use compile=False"
             ) from exc
+        tolerance = 1e-3 if self.dtype == torch.float32 else 1e-8
+        pairs = [*zip(expected, got, strict=True), (eager_args[5], compiled_args[5]), (eager_args[7], compiled_args[7])]
+        for want, have in pairs:
+            if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
+                raise ConfigError(
+                    f"compile=True: the compiled rollout step differs from the eager one by "
+                    f"{float((want - have).abs().max()):.3g}; use compile=False"
+                )
         self._step = compiled
         self._compiled = True
 

@@ -35,6 +35,7 @@ largest certified rate ``c*`` (the model is contracting iff ``c* > 0``); the cer
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -43,7 +44,12 @@ import numpy as np
 from ..core.arrays import check_finite, check_shape
 from ..core.errors import ConfigError
 
-EPS = 1e-7
+
+def _solve(problem: Any, solver: str) -> None:
+    """Solve quietly: an 'optimal_inaccurate' status is recorded and every solution is re-checked in numpy."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+        problem.solve(solver=solver)
 
 
 def omega_matrix(A: Any, P: Any, lam: Any, kappa: float) -> Any:
@@ -119,7 +125,7 @@ def solve_omega(
         cp.Minimize(s), [omega << s * np.eye(2 * r), P >> eye, P << p_max * eye, lam <= p_max]
     )
     try:
-        phase1.solve(solver=solver)
+        _solve(phase1, solver)
     except cp.SolverError as exc:
         return OmegaCertificate(False, "solver_error", solver, float(kappa), float("nan"), message=str(exc))
     slack = float(s.value) if s.value is not None else float("nan")
@@ -138,7 +144,7 @@ def solve_omega(
         [omega << -margin * np.eye(2 * r), P >> eye, P << t * eye, t <= p_max, lam <= p_max],
     )
     try:
-        phase2.solve(solver=solver)
+        _solve(phase2, solver)
     except cp.SolverError as exc:
         return OmegaCertificate(False, "solver_error", solver, float(kappa), slack, message=str(exc))
     if P.value is None:
@@ -205,7 +211,7 @@ def _contraction_problem(A0, N, lipschitz, rate, solver, t_max, margin):
         constraints.append(0.5 * (lhs + lhs.T) << -margin * eye)
     problem = cp.Problem(cp.Minimize(t), constraints)
     try:
-        problem.solve(solver=solver)
+        _solve(problem, solver)
     except cp.SolverError:
         return None, "solver_error"
     if problem.status not in ("optimal", "optimal_inaccurate") or P.value is None:

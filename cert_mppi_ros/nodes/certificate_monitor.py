@@ -93,11 +93,13 @@ class CertificateMonitorNode(Node):
         gating, info = default_models(v["benchmark"])
         gating = [Path(p) for p in v["models"]] or gating
         info = [Path(p) for p in v["info_models"]] if v["info_models"] else info
-        self.checks = [(c, True) for p in gating for c in load_checks(p)]
-        self.checks += [(c, False) for p in info for c in load_checks(p)]
-        self.results: list[tuple[CheckResult, bool]] = []
+        # role: "gating" (ERROR on failure), "info" (WARN), "report" (listed on /diagnostics only: a
+        # Koopman certificate of a subject nothing runs online, e.g. the bicycle predictor's own)
+        self.checks = [(c, c.role or "gating") for p in gating for c in load_checks(p)]
+        self.checks += [(c, "info" if c.role != "report" else "report") for p in info for c in load_checks(p)]
+        self.results: list[tuple[CheckResult, str]] = []
         self.bound = next(
-            (c.residual_bound for c, g in self.checks if g and c.residual_bound is not None), None
+            (c.residual_bound for c, r in self.checks if r == "gating" and c.residual_bound is not None), None
         )
         self.recent: deque[float] = deque(maxlen=v["window"])
         self.drops = 0
@@ -118,7 +120,7 @@ class CertificateMonitorNode(Node):
 
     # -- certificates ---------------------------------------------------------------------------
     def reverify(self) -> None:
-        self.results = [(check.verify(), gating) for check, gating in self.checks]
+        self.results = [(check.verify(), role) for check, role in self.checks]
         self.publish()
 
     # -- residual -------------------------------------------------------------------------------
@@ -155,13 +157,13 @@ class CertificateMonitorNode(Node):
 
     # -- status -----------------------------------------------------------------------------------
     def overall(self) -> tuple[str, str, dict]:
-        failed_gating = [r for r, g in self.results if g and not r.ok]
-        failed_info = [r for r, g in self.results if not g and not r.ok]
+        failed_gating = [r for r, role in self.results if role == "gating" and not r.ok]
+        failed_info = [r for r, role in self.results if role == "info" and not r.ok]
         values: dict[str, object] = {
             "certificates": len(self.results),
             "failed": ",".join(r.name for r in failed_gating + failed_info) or "-",
         }
-        gating = [r for r, g in self.results if g]
+        gating = [r for r, role in self.results if role == "gating"]
         if gating and gating[0].gamma is not None:
             values["gamma"] = gating[0].gamma
         for r in gating:
@@ -169,7 +171,7 @@ class CertificateMonitorNode(Node):
                 {
                     f"{r.name}.{k}": v
                     for k, v in r.values().items()
-                    if k.startswith("margin") or k == "model_hash"
+                    if k.startswith("margin") or k in ("model_hash", "gamma")
                 }
             )
         if self.last_residual is not None:
@@ -214,9 +216,12 @@ class CertificateMonitorNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status] + [
             make_status(
-                f"{name}/{r.name}", "OK" if r.ok else ("ERROR" if g else "WARN"), r.message, r.values()
+                f"{name}/{r.name}",
+                "OK" if r.ok else {"gating": "ERROR", "info": "WARN"}.get(role, "OK"),
+                r.message if r.ok or role != "report" else f"(not used online) {r.message}",
+                {**r.values(), "role": role},
             )
-            for r, g in self.results
+            for r, role in self.results
         ]
         self.pub_diag.publish(array)
         self.pub_status.publish(status)  # latched: the newest values for late joiners

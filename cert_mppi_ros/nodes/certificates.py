@@ -65,6 +65,7 @@ class CertificateCheck:
         self.model_hash = ""
         self.gamma: float | None = None
         self.residual_bound: Any = None  # ResidualBound of a Koopman estimator certificate
+        self.role: str | None = None  # None: as the monitor lists the file; "report": never rolls up
 
     def verify(self) -> CheckResult:
         start = wallclock.perf_counter()

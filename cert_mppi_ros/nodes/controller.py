@@ -115,6 +115,8 @@ class ControllerNode(Node):
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
         self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
         self.scenario: TrackingScenario | None = None
+        self.started = wallclock.monotonic()
+        self.last_input: float | None = None
         if self.benchmark == "duffing":
             self.set_scenario(None)
         self.gate = InputGate(
@@ -140,7 +142,6 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, topics.ESTIMATE, self.on_estimate, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
         self.started = wallclock.monotonic()
-        self.last_input = None
         wall_timer(self, 0.1, self.watchdog)
         self.report()
 
@@ -181,6 +182,8 @@ class ControllerNode(Node):
             self.supervisor.nominal_error = f"{type(exc).__name__}: {exc}"
             self.get_logger().error(f"nominal controller unavailable, safe mode: {exc}")
         self.supervisor.reset()
+        if self.last_input is None:
+            self.started = wallclock.monotonic()  # the start-up grace counts from when the controller is ready
 
     def on_path(self, msg: PathMsg) -> None:
         if self.benchmark != "bicycle":

@@ -5,7 +5,11 @@ subject ``estimator`` (the lifted Kalman filter's error dynamics: what the estim
 ``model`` (the predictor itself). Each is loaded with :func:`~cert_mppi_ros.certify.certificate.load_certificate`
 (refused if its recorded model sha256 differs from the file's) and re-verified with
 :func:`~cert_mppi_ros.certify.certificate.verify_certificate` (Psi_K < 0 and P > 0 in numpy, rebuilt from
-the loaded model). The estimator certificate also gives the residual bound the monitor compares the
+the loaded model). Roles: the certificate of the model's primary subject (its metadata
+``primary_subject``: bicycle 'estimator', Duffing 'model') and any estimator certificate (the estimator node
+runs that filter) gate the monitor; the others are only reported (the bicycle predictor's own certificate is
+infeasible by construction, its positions integrate, and nothing online relies on it). The estimator
+certificate also gives the residual bound the monitor compares the
 estimator's one-step prediction residual with: the RMS of ``||nu||`` over a window of T updates must stay
 below :meth:`~cert_mppi_ros.koopman.estimator.ResidualBound.bound` ``(T)``.
 """
@@ -73,11 +77,24 @@ def koopman_checks(path: Path) -> list[CertificateCheck]:
             )
         ]
     checks: list[CertificateCheck] = []
+    primary = _primary_subject(path)
     for subject in found:
         try:
-            checks.append(KoopmanCheck(path, subject))
+            check: CertificateCheck = KoopmanCheck(path, subject)
         except (CertMppiError, OSError, KeyError, TypeError, ValueError) as exc:
-            failed = FailedLoad(path, "koopman", f"{type(exc).__name__}: {exc}")
-            failed.name = f"{path.stem}.{subject}"
-            checks.append(failed)
+            check = FailedLoad(path, "koopman", f"{type(exc).__name__}: {exc}")
+            check.name = f"{path.stem}.{subject}"
+        if primary is not None and subject not in (primary, "estimator"):
+            check.role = "report"
+        checks.append(check)
     return checks
+
+
+def _primary_subject(path: Path) -> str | None:
+    """The model's ``primary_subject`` metadata (None if unreadable: then every certificate gates)."""
+    try:
+        from ..koopman.model import KoopmanModel
+
+        return KoopmanModel.load(path).metadata.get("primary_subject")
+    except Exception:  # an unreadable model is reported by its checks themselves
+        return None

@@ -1,0 +1,237 @@
+"""The MPPI step: LQR limit, weights, limits, warm start, determinism, bad input and compilation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cert_mppi_ros.core.errors import ConfigError, ShapeError
+from cert_mppi_ros.mppi import (
+    STATUS_DIVERGED,
+    STATUS_NONFINITE_INPUT,
+    CostConfig,
+    MppiConfig,
+    MppiController,
+    default_config,
+    default_cost,
+    mppi_update,
+    mppi_weights,
+)
+from cert_mppi_ros.mppi.optimizer import savgol_matrix
+from cert_mppi_ros.plants import make_plant
+
+DT, H = 0.1, 10
+A = np.array([[1.0, DT], [0.0, 1.0]])
+B = np.array([[0.0], [DT]])
+Q, R, QF = np.diag([1.0, 0.1]), np.array([[0.5]]), np.diag([2.0, 0.2])
+LQ_COST = CostConfig(state_weights=(1.0, 0.1), control_weights=(0.5,), terminal_weights=(2.0, 0.2))
+
+
+class DoubleIntegrator:
+    """x+ = A x + B u at DT (a DiscreteDynamics); the extrinsic input is unused."""
+
+    state_dim, control_dim, extrinsic_dim = 2, 1, 1
+
+    def step(self, time, state, control, extrinsic, dt):  # noqa: ANN001, ANN201
+        return torch.stack([state[..., 0] + DT * state[..., 1], state[..., 1] + DT * control[..., 0]], -1)
+
+
+def lqr_first_command(x0: np.ndarray) -> float:
+    """Finite-horizon LQR for J = sum_k (x_{k+1}' Q x_{k+1} + u_k' R u_k) DT + x_H' Qf x_H."""
+    P = Q * DT + QF
+    gain = None
+    for _ in range(H):
+        gain = np.linalg.solve(R * DT + B.T @ P @ B, B.T @ P @ A)
+        P = Q * DT + A.T @ P @ (A - B @ gain)
+    return float(-(gain @ x0)[0])
+
+
+def _lq_controller(samples: int, seed: int) -> MppiController:
+    config = MppiConfig.from_std(
+        (1.0,),
+        control_low=(-50.0,),
+        control_high=(50.0,),
+        samples=samples,
+        horizon=H * DT,
+        dt=DT,
+        temperature=0.2,
+        seed=seed,
+        integrator="discrete",
+        dtype="float64",
+    )
+    return MppiController(DoubleIntegrator(), LQ_COST, config)
+
+
+def test_mppi_command_approaches_lqr_as_samples_grow() -> None:
+    x0 = np.array([1.0, 0.0])
+    u_star = lqr_first_command(x0)
+    reference = np.zeros((H + 1, 2))
+    errors = {}
+    for samples in (16, 256, 4096):
+        per_seed = []
+        for seed in range(3):
+            controller = _lq_controller(samples, seed)
+            for _ in range(15):  # repeated solves at the same state: the fixed point is the LQ optimum
+                result = controller.solve(0.0, x0, np.zeros(1), reference)
+            per_seed.append(abs(result.command[0] - u_star))
+        errors[samples] = float(np.mean(per_seed))
+    assert errors[4096] < errors[256] < errors[16], errors
+    assert errors[4096] < 0.03 * abs(u_star), errors
+
+
+def test_weights_follow_eq9_and_ignore_nonfinite_costs() -> None:
+    costs = torch.tensor([3.0, 1.0, float("nan"), 2.0, float("inf")], dtype=torch.float64)
+    weights, variance, best, effective = mppi_weights(costs, temperature=0.5)
+    finite = np.array([3.0, 1.0, 2.0])
+    expected = np.exp(-(finite - 1.0) / 0.5)
+    expected /= expected.sum()
+    np.testing.assert_allclose(weights.numpy()[[0, 1, 3]], expected, rtol=1e-12)
+    assert weights[2] == 0 and weights[4] == 0
+    assert variance == pytest.approx(np.var(finite))
+    assert best == 1.0
+    assert effective == pytest.approx(1.0 / np.sum(expected**2))
+    none, variance, best, effective = mppi_weights(torch.full((3,), float("nan")), 1.0)
+    assert torch.all(none == 0) and effective == 0.0 and math.isnan(variance)
+    controls = torch.arange(12.0).reshape(2, 2, 3)  # (H, m, M)
+    w = torch.tensor([0.2, 0.3, 0.5])
+    np.testing.assert_allclose(mppi_update(w, controls).numpy(), (controls * w).sum(-1).numpy())
+
+
+def test_savgol_smoother_reproduces_quadratics() -> None:
+    steps = 20
+    S = savgol_matrix(steps, 7)
+    t = np.arange(steps, dtype=float)
+    for poly in (np.ones(steps), t, 0.3 * t**2 - t + 2):
+        np.testing.assert_allclose(S @ poly, poly, atol=1e-9)
+    noisy = np.sin(0.3 * t) + np.random.default_rng(0).normal(0, 0.2, steps)
+    assert np.abs(np.diff(S @ noisy)).sum() < np.abs(np.diff(noisy)).sum()
+
+
+def _bicycle(**overrides: object) -> MppiController:
+    config = default_config("bicycle", samples=64, horizon=0.4, **overrides)
+    return MppiController(make_plant("bicycle"), default_cost("bicycle"), config)
+
+
+def _straight_reference(x0: np.ndarray, steps: int, dt: float = 0.02) -> np.ndarray:
+    t = np.arange(steps + 1) * dt
+    return np.stack([x0[0] + 10 * t, np.zeros_like(t), np.zeros_like(t), np.full_like(t, 10.0)], -1)
+
+
+def test_sampled_controls_respect_box_and_rate_limits() -> None:
+    controller = _bicycle(rate_limit=(0.5, 4.0), noise_std=(0.3, 3.0))
+    x0 = np.array([0.0, 1.0, 0.2, 9.0])
+    controller.reset(command=np.array([0.1, 0.0]))
+    result = controller.solve(0.0, x0, np.array([0.6, 2.0]), _straight_reference(x0, controller.steps))
+    u = result.sampled_controls.numpy()  # (M, H, m)
+    low, high = np.array(controller.config.control_low), np.array(controller.config.control_high)
+    assert np.all(u >= low - 1e-6) and np.all(u <= high + 1e-6)
+    steps = np.diff(np.concatenate([np.broadcast_to([0.1, 0.0], (u.shape[0], 1, 2)), u], 1), axis=1)
+    assert np.all(np.abs(steps) <= np.array([0.5, 4.0]) * 0.02 + 1e-6)
+    assert abs(result.command[0] - 0.1) <= 0.5 * 0.02 + 1e-6  # float32 rollouts
+    assert result.sampled_states.shape == (64, controller.steps + 1, 4)
+    np.testing.assert_allclose(result.sampled_states[:, 0].numpy(), np.broadcast_to(x0, (64, 4)), atol=1e-6)
+
+
+def test_warm_start_shifts_by_elapsed_steps() -> None:
+    controller = _bicycle()
+    controller.nominal = torch.arange(controller.steps * 2, dtype=controller.dtype).reshape(-1, 2)
+    old = controller.nominal.clone()
+    controller.last_time = 1.0
+    controller._shift(1.06)  # three 20 ms steps
+    torch.testing.assert_close(controller.nominal[:-3], old[3:])
+    torch.testing.assert_close(controller.nominal[-3:], old[-1].expand(3, 2))
+    controller._shift(0.5)  # time going backwards: no shift
+    controller.last_time = 0.0
+    controller._shift(100.0)  # longer than the horizon: all the last element
+    torch.testing.assert_close(controller.nominal, old[-1].expand_as(old))
+
+
+def test_fixed_seed_gives_identical_commands() -> None:
+    x0 = np.array([0.0, 0.5, 0.0, 10.0])
+    xi = np.array([0.5, 3.0])
+
+    def run(seed: int) -> np.ndarray:
+        controller = _bicycle(seed=seed)
+        out, x = [], x0.copy()
+        for i in range(4):
+            u = controller.solve(0.05 * i, x, xi, _straight_reference(x, controller.steps)).command
+            out.append(u)
+            x = x + 0.05 * make_plant("bicycle").derivative(0.0, x[None], u[None], xi[None])[0]
+        return np.array(out)
+
+    first, second, other = run(7), run(7), run(8)
+    np.testing.assert_array_equal(first, second)
+    assert not np.array_equal(first, other)
+
+
+def test_nonfinite_input_gives_the_safe_command_and_a_flag() -> None:
+    controller = _bicycle(safe_command=(0.0, -2.0))
+    x0 = np.array([0.0, 0.0, 0.0, 10.0])
+    xi = np.array([0.9, 0.0])
+    reference = _straight_reference(x0, controller.steps)
+    for state, ext, ref in (
+        (np.array([np.nan, 0.0, 0.0, 10.0]), xi, reference),
+        (x0, np.array([np.inf, 0.0]), reference),
+        (x0, xi, np.where(np.arange(reference.size).reshape(reference.shape) == 7, np.nan, reference)),
+    ):
+        result = controller.solve(0.0, state, ext, ref)
+        assert result.status == STATUS_NONFINITE_INPUT and not result.ok
+        np.testing.assert_array_equal(result.command, [0.0, -2.0])
+    good = controller.solve(0.05, x0, xi, reference)
+    assert good.ok and np.isfinite(good.command).all()
+    with pytest.raises(ShapeError, match="reference"):
+        controller.solve(0.1, x0, xi, reference[:-1])
+    with pytest.raises(ShapeError, match="state"):
+        controller.solve(0.1, x0[:3], xi, reference)
+
+
+class Exploding:
+    """A model that diverges: every rollout's cost becomes non-finite."""
+
+    state_dim, control_dim, extrinsic_dim = 2, 1, 1
+
+    def derivative(self, time, state, control, extrinsic):  # noqa: ANN001, ANN201
+        return torch.full_like(state, float("nan"))
+
+
+def test_diverging_model_gives_the_safe_command_and_a_flag() -> None:
+    config = default_config("duffing", samples=32, horizon=0.2)
+    controller = MppiController(Exploding(), default_cost("duffing"), config)
+    result = controller.solve(0.0, np.array([0.5, 0.0]), np.array([0.5]), np.zeros((controller.steps + 1, 2)))
+    assert result.status == STATUS_DIVERGED
+    np.testing.assert_array_equal(result.command, [0.0])
+    assert float(result.weights.sum()) == 0.0
+
+
+def test_command_uses_the_reference_provider() -> None:
+    controller = _bicycle()
+    with pytest.raises(ConfigError, match="reference provider"):
+        controller.command(0.0, np.zeros(4), np.array([0.9, 0.0]))
+    calls = []
+
+    def provider(time: float, state: np.ndarray, times: np.ndarray) -> np.ndarray:
+        calls.append(times)
+        return _straight_reference(state, len(times) - 1)
+
+    controller.reference = provider
+    u = controller.command(0.3, np.array([0.0, 0.0, 0.0, 10.0]), np.array([0.9, 0.0]))
+    assert u.shape == (2,) and controller.last_result.ok
+    np.testing.assert_allclose(calls[0], 0.3 + 0.02 * np.arange(controller.steps + 1))
+    assert controller.predict().shape == (controller.steps + 1, 4)
+
+
+def test_compiled_step_matches_the_eager_one() -> None:
+    def commands(compile_: bool) -> np.ndarray:
+        config = default_config("duffing", samples=48, horizon=0.2, compile=compile_, seed=3)
+        controller = MppiController(make_plant("duffing"), default_cost("duffing"), config)
+        x, out = np.array([0.5, 0.0]), []
+        for i in range(3):
+            t = 0.05 * i
+            reference = np.stack([np.sin(0.5 * (t + 0.02 * np.arange(11))), np.zeros(11)], -1)
+            out.append(controller.solve(t, x, np.array([0.5]), reference).command)
+        return np.array(out)
+
+    np.testing.assert_allclose(commands(True), commands(False), rtol=1e-4, atol=1e-4)

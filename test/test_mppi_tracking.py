@@ -1,0 +1,118 @@
+"""Closed-loop tracking with the lockstep simulator, and the ``track`` / ``bench mppi`` commands."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cert_mppi_ros.cli.main import main
+from cert_mppi_ros.core.paths import ReferencePath
+from cert_mppi_ros.core.scenario import Schedule, TrackingScenario, duffing_scenario
+from cert_mppi_ros.core.simulate import run_closed_loop
+from cert_mppi_ros.mppi import MppiController, default_config, default_cost, scenario_reference
+from cert_mppi_ros.mppi.metrics import lateral_deviation, tracking_metrics
+from cert_mppi_ros.plants import make_plant
+
+
+def test_straight_line_is_tracked_with_small_error() -> None:
+    path = ReferencePath.from_waypoints(np.array([[0.0, 0.0], [80.0, 0.0]]))
+    scenario = TrackingScenario(
+        benchmark="bicycle",
+        duration=5.0,
+        extrinsic=Schedule.constant([0.6, 2.0]),
+        initial_state=np.array([0.0, 0.6, 0.0, 8.0]),  # 0.6 m to the left of the line
+        path=path,
+        speed=8.0,
+    )
+    plant = make_plant("bicycle")
+    config = default_config("bicycle", samples=200, horizon=1.0, seed=0)
+    controller = MppiController(plant, default_cost("bicycle"), config, reference=scenario_reference(scenario))
+    result = run_closed_loop(plant, scenario, controller)
+    lateral = lateral_deviation(scenario, result)
+    late = result.times >= 2.5
+    assert abs(lateral[0]) == pytest.approx(0.6)
+    assert np.sqrt(np.mean(lateral[late] ** 2)) < 0.05, lateral[late]
+    assert np.abs(result.states[late, 3] - 8.0).max() < 0.3
+    metrics = tracking_metrics(scenario, result)
+    assert metrics["controller_calls"] == 100
+    assert np.isfinite(result.controls).all()
+
+
+def test_duffing_reference_is_tracked() -> None:
+    scenario = duffing_scenario(duration=6.0)
+    plant = make_plant("duffing")
+    config = default_config("duffing", samples=200, horizon=1.0, seed=1)
+    controller = MppiController(plant, default_cost("duffing"), config, reference=scenario_reference(scenario))
+    result = run_closed_loop(plant, scenario, controller)
+    error = result.states[:, 0] - result.reference[:, 0]
+    assert np.sqrt(np.mean(error[result.times >= 2.0] ** 2)) < 0.05
+    assert np.abs(result.controls).max() <= 3.0
+
+
+def _run_cli(capsys: pytest.CaptureFixture[str], argv: list[str]) -> tuple[int, str, str]:
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_track_command_on_a_waypoint_file_with_schedules(tmp_path, capsys) -> None:  # noqa: ANN001
+    csv = tmp_path / "line.csv"
+    csv.write_text("x,y\n0,0\n20,0\n40,2\n")
+    plot = tmp_path / "track.png"
+    code, out, err = _run_cli(
+        capsys,
+        [
+            "track",
+            "--path", str(csv),
+            "--speed", "8",
+            "--friction", "0:0.9;1:0.3",
+            "--wind", "0:2;0.5:-2",
+            "--duration", "2",
+            "--model", "plant",
+            "--samples", "64",
+            "--horizon", "0.6",
+            "--no-compile",
+            "--quiet",
+            "--json",
+            "--plot", str(plot),
+        ],
+    )  # fmt: skip
+    assert code == 0, err
+    metrics = json.loads(out)
+    assert metrics["controller_calls"] == 40
+    assert 0 <= metrics["lateral_rmse_m"] < 0.5
+    assert metrics["statuses"] == {"ok": 40}
+    assert plot.stat().st_size > 10_000
+
+
+def test_track_command_duffing_text_output(capsys) -> None:  # noqa: ANN001
+    code, out, err = _run_cli(
+        capsys,
+        ["track", "--benchmark", "duffing", "--model", "nominal", "--samples", "32", "--horizon", "0.4",
+         "--duration", "1", "--amplitude", "0:0.5", "--no-compile", "--quiet"],
+    )  # fmt: skip
+    assert code == 0, err
+    assert "position RMSE" in out and "median" in out
+
+
+def test_track_command_rejects_bad_schedules(capsys) -> None:  # noqa: ANN001
+    code, _, err = _run_cli(capsys, ["track", "--friction", "0:2.0", "--model", "plant", "--quiet"])
+    assert code == 2 and "mu=2.0" in err
+    code, _, err = _run_cli(capsys, ["track", "--benchmark", "duffing", "--friction", "0:0.5", "--quiet"])
+    assert code == 2 and "bicycle" in err
+
+
+def test_bench_mppi_reports_ours_and_pytorch_mppi(capsys) -> None:  # noqa: ANN001
+    code, out, err = _run_cli(
+        capsys,
+        ["bench", "mppi", "--model", "plant", "--samples", "64", "--horizon", "0.2", "--steps", "3",
+         "--warmup", "1", "--peer-steps", "2", "--no-compile", "--json"],
+    )  # fmt: skip
+    assert code == 0, err
+    report = json.loads(out)
+    assert report["ours"]["steps"] == 3 and report["ours"]["median_ms"] > 0
+    assert report["pytorch_mppi"]["steps"] == 2
+    assert report["speedup"] == pytest.approx(report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"])
+    assert report["threads"] >= 1 and report["problem"]["rollout_steps"] == 10
