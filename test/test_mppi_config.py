@@ -50,6 +50,8 @@ def _config(**kwargs: object) -> MppiConfig:
         (dict(dtype="float16"), "dtype"),
         (dict(threads=0), "threads"),
         (dict(keep_samples=5000), "keep_samples"),
+        (dict(workers=0), "workers"),
+        (dict(samples=1500, workers=7), "multiple of workers"),
     ],
 )
 def test_invalid_parameters_are_refused(kwargs: dict, field: str) -> None:
@@ -87,7 +89,9 @@ def test_from_std_builds_a_diagonal_covariance() -> None:
     ],
 )
 def test_invalid_cost_is_refused(kwargs: dict, field: str) -> None:
-    base: dict[str, object] = dict(state_weights=(1.0, 1.0), control_weights=(1.0,), terminal_weights=(1.0, 1.0))
+    base: dict[str, object] = dict(
+        state_weights=(1.0, 1.0), control_weights=(1.0,), terminal_weights=(1.0, 1.0)
+    )
     base.update(kwargs)
     with pytest.raises(ConfigError, match=field):
         CostConfig(**base)  # type: ignore[arg-type]
@@ -107,11 +111,11 @@ def test_noise_has_the_requested_covariance() -> None:
     import torch
 
     cov = np.array([[0.5, 0.2], [0.2, 0.3]])
-    noise = GaussianNoise(cov, samples=4000, steps=25, seed=3, dtype=torch.float64, zero_first=True)
-    out = torch.empty(25, 2, 4000, dtype=torch.float64)
+    noise = GaussianNoise(cov, samples=4000, steps=25, seed=3, dtype=torch.float64, zero_first=True, blocks=2)
+    out = torch.empty(2, 25, 2, 2000, dtype=torch.float64)  # (W, H, m, M/W)
     noise.sample(out)
-    assert torch.all(out[:, :, 0] == 0)
-    draws = out[:, :, 1:].permute(0, 2, 1).reshape(-1, 2).numpy()
+    assert torch.all(out[0, :, :, 0] == 0) and not torch.all(out[1, :, :, 0] == 0)
+    draws = out[1].permute(0, 2, 1).reshape(-1, 2).numpy()
     np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.02)
     noise.reset()
     again = torch.empty_like(out)
@@ -119,3 +123,5 @@ def test_noise_has_the_requested_covariance() -> None:
     assert torch.equal(out, again)
     with pytest.raises(ConfigError, match="positive definite"):
         GaussianNoise(np.array([[1.0, 2.0], [2.0, 1.0]]), 4, 4, 0)
+    with pytest.raises(ConfigError, match="multiple"):
+        GaussianNoise(cov, 5, 4, 0, blocks=2)

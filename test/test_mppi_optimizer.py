@@ -35,7 +35,7 @@ class DoubleIntegrator:
 
     state_dim, control_dim, extrinsic_dim = 2, 1, 1
 
-    def step(self, time, state, control, extrinsic, dt):  # noqa: ANN001, ANN201
+    def step(self, time, state, control, extrinsic, dt):
         return torch.stack([state[..., 0] + DT * state[..., 1], state[..., 1] + DT * control[..., 0]], -1)
 
 
@@ -193,7 +193,7 @@ class Exploding:
 
     state_dim, control_dim, extrinsic_dim = 2, 1, 1
 
-    def derivative(self, time, state, control, extrinsic):  # noqa: ANN001, ANN201
+    def derivative(self, time, state, control, extrinsic):
         return torch.full_like(state, float("nan"))
 
 
@@ -223,10 +223,29 @@ def test_command_uses_the_reference_provider() -> None:
     assert controller.predict().shape == (controller.steps + 1, 4)
 
 
-def test_compiled_step_matches_the_eager_one() -> None:
+class LinearDuffing:
+    """x+ = x @ A^T + u @ B^T (a matrix-product model, like a Koopman predictor) on the Duffing shapes."""
+
+    state_dim, control_dim, extrinsic_dim = 2, 1, 1
+    A = torch.tensor([[1.0, 0.02], [-0.02, 0.994]])
+    B = torch.tensor([[0.0], [0.02]])
+
+    def step(self, time, state, control, extrinsic, dt):
+        return state @ self.A.T + control @ self.B.T
+
+
+@pytest.mark.parametrize("model", [make_plant("duffing"), LinearDuffing()], ids=["plant", "matmul"])
+def test_compiled_step_matches_the_eager_one(model: object) -> None:
     def commands(compile_: bool) -> np.ndarray:
-        config = default_config("duffing", samples=48, horizon=0.2, compile=compile_, seed=3)
-        controller = MppiController(make_plant("duffing"), default_cost("duffing"), config)
+        config = default_config(
+            "duffing",
+            samples=48,
+            horizon=0.2,
+            compile=compile_,
+            seed=3,
+            integrator="euler" if hasattr(model, "derivative") else "discrete",
+        )
+        controller = MppiController(model, default_cost("duffing"), config)
         x, out = np.array([0.5, 0.0]), []
         for i in range(3):
             t = 0.05 * i

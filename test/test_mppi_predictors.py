@@ -22,7 +22,7 @@ class LinearODE:
     def __init__(self, a: float, b: float) -> None:
         self.a, self.b = a, b
 
-    def derivative(self, time, state, control, extrinsic):  # noqa: ANN001, ANN201
+    def derivative(self, time, state, control, extrinsic):
         return self.a * state + self.b * control
 
 
@@ -33,7 +33,7 @@ class LinearMap:
         self.A, self.B, self.E = (torch.as_tensor(M, dtype=torch.float64) for M in (A, B, E))
         self.state_dim, self.control_dim, self.extrinsic_dim = A.shape[0], B.shape[1], E.shape[1]
 
-    def step(self, time, state, control, extrinsic, dt):  # noqa: ANN001, ANN201
+    def step(self, time, state, control, extrinsic, dt):
         return state @ self.A.T + control @ self.B.T + extrinsic @ self.E.T
 
 
@@ -42,7 +42,13 @@ def _flow_error(integrator: str, dt: float, T: float = 1.0) -> float:
     predictor = ContinuousPredictor(model, dt, integrator)
     steps = round(T / dt)
     x0 = torch.ones(1, 1, dtype=torch.float64)
-    states = rollout(predictor, 0.0, x0, torch.zeros(1, steps, 1, dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64))
+    states = rollout(
+        predictor,
+        0.0,
+        x0,
+        torch.zeros(1, steps, 1, dtype=torch.float64),
+        torch.zeros(1, 1, dtype=torch.float64),
+    )
     return abs(float(states[0, -1, 0]) - math.exp(-1.3 * T))
 
 
@@ -50,7 +56,7 @@ def _flow_error(integrator: str, dt: float, T: float = 1.0) -> float:
 def test_integrators_converge_at_their_order(integrator: str, order: int) -> None:
     coarse, fine = _flow_error(integrator, 0.1), _flow_error(integrator, 0.05)
     ratio = coarse / fine
-    assert 2 ** order * 0.8 < ratio < 2 ** order * 1.25, ratio
+    assert 2**order * 0.8 < ratio < 2**order * 1.25, ratio
 
 
 def test_discrete_predictor_matches_the_linear_recursion() -> None:
@@ -108,7 +114,9 @@ def test_zero_residual_reproduces_the_nominal_rollouts() -> None:
     residual = make_predictor(_bias_residual(0.0), 0.02)
     x0 = torch.tensor([[0.0, 0.0, 0.0, 10.0]]).repeat(4, 1)
     U = torch.randn(4, 50, 2, generator=torch.Generator().manual_seed(1)) * 0.2
-    xi = torch.tensor([[0.3, 5.0]]).repeat(4, 1)  # the residual sees the true xi; with zero weights, no effect
+    xi = torch.tensor([[0.3, 5.0]]).repeat(
+        4, 1
+    )  # the residual sees the true xi; with zero weights, no effect
     with torch.no_grad():
         a, b = rollout(nominal, 0.0, x0, U, xi), rollout(residual, 0.0, x0, U, xi)
     torch.testing.assert_close(a, b, rtol=0, atol=1e-6)

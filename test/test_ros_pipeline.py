@@ -258,7 +258,9 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
             return status_values(found[-1]).get("mode") if found else None
 
         control_step(0)
-        assert probe.spin_until(lambda: mode() == "nominal", 10, launch.check_alive), mode()
+        assert probe.spin_until(lambda: mode() == "nominal", 10, launch.check_alive), [
+            (s.message, status_values(s).get("mode")) for s in _statuses(diags, "controller")
+        ]
         bound = (
             float(status_values(status[-1][1]).get("bound", "nan"))
             if "bound" in status_values(status[-1][1])

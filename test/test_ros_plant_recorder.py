@@ -96,7 +96,7 @@ def test_lockstep_plant_matches_offline_closed_loop_and_records_a_bag(ros, tmp_p
     applied = [deserialize(m.data, m.msgtype) for m in read_bag(bag_dir, [topics.CONTROL_APPLIED])]
     assert applied[0].vector.x == 0.0 and applied[-1].vector.x == pytest.approx(COMMAND[0])
     measured = [deserialize(m.data, m.msgtype) for m in read_bag(bag_dir, [topics.ODOM_MEASURED])]
-    assert measured[10].pose.covariance[0] == pytest.approx(0.05**2)
+    assert measured[10].pose.covariance[0] == pytest.approx(0.1**2)  # koopman.training's default R
 
 
 def test_recorder_sigterm_finalizes_and_sigkill_leaves_a_readable_bag(ros, tmp_path):

@@ -9,10 +9,12 @@ Subjects (``Certificate.subject``):
     (eigenvalues at 1), so it is not ISS in any coordinates that contain them.
 ``estimator``
     the error dynamics of the steady-state lifted Kalman filter,
-    ``e+ = (I - K C) A e + [I - K C, -K] [r; v]`` (see :mod:`cert_mppi_ros.koopman.estimator`): gamma
-    bounds the l2 gain from the model residual and measurement noise to the estimation error, i.e. the
-    paper's third objective ("the map from w to the state error e = x - x_hat is ISS"). Meaningful for
-    both benchmarks; the shipped bicycle certificate is of this kind.
+    ``e+ = (I - K C) A e + [I - K C, -K] [r; v]`` (see :mod:`cert_mppi_ros.koopman.estimator`; by default
+    the filter measures the lifted state ``g(y)``, so ``C = I`` and ``v = g(y) - g(x)``): gamma bounds the
+    l2 gain from the model residual and measurement noise to the estimation error, i.e. the paper's third
+    objective ("the map from w to the state error e = x - x_hat is ISS"). Meaningful for both
+    benchmarks; the shipped bicycle certificate is of this kind. ``estimator['measurement']`` records
+    which measurement the filter uses (certificates without the field are of the 'state' kind).
 
 A certificate is computed by :func:`certify_model` (exact gamma* by the pencil method, the SDP, then a numpy
 re-verification of the SDP's P), written as JSON beside the model by :func:`write_certificate` (with the
@@ -35,11 +37,13 @@ import numpy as np
 
 from ..core.errors import ArtifactError, ConfigError
 from ..koopman.estimator import (
+    MEASUREMENTS,
     ResidualBound,
+    check_measurement,
     error_system,
     innovation_bound,
     measurement_matrix,
-    scaled_measurement_cov,
+    measurement_model,
     steady_state_filter,
 )
 from ..koopman.model import KoopmanModel, sha256_file
@@ -52,7 +56,8 @@ SUBJECTS = ("model", "estimator")
 SUBJECT_TEXT = {
     "model": "Koopman predictor z+ = A z + B u + E w (eq. 7 on (A_K, E_K)); gain from w to z",
     "estimator": "steady-state lifted Kalman filter error e+ = (I-KC)A e + [I-KC, -K][r; v]; gain from "
-    "(model residual r, measurement noise v) to estimation error e",
+    "(model residual r, measurement noise v) to estimation error e (C = I, v = g(y) - g(x) for the lifted "
+    "measurement)",
 }
 
 
@@ -71,36 +76,42 @@ def check_subject(subject: str) -> str:
 
 @dataclass(frozen=True)
 class SubjectSystem:
-    """The linear system ``x+ = A x + E w`` a certificate is about, plus the estimator data when relevant."""
+    """The linear system ``x+ = A x + E w`` a certificate is about, plus the estimator data when relevant:
+    the filter's gain (N, M), measurement kind and matrix C (M, N), and, when the gain was designed here,
+    the steady posterior covariance (N, N) and the measurement noise covariance R (M, M, scaled)."""
 
     A: np.ndarray
     E: np.ndarray
     gain: np.ndarray | None = None
     posterior_cov: np.ndarray | None = None
     measurement_cov: np.ndarray | None = None
+    measurement: str | None = None
+    measurement_matrix: np.ndarray | None = None
 
 
-def subject_system(model: KoopmanModel, subject: str, gain: np.ndarray | None = None) -> SubjectSystem:
-    """``(A, E)`` of ``subject`` for ``model``. For 'estimator' the steady-state Kalman gain is computed from
-    the model's Q and R unless ``gain`` (N, n) is given (as a stored certificate does)."""
+def subject_system(
+    model: KoopmanModel, subject: str, gain: np.ndarray | None = None, measurement: str = "lifted"
+) -> SubjectSystem:
+    """``(A, E)`` of ``subject`` for ``model``. For 'estimator' the steady-state Kalman gain of the filter
+    with this ``measurement`` ('lifted' or 'state') is designed from the model's Q and R, unless ``gain``
+    (N, M) is given (as a stored certificate does; then nothing else is computed, so this is cheap)."""
     check_subject(subject)
     if subject == "model":
         return SubjectSystem(model.A, model.E)
-    c = measurement_matrix(model)
-    r = scaled_measurement_cov(model)
+    c = measurement_matrix(model, check_measurement(measurement))
     if gain is None:
-        steady = steady_state_filter(model.A, c, model.Q, r)
-        gain, post = steady.gain, steady.posterior_cov
-    else:
-        gain = np.asarray(gain, dtype=np.float64)
-        if gain.shape != (model.lifted_dim, model.state_dim):
-            raise ArtifactError(
-                f"certificate estimator gain has shape {gain.shape}, the model needs "
-                f"{(model.lifted_dim, model.state_dim)}"
-            )
-        post = None
+        meas = measurement_model(model, measurement)
+        steady = steady_state_filter(model.A, c, model.Q, meas.R)
+        a_e, e_e = error_system(model.A, c, steady.gain)
+        return SubjectSystem(a_e, e_e, steady.gain, steady.posterior_cov, meas.R, measurement, c)
+    gain = np.asarray(gain, dtype=np.float64)
+    if gain.shape != (model.lifted_dim, c.shape[0]):
+        raise ArtifactError(
+            f"certificate estimator gain has shape {gain.shape}, the model's {measurement!r} measurement "
+            f"needs {(model.lifted_dim, c.shape[0])}"
+        )
     a_e, e_e = error_system(model.A, c, gain)
-    return SubjectSystem(a_e, e_e, gain, post, r)
+    return SubjectSystem(a_e, e_e, gain, None, None, measurement, c)
 
 
 @dataclass(frozen=True)
@@ -197,6 +208,11 @@ class Certificate:
         except (TypeError, ValueError) as exc:
             raise ArtifactError(f"certificate: malformed ({exc})") from None
         check_subject(cert.subject)
+        if cert.estimator is not None and cert.estimator.get("measurement", "state") not in MEASUREMENTS:
+            raise ArtifactError(
+                f"certificate: estimator measurement={cert.estimator.get('measurement')!r}, expected one of "
+                f"{MEASUREMENTS}"
+            )
         if cert.feasible:
             n = cert.system.get("dim")
             if cert.P is None or cert.P.shape != (n, n) or not np.isfinite(cert.P).all():
@@ -276,13 +292,16 @@ def certify_model(
     solver: str | None = None,
     formulation: str = "auto",
     created_by: str = "",
+    measurement: str = "lifted",
 ) -> Certificate:
     """Certify ``subject`` of ``model`` (module docstring). The result is not yet bound to a file: use
-    :func:`write_certificate`. A DARE failure for 'estimator' gives an infeasible certificate."""
+    :func:`write_certificate`. A DARE failure for 'estimator' gives an infeasible certificate.
+    ``measurement`` ('lifted' or 'state') selects the estimator's filter; it is ignored for 'model'."""
     check_subject(subject)
+    check_measurement(measurement)
     t0 = time.perf_counter()
     try:
-        system = subject_system(model, subject)
+        system = subject_system(model, subject, measurement=measurement)
     except ConfigError as exc:
         nan = float("nan")
         return Certificate(
@@ -305,16 +324,26 @@ def certify_model(
     )
     estimator = bound = None
     if subject == "estimator":
+        r_bar = float(model.metadata.get("residual_norm_rms", np.sqrt(max(np.trace(model.Q), 0.0))))
+        v_bar = float(np.sqrt(np.trace(system.measurement_cov)))
         estimator = {
+            "measurement": system.measurement,
             "gain": system.gain.tolist(),
             "measurement_cov_scaled": system.measurement_cov.tolist(),
-            "note": "steady-state Kalman gain from the model's Q (training residual covariance) and R",
+            "residual_rms": r_bar,
+            "noise_rms": v_bar,
+            "note": "steady-state Kalman gain from the model's Q (training residual covariance) and R "
+            + (
+                "propagated through the Jacobian of g (R_L = mean J R J^T over reference states simulated "
+                "from the model's dataset spec)"
+                if system.measurement == "lifted"
+                else "(scaled state measurement)"
+            ),
         }
         if feasible:
-            c = measurement_matrix(model)
-            r_bar = float(model.metadata.get("residual_norm_rms", np.sqrt(max(np.trace(model.Q), 0.0))))
-            v_bar = float(np.sqrt(np.trace(system.measurement_cov)))
-            rb = innovation_bound(gamma, model.A, c, np.hypot(r_bar, v_bar), P, system.posterior_cov)
+            rb = innovation_bound(
+                gamma, model.A, system.measurement_matrix, np.hypot(r_bar, v_bar), P, system.posterior_cov
+            )
             bound = asdict(rb)
     rho = float(np.max(np.abs(np.linalg.eigvals(system.A))))
     exact = dict(exact, total_time_s=time.perf_counter() - t0)
@@ -347,11 +376,14 @@ def _system_info(model: KoopmanModel, subject: str, system: SubjectSystem | None
     }
     if system is not None:
         info["input_dim"] = int(system.E.shape[1])
-    info["w"] = (
-        model.disturbance_map.describe()
-        if subject == "model"
-        else "d = [r; v]: lifted one-step model residual (N) and scaled measurement noise (n)"
-    )
+    if subject == "model":
+        info["w"] = model.disturbance_map.describe()
+    elif system is not None and system.measurement == "state":
+        info["w"] = "d = [r; v]: lifted one-step model residual (N) and scaled state measurement noise (n)"
+    else:
+        info["w"] = (
+            "d = [r; v]: lifted one-step model residual (N) and lifted measurement noise g(y) - g(x) (N)"
+        )
     return info
 
 
@@ -422,8 +454,11 @@ def verify_certificate(cert: Certificate, model: KoopmanModel, rtol: float | Non
     nan = float("nan")
     if not cert.feasible or cert.P is None or cert.gamma is None:
         return LmiCheck(False, nan, nan, nan, nan)
-    gain = None if cert.estimator is None else np.asarray(cert.estimator["gain"], dtype=np.float64)
-    system = subject_system(model, cert.subject, gain=gain)
+    gain, measurement = None, "lifted"
+    if cert.estimator is not None:
+        gain = np.asarray(cert.estimator["gain"], dtype=np.float64)
+        measurement = cert.estimator.get("measurement", "state")
+    system = subject_system(model, cert.subject, gain=gain, measurement=measurement)
     if cert.P.shape != system.A.shape:
         raise ArtifactError(f"certificate P has shape {cert.P.shape}, the model's system is {system.A.shape}")
     kwargs = {} if rtol is None else {"rtol": rtol}

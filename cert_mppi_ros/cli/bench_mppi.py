@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def _stats(ms):  # noqa: ANN001, ANN202
+def _stats(ms):
     import numpy as np
 
     ms = np.asarray(ms, dtype=float)
@@ -50,7 +50,7 @@ def _stats(ms):  # noqa: ANN001, ANN202
     }
 
 
-def _drive(command, scenario, steps: int):  # noqa: ANN001, ANN202
+def _drive(command, scenario, steps: int):
     """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz on the true plant; wall-clock ms per call."""
     import time
 
@@ -73,7 +73,7 @@ def _drive(command, scenario, steps: int):  # noqa: ANN001, ANN202
     return out
 
 
-def _peer(controller, scenario, samples: int, steps: int, warmup: int):  # noqa: ANN001, ANN202
+def _peer(controller, scenario, samples: int, steps: int, warmup: int):
     """pytorch_mppi on the same predictor and cost; returns (ms per call, version)."""
     import math
     from importlib.metadata import version
@@ -95,14 +95,14 @@ def _peer(controller, scenario, samples: int, steps: int, warmup: int):  # noqa:
     def wrap(error: torch.Tensor) -> torch.Tensor:
         return error - mask * (2 * math.pi * torch.round(error / (2 * math.pi)))
 
-    def dynamics(state, u, t):  # noqa: ANN001, ANN202
+    def dynamics(state, u, t):
         return predictor.step(ctx["times"][t], state, u, ctx["xi"])
 
-    def running_cost(state, u, t):  # noqa: ANN001, ANN202
+    def running_cost(state, u, t):
         error = wrap(state - ctx["reference"][t + 1])
         return (error * error * q).sum(-1) + (u * u * r).sum(-1)
 
-    def terminal(states, actions):  # noqa: ANN001, ANN202
+    def terminal(states, actions):
         error = wrap(states[..., -1, :] - ctx["reference"][H])
         return (error * error * qf).sum(-1)
 
@@ -123,7 +123,7 @@ def _peer(controller, scenario, samples: int, steps: int, warmup: int):  # noqa:
     reference = controller.reference
     offsets = np.arange(H + 1) * config.dt
 
-    def command(t, state, xi):  # noqa: ANN001, ANN202
+    def command(t, state, xi):
         ctx["times"] = torch.as_tensor(t + offsets[:H], dtype=dtype)
         ctx["xi"] = torch.as_tensor(xi, dtype=dtype).expand(samples, -1)
         ctx["reference"] = torch.as_tensor(reference(t, state, t + offsets), dtype=dtype)
@@ -195,7 +195,11 @@ def run(args: argparse.Namespace) -> int:
         series = {"ICODE-MPPI": ours}
         if not args.no_peer:
             series["pytorch_mppi"] = peer_ms
-        plot_bench(series, args.plot, title=f"M={config.samples}, T={config.horizon:g} s, {report['threads']} threads")
+        plot_bench(
+            series,
+            args.plot,
+            title=f"M={config.samples}, T={config.horizon:g} s, {report['threads']} threads",
+        )
         report["plot"] = args.plot
     if args.json:
         print(json.dumps(report, indent=2))

@@ -17,7 +17,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--benchmark", choices=("bicycle", "duffing"), default="bicycle")
     parser.add_argument("--path", help="waypoint CSV (columns x,y in m) instead of the double lane change")
     parser.add_argument("--speed", type=float, default=10.0, help="reference speed [m/s] (default 10)")
-    parser.add_argument("--duration", type=float, help="seconds (default 12 s, 15 s Duffing, path length / speed)")
+    parser.add_argument(
+        "--duration", type=float, help="seconds (default 12 s, 15 s Duffing, path length / speed)"
+    )
     parser.add_argument("--friction", help="friction schedule 'time:mu;time:mu', e.g. '0:0.9;5:0.3'")
     parser.add_argument("--wind", help="lateral wind schedule 'time:m/s;...', e.g. '0:3'")
     parser.add_argument("--amplitude", help="Duffing disturbance amplitude schedule 'time:a_w;...'")
@@ -34,7 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--integrator", help="euler, midpoint, split-midpoint, rk4 or discrete")
     parser.add_argument("--rate", type=float, default=20.0, help="controller rate [Hz] (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the MPPI perturbations (default 0)")
-    parser.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
+    parser.add_argument(
+        "--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)"
+    )
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: leave torch's setting)")
     parser.add_argument("--plot", help="write a PNG of the episode here")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -42,7 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def build_scenario(args: argparse.Namespace):  # noqa: ANN201 - TrackingScenario, imported lazily
+def build_scenario(args: argparse.Namespace):
     """The scenario described by the command-line arguments."""
     import numpy as np
 
@@ -103,14 +107,14 @@ def build_scenario(args: argparse.Namespace):  # noqa: ANN201 - TrackingScenario
 class _Recorder:
     """Wrap an MppiController: count the status of every step and advance a tqdm bar."""
 
-    def __init__(self, controller, bar) -> None:  # noqa: ANN001
+    def __init__(self, controller, bar) -> None:
         self.controller, self.bar = controller, bar
         self.statuses: dict[str, int] = {}
 
     def reset(self) -> None:
         self.controller.reset()
 
-    def command(self, time, state, extrinsic):  # noqa: ANN001, ANN201
+    def command(self, time, state, extrinsic):
         out = self.controller.command(time, state, extrinsic)
         status = self.controller.last_result.status
         self.statuses[status] = self.statuses.get(status, 0) + 1
@@ -135,16 +139,24 @@ def run(args: argparse.Namespace) -> int:
     plant = make_plant(args.benchmark)
     model = load_named_model(args.model, args.benchmark, args.model_file)
     overrides: dict[str, object] = dict(
-        samples=args.samples, horizon=args.horizon, seed=args.seed, compile=not args.no_compile, threads=args.threads
+        samples=args.samples,
+        horizon=args.horizon,
+        seed=args.seed,
+        compile=not args.no_compile,
+        threads=args.threads,
     )
     if args.temperature is not None:
         overrides["temperature"] = args.temperature
     if args.integrator is not None:
         overrides["integrator"] = args.integrator
     config = default_config(args.benchmark, **overrides)
-    controller = MppiController(model, default_cost(args.benchmark), config, reference=scenario_reference(scenario))
+    controller = MppiController(
+        model, default_cost(args.benchmark), config, reference=scenario_reference(scenario)
+    )
     calls = math.ceil(scenario.duration * args.rate)
-    with tqdm(total=calls, desc=f"track {scenario.name}", unit="step", disable=args.quiet, leave=False) as bar:
+    with tqdm(
+        total=calls, desc=f"track {scenario.name}", unit="step", disable=args.quiet, leave=False
+    ) as bar:
         recorder = _Recorder(controller, bar)
         result = run_closed_loop(plant, scenario, recorder, control_rate=args.rate)
     metrics = tracking_metrics(scenario, result)

@@ -60,6 +60,10 @@ class MppiConfig:
     dtype : 'float32' (fast) or 'float64' of the rollouts.
     compile : fuse the rollout step with ``torch.compile`` (needs a C++ compiler; seconds at construction).
     threads : torch intra-op threads to set at construction (process-wide), or None to leave them.
+    workers : rollout processes W >= 1; M must be a multiple of W. W = 1 rolls out in the calling process;
+        W > 1 splits the rollouts into W column blocks run by W worker processes (one torch thread each) on
+        shared memory: one message per control step and worker, no OpenMP barrier per kernel. The same
+        seed gives the same commands for the same W.
     keep_samples : how many sampled state trajectories to keep for inspection (0..M; -1 = all).
     """
 
@@ -79,10 +83,15 @@ class MppiConfig:
     dtype: str = "float32"
     compile: bool = False
     threads: int | None = None
+    workers: int = 1
     keep_samples: int = -1
 
     def __post_init__(self) -> None:
-        if isinstance(self.samples, bool) or not isinstance(self.samples, int | np.integer) or self.samples < 1:
+        if (
+            isinstance(self.samples, bool)
+            or not isinstance(self.samples, int | np.integer)
+            or self.samples < 1
+        ):
             raise ConfigError(f"samples={self.samples!r} must be an integer M >= 1")
         for name in ("horizon", "dt", "temperature"):
             value = getattr(self, name)
@@ -137,6 +146,11 @@ class MppiConfig:
             raise ConfigError(f"dtype={self.dtype!r} is unknown; expected one of {DTYPES}")
         if self.threads is not None and (not isinstance(self.threads, int | np.integer) or self.threads < 1):
             raise ConfigError(f"threads={self.threads!r} must be None or an integer >= 1")
+        workers = self.workers
+        if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
+            raise ConfigError(f"workers={workers!r} must be an integer >= 1")
+        if self.samples % workers:
+            raise ConfigError(f"samples={self.samples} must be a multiple of workers={workers}")
         if not isinstance(self.seed, int | np.integer) or isinstance(self.seed, bool):
             raise ConfigError(f"seed={self.seed!r} must be an integer")
         keep = self.keep_samples
@@ -149,6 +163,7 @@ class MppiConfig:
         object.__setattr__(self, "rate_limit", rate)
         object.__setattr__(self, "safe_command", safe)
         object.__setattr__(self, "smoothing_window", int(window))
+        object.__setattr__(self, "workers", int(workers))
         object.__setattr__(self, "keep_samples", int(self.samples if keep == -1 else keep))
 
     @property
@@ -203,7 +218,11 @@ class CostConfig:
         angles = tuple(int(i) for i in self.angle_states)
         if any(i < 0 or i >= n for i in angles):
             raise ConfigError(f"angle_states={list(angles)} must index the {n} states")
-        ref = None if self.control_reference is None else _vector("control_reference", self.control_reference, len(r))
+        ref = (
+            None
+            if self.control_reference is None
+            else _vector("control_reference", self.control_reference, len(r))
+        )
         if not (math.isfinite(self.perturbation_weight) and self.perturbation_weight >= 0):
             raise ConfigError(f"perturbation_weight={self.perturbation_weight!r} must be finite and >= 0")
         object.__setattr__(self, "state_weights", q)
@@ -217,23 +236,26 @@ class CostConfig:
 def default_config(benchmark: str, **overrides: object) -> MppiConfig:
     """The controller settings used by ``cert-mppi track`` and ``bench mppi`` for ``benchmark``.
 
-    Bicycle: Sigma_u = diag(0.08 rad, 1.0 m/s^2)^2, steering within +-0.5 rad at <= 0.8 rad/s, acceleration
+    Bicycle: Sigma_u = diag(0.05 rad, 1.0 m/s^2)^2, steering within +-0.5 rad at <= 0.8 rad/s, acceleration
     within [-4, 3] m/s^2 at <= 8 m/s^3, lambda_T = 0.05. Duffing: Sigma_u = 1.0^2, |u| <= 3, lambda_T = 0.05.
-    Both: M = 1500, T = 2 s, dt = 0.02 s, Euler-split rollouts, float32. ``overrides`` replace any field.
+    Both: M = 1500, T = 2 s, dt = 0.02 s, Euler rollouts, float32, eager. ``overrides`` replace any field
+    (``noise_std=(...)`` for a diagonal Sigma_u, or ``noise_covariance``).
     """
     from ..plants import make_plant
 
     plant = make_plant(benchmark)
     if benchmark == "bicycle":
         base: dict[str, object] = dict(
-            noise_std=(0.08, 1.0),
+            noise_std=(0.05, 1.0),
             rate_limit=(0.8, 8.0),
             temperature=0.05,
             integrator="euler",
         )
     else:
         base = dict(noise_std=(1.0,), rate_limit=None, temperature=0.05, integrator="euler")
-    base.update(control_low=tuple(plant.control_low.tolist()), control_high=tuple(plant.control_high.tolist()))
+    base.update(
+        control_low=tuple(plant.control_low.tolist()), control_high=tuple(plant.control_high.tolist())
+    )
     base.update(overrides)
     if "noise_covariance" in base:
         base.pop("noise_std", None)

@@ -60,7 +60,9 @@ class ControlCritic:
     def __init__(self, cost: CostConfig, dt: float, dtype: torch.dtype) -> None:
         self.weights = (torch.tensor(cost.control_weights, dtype=dtype) * dt)[:, None]
         self.reference = (
-            None if cost.control_reference is None else torch.tensor(cost.control_reference, dtype=dtype)[:, None]
+            None
+            if cost.control_reference is None
+            else torch.tensor(cost.control_reference, dtype=dtype)[:, None]
         )
 
     def __call__(self, cost: torch.Tensor, control: torch.Tensor) -> torch.Tensor:

@@ -20,7 +20,11 @@ def compute_stats(compute_ms: np.ndarray) -> dict[str, float]:
     """Median, 95th percentile, mean and maximum of per-call compute times [ms]."""
     ms = np.asarray(compute_ms, dtype=float)
     if ms.size == 0:
-        return {"compute_ms_median": float("nan"), "compute_ms_p95": float("nan"), "compute_ms_max": float("nan")}
+        return {
+            "compute_ms_median": float("nan"),
+            "compute_ms_p95": float("nan"),
+            "compute_ms_max": float("nan"),
+        }
     return {
         "compute_ms_median": float(np.median(ms)),
         "compute_ms_p95": float(np.percentile(ms, 95)),

@@ -1,7 +1,7 @@
 r"""Seeded Gaussian control perturbations ``du ~ N(0, Sigma_u)`` (eq. 8), drawn into a preallocated buffer.
 
-The buffer is time-major and column-wise, (H, m, M), so the rollout step ``k`` reads one contiguous (m, M)
-slab (one column per rollout). A diagonal ``Sigma_u`` is applied as an element-wise scale; a full one
+The buffer is (W, H, m, M/W): W blocks of rollouts (one per worker), time-major and column-wise inside a
+block, so the rollout step ``k`` of a block reads one contiguous (m, M/W) slab (one column per rollout). A diagonal ``Sigma_u`` is applied as an element-wise scale; a full one
 through its Cholesky factor ``L`` (``du = L z`` with ``z ~ N(0, I)``).
 """
 
@@ -22,7 +22,8 @@ class GaussianNoise:
     samples, steps : M and H of the buffer
     seed : generator seed
     dtype : torch dtype of the draws
-    zero_first : keep sample 0 at zero (the warm-started nominal sequence is then rollout 0)
+    zero_first : keep sample 0 (block 0, column 0) at zero (the warm-started nominal sequence is rollout 0)
+    blocks : number W of rollout blocks (M must be a multiple)
     """
 
     def __init__(
@@ -33,6 +34,7 @@ class GaussianNoise:
         seed: int,
         dtype: torch.dtype = torch.float32,
         zero_first: bool = True,
+        blocks: int = 1,
     ) -> None:
         cov = np.asarray(covariance, dtype=float)
         m = cov.shape[0]
@@ -51,19 +53,22 @@ class GaussianNoise:
         self.chol = torch.as_tensor(chol, dtype=dtype)
         self.inverse = torch.as_tensor(np.linalg.inv(cov), dtype=dtype)
         self.generator = torch.Generator().manual_seed(self.seed)
-        self._standard = torch.empty(self.steps, m, self.samples, dtype=dtype)
+        if blocks < 1 or self.samples % blocks:
+            raise ConfigError(f"samples={samples} must be a multiple of blocks={blocks}")
+        self.blocks = int(blocks)
+        self._standard = torch.empty(self.blocks, self.steps, m, self.samples // self.blocks, dtype=dtype)
 
     def reset(self) -> None:
         """Restart the generator from ``seed``."""
         self.generator.manual_seed(self.seed)
 
     def sample(self, out: torch.Tensor) -> torch.Tensor:
-        """Fill ``out`` (H, m, M) with fresh perturbations and return it."""
+        """Fill ``out`` (W, H, m, M/W) with fresh perturbations and return it."""
         torch.randn(self._standard.shape, generator=self.generator, dtype=self.dtype, out=self._standard)
         if self.diagonal:
             torch.mul(self._standard, self.std, out=out)
         else:
             torch.matmul(self.chol, self._standard, out=out)
         if self.zero_first:
-            out[:, :, 0].zero_()
+            out[0, :, :, 0].zero_()
         return out

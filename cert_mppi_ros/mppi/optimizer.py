@@ -25,8 +25,7 @@ status ``'diverged'``. Commands are never NaN.
 from __future__ import annotations
 
 import math
-import time as wallclock
-from collections.abc import Callable
+import weakref
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -36,15 +35,30 @@ import torch
 from ..core.arrays import check_shape
 from ..core.errors import ConfigError, ShapeError
 from .config import CostConfig, MppiConfig
-from .critics import ControlCritic, PerturbationCritic, TerminalCritic, TrackingCritic
+from .critics import PerturbationCritic
 from .noise import GaussianNoise
-from .predictors import Predictor, make_predictor, rollout
+from .predictors import make_predictor, rollout
+from .rollouts import RolloutBlock, SharedBuffers, WorkerPool, evaluate_rollouts, make_step
 
 STATUS_OK = "ok"
 STATUS_NONFINITE_INPUT = "nonfinite_input"
 STATUS_DIVERGED = "diverged"
+STATUS_WORKER_FAILED = "worker_failed"
 
-StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+__all__ = [
+    "STATUS_DIVERGED",
+    "STATUS_NONFINITE_INPUT",
+    "STATUS_OK",
+    "STATUS_WORKER_FAILED",
+    "MppiController",
+    "MppiResult",
+    "ReferenceProvider",
+    "evaluate_rollouts",
+    "make_step",
+    "mppi_update",
+    "mppi_weights",
+    "savgol_matrix",
+]
 
 
 class ReferenceProvider(Protocol):
@@ -82,81 +96,6 @@ class MppiResult:
         return self.status == STATUS_OK
 
 
-def make_step(
-    predictor: Predictor,
-    tracking: TrackingCritic,
-    control_cost: ControlCritic,
-    low: torch.Tensor,
-    high: torch.Tensor,
-    rate_step: torch.Tensor | None,
-    keep: int,
-) -> StepFn:
-    """The fused rollout step ``(t, x, u_prev, proposal, r_next, cost, xi, u_out, x_out) -> (x_next, u)``.
-
-    ``u = sat(proposal)`` (box and, if ``rate_step`` is given, ``|u - u_prev| <= rate_step``);
-    ``x_next = predictor.step(t, x, u, xi)``; ``cost += dt ||x_next - r_next||_Q^2 + dt ||u||_R^2`` in
-    place; ``u`` is written to ``u_out`` and the first ``keep`` columns of ``x_next`` to ``x_out``.
-    Column layout (one column per rollout): x (n, M), u_prev, proposal and u_out (m, M), xi (k, M),
-    x_out (n, keep), r_next (n,), cost (M,), t a 0-d tensor; ``low``, ``high``, ``rate_step`` are (m, 1).
-    The predictor itself sees the usual (M, .) batches as transposed views. Options are resolved here, so
-    the returned function has no branches (and compiles to one graph whose kernels write the buffers).
-    """
-
-    def saturate(previous: torch.Tensor, proposal: torch.Tensor) -> torch.Tensor:
-        if rate_step is None:
-            return torch.minimum(torch.maximum(proposal, low), high)
-        lower = torch.maximum(previous - rate_step, low)
-        upper = torch.minimum(previous + rate_step, high)
-        return torch.minimum(torch.maximum(proposal, lower), upper)
-
-    def step(time, state, previous, proposal, reference, cost, extrinsic, control_out, state_out):  # type: ignore[no-untyped-def]
-        control = saturate(previous, proposal)
-        state = predictor.step(time, state.T, control.T, extrinsic.T).T
-        cost.copy_(control_cost(tracking(cost, state, reference), control))
-        control_out.copy_(control)
-        if keep:
-            state_out.copy_(state[:, :keep])
-        return state, control
-
-    return step
-
-
-def evaluate_rollouts(
-    step: StepFn,
-    times: torch.Tensor,
-    state0: torch.Tensor,
-    previous: torch.Tensor,
-    proposals: torch.Tensor,
-    reference: torch.Tensor,
-    extrinsic: torch.Tensor,
-    cost: torch.Tensor,
-    controls_out: torch.Tensor,
-    states_out: torch.Tensor,
-) -> torch.Tensor:
-    """Roll M proposals out and accumulate the running cost (8) into ``cost``.
-
-    Parameters
-    ----------
-    step : from :func:`make_step`
-    times : (H,) rollout times [s]; state0 : (n, M); previous : (m, M) last applied command
-    proposals : (H, m, M) ``U_nom + du`` before saturation; reference : (H+1, n); extrinsic : (k, M)
-    cost : (M,) zeros on entry, running costs on return; controls_out : (H, m, M) receives the saturated
-    controls; states_out : (H+1, n, K) receives the first K rollouts' states (K may be 0)
-
-    Returns
-    -------
-    final states (n, M).
-    """
-    keep = states_out.shape[2]
-    state, control = state0, previous
-    states_out[0].copy_(state0[:, :keep])
-    for k in range(proposals.shape[0]):
-        state, control = step(
-            times[k], state, control, proposals[k], reference[k + 1], cost, extrinsic, controls_out[k], states_out[k + 1]
-        )
-    return state
-
-
 def mppi_weights(costs: torch.Tensor, temperature: float) -> tuple[torch.Tensor, float, float, float]:
     """Normalized weights ``exp(-(J - min J) / lambda_T)`` (M,) of eq. (9), non-finite costs weighted 0.
 
@@ -177,7 +116,10 @@ def mppi_weights(costs: torch.Tensor, temperature: float) -> tuple[torch.Tensor,
 
 
 def mppi_update(weights: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-    """``U* = sum_m w_m u^(m)`` (H, m) from weights (M,) and saturated controls (H, m, M) (eq. 9)."""
+    """``U* = sum_m w_m u^(m)`` (H, m) from weights (M,) and saturated controls (H, m, M) (eq. 9), or
+    from weights (W, B) and controls in blocks (W, H, m, B)."""
+    if controls.dim() == 4:
+        return torch.einsum("whcb,wb->hc", controls, weights)
     return controls @ weights
 
 
@@ -216,10 +158,14 @@ class MppiController:
     config : sampler settings; validated at construction
     reference : provider of the horizon reference for :meth:`command` (not needed by :meth:`solve`)
 
+    With ``config.workers > 1`` the rollouts run in worker processes; call :meth:`close` (or use the
+    controller as a context manager) to stop them early; they also stop with the controller or the process.
+
     Raises
     ------
     ConfigError
-        if the model's dimensions disagree with the cost or the limits, or ``compile=True`` fails.
+        if the model's dimensions disagree with the cost or the limits, ``compile=True`` fails, or the
+        workers cannot start.
     """
 
     def __init__(
@@ -236,67 +182,50 @@ class MppiController:
         self.config = config
         self.cost_config = cost
         self.reference = reference
-        self.predictor = make_predictor(model, config.dt, config.integrator)
-        n, m, k = self.predictor.state_dim, self.predictor.control_dim, self.predictor.extrinsic_dim
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
+        dtype = torch.float32 if config.dtype == "float32" else torch.float64
+        self.dtype = dtype
+        predictor = make_predictor(model, config.dt, config.integrator)
+        n, m, k = predictor.state_dim, predictor.control_dim, predictor.extrinsic_dim
         if m != config.control_dim:
             raise ConfigError(f"model has {m} controls but the config's limits have {config.control_dim}")
         if len(cost.state_weights) != n:
             raise ConfigError(f"model has {n} states but cost.state_weights has {len(cost.state_weights)}")
         if len(cost.control_weights) != m:
             raise ConfigError(f"model has {m} controls but cost.control_weights has {len(cost.control_weights)}")
+        self.predictor = predictor
         self.state_dim, self.control_dim, self.extrinsic_dim = n, m, k
-        if config.threads is not None:
-            torch.set_num_threads(config.threads)
-        dtype = torch.float32 if config.dtype == "float32" else torch.float64
-        self.dtype = dtype
         M, H, dt = config.samples, config.steps, config.dt
         self.steps = H
         self._low = torch.tensor(config.control_low, dtype=dtype)
         self._high = torch.tensor(config.control_high, dtype=dtype)
         self._safe = np.asarray(config.safe_command, dtype=float)
-        rate = None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype) * dt
-        self._rate_step = rate
+        self._rate_step = None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype) * dt
+        W = config.workers
         self.noise = GaussianNoise(
-            np.asarray(config.noise_covariance), M, H, config.seed, dtype, zero_first=config.include_nominal
+            np.asarray(config.noise_covariance), M, H, config.seed, dtype, zero_first=config.include_nominal, blocks=W
         )
-        self._tracking = TrackingCritic(cost, dt, dtype)
-        self._control_cost = ControlCritic(cost, dt, dtype)
-        self._terminal = TerminalCritic(cost, dtype)
         self._perturbation = (
             PerturbationCritic(cost.perturbation_weight, config.temperature, self.noise.inverse)
             if cost.perturbation_weight > 0
             else None
         )
         self._smoother = (
-            torch.as_tensor(savgol_matrix(H, config.smoothing_window), dtype=dtype)
-            if config.smoothing_window
-            else None
+            torch.as_tensor(savgol_matrix(H, config.smoothing_window), dtype=dtype) if config.smoothing_window else None
         )
-        # Preallocated buffers: time-major and column-wise (one column per rollout), so step k reads
-        # contiguous (m, M) slabs and each state component is a contiguous row.
-        self._noise_buf = torch.empty(H, m, M, dtype=dtype)
-        self._proposals = torch.empty(H, m, M, dtype=dtype)
-        self._controls = torch.empty(H, m, M, dtype=dtype)
-        self._states = torch.empty(H + 1, n, config.keep_samples, dtype=dtype)
-        self._state0 = torch.empty(n, M, dtype=dtype)
-        self._previous = torch.empty(m, M, dtype=dtype)
-        self._extrinsic = torch.empty(k, M, dtype=dtype)
-        self._reference = torch.empty(H + 1, n, dtype=dtype)
-        self._times = torch.empty(H, dtype=dtype)
-        self._costs = torch.zeros(M, dtype=dtype)
+        self.buffers = SharedBuffers.allocate((n, m, k), config, dtype)
+        self._noise_buf = torch.empty_like(self.buffers.proposals)
         self._offsets = torch.arange(H, dtype=torch.float64) * dt
-        self._step = make_step(
-            self.predictor,
-            self._tracking,
-            self._control_cost,
-            self._low[:, None],
-            self._high[:, None],
-            None if rate is None else rate[:, None],
-            config.keep_samples,
-        )
-        self._compiled = False
-        if config.compile:
-            self._compile()
+        self._pool: WorkerPool | None = None
+        self._block: RolloutBlock | None = None
+        self.worker_error: str | None = None
+        if W == 1:
+            self._block = RolloutBlock(model, cost, config, self.buffers, 0)
+        else:
+            self.buffers.share_memory_()
+            self._pool = WorkerPool(model, cost, config, self.buffers)
+            self._finalizer = weakref.finalize(self, WorkerPool.close, self._pool)
         self.reset()
 
     # ----------------------------------------------------------------------------------------- state
@@ -310,6 +239,23 @@ class MppiController:
         self.last_state: np.ndarray | None = None
         self.last_extrinsic: np.ndarray | None = None
         self.noise.reset()
+
+    def close(self) -> None:
+        """Stop the worker processes, if any (idempotent); the controller cannot solve afterwards."""
+        if self._pool is not None:
+            self._finalizer()
+            self.worker_error = "controller closed"
+
+    def __enter__(self) -> MppiController:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the rollout step runs compiled (in the workers too)."""
+        return self.config.compile and (self._block is None or self._block.compiled)
 
     def _check_command(self, command: np.ndarray) -> np.ndarray:
         command = np.asarray(command, dtype=float).reshape(-1)
@@ -330,75 +276,6 @@ class MppiController:
             self.nominal[:-shift] = self.nominal[shift:].clone()
         self.nominal[self.steps - shift :] = tail
 
-    # ------------------------------------------------------------------------------------ compilation
-    def _compile(self) -> None:
-        """Trace the rollout step to one ATen graph and compile it with Inductor (weights frozen).
-
-        ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the step is always called
-        with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call, 5 ms per
-        control step) buy nothing. Freezing folds the network weights into prepacked constants (the
-        largest single gain on CPU); the exp-based tanh is several times faster than Inductor's
-        vectorized one. The compiled step is checked against the eager one before it is used.
-        """
-        try:
-            import torch._inductor.config as inductor_config
-            from torch._inductor import compile as inductor_compile
-            from torch.fx.experimental.proxy_tensor import make_fx
-
-            args = self._dummy_step_args()
-            with torch.no_grad():
-                self._step(*[a.clone() for a in args])  # eager first: lets models fill lazy caches
-                graph = make_fx(self._step)(*[a.clone() for a in args])
-                options = {"cpp.use_decompose_tanh": True, "freezing": True}
-                with inductor_config.patch(options):
-                    compiled = inductor_compile(graph, [a.clone() for a in args])
-                eager_args, compiled_args = [a.clone() for a in args], [a.clone() for a in args]
-                expected = self._step(*eager_args)
-                got = compiled(*compiled_args)
-        except Exception as exc:  # noqa: BLE001 - any tracing or backend failure becomes one clear error
-            first_line = str(exc).splitlines()[0] if str(exc) else ""
-            raise ConfigError(
-                f"compile=True failed ({type(exc).__name__}: {first_line}); the model must be traceable by "
-                "make_fx and torch._inductor needs a C++ compiler; use compile=False"
-            ) from exc
-        tolerance = 1e-3 if self.dtype == torch.float32 else 1e-8
-        pairs = [*zip(expected, got, strict=True), (eager_args[5], compiled_args[5]), (eager_args[7], compiled_args[7])]
-        for want, have in pairs:
-            if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
-                raise ConfigError(
-                    f"compile=True: the compiled rollout step differs from the eager one by "
-                    f"{float((want - have).abs().max()):.3g}; use compile=False"
-                )
-        self._step = compiled
-        self._compiled = True
-
-    def _dummy_step_args(self) -> tuple[torch.Tensor, ...]:
-        M, n, m, k = self.config.samples, self.state_dim, self.control_dim, self.extrinsic_dim
-        t = self._times[0]
-        t.zero_()
-        return (
-            t,
-            torch.zeros(n, M, dtype=self.dtype),
-            torch.zeros(m, M, dtype=self.dtype),
-            self._proposals[0].zero_(),
-            self._reference[1].zero_(),
-            self._costs,
-            torch.zeros(k, M, dtype=self.dtype)
-            + torch.as_tensor(self._midpoint_extrinsic(), dtype=self.dtype)[:, None],
-            self._controls[0],
-            self._states[1],
-        )
-
-    def _midpoint_extrinsic(self) -> np.ndarray:
-        model = getattr(self.predictor, "model", None)
-        low, high = getattr(model, "extrinsic_low", None), getattr(model, "extrinsic_high", None)
-        plant = getattr(model, "plant", None)
-        if low is None and plant is not None:
-            low, high = getattr(plant, "extrinsic_low", None), getattr(plant, "extrinsic_high", None)
-        if low is None:
-            return np.zeros(self.extrinsic_dim)
-        return 0.5 * (np.asarray(low, dtype=float) + np.asarray(high, dtype=float))
-
     # --------------------------------------------------------------------------------------- control
     def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
         """Control (m,) to hold from ``time`` [s] for state (n,) and measured xi (k,); uses the reference
@@ -416,7 +293,7 @@ class MppiController:
     def solve(self, time: float, state: np.ndarray, extrinsic: np.ndarray, reference: np.ndarray) -> MppiResult:
         """One MPPI step at ``time`` [s] for state (n,), extrinsic (k,) and reference (H+1, n) at
         ``time + k dt``. Shapes are checked (ShapeError); non-finite values give the safe command."""
-        n, m, k, H = self.state_dim, self.control_dim, self.extrinsic_dim, self.steps
+        n, k, H = self.state_dim, self.extrinsic_dim, self.steps
         state = check_shape("state", np.asarray(state, dtype=float).reshape(-1), (n,))
         extrinsic = check_shape("extrinsic", np.asarray(extrinsic, dtype=float).reshape(-1), (k,))
         reference = check_shape("reference", np.asarray(reference, dtype=float), (H + 1, n))
@@ -429,37 +306,35 @@ class MppiController:
         )
         if not finite:
             return self._fallback(time, STATUS_NONFINITE_INPUT, reference)
+        if self.worker_error is not None:
+            return self._fallback(time, STATUS_WORKER_FAILED, reference)
         self._shift(time)
+        b = self.buffers
         # no_grad, not inference_mode: the buffers and results stay ordinary tensors callers may modify.
         with torch.no_grad():
-            self._state0.copy_(torch.as_tensor(state, dtype=self.dtype)[:, None])
-            self._extrinsic.copy_(torch.as_tensor(extrinsic, dtype=self.dtype)[:, None])
-            self._previous.copy_(torch.as_tensor(self.previous_command, dtype=self.dtype)[:, None])
-            self._reference.copy_(torch.as_tensor(reference, dtype=self.dtype))
-            self._times.copy_(self._offsets + time)
+            b.state0.copy_(torch.as_tensor(state, dtype=self.dtype))
+            b.extrinsic.copy_(torch.as_tensor(extrinsic, dtype=self.dtype))
+            b.previous.copy_(torch.as_tensor(self.previous_command, dtype=self.dtype))
+            b.reference.copy_(torch.as_tensor(reference, dtype=self.dtype))
+            b.times.copy_(self._offsets + time)
             self.noise.sample(self._noise_buf)
-            torch.add(self.nominal[:, :, None], self._noise_buf, out=self._proposals)
-            self._costs.zero_()
-            final = evaluate_rollouts(
-                self._step,
-                self._times,
-                self._state0,
-                self._previous,
-                self._proposals,
-                self._reference,
-                self._extrinsic,
-                self._costs,
-                self._controls,
-                self._states,
-            )
-            costs = self._terminal(self._costs, final, self._reference[H])
+            torch.add(self.nominal[None, :, :, None], self._noise_buf, out=b.proposals)
+            if self._block is not None:
+                self._block.run()
+            else:
+                assert self._pool is not None
+                error = self._pool.run(timeout=max(1.0, 50 * self.config.horizon))
+                if error is not None:
+                    self.worker_error = error
+                    return self._fallback(time, STATUS_WORKER_FAILED, reference)
+            costs = b.costs.reshape(-1)
             if self._perturbation is not None:
-                costs = self._perturbation(costs, self.nominal, self._controls - self.nominal[:, :, None])
+                costs = self._perturbation(costs, self.nominal, self._sampled_controls() - self.nominal[:, :, None])
             weights, variance, best, effective = mppi_weights(costs, self.config.temperature)
             if effective == 0.0:
                 self.last_state, self.last_extrinsic = state, extrinsic
                 return self._fallback(time, STATUS_DIVERGED, reference, costs, weights)
-            optimal = mppi_update(weights, self._controls)
+            optimal = mppi_update(weights.reshape(b.costs.shape), b.controls)
             if self._smoother is not None:
                 optimal = torch.minimum(torch.maximum(self._smoother @ optimal, self._low), self._high)
                 if self._rate_step is not None:
@@ -482,12 +357,26 @@ class MppiController:
             optimal_controls=self.nominal.clone(),
             costs=costs,
             weights=weights,
-            sampled_controls=self._controls.permute(2, 0, 1),
-            sampled_states=self._states.permute(2, 0, 1),
-            reference=self._reference,
+            sampled_controls=self._sampled_controls().permute(2, 0, 1),
+            sampled_states=self._sampled_states(),
+            reference=b.reference,
         )
         self.last_result = result
         return result
+
+    def _sampled_controls(self) -> torch.Tensor:
+        """Saturated controls (H, m, M) (a view with one block, a copy with several)."""
+        controls = self.buffers.controls  # (W, H, m, B)
+        if controls.shape[0] == 1:
+            return controls[0]
+        return controls.permute(1, 2, 0, 3).reshape(self.steps, self.control_dim, -1)
+
+    def _sampled_states(self) -> torch.Tensor:
+        """The kept sampled states (K, H+1, n)."""
+        states = self.buffers.states  # (W, H+1, n, Kb)
+        if states.shape[0] == 1:
+            return states[0].permute(2, 0, 1)
+        return states.permute(0, 3, 1, 2).reshape(-1, self.steps + 1, self.state_dim)[: self.config.keep_samples]
 
     def _fallback(
         self,
@@ -512,8 +401,8 @@ class MppiController:
             optimal_controls=self.nominal.clone(),
             costs=costs if costs is not None else torch.full((M,), math.inf, dtype=self.dtype),
             weights=weights if weights is not None else torch.zeros(M, dtype=self.dtype),
-            sampled_controls=self._controls.permute(2, 0, 1),
-            sampled_states=self._states.permute(2, 0, 1),
+            sampled_controls=self._sampled_controls().permute(2, 0, 1),
+            sampled_states=self._sampled_states(),
             reference=torch.as_tensor(reference, dtype=self.dtype),
         )
         self.last_result = result
@@ -537,10 +426,3 @@ class MppiController:
                 torch.as_tensor(self.last_extrinsic, dtype=self.dtype)[None],
             )
         return states[0]
-
-
-def time_call(controller: MppiController, time: float, state: np.ndarray, extrinsic: np.ndarray) -> float:
-    """Wall-clock milliseconds of one :meth:`MppiController.command` call (for benchmarks)."""
-    start = wallclock.perf_counter()
-    controller.command(time, state, extrinsic)
-    return (wallclock.perf_counter() - start) * 1e3

@@ -74,7 +74,8 @@ class ContinuousPredictor:
                 f"{tuple(i for i in INTEGRATORS if i != 'discrete')}"
             )
         if integrator == "split-midpoint" and not (
-            callable(getattr(model, "nominal_derivative", None)) and callable(getattr(model, "residual", None))
+            callable(getattr(model, "nominal_derivative", None))
+            and callable(getattr(model, "residual", None))
         ):
             raise ConfigError(
                 f"integrator='split-midpoint' needs nominal_derivative() and residual(); "
@@ -138,9 +139,7 @@ class FixedExtrinsic:
         self.state_dim, self.control_dim, self.extrinsic_dim = _dims(model)
         value = torch.as_tensor(extrinsic, dtype=torch.float64).reshape(-1)
         if value.shape != (self.extrinsic_dim,) or not bool(torch.isfinite(value).all()):
-            raise ShapeError(
-                f"extrinsic: expected {self.extrinsic_dim} finite values, got {value.tolist()}"
-            )
+            raise ShapeError(f"extrinsic: expected {self.extrinsic_dim} finite values, got {value.tolist()}")
         self.extrinsic = value
         self._cache: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
         # Forward only what the inner model implements, so make_predictor picks the right adapter.
@@ -198,7 +197,9 @@ def rollout(
     """
     batch, steps = controls.shape[0], controls.shape[1]
     if state0.shape != (batch, predictor.state_dim):
-        raise ShapeError(f"state0: expected shape ({batch}, {predictor.state_dim}), got {tuple(state0.shape)}")
+        raise ShapeError(
+            f"state0: expected shape ({batch}, {predictor.state_dim}), got {tuple(state0.shape)}"
+        )
     if controls.shape[2] != predictor.control_dim:
         raise ShapeError(
             f"controls: expected shape ({batch}, H, {predictor.control_dim}), got {tuple(controls.shape)}"

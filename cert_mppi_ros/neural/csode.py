@@ -10,9 +10,10 @@ a ``tanh`` MLP and ``s`` the extrinsic features (xi enters the sub-network direc
 ``m_theta(0, s)`` makes ``Phi_theta(0, xi) = 0``, which the sector condition needs at ``z = 0``.
 
 Assumption 1 (sector): ``Phi_theta(z, xi)^T [z - Phi_theta(z, xi) / kappa] >= 0`` for all (z, xi). Training adds
-the penalty ``mean(relu(-sigma)^2)`` of the sector margin ``sigma = Phi^T (z - Phi / kappa)`` over the predicted
-latent states and uniform samples of the state/xi box; after training, :func:`sector_check` reports the worst
-violation on held-out data and on a dense box sample. The LMI Omega of eq. (4) is solved by
+the scale-free hinge penalty ``mean(relu(-sigma / (||z||^2 + 1e-3)))`` of the sector margin
+``sigma = Phi^T (z - Phi / kappa)`` over the predicted latent states and uniform samples of the state/xi box
+(sigma is quadratic in z, so a squared hinge on sigma itself is too weak to remove small violations); after
+training, :func:`sector_check` reports the worst violation on held-out data and on a dense box sample. The LMI Omega of eq. (4) is solved by
 :func:`~cert_mppi_ros.neural.lmi.solve_omega` from ``A_theta`` and ``kappa``.
 
 An optional ``omega`` penalty (weight 0 in the shipped configurations unless stated) pushes ``A_theta``
@@ -33,6 +34,8 @@ from ..core.errors import ConfigError
 from .bundle import mlp
 from .latent import LatentODE
 from .rollout import Windows
+
+SECTOR_EPS = 1e-3  # [latent units^2] regularizes the relative sector margin near z = 0
 
 
 class CSODE(LatentODE):
@@ -93,7 +96,8 @@ class CSODE(LatentODE):
         return omega_matrix(self.A, torch.eye(self.latent_dim), torch.exp(self.log_lambda), self.kappa)
 
     def structure_terms(self, latent: torch.Tensor, s: torch.Tensor) -> dict[str, torch.Tensor]:
-        sector = torch.relu(-self.sector_margin(latent, s)).square().mean()
+        relative = self.sector_margin(latent, s) / (latent.square().sum(-1) + SECTOR_EPS)
+        sector = torch.relu(-relative).mean()
         omega = torch.relu(torch.linalg.eigvalsh(self.omega_identity())[-1] + self.omega_margin).square()
         return {"sector": sector, "omega": omega}
 

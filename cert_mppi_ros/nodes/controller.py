@@ -46,8 +46,19 @@ from .conversions import (
 from .diagnostics import DiagnosticsReporter
 from .gate import InputGate, StampSync, is_call_stamp, reason_kind
 from .params import ParamSpec, declare
-from .runtime import wall_timer
+from .runtime import code_hash, wall_timer
 from .supervisor import NOMINAL, STOP, Supervisor
+
+# the code a replay diff names (code_hash on /diagnostics)
+CODE = (
+    "cert_mppi_ros.mppi",
+    "cert_mppi_ros.control.baseline",
+    "cert_mppi_ros.nodes.controller",
+    "cert_mppi_ros.nodes.supervisor",
+    "cert_mppi_ros.nodes.mppi_adapter",
+    "cert_mppi_ros.neural.residual",
+    "cert_mppi_ros.neural.features",
+)
 
 DESCRIPTION = """Track the reference with ICODE-MPPI on the state estimate and the extrinsic input xi; publish the
 command (geometry_msgs/Vector3Stamped: bicycle x = steering angle [rad], y = acceleration [m/s^2];
@@ -114,6 +125,7 @@ class ControllerNode(Node):
         self.supervisor.certificate_ok = not v["require_certificate"]
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
         self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
+        self.diag.update(code_hash=code_hash(*CODE)[:16])
         self.scenario: TrackingScenario | None = None
         self.started = wallclock.monotonic()
         self.last_input: float | None = None
@@ -183,7 +195,9 @@ class ControllerNode(Node):
             self.get_logger().error(f"nominal controller unavailable, safe mode: {exc}")
         self.supervisor.reset()
         if self.last_input is None:
-            self.started = wallclock.monotonic()  # the start-up grace counts from when the controller is ready
+            self.started = (
+                wallclock.monotonic()
+            )  # the start-up grace counts from when the controller is ready
 
     def on_path(self, msg: PathMsg) -> None:
         if self.benchmark != "bicycle":
@@ -345,7 +359,14 @@ class ControllerNode(Node):
             extra["model_hash"] = sup.nominal.model_hash[:16]
             extra["predictor"] = self.values["predictor"]
         self.diag.report(
-            level, "; ".join(parts), mode=mode, algorithm=self.values["algorithm"], **extra, **self.stats()
+            level,
+            "; ".join(parts),
+            mode=mode,
+            algorithm=self.values["algorithm"],
+            reference=self.scenario is not None,
+            certificate_ok=sup.certificate_ok,
+            **extra,
+            **self.stats(),
         )
 
 

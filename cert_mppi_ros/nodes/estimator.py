@@ -39,6 +39,9 @@ from .conversions import (
 from .diagnostics import DiagnosticsReporter
 from .gate import InputGate, StampSync, reason_kind
 from .params import ParamSpec, declare
+from .runtime import code_hash
+
+CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.nodes.conversions")
 
 DESCRIPTION = """State estimator: a Kalman filter on the certified Koopman model (lifted coordinates), fed with the
 noisy measured odometry, the applied control and xi. Publishes the estimate as nav_msgs/Odometry with
@@ -79,6 +82,7 @@ class EstimatorNode(Node):
         self.benchmark = v["benchmark"]
         self.dt_ns = seconds_to_ns(1.0 / v["plant_rate"])
         self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
+        self.diag.update(code_hash=code_hash(*CODE)[:16])
         self.model = None
         self.filter = None
         self.model_error = ""

@@ -52,7 +52,13 @@ geometry_msgs/Vector3Stamped, /clock, and the latched reference path; apply comm
 /controller/command (lockstep: deterministic, waits for the command of each controller step;
 realtime: wall-clock timer)."""
 
-DEFAULT_NOISE = {"bicycle": [0.05, 0.05, 0.01, 0.05], "duffing": [0.005, 0.01]}
+
+def default_noise(benchmark: str) -> list[float]:
+    """The measurement noise std the shipped Koopman estimator assumes (its R), so filter and sensor agree."""
+    from ..koopman.training import DEFAULT_MEASUREMENT_STD
+
+    return list(DEFAULT_MEASUREMENT_STD[benchmark])
+
 
 SPECS = (
     ParamSpec("benchmark", "bicycle", "plant to simulate", choices=("bicycle", "duffing")),
@@ -76,7 +82,10 @@ SPECS = (
     ),
     ParamSpec("initial_state", [], "initial state (n values); empty: the scenario's", array_of="double"),
     ParamSpec(
-        "noise_std", [], "measurement noise std per state entry; empty: benchmark default", array_of="double"
+        "noise_std",
+        [],
+        "measurement noise std per state entry; empty: the R of the shipped Koopman estimator",
+        array_of="double",
     ),
     ParamSpec("seed", 0, "seed of the measurement noise", low=0),
     ParamSpec("frame_id", "odom", "world frame of the odometry and the path"),
@@ -191,7 +200,7 @@ class PlantNode(Node):
         v = self.values
         self.scenario = build_scenario(v)
         benchmark = v["benchmark"]
-        noise = v["noise_std"] or DEFAULT_NOISE[benchmark]
+        noise = v["noise_std"] or default_noise(benchmark)
         self.sim = PlantSimulation(self.scenario, 1.0 / v["rate"], np.asarray(noise), v["seed"])
         self.noise_cov = np.diag(np.asarray(noise, dtype=float) ** 2)
         self.lockstep = v["mode"] == "lockstep"

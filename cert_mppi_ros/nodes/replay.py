@@ -6,7 +6,8 @@ estimator and controller are started with those parameters on a private domain; 
 step by step, ``/clock``, ``/plant/extrinsic``, ``/plant/control_applied`` and ``/plant/odom_measured`` of
 each recorded step (the raw recorded bytes), waits for the estimate of that step and, at controller steps,
 for the command, before it sends the next one. ``/reference/path`` and ``/certificate/status`` are
-replayed as recorded (latched; a status change is sent before the first step recorded after it).
+replayed as recorded (latched: the first status before step 0, a later change of level before the first
+step recorded after it).
 
 Compared per step (absolute tolerances, :class:`Tolerances`): the estimate (state and covariance), the
 estimator residual, and the command. A changed model, filter or controller shows up as a failed replay
@@ -90,7 +91,7 @@ class ReplayReport:
     bag: str
     steps: int
     comparisons: list[Comparison]
-    hashes: dict[str, tuple[str, str]]  # node -> (recorded model hash, replayed model hash)
+    hashes: dict[str, tuple[str, str]]  # "node model"/"node code" -> (recorded hash, replayed hash)
     wall_s: float = 0.0
     note: str = ""
 
@@ -106,7 +107,7 @@ class ReplayReport:
             lines.append(f"  {self.note}")
         for node, (recorded, replayed) in sorted(self.hashes.items()):
             same = "same" if recorded == replayed else "CHANGED"
-            lines.append(f"  {node} model hash: recorded {recorded or '-'}, now {replayed or '-'} ({same})")
+            lines.append(f"  {node} hash: recorded {recorded or '-'}, now {replayed or '-'} ({same})")
         for c in self.comparisons:
             status = "ok" if c.ok else "MISMATCH"
             at = "" if c.max_error_at is None else f" at t={c.max_error_at:.2f} s"
@@ -149,13 +150,23 @@ def _load(bag: Path) -> tuple[dict, list[_Step], dict, list[bytes], bytes | None
     recorded: dict[str, dict[int, Any]] = {t: {} for t in outputs}
     pending_status: list[bytes] = []
     initial_status: list[bytes] = []
+    last_level = -1
     path: bytes | None = None
     for m in read_bag(bag, [*inputs, *outputs, topics.REFERENCE_PATH, topics.CERTIFICATE_STATUS]):
         if m.topic == topics.REFERENCE_PATH:
             path = path or m.data
             continue
         if m.topic == topics.CERTIFICATE_STATUS:
-            (pending_status if steps else initial_status).append(m.data)
+            # the monitor latches its first status before the plant starts (the plant waits for its
+            # subscribers), so the controller of the recorded run had it before step 0 even when the
+            # recorder logged it later; later statuses are replayed before the step recorded after them
+            level = _level(m.data)
+            if not initial_status:
+                initial_status.append(m.data)
+                last_level = level
+            elif level != last_level:
+                pending_status.append(m.data)
+                last_level = level
             continue
         msg = deserialize(m.data, m.msgtype)
         stamp = stamp_to_ns(msg.header.stamp)
@@ -169,7 +180,12 @@ def _load(bag: Path) -> tuple[dict, list[_Step], dict, list[bytes], bytes | None
     complete = [steps[s] for s in sorted(steps) if len(steps[s].inputs) == len(inputs)]
     if not complete:
         raise BagError(f"bag {str(bag)!r} holds no complete plant step ({', '.join(inputs)})")
-    return params, complete, recorded, initial_status[-1:], path
+    return params, complete, recorded, initial_status, path
+
+
+def _level(data: bytes) -> int:
+    level = deserialize(data, "diagnostic_msgs/msg/DiagnosticStatus").level
+    return level[0] if isinstance(level, bytes | bytearray) else int(level)
 
 
 def replay_bag(
@@ -197,7 +213,11 @@ def replay_bag(
     # the driver is the clock: no stop commands from the wall-clock watchdog while it waits for outputs
     ctl_params = dict(params["controller"], use_sim_time=True, startup_grace=3600.0, stale_timeout=3600.0)
     domain = domain_id or domain_id_for(offset=53)
-    logs = Path(log_dir) if log_dir is not None else bag.parent / f".{bag.name}.replay_logs"
+    if log_dir is None:
+        import tempfile
+
+        log_dir = tempfile.mkdtemp(prefix=f"cert_mppi_replay_{bag.name}_")
+    logs = Path(log_dir)
     cmp_state = Comparison("estimate state", tol.state)
     cmp_cov = Comparison("estimate covariance", tol.covariance)
     cmp_res = Comparison("estimator residual", tol.residual)
@@ -241,7 +261,20 @@ def replay_bag(
             pubs[topics.REFERENCE_PATH].publish(path)
         for status in initial_status:
             pubs[topics.CERTIFICATE_STATUS].publish(status)
-        probe.spin(1.5)  # path and status reach the controller (it builds its tracking controller)
+        # wait until the controller has its reference (it builds its tracking controller then) and the
+        # recorded certificate status, so the first step is answered as in the recorded run
+        expect_ok = str(_level(initial_status[0]) in (0, 1)) if initial_status else "True"
+
+        def controller_ready() -> bool:
+            found = [s for _, a in diags for s in a.status if s.name == "cert_mppi_ros/controller"]
+            values = status_values(found[-1]) if found else {}
+            reference = values.get("reference") == "True" or benchmark != "bicycle"
+            return reference and (values.get("certificate_ok") == expect_ok or not initial_status)
+
+        if not probe.spin_until(controller_ready, 120.0, launch.check_alive):
+            raise ConfigError(
+                f"the controller did not get its reference and certificate status within 120 s (logs in {logs})"
+            )
         index_est: dict[int, Any] = {}
         index_res: dict[int, Any] = {}
         index_cmd: dict[int, Any] = {}
@@ -279,8 +312,10 @@ def replay_bag(
         for _, a in diags:
             for s in a.status:
                 node = s.name.rsplit("/", 1)[-1]
-                if node in ("estimator", "controller") and "model_hash" in status_values(s):
-                    replayed_hashes[node] = status_values(s)["model_hash"]
+                if node in ("estimator", "controller"):
+                    for key in ("model_hash", "code_hash"):
+                        if key in status_values(s):
+                            replayed_hashes[f"{node} {key[:-5]}"] = status_values(s)[key]
     for stamp, rec in sorted(recorded[topics.ESTIMATE].items()):
         if stamp > steps[-1].stamp or stamp < steps[0].stamp:
             continue
@@ -322,11 +357,11 @@ def replay_bag(
     )
 
 
-def recorded_hash(bag: Path, node: str) -> str:
-    """The last ``model_hash`` a node reported on the bag's /diagnostics ('' if none)."""
+def recorded_hash(bag: Path, node: str, key: str = "model_hash") -> str:
+    """The last ``key`` (model_hash, code_hash) a node reported on the bag's /diagnostics ('' if none)."""
     found = ""
     for m in read_bag(bag, [topics.DIAGNOSTICS]):
         for s in deserialize(m.data, m.msgtype).status:
             if s.name == f"cert_mppi_ros/{node}":
-                found = next((kv.value for kv in s.values if kv.key == "model_hash"), found)
+                found = next((kv.value for kv in s.values if kv.key == key), found)
     return found

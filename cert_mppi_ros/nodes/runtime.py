@@ -87,3 +87,23 @@ def wall_timer(node: Any, period: float, callback: Callable[[], None]) -> Any:
     from rclpy.clock import Clock, ClockType
 
     return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
+def code_hash(*modules: str) -> str:
+    """sha256 over the source files of ``modules`` (package names include every .py below them): reported
+    on /diagnostics so a replay diff can say whether the code that produced a bag has changed."""
+    import hashlib
+    import importlib.util
+    from pathlib import Path
+
+    digest = hashlib.sha256()
+    for name in modules:
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.origin is None:
+            continue
+        origin = Path(spec.origin)
+        files = sorted(origin.parent.rglob("*.py")) if origin.name == "__init__.py" else [origin]
+        for file in files:
+            digest.update(file.name.encode())
+            digest.update(file.read_bytes())
+    return digest.hexdigest()

@@ -37,10 +37,17 @@ def plot_tracking(episodes: dict[str, tuple[Any, Any]], file: str | Path, title:
             if index == 0:
                 ax_xy.plot(result.times, result.reference[:, 0], "k--", lw=1, label="reference")
             ax_xy.plot(result.times, result.states[:, 0], color, lw=1.3, label=label)
-            ax_err.plot(result.times, result.states[:, 0] - result.reference[:, 0], color, lw=1.2, label=label)
+            ax_err.plot(
+                result.times, result.states[:, 0] - result.reference[:, 0], color, lw=1.2, label=label
+            )
             ax_u.plot(result.times[:-1], result.controls[:, 0], color, lw=1.0, label=label)
         if len(result.compute_ms):
-            ax_ms.plot(result.compute_ms, color, lw=0.8, label=f"{label} (median {np.median(result.compute_ms):.1f} ms)")
+            ax_ms.plot(
+                result.compute_ms,
+                color,
+                lw=0.8,
+                label=f"{label} (median {np.median(result.compute_ms):.1f} ms)",
+            )
     if first_scenario.benchmark == "bicycle":
         ax_xy.set(xlabel="x (m)", ylabel="y (m)", title="path")
         ax_err.set(xlabel="time (s)", ylabel="lateral deviation (m)", title="lateral deviation")
@@ -70,10 +77,18 @@ def plot_bench(samples_ms: dict[str, np.ndarray], file: str | Path, title: str =
     fig, ax = plt.subplots(figsize=(7, 4))
     for index, (label, ms) in enumerate(samples_ms.items()):
         ms = np.sort(np.asarray(ms, dtype=float))
-        ax.plot(np.linspace(0, 100, len(ms)), ms, f"C{index}", lw=1.4, label=f"{label} (median {np.median(ms):.1f} ms)")
+        ax.plot(
+            np.linspace(0, 100, len(ms)),
+            ms,
+            f"C{index}",
+            lw=1.4,
+            label=f"{label} (median {np.median(ms):.1f} ms)",
+        )
     ax.axhline(8.3, color="0.4", ls="--", lw=0.8, label="8.3 ms goal")
     ax.axhline(20.0, color="C3", ls=":", lw=0.8, label="20 ms (50 Hz)")
-    ax.set(xlabel="percentile", ylabel="ms per control step", yscale="log", title=title or "MPPI control step")
+    ax.set(
+        xlabel="percentile", ylabel="ms per control step", yscale="log", title=title or "MPPI control step"
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()

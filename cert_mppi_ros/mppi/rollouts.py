@@ -1,0 +1,385 @@
+r"""The rollout engine of the MPPI step: the fused step, a block of rollouts, and worker processes.
+
+The M rollouts are split into W equal blocks of columns (``MppiConfig.workers``). Every buffer is laid out
+(W, ..., M/W) so each block is contiguous, and column-wise inside a block (states (n, M/W), controls
+(m, M/W): one column per rollout) so each state component is a contiguous row the compiler vectorizes.
+
+* :func:`make_step` builds the fused step (saturation, model step, running cost; eq. 8).
+* :func:`evaluate_rollouts` runs it over the horizon.
+* :class:`RolloutBlock` owns one block: its predictor, its (optionally compiled) step, its private buffers.
+* :class:`WorkerPool` runs blocks in W worker processes on shared-memory buffers: one message per control
+  step and worker, instead of an OpenMP fork/join per kernel (which stalls whenever another process holds
+  a core). With ``workers=1`` the single block runs in the calling process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing.connection
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..core.errors import ConfigError
+from .config import CostConfig, MppiConfig
+from .critics import ControlCritic, TerminalCritic, TrackingCritic
+from .predictors import Predictor, make_predictor
+
+StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
+
+WORKER_START_TIMEOUT_S = 600.0  # spawning, importing torch and compiling can take minutes on a busy machine
+
+
+def make_step(
+    predictor: Predictor,
+    tracking: TrackingCritic,
+    control_cost: ControlCritic,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    rate_step: torch.Tensor | None,
+    keep: int,
+) -> StepFn:
+    """The fused rollout step ``(t, x, u_prev, proposal, r_next, cost, xi, u_out, x_out) -> (x_next, u)``.
+
+    ``u = sat(proposal)`` (box and, if ``rate_step`` is given, ``|u - u_prev| <= rate_step``);
+    ``x_next = predictor.step(t, x, u, xi)``; ``cost += dt ||x_next - r_next||_Q^2 + dt ||u||_R^2`` in
+    place; ``u`` is written to ``u_out`` and the first ``keep`` columns of ``x_next`` to ``x_out``.
+    Column layout (one column per rollout): x (n, B), u_prev, proposal and u_out (m, B), xi (k, B),
+    x_out (n, keep), r_next (n,), cost (B,), t a 0-d tensor; ``low``, ``high``, ``rate_step`` are (m, 1).
+    The predictor itself sees the usual (B, .) batches as transposed views. Options are resolved here, so
+    the returned function has no branches (and compiles to one graph whose kernels write the buffers).
+    """
+
+    def saturate(previous: torch.Tensor, proposal: torch.Tensor) -> torch.Tensor:
+        if rate_step is None:
+            return torch.minimum(torch.maximum(proposal, low), high)
+        lower = torch.maximum(previous - rate_step, low)
+        upper = torch.minimum(previous + rate_step, high)
+        return torch.minimum(torch.maximum(proposal, lower), upper)
+
+    def step(time, state, previous, proposal, reference, cost, extrinsic, control_out, state_out):  # type: ignore[no-untyped-def]
+        control = saturate(previous, proposal)
+        state = predictor.step(time, state.T, control.T, extrinsic.T).T.contiguous()
+        cost.copy_(control_cost(tracking(cost, state, reference), control))
+        control_out.copy_(control)
+        if keep:
+            state_out.copy_(state[:, :keep])
+        return state, control
+
+    return step
+
+
+def evaluate_rollouts(
+    step: StepFn,
+    times: torch.Tensor,
+    state0: torch.Tensor,
+    previous: torch.Tensor,
+    proposals: torch.Tensor,
+    reference: torch.Tensor,
+    extrinsic: torch.Tensor,
+    cost: torch.Tensor,
+    controls_out: torch.Tensor,
+    states_out: torch.Tensor,
+) -> torch.Tensor:
+    """Roll a block of B proposals out and accumulate the running cost (8) into ``cost``.
+
+    Parameters
+    ----------
+    step : from :func:`make_step`
+    times : (H,) rollout times [s]; state0 : (n, B); previous : (m, B) last applied command
+    proposals : (H, m, B) ``U_nom + du`` before saturation; reference : (H+1, n); extrinsic : (k, B)
+    cost : (B,) zeros on entry, running costs on return; controls_out : (H, m, B) receives the saturated
+    controls; states_out : (H+1, n, K) receives the first K rollouts' states (K may be 0)
+
+    Returns
+    -------
+    final states (n, B).
+    """
+    keep = states_out.shape[2]
+    state, control = state0, previous
+    states_out[0].copy_(state0[:, :keep])
+    for k in range(proposals.shape[0]):
+        state, control = step(
+            times[k], state, control, proposals[k], reference[k + 1], cost, extrinsic, controls_out[k], states_out[k + 1]
+        )
+    return state
+
+
+@dataclass
+class SharedBuffers:
+    """The tensors the controller and its rollout blocks exchange (shared memory with workers).
+
+    Inputs: ``state0`` (n,), ``extrinsic`` (k,), ``previous`` (m,) last command, ``reference`` (H+1, n),
+    ``times`` (H,). Per block (leading W): ``proposals`` and ``controls`` (W, H, m, B), ``costs``
+    (W, B) (running plus terminal cost), ``states`` (W, H+1, n, Kb) kept sampled states.
+    """
+
+    state0: torch.Tensor
+    extrinsic: torch.Tensor
+    previous: torch.Tensor
+    reference: torch.Tensor
+    times: torch.Tensor
+    proposals: torch.Tensor
+    controls: torch.Tensor
+    costs: torch.Tensor
+    states: torch.Tensor
+
+    @classmethod
+    def allocate(cls, dims: tuple[int, int, int], config: MppiConfig, dtype: torch.dtype) -> SharedBuffers:
+        n, m, k = dims
+        W, H = config.workers, config.steps
+        B = config.samples // W
+        kept = -(-config.keep_samples // W)  # ceil: every block keeps its first `kept` rollouts
+        return cls(
+            state0=torch.zeros(n, dtype=dtype),
+            extrinsic=torch.zeros(k, dtype=dtype),
+            previous=torch.zeros(m, dtype=dtype),
+            reference=torch.zeros(H + 1, n, dtype=dtype),
+            times=torch.zeros(H, dtype=dtype),
+            proposals=torch.zeros(W, H, m, B, dtype=dtype),
+            controls=torch.zeros(W, H, m, B, dtype=dtype),
+            costs=torch.zeros(W, B, dtype=dtype),
+            states=torch.zeros(W, H + 1, n, kept, dtype=dtype),
+        )
+
+    def share_memory_(self) -> SharedBuffers:
+        for f in fields(self):
+            getattr(self, f.name).share_memory_()
+        return self
+
+
+class RolloutBlock:
+    """Block ``index`` of the rollouts: predictor, fused (optionally compiled) step and private buffers.
+
+    :meth:`run` reads the inputs and the block's proposals from ``buffers`` and writes the block's
+    saturated controls, costs (running + terminal) and kept states.
+    """
+
+    def __init__(
+        self, model: Any, cost: CostConfig, config: MppiConfig, buffers: SharedBuffers, index: int
+    ) -> None:
+        self.predictor = make_predictor(model, config.dt, config.integrator)
+        n, m, k = self.predictor.state_dim, self.predictor.control_dim, self.predictor.extrinsic_dim
+        self.dims = (n, m, k)
+        self.dtype = buffers.proposals.dtype
+        self.buffers, self.index = buffers, index
+        B = buffers.proposals.shape[-1]
+        dtype = self.dtype
+        low = torch.tensor(config.control_low, dtype=dtype)[:, None]
+        high = torch.tensor(config.control_high, dtype=dtype)[:, None]
+        rate = None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype)[:, None] * config.dt
+        self.terminal = TerminalCritic(cost, dtype)
+        self._step = make_step(
+            self.predictor,
+            TrackingCritic(cost, config.dt, dtype),
+            ControlCritic(cost, config.dt, dtype),
+            low,
+            high,
+            rate,
+            buffers.states.shape[-1],
+        )
+        self._state0 = torch.zeros(n, B, dtype=dtype)
+        self._previous = torch.zeros(m, B, dtype=dtype)
+        self._extrinsic = torch.zeros(k, B, dtype=dtype)
+        self._extrinsic_hint = _midpoint_extrinsic(self.predictor, k)
+        self.compiled = False
+        if config.compile:
+            self._compile()
+
+    def run(self) -> None:
+        """Roll this block out for the current inputs (no autograd)."""
+        b, i = self.buffers, self.index
+        with torch.no_grad():
+            self._state0.copy_(b.state0[:, None])
+            self._previous.copy_(b.previous[:, None])
+            self._extrinsic.copy_(b.extrinsic[:, None])
+            costs = b.costs[i]
+            costs.zero_()
+            final = evaluate_rollouts(
+                self._step,
+                b.times,
+                self._state0,
+                self._previous,
+                b.proposals[i],
+                b.reference,
+                self._extrinsic,
+                costs,
+                b.controls[i],
+                b.states[i],
+            )
+            costs.copy_(self.terminal(costs, final, b.reference[-1]))
+
+    def _dummy_step_args(self) -> list[torch.Tensor]:
+        n, m, k = self.dims
+        B = self.buffers.proposals.shape[-1]
+        generator = torch.Generator().manual_seed(0)
+        state = 0.1 * torch.randn(n, B, generator=generator, dtype=self.dtype)
+        return [
+            torch.zeros((), dtype=self.dtype),
+            state,
+            torch.zeros(m, B, dtype=self.dtype),
+            0.1 * torch.randn(m, B, generator=generator, dtype=self.dtype),
+            torch.zeros(n, dtype=self.dtype),
+            torch.zeros(B, dtype=self.dtype),
+            torch.as_tensor(self._extrinsic_hint, dtype=self.dtype)[:, None].expand(k, B).contiguous(),
+            torch.zeros(m, B, dtype=self.dtype),
+            torch.zeros(n, self.buffers.states.shape[-1], dtype=self.dtype),
+        ]
+
+    def _compile(self) -> None:
+        """Trace the step to one ATen graph and compile it with Inductor (weights frozen).
+
+        ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the step is always called
+        with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call, 5 ms per
+        control step) buy nothing. Freezing folds the network weights into prepacked constants (the
+        largest single gain on CPU); the exp-based tanh is several times faster than Inductor's
+        vectorized one. The compiled step is checked against the eager one, and fed its own outputs,
+        before it is used.
+        """
+        try:
+            import torch._inductor.config as inductor_config
+            from torch._inductor import compile as inductor_compile
+            from torch.fx.experimental.proxy_tensor import make_fx
+
+            args = self._dummy_step_args()
+
+            def fresh() -> list[torch.Tensor]:
+                return [a.clone() for a in args]
+
+            with torch.no_grad():
+                self._step(*fresh())  # eager first: lets models fill lazy caches outside the graph
+                graph = make_fx(self._step)(*fresh())
+                with inductor_config.patch({"cpp.use_decompose_tanh": True, "freezing": True}):
+                    compiled = inductor_compile(graph, fresh())
+                eager_args, compiled_args = fresh(), fresh()
+                expected = self._step(*eager_args)
+                got = compiled(*compiled_args)
+                compiled(args[0], got[0], got[1], *fresh()[3:])  # outputs must be valid next inputs
+        except Exception as exc:
+            first_line = str(exc).splitlines()[0] if str(exc) else ""
+            raise ConfigError(
+                f"compile=True failed ({type(exc).__name__}: {first_line}); the model must be traceable by "
+                "make_fx and torch._inductor needs a C++ compiler; use compile=False"
+            ) from exc
+        tolerance = 1e-3 if self.dtype == torch.float32 else 1e-8
+        pairs = [*zip(expected, got, strict=True), (eager_args[5], compiled_args[5]), (eager_args[7], compiled_args[7])]
+        for want, have in pairs:
+            if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
+                raise ConfigError(
+                    f"compile=True: the compiled rollout step differs from the eager one by "
+                    f"{float((want - have).abs().max()):.3g}; use compile=False"
+                )
+        self._step = compiled
+        self.compiled = True
+
+
+def _midpoint_extrinsic(predictor: Predictor, k: int) -> np.ndarray:
+    """A representative extrinsic input for tracing: the centre of the model's (or its plant's) box."""
+    model = getattr(predictor, "model", None)
+    for owner in (model, getattr(model, "plant", None), getattr(model, "model", None)):
+        low, high = getattr(owner, "extrinsic_low", None), getattr(owner, "extrinsic_high", None)
+        if low is not None and high is not None:
+            return 0.5 * (np.asarray(low, dtype=float) + np.asarray(high, dtype=float))
+    return np.zeros(k)
+
+
+def _worker_main(
+    conn: multiprocessing.connection.Connection,
+    model: Any,
+    cost: CostConfig,
+    config: MppiConfig,
+    buffers: SharedBuffers,
+    index: int,
+) -> None:
+    """Worker process: build block ``index``, then run it on every message until ``None``."""
+    try:
+        torch.set_num_threads(1)
+        block = RolloutBlock(model, cost, config, buffers, index)
+        conn.send(("ready", block.compiled))
+    except BaseException as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        try:
+            block.run()
+            conn.send(("ok", None))
+        except BaseException:
+            conn.send(("error", traceback.format_exc(limit=3)))
+
+
+class WorkerPool:
+    """W worker processes, each running one :class:`RolloutBlock` on the shared ``buffers``.
+
+    Started with the 'spawn' method (safe with torch threads); each worker uses one torch thread. The model
+    must be picklable. :meth:`run` signals every worker and waits for all (``timeout`` seconds at most).
+    """
+
+    def __init__(self, model: Any, cost: CostConfig, config: MppiConfig, buffers: SharedBuffers) -> None:
+        import torch.multiprocessing as mp
+
+        context = mp.get_context("spawn")
+        self.connections: list[multiprocessing.connection.Connection] = []
+        self.processes: list[Any] = []
+        try:
+            for index in range(config.workers):
+                parent, child = context.Pipe()
+                process = context.Process(
+                    target=_worker_main,
+                    args=(child, model, cost, config, buffers, index),
+                    name=f"mppi-rollouts-{index}",
+                    daemon=True,
+                )
+                process.start()
+                child.close()
+                self.connections.append(parent)
+                self.processes.append(process)
+            for index, conn in enumerate(self.connections):
+                if not conn.poll(WORKER_START_TIMEOUT_S):
+                    raise ConfigError(f"MPPI worker {index} did not start within {WORKER_START_TIMEOUT_S:.0f} s")
+                status, detail = conn.recv()
+                if status != "ready":
+                    raise ConfigError(f"MPPI worker {index} failed to start: {detail}")
+        except Exception as exc:
+            self.close()
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(f"MPPI workers could not start ({type(exc).__name__}: {exc})") from exc
+
+    def run(self, timeout: float) -> str | None:
+        """Run every block once; returns None, or the first worker's error text."""
+        for conn in self.connections:
+            conn.send(1)
+        error = None
+        for index, conn in enumerate(self.connections):
+            if not conn.poll(timeout):
+                error = error or f"worker {index} did not answer within {timeout:g} s"
+                continue
+            status, detail = conn.recv()
+            if status != "ok":
+                error = error or f"worker {index}: {detail}"
+        return error
+
+    def close(self) -> None:
+        """Stop the workers (idempotent)."""
+        for conn in self.connections:
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+        for process in self.processes:
+            process.join(timeout=5.0)
+            if process.is_alive():
+                process.terminate()
+                process.join(timeout=5.0)
+        for conn in self.connections:
+            conn.close()
+        self.connections, self.processes = [], []
