@@ -24,6 +24,7 @@ residual:
 csode:
   # certified variant: kappa < 0.73 is necessary for eq. (4) to admit any A (docs/neural.md), and the
   # omega penalty pushes A_theta towards Omega(I, lambda) < 0. Accuracy-first: kappa 1.0, omega_weight 0.
+  epochs: 30           # the sector and omega terms make an epoch slower; keeps it under 3 minutes
   hidden: [32, 32]
   latent_dim: 8
   lift_hidden: [32]

@@ -23,6 +23,7 @@ residual:
   init_scale: 0.01
 csode:
   # accuracy-first: kappa 1 (eq. (4) is then infeasible for every A = -a I), no omega penalty
+  epochs: 30
   hidden: [32, 32]
   latent_dim: 8
   lift_hidden: [32]

@@ -116,6 +116,12 @@ def test_noise_has_the_requested_covariance() -> None:
     noise.sample(out)
     assert torch.all(out[0, :, :, 0] == 0) and not torch.all(out[1, :, :, 0] == 0)
     draws = out[1].permute(0, 2, 1).reshape(-1, 2).numpy()
+    single = GaussianNoise(
+        cov, samples=4000, steps=25, seed=3, dtype=torch.float64, zero_first=True, blocks=1
+    )
+    whole = torch.empty(1, 25, 2, 4000, dtype=torch.float64)
+    single.sample(whole)  # rollout j gets the same perturbation whatever the number of blocks
+    assert torch.equal(whole[0], torch.cat([out[0], out[1]], -1))
     np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.02)
     noise.reset()
     again = torch.empty_like(out)

@@ -12,6 +12,7 @@ from cert_mppi_ros.core.errors import ConfigError, ShapeError
 from cert_mppi_ros.mppi import (
     STATUS_DIVERGED,
     STATUS_NONFINITE_INPUT,
+    STATUS_WORKER_FAILED,
     CostConfig,
     MppiConfig,
     MppiController,
@@ -234,6 +235,7 @@ class LinearDuffing:
         return state @ self.A.T + control @ self.B.T
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit internals used by Inductor
 @pytest.mark.parametrize("model", [make_plant("duffing"), LinearDuffing()], ids=["plant", "matmul"])
 def test_compiled_step_matches_the_eager_one(model: object) -> None:
     def commands(compile_: bool) -> np.ndarray:
@@ -254,3 +256,45 @@ def test_compiled_step_matches_the_eager_one(model: object) -> None:
         return np.array(out)
 
     np.testing.assert_allclose(commands(True), commands(False), rtol=1e-4, atol=1e-4)
+
+
+def test_worker_processes_reproduce_the_in_process_rollouts() -> None:
+    """W = 2 worker processes give the W = 1 commands (same perturbation per rollout); a dead worker
+    turns into the safe command and a flag, never an exception or NaN."""
+
+    def run(controller: MppiController) -> list[np.ndarray]:
+        x, out = np.array([0.5, 0.0]), []
+        for i in range(3):
+            t = 0.05 * i
+            reference = np.stack([np.sin(0.5 * (t + 0.02 * np.arange(11))), np.zeros(11)], -1)
+            result = controller.solve(t, x, np.array([0.5]), reference)
+            out += [result.command, result.costs.numpy().copy(), result.sampled_states.numpy().copy()]
+        return out
+
+    def config(workers: int) -> MppiConfig:
+        return default_config("duffing", samples=64, horizon=0.2, seed=5, workers=workers, keep_samples=6)
+
+    single = run(MppiController(make_plant("duffing"), default_cost("duffing"), config(1)))
+    with MppiController(make_plant("duffing"), default_cost("duffing"), config(2)) as pooled:
+        parallel = run(pooled)
+        for a, b in zip(single, parallel, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        pooled._pool.processes[1].terminate()
+        pooled._pool.processes[1].join()
+        result = pooled.solve(0.2, np.array([0.5, 0.0]), np.array([0.5]), np.zeros((11, 2)))
+        assert result.status == STATUS_WORKER_FAILED and "worker 1" in pooled.worker_error
+        np.testing.assert_array_equal(result.command, [0.0])
+    assert pooled._pool.processes == []  # closed by the context manager
+
+
+def test_smoothing_keeps_the_limits() -> None:
+    controller = _bicycle(smoothing_window=5, rate_limit=(0.5, 4.0), noise_std=(0.3, 3.0))
+    x = np.array([0.0, 1.0, 0.0, 9.0])
+    controller.reset(command=np.array([0.2, 0.0]))
+    previous = np.array([0.2, 0.0])
+    for i in range(3):
+        result = controller.solve(0.05 * i, x, np.array([0.6, 2.0]), _straight_reference(x, controller.steps))
+        sequence = np.concatenate([previous[None], result.optimal_controls.numpy()])
+        assert np.all(np.abs(np.diff(sequence, axis=0)) <= np.array([0.5, 4.0]) * 0.02 + 1e-6)
+        assert np.all(np.abs(result.optimal_controls[:, 0].numpy()) <= 0.5 + 1e-6)
+        previous = result.command

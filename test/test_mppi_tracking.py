@@ -96,11 +96,11 @@ def test_track_command_on_a_waypoint_file_with_schedules(tmp_path, capsys) -> No
 def test_track_command_duffing_text_output(capsys) -> None:
     code, out, err = _run_cli(
         capsys,
-        ["track", "--benchmark", "duffing", "--model", "nominal", "--samples", "32", "--horizon", "0.4",
+        ["track", "--benchmark", "duffing", "--model", "nominal,plant", "--samples", "32", "--horizon", "0.4",
          "--duration", "1", "--amplitude", "0:0.5", "--no-compile", "--quiet"],
     )  # fmt: skip
     assert code == 0, err
-    assert "position RMSE" in out and "median" in out
+    assert out.count("position RMSE") == 2 and "model nominal" in out and "model plant" in out
 
 
 def test_track_command_rejects_bad_schedules(capsys) -> None:

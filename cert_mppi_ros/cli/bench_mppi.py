@@ -28,6 +28,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--model-file", help="artifact for --model residual or file")
     parser.add_argument("--integrator", help="rollout integrator (default: the controller's default)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's setting)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="rollout worker processes (default 1: in-process; see docs/mppi.md)",
+    )
     parser.add_argument("--no-compile", action="store_true", help="time the eager rollout instead")
     parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
     parser.add_argument("--peer-steps", type=int, default=8, help="timed pytorch_mppi steps (default 8)")
@@ -154,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         compile=not args.no_compile,
         threads=args.threads,
+        workers=args.workers,
         keep_samples=0,
     )
     if args.integrator:
@@ -163,7 +170,8 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     controller = MppiController(model, cost, config, reference=scenario_reference(scenario))
     build_s = time.perf_counter() - start
-    ours = _drive(controller.command, scenario, args.warmup + args.steps)[args.warmup :]
+    with controller:
+        ours = _drive(controller.command, scenario, args.warmup + args.steps)[args.warmup :]
     report: dict[str, object] = {
         "problem": {
             "samples": config.samples,
@@ -175,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
             "dtype": config.dtype,
         },
         "threads": torch.get_num_threads(),
+        "workers": config.workers,
         "compiled": config.compile,
         "build_s": build_s,
         "ours": _stats(ours),
@@ -208,7 +217,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"ICODE-MPPI control step, M={config.samples}, T={config.horizon:g} s at dt={config.dt:g} s "
         f"({config.steps} steps), model {args.model}, {config.integrator}, {config.dtype}, "
-        f"{'compiled' if config.compile else 'eager'}, torch threads {report['threads']}:"
+        f"{'compiled' if config.compile else 'eager'}, torch threads {report['threads']}, "
+        f"{config.workers} rollout process(es):"
     )
     print(
         f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, max {s['max_ms']:.2f} ms "  # type: ignore[index]

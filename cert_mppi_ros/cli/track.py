@@ -27,7 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--model",
         default="residual",
         help="rollout model: residual (default: the shipped ICODE residual), nominal, plant, file, "
-        "untrained-residual, or another registered name",
+        "untrained-residual, or another registered name; several comma-separated names are compared "
+        "(one run each, one plot)",
     )
     parser.add_argument("--model-file", help="artifact for --model residual or file")
     parser.add_argument("--samples", type=int, default=1500, help="rollouts M (default 1500)")
@@ -40,6 +41,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)"
     )
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: leave torch's setting)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="rollout worker processes (default 1: in-process; see docs/mppi.md)",
+    )
     parser.add_argument("--plot", help="write a PNG of the episode here")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -122,8 +129,8 @@ class _Recorder:
         return out
 
 
-def run(args: argparse.Namespace) -> int:
-    import json
+def _track_one(args: argparse.Namespace, name: str, scenario):
+    """Run the closed loop with rollout model ``name``; returns (EpisodeResult, metrics)."""
     import math
 
     import torch
@@ -135,15 +142,16 @@ def run(args: argparse.Namespace) -> int:
     from ..mppi.models import load_named_model
     from ..plants import make_plant
 
-    scenario = build_scenario(args)
     plant = make_plant(args.benchmark)
-    model = load_named_model(args.model, args.benchmark, args.model_file)
+    model = load_named_model(name, args.benchmark, args.model_file)
     overrides: dict[str, object] = dict(
         samples=args.samples,
         horizon=args.horizon,
         seed=args.seed,
         compile=not args.no_compile,
         threads=args.threads,
+        workers=args.workers,
+        keep_samples=0,  # the sampled trajectories are not plotted here
     )
     if args.temperature is not None:
         overrides["temperature"] = args.temperature
@@ -154,53 +162,79 @@ def run(args: argparse.Namespace) -> int:
         model, default_cost(args.benchmark), config, reference=scenario_reference(scenario)
     )
     calls = math.ceil(scenario.duration * args.rate)
-    with tqdm(
-        total=calls, desc=f"track {scenario.name}", unit="step", disable=args.quiet, leave=False
-    ) as bar:
+    bar = tqdm(
+        total=calls, desc=f"track {scenario.name} [{name}]", unit="step", disable=args.quiet, leave=False
+    )
+    with controller, bar:
         recorder = _Recorder(controller, bar)
         result = run_closed_loop(plant, scenario, recorder, control_rate=args.rate)
     metrics = tracking_metrics(scenario, result)
     metrics.update(
         benchmark=args.benchmark,
         scenario=scenario.name,
-        model=args.model,
+        model=name,
         samples=config.samples,
         horizon_s=config.horizon,
         control_rate_hz=args.rate,
         seed=args.seed,
         compiled=config.compile,
         integrator=config.integrator,
+        workers=config.workers,
         statuses=recorder.statuses,
         threads=torch.get_num_threads(),
     )
-    if args.plot:
-        from ..viz.tracking import plot_tracking
+    return result, metrics
 
-        plot_tracking({args.model: (scenario, result)}, args.plot, title=f"ICODE-MPPI, {scenario.name}")
-        metrics["plot"] = str(args.plot)
-    if args.json:
-        print(json.dumps(metrics, indent=2))
-        return 0
-    if args.benchmark == "bicycle":
+
+def _print_metrics(benchmark: str, metrics: dict) -> None:
+    name, scenario = metrics["model"], metrics["scenario"]
+    if benchmark == "bicycle":
         print(
-            f"{scenario.name}, model {args.model}: lateral RMSE {metrics['lateral_rmse_m']:.3f} m, "
+            f"{scenario}, model {name}: lateral RMSE {metrics['lateral_rmse_m']:.3f} m, "
             f"max {metrics['lateral_max_m']:.3f} m, mean |steering rate| {metrics['steering_rate_mean_rad_s']:.3f} rad/s"
         )
     else:
         print(
-            f"{scenario.name}, model {args.model}: position RMSE {metrics['position_rmse_m']:.3f} m, "
+            f"{scenario}, model {name}: position RMSE {metrics['position_rmse_m']:.3f} m, "
             f"max {metrics['position_max_m']:.3f} m, mean |du/dt| {metrics['control_rate_mean']:.3f}, "
             f"control power {metrics['control_power']:.3f}"
         )
     print(
-        f"compute per control step: median {metrics['compute_ms_median']:.2f} ms, "
+        f"  compute per control step: median {metrics['compute_ms_median']:.2f} ms, "
         f"p95 {metrics['compute_ms_p95']:.2f} ms, max {metrics['compute_ms_max']:.2f} ms over "
-        f"{metrics['controller_calls']} calls (M={config.samples}, T={config.horizon:g} s, "
-        f"{metrics['threads']} threads, {'compiled' if config.compile else 'eager'})"
+        f"{metrics['controller_calls']} calls (M={metrics['samples']}, T={metrics['horizon_s']:g} s, "
+        f"{metrics['threads']} threads, {metrics['workers']} rollout process(es), "
+        f"{'compiled' if metrics['compiled'] else 'eager'}, {metrics['integrator']})"
     )
-    flagged = {k: v for k, v in recorder.statuses.items() if k != "ok"}
+    flagged = {k: v for k, v in metrics["statuses"].items() if k != "ok"}
     if flagged:
-        print(f"flagged steps (safe command applied): {flagged}")
+        print(f"  flagged steps (safe command applied): {flagged}")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from ..core.errors import ConfigError
+
+    names = [n.strip() for n in args.model.split(",") if n.strip()]
+    if not names or len(set(names)) != len(names):
+        raise ConfigError(f"--model {args.model!r}: give one or more distinct comma-separated names")
+    scenario = build_scenario(args)
+    episodes, reports = {}, {}
+    for name in names:
+        result, metrics = _track_one(args, name, scenario)
+        episodes[name], reports[name] = (scenario, result), metrics
+    if args.plot:
+        from ..viz.tracking import plot_tracking
+
+        plot_tracking(episodes, args.plot, title=f"ICODE-MPPI, {scenario.name}")
+        for metrics in reports.values():
+            metrics["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(reports[names[0]] if len(names) == 1 else reports, indent=2))
+        return 0
+    for metrics in reports.values():
+        _print_metrics(args.benchmark, metrics)
     if args.plot:
         print(f"plot: {args.plot}")
     return 0

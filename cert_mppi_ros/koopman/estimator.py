@@ -97,8 +97,8 @@ def reference_states(model: KoopmanModel, trajectories: int = REFERENCE_TRAJECTO
     ``trajectories`` fresh trajectories are simulated with the dataset generator and the model's recorded
     :class:`~cert_mppi_ros.data.dataset.DatasetSpec` (its seed, shard index :data:`REFERENCE_SHARD`, which
     no training or test shard uses) and every :data:`REFERENCE_STRIDE`-th state is kept: deterministic, and
-    without needing the dataset files (0.3-0.8 s). A dictionary of
-    only linear observables has a constant Jacobian, so it needs no data: one zero state is returned.
+    without needing the dataset files (0.3-0.8 s). A dictionary of only linear observables has a constant
+    Jacobian, so it needs no data: one zero state is returned.
 
     Raises ConfigError when the observables are nonlinear and the metadata records no dataset spec.
     """
@@ -170,14 +170,18 @@ def measurement_model(
     Raises ConfigError unless R is positive definite.
     """
     c = measurement_matrix(model, measurement)
-    if measurement == "lifted":
-        r = lifted_measurement_cov(model, measurement_cov, states)
-    else:
-        r = scaled_measurement_cov(model, measurement_cov)
+    r = scaled_measurement_cov(model, measurement_cov)
     if np.linalg.eigvalsh(0.5 * (r + r.T))[0] <= 0:
         raise ConfigError(
-            f"measurement_cov must be positive definite (the {measurement} measurement's R is not)"
+            f"measurement_cov must be positive definite, got eigenvalues {np.linalg.eigvalsh(r)}"
         )
+    if measurement == "lifted":
+        r = lifted_measurement_cov(model, measurement_cov, states)
+        if np.linalg.eigvalsh(r)[0] <= 0:
+            raise ConfigError(
+                "lifted measurement: R_L = mean J R J^T is singular (an observable does not vary with the "
+                "state over the reference states); use measurement='state' or other reference_states"
+            )
     return MeasurementModel(measurement, c, r)
 
 

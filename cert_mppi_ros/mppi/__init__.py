@@ -1,8 +1,10 @@
 """ICODE-MPPI (paper Section IV): sampling-based path tracking over any dynamics model.
 
 One concern per module, after Nav2's MPPI controller: :mod:`.config` (settings), :mod:`.noise`
-(perturbations), :mod:`.predictors` (motion models), :mod:`.critics` (cost terms), :mod:`.optimizer`
-(the MPPI step and the controller), :mod:`.reference` (horizon references). Pure torch/numpy, no rclpy.
+(perturbations), :mod:`.predictors` (motion models), :mod:`.critics` (cost terms), :mod:`.rollouts` (the
+fused rollout step, compiled or not, in-process or in worker processes), :mod:`.optimizer` (the MPPI step
+and the controller), :mod:`.reference` (horizon references), :mod:`.models` (named rollout models for the
+command line), :mod:`.metrics` (tracking metrics). Pure torch/numpy, no rclpy.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from .optimizer import (
     STATUS_DIVERGED,
     STATUS_NONFINITE_INPUT,
     STATUS_OK,
+    STATUS_WORKER_FAILED,
     MppiController,
     MppiResult,
     mppi_update,
@@ -24,6 +27,7 @@ __all__ = [
     "STATUS_DIVERGED",
     "STATUS_NONFINITE_INPUT",
     "STATUS_OK",
+    "STATUS_WORKER_FAILED",
     "ContinuousPredictor",
     "CostConfig",
     "DiscretePredictor",

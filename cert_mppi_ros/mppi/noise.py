@@ -1,7 +1,9 @@
 r"""Seeded Gaussian control perturbations ``du ~ N(0, Sigma_u)`` (eq. 8), drawn into a preallocated buffer.
 
 The buffer is (W, H, m, M/W): W blocks of rollouts (one per worker), time-major and column-wise inside a
-block, so the rollout step ``k`` of a block reads one contiguous (m, M/W) slab (one column per rollout). A diagonal ``Sigma_u`` is applied as an element-wise scale; a full one
+block, so the rollout step ``k`` of a block reads one contiguous (m, M/W) slab (one column per rollout).
+The draws are made in the canonical (H, m, M) order and then split into blocks, so rollout ``j`` gets the
+same perturbation whatever the number of blocks. A diagonal ``Sigma_u`` is applied as an element-wise scale; a full one
 through its Cholesky factor ``L`` (``du = L z`` with ``z ~ N(0, I)``).
 """
 
@@ -56,7 +58,8 @@ class GaussianNoise:
         if blocks < 1 or self.samples % blocks:
             raise ConfigError(f"samples={samples} must be a multiple of blocks={blocks}")
         self.blocks = int(blocks)
-        self._standard = torch.empty(self.blocks, self.steps, m, self.samples // self.blocks, dtype=dtype)
+        self._standard = torch.empty(self.steps, m, self.samples, dtype=dtype)
+        self._scaled = torch.empty_like(self._standard) if self.blocks > 1 else None
 
     def reset(self) -> None:
         """Restart the generator from ``seed``."""
@@ -65,10 +68,14 @@ class GaussianNoise:
     def sample(self, out: torch.Tensor) -> torch.Tensor:
         """Fill ``out`` (W, H, m, M/W) with fresh perturbations and return it."""
         torch.randn(self._standard.shape, generator=self.generator, dtype=self.dtype, out=self._standard)
+        target = out[0] if self._scaled is None else self._scaled
         if self.diagonal:
-            torch.mul(self._standard, self.std, out=out)
+            torch.mul(self._standard, self.std, out=target)
         else:
-            torch.matmul(self.chol, self._standard, out=out)
+            torch.matmul(self.chol, self._standard, out=target)
         if self.zero_first:
-            out[0, :, :, 0].zero_()
+            target[:, :, 0].zero_()
+        if self._scaled is not None:
+            H, m, M = target.shape
+            out.copy_(target.view(H, m, self.blocks, M // self.blocks).permute(2, 0, 1, 3))
         return out

@@ -19,7 +19,11 @@ The cost-sample variance ``sigma_J^2 = Var_m(J_m)`` of Proposition 2 is reported
 
 Bad input: a non-finite state, extrinsic input or reference returns ``config.safe_command`` with status
 ``'nonfinite_input'``; if every rollout's cost is non-finite (a diverging model) the same command comes with
-status ``'diverged'``. Commands are never NaN.
+status ``'diverged'``; if a rollout worker process fails or dies (``workers > 1``) every later step returns
+it with status ``'worker_failed'`` (the reason is in :attr:`MppiController.worker_error`). Commands are
+never NaN. With ``workers = 1`` an exception raised by the model propagates to the caller.
+
+The rollouts themselves (fused step, compilation, worker processes) live in :mod:`.rollouts`.
 """
 
 from __future__ import annotations
@@ -193,7 +197,9 @@ class MppiController:
         if len(cost.state_weights) != n:
             raise ConfigError(f"model has {n} states but cost.state_weights has {len(cost.state_weights)}")
         if len(cost.control_weights) != m:
-            raise ConfigError(f"model has {m} controls but cost.control_weights has {len(cost.control_weights)}")
+            raise ConfigError(
+                f"model has {m} controls but cost.control_weights has {len(cost.control_weights)}"
+            )
         self.predictor = predictor
         self.state_dim, self.control_dim, self.extrinsic_dim = n, m, k
         M, H, dt = config.samples, config.steps, config.dt
@@ -201,10 +207,18 @@ class MppiController:
         self._low = torch.tensor(config.control_low, dtype=dtype)
         self._high = torch.tensor(config.control_high, dtype=dtype)
         self._safe = np.asarray(config.safe_command, dtype=float)
-        self._rate_step = None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype) * dt
+        self._rate_step = (
+            None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype) * dt
+        )
         W = config.workers
         self.noise = GaussianNoise(
-            np.asarray(config.noise_covariance), M, H, config.seed, dtype, zero_first=config.include_nominal, blocks=W
+            np.asarray(config.noise_covariance),
+            M,
+            H,
+            config.seed,
+            dtype,
+            zero_first=config.include_nominal,
+            blocks=W,
         )
         self._perturbation = (
             PerturbationCritic(cost.perturbation_weight, config.temperature, self.noise.inverse)
@@ -212,7 +226,9 @@ class MppiController:
             else None
         )
         self._smoother = (
-            torch.as_tensor(savgol_matrix(H, config.smoothing_window), dtype=dtype) if config.smoothing_window else None
+            torch.as_tensor(savgol_matrix(H, config.smoothing_window), dtype=dtype)
+            if config.smoothing_window
+            else None
         )
         self.buffers = SharedBuffers.allocate((n, m, k), config, dtype)
         self._noise_buf = torch.empty_like(self.buffers.proposals)
@@ -290,7 +306,9 @@ class MppiController:
             reference = np.full((self.steps + 1, self.state_dim), np.nan)
         return self.solve(time, state, extrinsic, reference).command
 
-    def solve(self, time: float, state: np.ndarray, extrinsic: np.ndarray, reference: np.ndarray) -> MppiResult:
+    def solve(
+        self, time: float, state: np.ndarray, extrinsic: np.ndarray, reference: np.ndarray
+    ) -> MppiResult:
         """One MPPI step at ``time`` [s] for state (n,), extrinsic (k,) and reference (H+1, n) at
         ``time + k dt``. Shapes are checked (ShapeError); non-finite values give the safe command."""
         n, k, H = self.state_dim, self.extrinsic_dim, self.steps
@@ -329,7 +347,9 @@ class MppiController:
                     return self._fallback(time, STATUS_WORKER_FAILED, reference)
             costs = b.costs.reshape(-1)
             if self._perturbation is not None:
-                costs = self._perturbation(costs, self.nominal, self._sampled_controls() - self.nominal[:, :, None])
+                costs = self._perturbation(
+                    costs, self.nominal, self._sampled_controls() - self.nominal[:, :, None]
+                )
             weights, variance, best, effective = mppi_weights(costs, self.config.temperature)
             if effective == 0.0:
                 self.last_state, self.last_extrinsic = state, extrinsic
@@ -376,7 +396,9 @@ class MppiController:
         states = self.buffers.states  # (W, H+1, n, Kb)
         if states.shape[0] == 1:
             return states[0].permute(2, 0, 1)
-        return states.permute(0, 3, 1, 2).reshape(-1, self.steps + 1, self.state_dim)[: self.config.keep_samples]
+        return states.permute(0, 3, 1, 2).reshape(-1, self.steps + 1, self.state_dim)[
+            : self.config.keep_samples
+        ]
 
     def _fallback(
         self,
@@ -416,7 +438,9 @@ class MppiController:
             raise ConfigError("predict() needs a previous solve()")
         sequence = self.nominal if controls is None else torch.as_tensor(controls, dtype=self.dtype)
         if tuple(sequence.shape) != (self.steps, self.control_dim):
-            raise ShapeError(f"controls: expected shape ({self.steps}, {self.control_dim}), got {tuple(sequence.shape)}")
+            raise ShapeError(
+                f"controls: expected shape ({self.steps}, {self.control_dim}), got {tuple(sequence.shape)}"
+            )
         with torch.no_grad():
             states = rollout(
                 self.predictor,

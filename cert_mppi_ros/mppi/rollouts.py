@@ -103,7 +103,15 @@ def evaluate_rollouts(
     states_out[0].copy_(state0[:, :keep])
     for k in range(proposals.shape[0]):
         state, control = step(
-            times[k], state, control, proposals[k], reference[k + 1], cost, extrinsic, controls_out[k], states_out[k + 1]
+            times[k],
+            state,
+            control,
+            proposals[k],
+            reference[k + 1],
+            cost,
+            extrinsic,
+            controls_out[k],
+            states_out[k + 1],
         )
     return state
 
@@ -114,7 +122,8 @@ class SharedBuffers:
 
     Inputs: ``state0`` (n,), ``extrinsic`` (k,), ``previous`` (m,) last command, ``reference`` (H+1, n),
     ``times`` (H,). Per block (leading W): ``proposals`` and ``controls`` (W, H, m, B), ``costs``
-    (W, B) (running plus terminal cost), ``states`` (W, H+1, n, Kb) kept sampled states.
+    (W, B) (running plus terminal cost), ``states`` (W, H+1, n, Kb) the states of each block's first
+    ``Kb = min(K, B)`` rollouts (so the first K rollouts overall are among them).
     """
 
     state0: torch.Tensor
@@ -132,7 +141,7 @@ class SharedBuffers:
         n, m, k = dims
         W, H = config.workers, config.steps
         B = config.samples // W
-        kept = -(-config.keep_samples // W)  # ceil: every block keeps its first `kept` rollouts
+        kept = min(config.keep_samples, B)  # every block keeps its first `kept`: the first K overall are kept
         return cls(
             state0=torch.zeros(n, dtype=dtype),
             extrinsic=torch.zeros(k, dtype=dtype),
@@ -170,7 +179,11 @@ class RolloutBlock:
         dtype = self.dtype
         low = torch.tensor(config.control_low, dtype=dtype)[:, None]
         high = torch.tensor(config.control_high, dtype=dtype)[:, None]
-        rate = None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype)[:, None] * config.dt
+        rate = (
+            None
+            if config.rate_limit is None
+            else torch.tensor(config.rate_limit, dtype=dtype)[:, None] * config.dt
+        )
         self.terminal = TerminalCritic(cost, dtype)
         self._step = make_step(
             self.predictor,
@@ -265,7 +278,11 @@ class RolloutBlock:
                 "make_fx and torch._inductor needs a C++ compiler; use compile=False"
             ) from exc
         tolerance = 1e-3 if self.dtype == torch.float32 else 1e-8
-        pairs = [*zip(expected, got, strict=True), (eager_args[5], compiled_args[5]), (eager_args[7], compiled_args[7])]
+        pairs = [
+            *zip(expected, got, strict=True),
+            (eager_args[5], compiled_args[5]),
+            (eager_args[7], compiled_args[7]),
+        ]
         for want, have in pairs:
             if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
                 raise ConfigError(
@@ -344,7 +361,9 @@ class WorkerPool:
                 self.processes.append(process)
             for index, conn in enumerate(self.connections):
                 if not conn.poll(WORKER_START_TIMEOUT_S):
-                    raise ConfigError(f"MPPI worker {index} did not start within {WORKER_START_TIMEOUT_S:.0f} s")
+                    raise ConfigError(
+                        f"MPPI worker {index} did not start within {WORKER_START_TIMEOUT_S:.0f} s"
+                    )
                 status, detail = conn.recv()
                 if status != "ready":
                     raise ConfigError(f"MPPI worker {index} failed to start: {detail}")
@@ -352,18 +371,36 @@ class WorkerPool:
             self.close()
             if isinstance(exc, ConfigError):
                 raise
-            raise ConfigError(f"MPPI workers could not start ({type(exc).__name__}: {exc})") from exc
+            hint = ""
+            if "bootstrapping phase" in str(exc) or isinstance(exc, EOFError):
+                hint = (
+                    "; worker processes are spawned, so a script that builds the controller must guard its "
+                    "entry point with `if __name__ == '__main__':`"
+                )
+            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise ConfigError(
+                f"MPPI workers could not start ({type(exc).__name__}: {first_line}){hint}"
+            ) from exc
 
     def run(self, timeout: float) -> str | None:
         """Run every block once; returns None, or the first worker's error text."""
-        for conn in self.connections:
-            conn.send(1)
         error = None
         for index, conn in enumerate(self.connections):
-            if not conn.poll(timeout):
-                error = error or f"worker {index} did not answer within {timeout:g} s"
+            try:
+                conn.send(1)
+            except (OSError, ValueError):
+                error = error or f"worker {index} is gone (exit code {self.processes[index].exitcode})"
+        if error is not None:
+            return error
+        for index, conn in enumerate(self.connections):
+            try:
+                if not conn.poll(timeout):
+                    error = error or f"worker {index} did not answer within {timeout:g} s"
+                    continue
+                status, detail = conn.recv()
+            except (EOFError, OSError):
+                error = error or f"worker {index} exited (exit code {self.processes[index].exitcode})"
                 continue
-            status, detail = conn.recv()
             if status != "ok":
                 error = error or f"worker {index}: {detail}"
         return error

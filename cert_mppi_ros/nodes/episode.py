@@ -55,16 +55,20 @@ class DemoConfig:
 
 
 def find_config_dir(given: Path | None = None) -> Path | None:
-    """``given``, else ./config, else the source tree's config/ (None if none has the node files)."""
-    candidates = (
-        [given] if given is not None else [Path("config"), Path(__file__).resolve().parents[2] / "config"]
-    )
-    for candidate in candidates:
-        if candidate is not None and (candidate / "plant.yaml").is_file():
-            return candidate
+    """``given``, else ./config, else the source tree's config/, else the installed share/cert_mppi_ros/config
+    (None if none has the node files: the nodes then run on their parameter defaults)."""
     if given is not None:
-        raise ConfigError(f"config directory {str(given)!r} has no plant.yaml")
-    return None
+        if not (given / "plant.yaml").is_file():
+            raise ConfigError(f"config directory {str(given)!r} has no plant.yaml")
+        return given
+    candidates = [Path("config"), Path(__file__).resolve().parents[2] / "config"]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory("cert_mppi_ros")) / "config")
+    except Exception:  # not installed with colcon: no share directory
+        pass
+    return next((c for c in candidates if (c / "plant.yaml").is_file()), None)
 
 
 def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
@@ -83,6 +87,12 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     for node in ("estimator", "controller", "certificate_monitor"):
         params[node]["use_sim_time"] = True
     params["plant"].update(mode=config.mode, duration=float(config.duration))
+    if config.mode == "realtime":
+        # real time: an estimate older than two control periods is stale (dropped and reported) rather
+        # than answered late; otherwise a slow controller works through a growing backlog
+        period = 1.0 / float(params["controller"].get("control_rate", 20.0))
+        params["controller"].setdefault("max_age", 2.0 * period)
+        params["controller"]["max_age"] = min(float(params["controller"]["max_age"]), 2.0 * period)
     params["controller"]["algorithm"] = config.algorithm
     for node, values in config.overrides.items():
         params[node].update(values)
@@ -263,9 +273,8 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
         if k in controller
     }
     if "deadline_misses" in plant_diag:
-        out["plant"] = {
-            k: plant_diag[k] for k in ("deadline_misses", "ticks", "max_lateness_ms") if k in plant_diag
-        }
+        keys = ("deadline_misses", "ticks", "max_interval_ms", "realtime_factor")
+        out["plant"] = {k: plant_diag[k] for k in keys if k in plant_diag}
     statuses = _messages(bag, topics.CERTIFICATE_STATUS)
     if statuses:
         last = statuses[-1]
@@ -306,8 +315,9 @@ def format_summary(summary: dict[str, Any]) -> str:
     if "plant" in summary:
         p = summary["plant"]
         lines.append(
-            f"plant (real time): deadline misses {p.get('deadline_misses')} of {p.get('ticks')} ticks, "
-            f"max lateness {float(p.get('max_lateness_ms', 0)):.1f} ms"
+            f"plant (real time): deadline misses {p.get('deadline_misses')} of {p.get('ticks')} ticks "
+            f"(> 1.5 periods apart), longest tick interval {float(p.get('max_interval_ms', 0)):.1f} ms, "
+            f"real-time factor {float(p.get('realtime_factor', 'nan')):.3f}"
         )
     m = summary.get("monitor")
     if m:

@@ -9,7 +9,9 @@ that was applied over ``[t_k-1, t_k)``, zeros at k = 0). The reference path is l
 Modes: ``lockstep`` (deterministic: at each controller call step, see
 :func:`~cert_mppi_ros.nodes.gate.call_steps`, the plant waits for the command stamped ``t_k``; between
 calls it holds the last command, as :func:`cert_mppi_ros.core.simulate.run_closed_loop` does) and
-``realtime`` (a wall-clock timer at the plant rate applies the newest command; late ticks count as
+``realtime`` (a wall-clock timer at the plant rate applies the newest command; a tick more than 1.5
+periods after the previous one counts as a deadline miss, and the real-time factor sim time / wall time
+is reported, both
 deadline misses on ``/diagnostics``). The simulation is the same RK4 step of the same plant class as
 every offline experiment.
 """
@@ -215,8 +217,9 @@ class PlantNode(Node):
         self.created = wallclock.monotonic()
         self.deadline_misses = 0
         self.ticks = 0
-        self.max_lateness = 0.0
+        self.max_interval = 0.0
         self.rt_start: float | None = None
+        self.last_tick: float | None = None
         self.finished_logged = False
 
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, qos.CLOCK)
@@ -301,11 +304,7 @@ class PlantNode(Node):
             self.finished_logged = True
             extra = {}
             if not self.lockstep:
-                extra = {
-                    "deadline_misses": self.deadline_misses,
-                    "ticks": self.ticks,
-                    "max_lateness_ms": self.max_lateness * 1e3,
-                }
+                extra = self.realtime_stats()
             self.diag.report("OK", "finished", **extra)
             if self.rt_timer is not None:
                 self.rt_timer.cancel()
@@ -370,11 +369,12 @@ class PlantNode(Node):
         sim = self.sim
         if self.done_stepping():
             return
-        assert self.rt_start is not None
-        lateness = wallclock.monotonic() - (self.rt_start + (self.ticks + 1) * sim.dt)
+        now = wallclock.monotonic()
+        interval = now - (self.last_tick if self.last_tick is not None else now)
+        self.last_tick = now
         self.ticks += 1
-        self.max_lateness = max(self.max_lateness, lateness)
-        if lateness > sim.dt:
+        self.max_interval = max(self.max_interval, interval)
+        if interval > 1.5 * sim.dt:
             self.deadline_misses += 1
         if self.latest is not None:
             stamp, command = self.latest
@@ -386,9 +386,18 @@ class PlantNode(Node):
             self.held = command
         sim.step(self.held)
         self.publish_step()
-        self.diag.update(
-            deadline_misses=self.deadline_misses, ticks=self.ticks, max_lateness_ms=self.max_lateness * 1e3
-        )
+        self.diag.update(**self.realtime_stats())
+
+    def realtime_stats(self) -> dict:
+        """Deadline misses (ticks > 1.5 periods after the previous), the longest tick interval and the
+        real-time factor (simulated / wall time since the first tick)."""
+        wall = (self.last_tick or 0.0) - (self.rt_start or 0.0)
+        return {
+            "deadline_misses": self.deadline_misses,
+            "ticks": self.ticks,
+            "max_interval_ms": self.max_interval * 1e3,
+            "realtime_factor": self.sim.time / wall if wall > 0 else float("nan"),
+        }
 
     def watch(self) -> None:
         if self.waiting_since is not None and self.started and not self.done_stepping():
