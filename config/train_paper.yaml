@@ -14,7 +14,7 @@ common:
   patience: 15
   min_delta: 0.001
   eval_horizon: 100    # 2 s open-loop metric
-  threads: 2
+  threads: 1           # more threads oversubscribe a shared 2-core machine (measured: see docs/neural.md)
 node:
   hidden: [128, 128]
 residual:

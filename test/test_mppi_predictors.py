@@ -152,3 +152,31 @@ def test_split_midpoint_equals_midpoint_for_a_constant_residual() -> None:
         split = rollout(ContinuousPredictor(model, 0.02, "split-midpoint"), 0.0, x0, U, xi)
         midpoint = rollout(ContinuousPredictor(model, 0.02, "midpoint"), 0.0, x0, U, xi)
     torch.testing.assert_close(split, midpoint, rtol=1e-12, atol=1e-12)
+
+
+def test_fixed_extrinsic_of_a_discrete_model_stays_discrete() -> None:
+    model = LinearMap(np.eye(2), np.ones((2, 1)), np.ones((2, 1)))
+    wrapped = FixedExtrinsic(model, [2.0])
+    assert wrapped.derivative is None
+    predictor = make_predictor(wrapped, 0.1)
+    assert isinstance(predictor, DiscretePredictor)
+    x = torch.zeros(1, 2, dtype=torch.float64)
+    u = torch.zeros(1, 1, dtype=torch.float64)
+    out = predictor.step(torch.tensor(0.0), x, u, torch.full((1, 1), 99.0, dtype=torch.float64))
+    np.testing.assert_allclose(out.numpy(), [[2.0, 2.0]])  # xi = 2, not the measured 99
+
+
+def test_named_models() -> None:
+    from cert_mppi_ros.mppi.models import load_named_model
+
+    assert load_named_model("plant", "duffing").name == "duffing"
+    nominal = load_named_model("nominal", "bicycle")
+    assert isinstance(nominal, FixedExtrinsic)
+    np.testing.assert_allclose(nominal.extrinsic.numpy(), NOMINAL_EXTRINSIC["bicycle"])
+    assert isinstance(load_named_model("untrained-residual", "bicycle"), ResidualDynamics)
+    with pytest.raises(ConfigError, match="unknown"):
+        load_named_model("koopmann", "bicycle")
+    with pytest.raises(ConfigError, match="model-file"):
+        load_named_model("plant", "bicycle", "x.json")
+    with pytest.raises(ConfigError, match="model-file"):
+        load_named_model("file", "bicycle")

@@ -257,6 +257,34 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
             found = _statuses(diags, "controller")
             return status_values(found[-1]).get("mode") if found else None
 
+        # `cert-mppi echo` shows the latched status readably (ros2cli is not available from wheels)
+        import os
+        import subprocess
+        import sys
+
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+        echo = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cert_mppi_ros.cli.main",
+                "echo",
+                topics.CERTIFICATE_STATUS,
+                "--once",
+                "--timeout",
+                "30",
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert echo.returncode == 0, echo.stderr
+        assert "name: cert_mppi_ros/certificate_monitor" in echo.stdout and "key: gamma" in echo.stdout, (
+            echo.stdout
+        )
+        assert echo.stdout.rstrip().endswith("---")
+
         control_step(0)
         assert probe.spin_until(lambda: mode() == "nominal", 10, launch.check_alive), [
             (s.message, status_values(s).get("mode")) for s in _statuses(diags, "controller")

@@ -52,6 +52,7 @@ def _stats(ms):
         "p95_ms": float(np.percentile(ms, 95)),
         "mean_ms": float(ms.mean()),
         "max_ms": float(ms.max()),
+        "min_ms": float(ms.min()),
         "steps": int(ms.size),
     }
 
@@ -221,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
         f"{config.workers} rollout process(es):"
     )
     print(
-        f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, max {s['max_ms']:.2f} ms "  # type: ignore[index]
+        f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, min {s['min_ms']:.2f} ms, "  # type: ignore[index]
+        f"max {s['max_ms']:.2f} ms "  # type: ignore[index]
         f"over {s['steps']} steps (build {build_s:.1f} s)"  # type: ignore[index]
     )
     if "pytorch_mppi" in report:

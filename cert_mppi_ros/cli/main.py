@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "demo": "cert_mppi_ros.cli.demo",
     "certify": "cert_mppi_ros.cli.certify",
     "dictionary-sweep": "cert_mppi_ros.cli.dictionary_sweep",
+    "experiment": "cert_mppi_ros.cli.experiment",
 }
 
 
@@ -41,7 +42,9 @@ def build_parser(commands: dict[str, str] | None = None) -> argparse.ArgumentPar
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv  # the command line as given, for reports that quote it
     try:
         status = args.func(args)
     except CertMppiError as exc:

@@ -30,6 +30,7 @@ MODEL_LOADERS: dict[str, str] = {
     "residual": "cert_mppi_ros.mppi.models:load_residual_model",
     "untrained-residual": "cert_mppi_ros.mppi.models:load_untrained_residual",
     "file": "cert_mppi_ros.mppi.models:load_file",
+    "koopman": "cert_mppi_ros.mppi.models:load_koopman",
 }
 
 
@@ -66,6 +67,23 @@ def load_file(benchmark: str, path: str | None) -> Any:
     model = load_model(path)
     if getattr(model, "benchmark", benchmark) != benchmark:
         raise ConfigError(f"{path} holds a {model.benchmark!r} model, expected {benchmark!r}")
+    return model
+
+
+def load_koopman(benchmark: str, path: str | None) -> Any:
+    """A Koopman EDMD model (``--model-file`` or the shipped ``models/koopman_<benchmark>.npz``)."""
+    from pathlib import Path
+
+    from ..koopman.model import KoopmanModel
+
+    file = (
+        Path(path)
+        if path is not None
+        else Path(__file__).resolve().parents[1] / "models" / f"koopman_{benchmark}.npz"
+    )
+    model = KoopmanModel.load(file)
+    if getattr(model, "benchmark", benchmark) != benchmark:
+        raise ConfigError(f"{file} holds a {model.benchmark!r} model, expected {benchmark!r}")
     return model
 
 

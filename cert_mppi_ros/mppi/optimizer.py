@@ -269,6 +269,11 @@ class MppiController:
         self.close()
 
     @property
+    def worker_cpu_s(self) -> list[float]:
+        """CPU seconds each worker process spent on the last step (empty with ``workers = 1``)."""
+        return [] if self._pool is None else list(self._pool.last_cpu_s)
+
+    @property
     def compiled(self) -> bool:
         """Whether the rollout step runs compiled (in the workers too)."""
         return self.config.compile and (self._block is None or self._block.compiled)

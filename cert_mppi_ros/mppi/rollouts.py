@@ -15,6 +15,7 @@ The M rollouts are split into W equal blocks of columns (``MppiConfig.workers``)
 from __future__ import annotations
 
 import multiprocessing.connection
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -327,8 +328,9 @@ def _worker_main(
         if message is None:
             return
         try:
+            start = time.thread_time()
             block.run()
-            conn.send(("ok", None))
+            conn.send(("ok", time.thread_time() - start))  # CPU seconds of this block's rollouts
         except BaseException:
             conn.send(("error", traceback.format_exc(limit=3)))
 
@@ -346,6 +348,7 @@ class WorkerPool:
         context = mp.get_context("spawn")
         self.connections: list[multiprocessing.connection.Connection] = []
         self.processes: list[Any] = []
+        self.last_cpu_s: list[float] = []
         try:
             for index in range(config.workers):
                 parent, child = context.Pipe()
@@ -383,8 +386,10 @@ class WorkerPool:
             ) from exc
 
     def run(self, timeout: float) -> str | None:
-        """Run every block once; returns None, or the first worker's error text."""
+        """Run every block once; returns None, or the first worker's error text. The CPU seconds each
+        worker spent are left in :attr:`last_cpu_s`."""
         error = None
+        self.last_cpu_s = [float("nan")] * len(self.connections)
         for index, conn in enumerate(self.connections):
             try:
                 conn.send(1)
@@ -403,6 +408,8 @@ class WorkerPool:
                 continue
             if status != "ok":
                 error = error or f"worker {index}: {detail}"
+            else:
+                self.last_cpu_s[index] = float(detail)
         return error
 
     def close(self) -> None:

@@ -194,10 +194,8 @@ class ControllerNode(Node):
             self.supervisor.nominal_error = f"{type(exc).__name__}: {exc}"
             self.get_logger().error(f"nominal controller unavailable, safe mode: {exc}")
         self.supervisor.reset()
-        if self.last_input is None:
-            self.started = (
-                wallclock.monotonic()
-            )  # the start-up grace counts from when the controller is ready
+        if self.last_input is None:  # the start-up grace counts from when the controller is ready
+            self.started = wallclock.monotonic()
 
     def on_path(self, msg: PathMsg) -> None:
         if self.benchmark != "bicycle":

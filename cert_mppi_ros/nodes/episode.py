@@ -23,6 +23,14 @@ from . import topics
 from .launch import NODE_MODULES, Launch, domain_id_for, load_params
 
 START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "plant")
+# what the other nodes publish from start-up on, matched by the recorder before the plant starts
+NODE_OUTPUTS = (
+    topics.ESTIMATE,
+    topics.RESIDUAL,
+    topics.COMMAND,
+    topics.OPTIMAL_PATH,
+    topics.CERTIFICATE_STATUS,
+)
 
 
 @dataclass(frozen=True)
@@ -104,6 +112,7 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
         f"{topics.CONTROL_APPLIED}:2",
         f"{topics.ODOM_TRUE}:1",
         f"{topics.CLOCK}:3",
+        f"{topics.REFERENCE_PATH}:2",  # controller and recorder: the path before the first estimate
     ]
     params["plant"].setdefault("start_delay", 1.5)
     params["recorder"]["output"] = str(config.bag)
@@ -131,6 +140,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     with Launch(domain, logs) as launch, Probe(domain, name="demo_driver") as probe:
         diags = probe.subscribe(topics.DIAGNOSTICS)
         for node in START_ORDER:
+            if node == "plant":
+                # nothing may be published before the recorder has matched the other nodes' publishers
+                # (the plant's own edges are in its wait_for): an unmatched edge would lose messages
+                if not probe.spin_until(lambda: _recorder_matched(diags), 60, launch.check_alive):
+                    failure = f"the recorder did not match {', '.join(NODE_OUTPUTS)} within 60 s"
             launch.start(node, params[node])
             if node == "recorder":  # the recorder must be up before anything it records is published
                 probe.spin_until(lambda: _recording(diags), 30, launch.check_alive)
@@ -170,6 +184,13 @@ def _statuses(diags: list, name: str) -> list:
 
 def _recording(diags: list) -> bool:
     return any(s.message.startswith("recording") for s in _statuses(diags, "recorder"))
+
+
+def _recorder_matched(diags: list) -> bool:
+    found = _statuses(diags, "recorder")
+    matched = {kv.value for kv in found[-1].values if kv.key == "matched"} if found else set()
+    names = set(next(iter(matched)).split(",")) if matched else set()
+    return all(topic in names for topic in NODE_OUTPUTS)
 
 
 def _plant_finished(diags: list) -> bool:

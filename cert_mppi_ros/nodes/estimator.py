@@ -4,8 +4,10 @@ Inputs, synchronized by stamp (:class:`~cert_mppi_ros.nodes.gate.StampSync`): ``
 (the noisy state y_k, nav_msgs/Odometry), ``/plant/control_applied`` (u over [t_k-1, t_k)) and
 ``/plant/extrinsic`` (xi over [t_k, t_k+1)). Step k predicts with u and the disturbance
 ``w = model.disturbance(t_k-1, xi_k-1)`` of the previous step, then updates with y_k
-(:class:`cert_mppi_ros.koopman.estimator.LiftedKalmanFilter`); the first step (or one after a gap)
-initializes the filter at the measurement.
+(:class:`cert_mppi_ros.koopman.estimator.LiftedKalmanFilter`, with the steady-state gain and the
+measurement kind, lifted ``g(y)`` or the state ``y``, of the model's estimator certificate: the filter
+the monitor's certificate is about); the first step (or one after a gap) initializes the filter at the
+measurement.
 
 Outputs, stamped t_k: ``/estimator/odom`` (nav_msgs/Odometry, the estimate with its n x n covariance,
 layout in :mod:`cert_mppi_ros.nodes.conversions`) and ``/estimator/residual`` (Vector3Stamped: x = the
@@ -55,6 +57,12 @@ SPECS = (
         "steady_state", True, "constant steady-state gain (the system the estimator certificate is about)"
     ),
     ParamSpec(
+        "measurement",
+        "",
+        "filter measurement: lifted (g(y)) or state (y); empty: as the model's estimator certificate says",
+        choices=("", "lifted", "state"),
+    ),
+    ParamSpec(
         "use_message_covariance",
         False,
         "R from the measured odometry's covariance instead of the model's R (the certified filter uses the model's)",
@@ -73,6 +81,20 @@ def default_model_path(benchmark: str) -> Path:
     return Path(__file__).resolve().parent.parent / "models" / f"koopman_{benchmark}.npz"
 
 
+def certified_measurement(model_path: Path) -> str:
+    """The measurement kind of the model's estimator certificate (the filter the certificate is about);
+    'lifted' when there is none. The monitor verifies the certificate itself; this only reads the field."""
+    import json
+
+    from ..certify.certificate import certificate_path
+
+    file = certificate_path(model_path, "estimator")
+    try:
+        return str((json.loads(file.read_text()).get("estimator") or {}).get("measurement") or "state")
+    except (OSError, ValueError):
+        return "lifted"
+
+
 class EstimatorNode(Node):
     """The estimator as a ROS node (topics in the module docstring)."""
 
@@ -87,12 +109,14 @@ class EstimatorNode(Node):
         self.filter = None
         self.model_error = ""
         self.model_hash = ""
+        self.measurement_kind = "lifted"
         path = Path(v["model_path"]) if v["model_path"] else default_model_path(self.benchmark)
         try:
             from ..koopman.model import KoopmanModel, sha256_file
 
             self.model = KoopmanModel.load(path)
             self.model_hash = sha256_file(path)
+            self.measurement_kind = v["measurement"] or certified_measurement(path)
             if self.model.benchmark not in (None, self.benchmark):
                 raise CertMppiError(f"{path} is a {self.model.benchmark} model, not {self.benchmark}")
             self.filter = self._make_filter(None)
@@ -120,7 +144,10 @@ class EstimatorNode(Node):
         from ..koopman.estimator import LiftedKalmanFilter
 
         return LiftedKalmanFilter(
-            self.model, measurement_cov=measurement_cov, steady_state=self.values["steady_state"]
+            self.model,
+            measurement_cov=measurement_cov,
+            steady_state=self.values["steady_state"],
+            measurement=self.measurement_kind,
         )
 
     # -- inputs ----------------------------------------------------------------------------------
@@ -210,6 +237,7 @@ class EstimatorNode(Node):
                 "OK",
                 "filtering",
                 model=str(self.model_path.name),
+                measurement=self.measurement_kind,
                 model_hash=self.model_hash[:16],
                 lifted_dim=self.model.lifted_dim,
             )

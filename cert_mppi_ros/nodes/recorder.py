@@ -116,7 +116,16 @@ class RecorderNode(Node):
                 cls, topic, lambda data, t=topic: self.on_message(t, data), profile, raw=True
             )
         waiting = [t for t in self.wanted if t not in self.subscriptions_by_topic]
-        self.diag.update(recording=len(self.subscriptions_by_topic), waiting_for=",".join(waiting) or "-")
+        matched = [
+            t
+            for t, sub in self.subscriptions_by_topic.items()
+            if sub is not None and sub.get_publisher_count()
+        ]
+        self.diag.update(
+            recording=len(self.subscriptions_by_topic),
+            waiting_for=",".join(waiting) or "-",
+            matched=",".join(matched) or "-",  # topics with at least one matched publisher
+        )
 
     def on_message(self, topic: str, data: bytes) -> None:
         self.writer.write(topic, data, wallclock.time_ns())

@@ -12,7 +12,7 @@ step recorded after it).
 Compared per step (absolute tolerances, :class:`Tolerances`): the estimate (state and covariance), the
 estimator residual, and the command. A changed model, filter or controller shows up as a failed replay
 whose report names the first diverging step with the recorded and replayed values, the largest error
-per quantity, and the model hashes recorded vs now.
+per quantity, and the model and code hashes recorded vs now.
 """
 
 from __future__ import annotations
@@ -343,8 +343,9 @@ def replay_bag(
             stamp, array_from_vector(rec, control_dim), array_from_vector(index_cmd[stamp], control_dim)
         )
     hashes = {
-        node: (recorded_hash(bag, node), replayed_hashes.get(node, ""))
+        f"{node} {key[:-5]}": (recorded_hash(bag, node, key), replayed_hashes.get(f"{node} {key[:-5]}", ""))
         for node in ("estimator", "controller")
+        for key in ("model_hash", "code_hash")
     }
     hashes = {k: v for k, v in hashes.items() if v[0] or v[1]}
     return ReplayReport(

@@ -56,7 +56,12 @@ def plot_tracking(episodes: dict[str, tuple[Any, Any]], file: str | Path, title:
         ax_xy.set(xlabel="time (s)", ylabel="q (m)", title="position")
         ax_err.set(xlabel="time (s)", ylabel="q - q_ref (m)", title="tracking error")
         ax_u.set(xlabel="time (s)", ylabel="u", title="control")
-    ax_ms.set(xlabel="controller call", ylabel="compute time (ms)", title="compute time per control step")
+    ax_ms.set(
+        xlabel="controller call",
+        ylabel="compute time (ms)",
+        title="compute time per control step",
+        yscale="log",
+    )
     for ax in (ax_err, ax_u):
         for t in switches:
             ax.axvline(t, color="0.5", ls="--", lw=0.8)

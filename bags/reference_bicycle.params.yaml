@@ -1,0 +1,70 @@
+certificate_monitor:
+  ros__parameters:
+    benchmark: bicycle
+    info_models: []
+    latch_error: true
+    models: []
+    residual_timeout: 2.0
+    reverify_period: 1.0
+    use_sim_time: true
+    violations: 3
+    watch_residual: true
+controller:
+  ros__parameters:
+    algorithm: mppi
+    benchmark: bicycle
+    brake_accel: -2.0
+    command_frame_id: base_link
+    control_rate: 20.0
+    frame_id: odom
+    horizon: 2.0
+    max_age: 1.0
+    model_path: ''
+    plant_rate: 50.0
+    predictor: residual
+    reference_speed: 10.0
+    require_certificate: true
+    rollouts_shown: 16
+    safe_speed_scale: 0.5
+    samples: 1500
+    seed: 0
+    stale_timeout: 0.5
+    startup_grace: 30.0
+    use_sim_time: true
+estimator:
+  ros__parameters:
+    benchmark: bicycle
+    child_frame_id: base_link
+    frame_id: odom
+    max_age: 1.0
+    model_path: ''
+    use_sim_time: true
+plant:
+  ros__parameters:
+    benchmark: bicycle
+    child_frame_id: base_link
+    command_frame_id: base_link
+    control_rate: 20.0
+    drop_time: 5.0
+    duration: 3.0
+    frame_id: odom
+    mode: lockstep
+    mu_after: 0.3
+    mu_before: 0.9
+    rate: 50.0
+    seed: 0
+    speed: 10.0
+    start_delay: 1.5
+    wait_for:
+    - /plant/odom_measured:2
+    - /plant/extrinsic:3
+    - /plant/control_applied:2
+    - /plant/odom_true:1
+    - /clock:3
+    wind: 3.0
+recorder:
+  ros__parameters:
+    compression: zstd
+    flush_period: 0.5
+    fsync: false
+    output: bags/reference_bicycle

@@ -1,0 +1,70 @@
+"""``cert-mppi experiment {tracking,duffing,table,ablation}``: the paper's experiments, honestly re-run."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "experiment",
+        help="run the paper's experiments (Table I, Figs. 2-4, ablation, variance ratio) and write a report",
+        description="Runs the four methods (Vanilla NODE, Koopman uncertified, Koopman+ISS, CSODE-ICODE-MPPI) "
+        "with the same MPPI budget over seeded episodes, in parallel over the CPU cores, with resumable "
+        "per-episode results in OUT/episodes.csv, then writes PNG figures and OUT/results.md (our numbers "
+        "beside the paper's claims). Re-running skips finished episodes.",
+    )
+    parser.add_argument("name", choices=("tracking", "duffing", "table", "ablation", "all"))
+    parser.add_argument("--episodes", type=int, default=10, help="seeded episodes per method (paper: 500)")
+    parser.add_argument("--out", default="out/experiments", help="output directory (default out/experiments)")
+    parser.add_argument("--samples", type=int, default=1500, help="MPPI rollouts M (default 1500)")
+    parser.add_argument("--horizon", type=float, default=2.0, help="MPPI horizon T [s] (default 2)")
+    parser.add_argument("--bicycle-duration", type=float, default=12.0, help="seconds (default 12)")
+    parser.add_argument("--duffing-duration", type=float, default=15.0, help="seconds (default 15)")
+    parser.add_argument(
+        "--amplitudes",
+        type=float,
+        nargs="+",
+        default=None,
+        help="a_w levels of the Duffing sweep (default 0, 0.1, ..., 1)",
+    )
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the rollouts in each worker")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import shlex
+    import time
+    from pathlib import Path
+
+    from ..core.errors import ConfigError
+    from ..experiments.report import write_report
+    from ..experiments.suite import AMPLITUDES, EXPERIMENTS, run_experiment
+
+    if args.episodes < 1:
+        raise ConfigError(f"episodes={args.episodes!r} must be >= 1")
+    if args.samples < 1:
+        raise ConfigError(f"samples={args.samples!r} must be >= 1")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = {
+        "mppi": {"samples": args.samples, "horizon": args.horizon, "compile": args.compile},
+        "bicycle": {"duration": args.bicycle_duration},
+        "duffing": {"duration": args.duffing_duration},
+    }
+    names = EXPERIMENTS if args.name == "all" else (args.name,)
+    timings: dict[str, float] = {}
+    for name in names:
+        start = time.perf_counter()
+        amplitudes = tuple(args.amplitudes) if args.amplitudes else AMPLITUDES
+        for a in amplitudes:
+            if not 0.0 <= a <= 1.0:
+                raise ConfigError(f"amplitude a_w={a!r} is outside [0, 1]")
+        run_experiment(name, args.episodes, out, base, workers=args.workers, amplitudes=amplitudes)
+        timings[name] = time.perf_counter() - start
+        print(f"experiment {name}: {timings[name]:.1f} s wall")
+    command = shlex.join(["cert-mppi", *(args.argv or [])])
+    report = write_report(out, names, command=command, timings=timings)
+    print(f"report: {report}")
+    return 0

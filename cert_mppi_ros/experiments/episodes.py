@@ -1,0 +1,127 @@
+"""One seeded closed-loop episode per :class:`~.runner.EpisodeTask`, as a pure function of the task.
+
+``task.params`` (all JSON): ``benchmark``; ``samples`` (M) and ``horizon`` (T [s]) of MPPI; ``duration``
+[s]; for Duffing ``amplitude`` (a_w, or omitted to draw it); ``trace`` (bool: also save the time series
+under ``trace_dir``). The episode's randomization is drawn from ``numpy.random.default_rng([seed, 17])``:
+
+* bicycle: friction ``mu`` U(0.8, 0.9) dropping at t = 5 s to U(0.3, 0.4), lateral wind U(0, 6) m/s,
+  initial lateral offset U(-0.2, 0.2) m; the double lane change at 10 m/s;
+* Duffing: ``a_w`` U(0, 1) unless given, initial ``q`` U(-0.5, 0.5); reference ``sin(0.5 t)``.
+
+The MPPI sampling seed is the episode seed, so methods see the same noise stream.
+"""
+
+from __future__ import annotations
+
+import time as wallclock
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
+from .methods import certificate_status, get_method, load_method_model
+from .runner import EpisodeTask
+
+
+def episode_scenario(benchmark: str, seed: int, params: dict[str, Any]) -> TrackingScenario:
+    """The randomized scenario of episode ``seed`` (see the module docstring)."""
+    rng = np.random.default_rng([seed, 17])
+    if benchmark == "bicycle":
+        mu_before, mu_after = rng.uniform(0.8, 0.9), rng.uniform(0.3, 0.4)
+        wind = rng.uniform(0.0, 6.0)
+        offset = rng.uniform(-0.2, 0.2)
+        base = double_lane_change_scenario(
+            mu_before=mu_before, mu_after=mu_after, wind=wind, duration=float(params.get("duration", 12.0))
+        )
+        return TrackingScenario(
+            benchmark="bicycle",
+            duration=base.duration,
+            extrinsic=base.extrinsic,
+            initial_state=base.initial_state + np.array([0.0, offset, 0.0, 0.0]),
+            path=base.path,
+            speed=base.speed,
+            name=f"double_lane_change_seed{seed}",
+        )
+    amplitude = float(params["amplitude"]) if "amplitude" in params else float(rng.uniform(0.0, 1.0))
+    q0 = rng.uniform(-0.5, 0.5)
+    base = duffing_scenario(amplitude_w=amplitude, duration=float(params.get("duration", 15.0)))
+    return TrackingScenario(
+        benchmark="duffing",
+        duration=base.duration,
+        extrinsic=Schedule.constant([amplitude]),
+        initial_state=np.array([q0, 0.0]),
+        name=f"duffing_seed{seed}",
+    )
+
+
+def run_episode(task: EpisodeTask) -> dict[str, Any]:
+    """Run ``task`` and return its metrics (flat dict of numbers and short strings)."""
+    import torch
+
+    from ..core.simulate import run_closed_loop
+    from ..mppi import MppiController, default_config, default_cost, scenario_reference
+    from ..mppi.metrics import tracking_metrics
+    from ..plants import make_plant
+
+    params = task.params
+    benchmark = params["benchmark"]
+    method = get_method(benchmark, task.method)
+    scenario = episode_scenario(benchmark, task.seed, params)
+    plant = make_plant(benchmark)
+    model = load_method_model(benchmark, method)
+    config = default_config(
+        benchmark,
+        samples=int(params.get("samples", 1500)),
+        horizon=float(params.get("horizon", 2.0)),
+        seed=int(task.seed),
+        compile=bool(params.get("compile", False)),
+        threads=1,
+    )
+    controller = MppiController(
+        model, default_cost(benchmark), config, reference=scenario_reference(scenario)
+    )
+    variances: list[float] = []
+    statuses: dict[str, int] = {}
+
+    class Recording:
+        def reset(self) -> None:
+            controller.reset()
+
+        def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+            out = controller.command(time, state, extrinsic)
+            result = controller.last_result
+            assert result is not None
+            statuses[result.status] = statuses.get(result.status, 0) + 1
+            if np.isfinite(result.cost_variance):
+                variances.append(float(result.cost_variance))
+            return out
+
+    start = wallclock.perf_counter()
+    with torch.inference_mode(), controller:
+        result = run_closed_loop(plant, scenario, Recording(), control_rate=float(params.get("rate", 20.0)))
+    metrics = tracking_metrics(scenario, result)
+    metrics["wall_s"] = wallclock.perf_counter() - start
+    metrics["cost_variance_mean"] = float(np.mean(variances)) if variances else float("nan")
+    metrics["cost_variance_median"] = float(np.median(variances)) if variances else float("nan")
+    metrics["steps_ok_fraction"] = statuses.get("ok", 0) / max(sum(statuses.values()), 1)
+    metrics["diverged"] = bool(not np.isfinite(result.states).all() or np.abs(result.states).max() > 1e6)
+    metrics |= {f"cert_{k}": v for k, v in certificate_status(benchmark, method).items()}
+    metrics["extrinsic_final"] = ";".join(f"{v:.3f}" for v in scenario.extrinsic.values[-1])
+    if params.get("trace"):
+        trace_dir = Path(params["trace_dir"])
+        trace_dir.mkdir(parents=True, exist_ok=True)
+        extra: dict[str, np.ndarray] = {}
+        if benchmark == "bicycle":
+            from ..mppi.metrics import lateral_deviation
+
+            extra["lateral"] = lateral_deviation(scenario, result)
+        np.savez(
+            trace_dir / f"{task.experiment}_{task.method}_{benchmark}_seed{task.seed}.npz",
+            times=result.times,
+            states=result.states,
+            controls=result.controls,
+            reference=result.reference,
+            **extra,
+        )
+    return metrics

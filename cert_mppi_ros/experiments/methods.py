@@ -1,0 +1,131 @@
+"""The compared methods: which rollout model each one gives MPPI, and which certificate it carries.
+
+Every method runs the same MPPI (same M, T, cost, noise, seed); only the rollout model differs:
+
+=====================  ====================================================================================
+``vanilla_node``       unconstrained neural ODE (``models/node_<benchmark>``)
+``koopman``            EDMD, degree-3 polynomial dictionary, no ISS check (``models/koopman_<benchmark>.npz``)
+``koopman_iss``        EDMD re-identified until the ISS LMI is feasible (bicycle: ``koopman_bicycle_iss.npz``
+                       at lambda = 1e-3; Duffing: the plain fit is already feasible, so it is the same model
+                       as ``koopman``)
+``csode_icode_mppi``   the full pipeline: nominal plant + the ICODE residual (``models/residual_<benchmark>``)
+=====================  ====================================================================================
+
+Ablation variants (bicycle, :data:`ABLATIONS`): ``full`` is ``csode_icode_mppi``; ``no_icode`` rolls out
+the nominal plant without the residual (no extrinsic-input compensation); ``no_iss`` is ``koopman`` (run
+beside ``koopman_iss`` for Proposition 2's cost-variance ratio). The bundle loss belongs to the latent
+ICODE model (eq. 5 with the encoder/decoder lifting), not to the residual, so the bundle ablation compares
+that model with (``icode_latent``) and without (``no_bundle``) the bundle loss as MPPI's rollout model.
+A variant whose artifact is not shipped is reported as unavailable, never faked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..core.errors import ArtifactError, ConfigError
+
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+
+
+@dataclass(frozen=True)
+class Method:
+    """A rollout model for MPPI: ``loader`` is a name of :data:`cert_mppi_ros.mppi.models.MODEL_LOADERS`,
+    ``file`` an artifact path relative to the package's models directory (or None for the loader's default),
+    ``certificate`` the certificate JSON that carries its LMI status (or None for no certificate)."""
+
+    name: str
+    label: str
+    loader: str
+    file: str | None
+    certificate: str | None
+
+
+def _methods(benchmark: str) -> dict[str, Method]:
+    iss = "koopman_bicycle_iss.npz" if benchmark == "bicycle" else f"koopman_{benchmark}.npz"
+    return {
+        "vanilla_node": Method("vanilla_node", "Vanilla NODE", "file", f"node_{benchmark}.json", None),
+        "koopman": Method("koopman", "Koopman (uncert.)", "koopman", f"koopman_{benchmark}.npz", None),
+        "koopman_iss": Method(
+            "koopman_iss", "Koopman+ISS", "koopman", iss, iss.replace(".npz", ".model.cert.json")
+        ),
+        "csode_icode_mppi": Method(
+            "csode_icode_mppi",
+            "CSODE-ICODE-MPPI",
+            "residual",
+            f"residual_{benchmark}.json",
+            f"residual_{benchmark}.json",
+        ),
+    }
+
+
+ABLATIONS: dict[str, Method] = {
+    "full": Method("full", "Full pipeline", "residual", "residual_bicycle.json", None),
+    "icode_latent": Method("icode_latent", "ICODE latent (bundle)", "file", "icode_bicycle.json", None),
+    "no_bundle": Method("no_bundle", "w/o Bundle", "file", "icode_bicycle_nobundle.json", None),
+    "no_icode": Method("no_icode", "w/o ICODE", "nominal", None, None),
+    "no_iss": Method("no_iss", "w/o ISS", "koopman", "koopman_bicycle.npz", None),
+}
+
+METHOD_ORDER = ("vanilla_node", "koopman", "koopman_iss", "csode_icode_mppi")
+
+
+def get_method(benchmark: str, name: str) -> Method:
+    table = ABLATIONS if name in ABLATIONS and name not in _methods(benchmark) else _methods(benchmark)
+    if name not in table:
+        raise ConfigError(f"method={name!r} is unknown; expected one of {(*METHOD_ORDER, *ABLATIONS)}")
+    return table[name]
+
+
+def is_available(method: Method) -> bool:
+    """Whether the package ships the method's artifact (methods without a file always are)."""
+    return method.file is None or (MODELS_DIR / method.file).is_file()
+
+
+def method_file(method: Method) -> Path | None:
+    """Absolute path of the method's artifact (ArtifactError if the package does not ship it)."""
+    if method.file is None:
+        return None
+    path = MODELS_DIR / method.file
+    if not path.is_file():
+        raise ArtifactError(f"method {method.name!r}: artifact {path} is not shipped")
+    return path
+
+
+def load_method_model(benchmark: str, method: Method) -> Any:
+    """The rollout model (Continuous- or DiscreteDynamics) of ``method``."""
+    from ..mppi.models import load_named_model
+
+    path = method_file(method)
+    return load_named_model(method.loader, benchmark, None if path is None else str(path))
+
+
+def certificate_status(benchmark: str, method: Method) -> dict[str, Any]:
+    """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
+
+    Koopman certificates are re-verified in numpy against their model (``verify_certificate``); neural
+    artifacts report the LMI fields recorded in their metadata by the training command.
+    """
+    if method.certificate is None:
+        return {"lmi": "none"}
+    path = MODELS_DIR / method.certificate
+    if path.suffix == ".json" and path.name.endswith(".cert.json"):
+        from ..certify.certificate import load_certificate, verify_certificate
+        from ..koopman.model import KoopmanModel
+
+        model_path = MODELS_DIR / method.file if method.file else None
+        cert = load_certificate(path, model_path)
+        if not cert.feasible:
+            return {"lmi": "infeasible", "gamma": float("nan")}
+        check = verify_certificate(cert, KoopmanModel.load(model_path))
+        return {"lmi": "feasible" if check.ok else "infeasible", "gamma": float(cert.gamma)}
+    import json
+
+    meta = json.loads(path.read_text())
+    cert = meta.get("certificate") or {}
+    feasible = cert.get("feasible")
+    if feasible is None:
+        return {"lmi": "none"}
+    return {"lmi": "feasible" if feasible else "infeasible", "gamma": float(cert.get("gamma", float("nan")))}

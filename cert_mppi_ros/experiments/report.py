@@ -1,0 +1,304 @@
+"""Tables, figures and ``results.md`` from ``episodes.csv`` (our measurements beside the paper's claims).
+
+The paper's numbers are quoted in :data:`PAPER_CLAIMS` only to print them beside ours; nothing is tuned
+to them and no result is taken from them.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import defaultdict
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .methods import ABLATIONS, METHOD_ORDER, get_method, is_available
+
+# Table I and the text of the paper (claims, quoted verbatim for comparison).
+PAPER_CLAIMS: dict[str, dict[str, str]] = {
+    "vanilla_node": {"b1": "0.198 ± 0.031", "b2": "0.214 ± 0.038", "lmi": "---", "ms": "2.1"},
+    "koopman": {"b1": "0.185 ± 0.028", "b2": "0.241 ± 0.040", "lmi": "N/A", "ms": "1.4"},
+    "koopman_iss": {"b1": "0.114 ± 0.019", "b2": "0.148 ± 0.026", "lmi": "100%", "ms": "1.6"},
+    "csode_icode_mppi": {"b1": "0.077 ± 0.013", "b2": "0.098 ± 0.017", "lmi": "100%", "ms": "8.3"},
+}
+PAPER_ABLATION = {"full": 0.077, "no_bundle": 0.091, "no_icode": 0.100, "no_iss": 0.131}
+PAPER_VARIANCE_RATIO = 3.1
+
+
+def read_rows(csv_file: Path) -> list[dict[str, str]]:
+    if not csv_file.is_file():
+        return []
+    with open(csv_file, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _float(row: dict[str, str], key: str) -> float:
+    try:
+        return float(row.get(key, "nan"))
+    except ValueError:
+        return math.nan
+
+
+def _group(rows: list[dict[str, str]], family: str) -> dict[str, list[dict[str, str]]]:
+    groups: dict[str, list[dict[str, str]]] = defaultdict(list)
+    for row in rows:
+        if row["experiment"] == family:
+            groups[row["method"]].append(row)
+    return groups
+
+
+def _mean_std(values: list[float]) -> str:
+    arr = np.asarray([v for v in values if np.isfinite(v)])
+    if arr.size == 0:
+        return "n/a"
+    return f"{arr.mean():.3f} ± {arr.std(ddof=1) if arr.size > 1 else 0.0:.3f} (n={arr.size})"
+
+
+def table_one(rows: list[dict[str, str]]) -> list[dict[str, Any]]:
+    """Table I rows: B1 lateral RMSE, B2 position RMSE, LMI feasibility rate, median ms per control step."""
+    b1, b2 = _group(rows, "b1"), _group(rows, "b2")
+    table = []
+    for name in METHOD_ORDER:
+        episodes = b1.get(name, []) + b2.get(name, [])
+        certs = [r.get("cert_lmi", "none") for r in episodes]
+        if not episodes:
+            lmi = "n/a"
+        elif all(c == "none" for c in certs):
+            lmi = "N/A (no certificate)"
+        else:
+            lmi = f"{100.0 * np.mean([c == 'feasible' for c in certs]):.0f}%"
+        ms = [_float(r, "compute_ms_median") for r in episodes]
+        table.append(
+            {
+                "method": name,
+                "label": get_method("bicycle", name).label,
+                "b1": _mean_std([_float(r, "lateral_rmse_m") for r in b1.get(name, [])]),
+                "b2": _mean_std([_float(r, "position_rmse_m") for r in b2.get(name, [])]),
+                "lmi": lmi,
+                "ms": f"{np.nanmedian(ms):.1f}" if ms else "n/a",
+            }
+        )
+    return table
+
+
+def plot_tracking(out: Path) -> Path | None:
+    """Fig. 2: lateral deviation against time (episode seed 0) per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    traces = {m: out / "traces" / f"b1_{m}_bicycle_seed0.npz" for m in METHOD_ORDER}
+    if not any(p.is_file() for p in traces.values()):
+        return None
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    for name, path in traces.items():
+        if path.is_file():
+            with np.load(path) as data:
+                ax.plot(data["times"], data["lateral"], label=get_method("bicycle", name).label, lw=1.2)
+    ax.axvline(5.0, color="0.5", ls="--", lw=0.8)
+    ax.text(5.1, ax.get_ylim()[1] * 0.9, "μ drop", color="0.4", fontsize=8)
+    ax.set(
+        xlabel="time (s)",
+        ylabel="lateral deviation (m)",
+        title="Double lane change, friction drop at t = 5 s",
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    file = out / "fig2_tracking.png"
+    fig.savefig(file, dpi=120)
+    plt.close(fig)
+    return file
+
+
+def duffing_sweep(rows: list[dict[str, str]]) -> dict[str, dict[float, list[float]]]:
+    sweep: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        if row["experiment"] == "b2_sweep":
+            sweep[row["method"]][_float(row, "param_amplitude")].append(_float(row, "position_rmse_m"))
+    return sweep
+
+
+def plot_duffing(out: Path, rows: list[dict[str, str]]) -> tuple[Path | None, float]:
+    """Fig. 3: Duffing position RMSE against a_w, with the certified Koopman model's gamma* a_w line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweep = duffing_sweep(rows)
+    if not sweep:
+        return None, math.nan
+    gammas = [
+        _float(r, "cert_gamma")
+        for r in rows
+        if r["experiment"] == "b2_sweep" and r["method"] == "koopman_iss"
+    ]
+    gamma = float(np.nanmedian(gammas)) if gammas else math.nan
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    for name in METHOD_ORDER:
+        if name in sweep:
+            amps = sorted(sweep[name])
+            ax.plot(
+                amps,
+                [np.mean(sweep[name][a]) for a in amps],
+                marker="o",
+                ms=3,
+                label=get_method("duffing", name).label,
+            )
+    top = ax.get_ylim()[1]
+    if np.isfinite(gamma):
+        amps = np.linspace(0, 1, 50)
+        line = gamma * amps
+        keep = line <= top
+        ax.plot(amps[keep], line[keep], "k--", lw=0.8, label=f"γ* a_w (γ* = {gamma:.3g})")
+        ax.set_ylim(0, top)
+    ax.set(
+        xlabel="disturbance amplitude a_w",
+        ylabel="position RMSE (m)",
+        title="Duffing tracking vs disturbance",
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    file = out / "fig3_duffing.png"
+    fig.savefig(file, dpi=120)
+    plt.close(fig)
+    return file, gamma
+
+
+def ablation_numbers(rows: list[dict[str, str]]) -> dict[str, Any]:
+    groups = _group(rows, "ablation")
+    rmse = {
+        name: [_float(r, "lateral_rmse_m") for r in groups.get(name, [])]
+        for name in (*ABLATIONS, "koopman_iss")
+    }
+    ratios = []
+    by_seed_iss = {r["seed"]: _float(r, "cost_variance_mean") for r in groups.get("koopman_iss", [])}
+    for r in groups.get("no_iss", []):
+        iss = by_seed_iss.get(r["seed"], math.nan)
+        if np.isfinite(iss) and iss > 0:
+            ratios.append(_float(r, "cost_variance_mean") / iss)
+    return {"rmse": rmse, "variance_ratios": ratios}
+
+
+def plot_ablation(out: Path, numbers: dict[str, Any]) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in ABLATIONS if numbers["rmse"].get(n)]
+    if not names:
+        return None
+    means = [np.nanmean(numbers["rmse"][n]) for n in names]
+    stds = [np.nanstd(numbers["rmse"][n]) for n in names]
+    fig, ax = plt.subplots(figsize=(6.5, 3.0))
+    ax.barh([ABLATIONS[n].label for n in names], means, xerr=stds, color="C3", alpha=0.8)
+    for i, m in enumerate(means):
+        ax.text(m, i, f" {m:.3f}", va="center", fontsize=8)
+    ax.set(xlabel="tracking RMSE, benchmark 1 (m)", title="Ablation")
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    file = out / "fig4_ablation.png"
+    fig.savefig(file, dpi=120)
+    plt.close(fig)
+    return file
+
+
+def write_report(
+    out: Path,
+    experiments: tuple[str, ...] | list[str],
+    command: str = "",
+    timings: dict[str, float] | None = None,
+) -> Path:
+    """Write ``out/results.md`` (and the figures) from ``out/episodes.csv``; returns its path.
+
+    ``timings`` maps experiment name to the wall time [s] of this invocation (0 when fully resumed)."""
+    out = Path(out)
+    rows = read_rows(out / "episodes.csv")
+    lines = [
+        "# Results",
+        "",
+        f"Generated {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')} from `{out / 'episodes.csv'}` "
+        f"({len(rows)} episodes). Command: `{command}`.",
+        "",
+    ]
+    if timings:
+        lines += [
+            "Wall time of this invocation: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()) + ".",
+            "",
+        ]
+    lines += [
+        "## Table I",
+        "",
+        "| method | B1 lateral RMSE (m) | B2 position RMSE (m) | LMI feas. | ms / step (median) | paper B1 | paper B2 | paper LMI | paper ms |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in table_one(rows):
+        claim = PAPER_CLAIMS[row["method"]]
+        lines.append(
+            f"| {row['label']} | {row['b1']} | {row['b2']} | {row['lmi']} | {row['ms']} | {claim['b1']} | {claim['b2']} | {claim['lmi']} | {claim['ms']} |"
+        )
+    lines.append("")
+    fig2 = plot_tracking(out)
+    if fig2:
+        lines += [
+            "## Fig. 2: lateral deviation, double lane change (episode 0)",
+            "",
+            f"![fig2]({fig2.name})",
+            "",
+        ]
+    fig3, gamma = plot_duffing(out, rows)
+    if fig3:
+        lines += [
+            "## Fig. 3: Duffing position RMSE against a_w",
+            "",
+            f"![fig3]({fig3.name})",
+            "",
+            f"The certified Koopman model's gain is γ* = {gamma:.4g} (from w to the lifted state z), so the "
+            "line γ* a_w is drawn only where it fits the axes.",
+            "",
+            "| a_w | " + " | ".join(get_method("duffing", m).label for m in METHOD_ORDER) + " |",
+            "|---|" + "---|" * len(METHOD_ORDER),
+        ]
+        sweep = duffing_sweep(rows)
+        for amp in sorted({a for m in sweep.values() for a in m}):
+            cells = [
+                f"{np.mean(sweep[m][amp]):.3f}" if sweep.get(m, {}).get(amp) else "n/a" for m in METHOD_ORDER
+            ]
+            lines.append(f"| {amp:.1f} | " + " | ".join(cells) + " |")
+        lines.append("")
+    numbers = ablation_numbers(rows)
+    fig4 = plot_ablation(out, numbers)
+    if fig4 or any(numbers["rmse"].values()):
+        lines += ["## Fig. 4: ablation (benchmark 1)", ""]
+        if fig4:
+            lines += [f"![fig4]({fig4.name})", ""]
+        lines += ["| variant | RMSE (m) | paper |", "|---|---|---|"]
+        for name, method in ABLATIONS.items():
+            value = _mean_std(numbers["rmse"].get(name, []))
+            if not is_available(method):
+                value = f"unavailable: `{method.file}` is not shipped"
+            paper = f"{PAPER_ABLATION[name]:.3f}" if name in PAPER_ABLATION else "—"
+            lines.append(f"| {method.label} | {value} | {paper} |")
+        ratios = numbers["variance_ratios"]
+        lines += [
+            "",
+            "## Proposition 2: cost-sample variance with and without the ISS certificate",
+            "",
+            "Ratio of the mean MPPI cost-sample variance σ_J² with the uncertified Koopman model to that with "
+            f"the certified one, per episode (paper: {PAPER_VARIANCE_RATIO}):",
+            "",
+            f"median {np.median(ratios):.3g}, mean {np.mean(ratios):.3g}, n = {len(ratios)}"
+            if ratios
+            else "n/a",
+            "",
+        ]
+    file = out / "results.md"
+    file.write_text("\n".join(lines) + "\n")
+    return file

@@ -1,0 +1,71 @@
+"""The four experiments as task lists, and their execution into one resumable ``episodes.csv``.
+
+Tasks of different experiments that describe the same episode share a key, so ``table`` reuses what
+``tracking`` already ran (and vice versa).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .methods import ABLATIONS, METHOD_ORDER, is_available
+from .runner import EpisodeTask, run_sweep
+
+EXPERIMENTS = ("tracking", "duffing", "table", "ablation")
+AMPLITUDES = tuple(round(0.1 * i, 1) for i in range(11))
+
+
+def build_tasks(
+    experiment: str,
+    episodes: int,
+    out: Path,
+    base: dict[str, Any],
+    amplitudes: tuple[float, ...] = AMPLITUDES,
+) -> list[EpisodeTask]:
+    """Tasks of ``experiment`` with ``episodes`` seeds (0..episodes-1); ``base`` holds shared params
+    (samples, horizon, durations); ``amplitudes`` are the a_w levels of the Duffing sweep. Seed 0 of
+    tracking/ablation also saves a time-series trace. Ablation variants whose artifact is not shipped are
+    left out (the report lists them as unavailable)."""
+    trace_dir = str(out / "traces")
+
+    def bicycle(method: str, seed: int, family: str = "b1") -> EpisodeTask:
+        params = {"benchmark": "bicycle", **base.get("bicycle", {}), **base["mppi"]}
+        if seed == 0:
+            params |= {"trace": True, "trace_dir": trace_dir}
+        return EpisodeTask(family, method, seed, params)
+
+    def duffing(method: str, seed: int, amplitude: float | None = None) -> EpisodeTask:
+        params = {"benchmark": "duffing", **base.get("duffing", {}), **base["mppi"]}
+        if amplitude is None:
+            return EpisodeTask("b2", method, seed, params)
+        return EpisodeTask("b2_sweep", method, seed, params | {"amplitude": amplitude})
+
+    seeds = range(episodes)
+    if experiment == "tracking":
+        return [bicycle(m, s) for m in METHOD_ORDER for s in seeds]
+    if experiment == "duffing":
+        return [duffing(m, s, a) for a in amplitudes for m in METHOD_ORDER for s in seeds]
+    if experiment == "table":
+        return [bicycle(m, s) for m in METHOD_ORDER for s in seeds] + [
+            duffing(m, s) for m in METHOD_ORDER for s in seeds
+        ]
+    if experiment == "ablation":
+        names = [n for n, method in ABLATIONS.items() if is_available(method)] + ["koopman_iss"]
+        return [bicycle(m, s, "ablation") for m in names for s in seeds]
+    raise ValueError(f"experiment={experiment!r} is unknown; expected one of {EXPERIMENTS}")
+
+
+def run_experiment(
+    experiment: str,
+    episodes: int,
+    out: Path,
+    base: dict[str, Any],
+    workers: int | None = None,
+    amplitudes: tuple[float, ...] = AMPLITUDES,
+) -> list[dict[str, str]]:
+    """Run (or resume) ``experiment`` into ``out/episodes.csv``; returns every row of that CSV."""
+    from .episodes import run_episode
+
+    tasks = build_tasks(experiment, episodes, out, base, amplitudes)
+    return run_sweep(tasks, run_episode, out / "episodes.csv", workers=workers, desc=experiment)
