@@ -182,7 +182,7 @@ def test_config_files_parse_for_every_model_and_unknown_keys_are_refused(tmp_pat
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "config"
-    for name in ("train_quick.yaml", "train_paper.yaml"):
+    for name in ("train_quick.yaml", "train_quick_accuracy.yaml", "train_paper.yaml"):
         for kind in ("node", "csode", "icode", "residual"):
             cfg = load_config(root / name, kind)
             assert isinstance(cfg, TrainConfig)
@@ -195,3 +195,35 @@ def test_config_files_parse_for_every_model_and_unknown_keys_are_refused(tmp_pat
     with pytest.raises(ConfigError, match="batch_size"):
         TrainConfig(batch_size=0)
     assert np.isfinite(quick.learning_rate)
+
+
+@pytest.mark.parametrize("benchmark", ["bicycle", "duffing"])
+@pytest.mark.parametrize("kind", ["node", "csode", "icode", "residual"])
+def test_shipped_defaults_load_and_their_recorded_certificates_recheck(kind, benchmark):
+    from cert_mppi_ros.neural.lmi import contraction_residuals, omega_matrix
+    from cert_mppi_ros.neural.models import load_default
+
+    model = load_default(kind, benchmark)
+    meta = model.metadata
+    assert meta["model"] == kind and meta["benchmark"] == benchmark
+    assert meta["validation"]["best_loss"] < meta["validation"]["initial_loss"]
+    assert meta["training"]["command"][:3] == ["cert-mppi", "train", kind]
+    cert = meta["metrics"].get("certificate")
+    if kind == "csode":
+        omega = cert["omega"]
+        if omega["feasible"]:  # re-verify from the weights, not from the stored eigenvalue
+            A = model.A.detach().double().numpy()
+            P = np.asarray(omega["P"])
+            assert np.linalg.eigvalsh(omega_matrix(A, P, omega["lam"], model.kappa)).max() < 0
+            assert np.linalg.eigvalsh(P).min() > 0
+            ratio = np.linalg.eigvalsh(P)
+            assert omega["gamma_nn"] == pytest.approx(float(np.sqrt(ratio.max() / ratio.min())), rel=1e-6)
+    elif kind == "icode":
+        if cert["contracting"]:
+            with torch.no_grad():
+                A0, N = model.A0.double().numpy(), model.N.double().numpy()
+                lip = float(model.lipschitz_bound())
+            assert lip == pytest.approx(cert["lipschitz"], rel=1e-5)
+            assert max(contraction_residuals(A0, N, lip, cert["rate"], np.asarray(cert["P"]))) < 0
+    else:
+        assert cert is None

@@ -68,7 +68,11 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     probe.publisher(topics.REFERENCE_PATH).publish(
         path_from_points(np.stack([path.x, path.y], -1), 0, "odom", headings=path.heading)
     )
-    probe.spin(0.5)
+    assert probe.spin_until(
+        lambda: any(status_values(s).get("reference") == "True" for s in _controller_status(diags)),
+        20,
+        launch.check_alive,
+    ), "the controller did not get the reference path"
     n0 = len(commands)
     # the stop command took stamp 0 (no /clock yet): the next call step is k = 5
     _send_step(probe, 5, np.array([0.0, 0.0, 0.0, 10.0]))
@@ -107,7 +111,11 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     probe.publisher(topics.CERTIFICATE_STATUS).publish(
         make_status("cert_mppi_ros/certificate_monitor", "ERROR", "certificate koopman_bicycle failed")
     )
-    probe.spin(0.3)
+    assert probe.spin_until(
+        lambda: any(status_values(s).get("certificate_ok") == "False" for s in _controller_status(diags)),
+        5,
+        launch.check_alive,
+    ), "the controller did not hear the certificate ERROR"
     n2 = len(commands)
     _send_step(probe, 15, np.array([3.0, 0.0, 0.0, 6.0]))
     assert probe.spin_until(lambda: len(commands) > n2, 5, launch.check_alive)

@@ -241,9 +241,13 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
         assert probe.spin_until(
             lambda: status and status_level(status[-1][1]) in ("OK", "WARN"), 30, launch.check_alive
         )
-        assert probe.wait_for_subscribers(topics.RESIDUAL, 1, 10) and probe.wait_for_subscribers(
-            topics.ESTIMATE, 1, 10
+        assert probe.spin_until(
+            lambda: any(status_values(s).get("reference") == "True" for s in _statuses(diags, "controller")),
+            20,
+            launch.check_alive,
         )
+        for topic in (topics.RESIDUAL, topics.ESTIMATE, topics.EXTRINSIC):
+            assert probe.wait_for_subscribers(topic, 1, 10), topic
 
         def control_step(k):
             probe.publisher(topics.EXTRINSIC).publish(
@@ -303,6 +307,12 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
             10,
             launch.check_alive,
         ), (status[-1][1].message, bound)
+        # the controller hears the status on its own DDS edge: wait until it reports it, then step
+        assert probe.spin_until(
+            lambda: status_values(_statuses(diags, "controller")[-1]).get("certificate_ok") == "False",
+            10,
+            launch.check_alive,
+        )
         control_step(10)
         assert probe.spin_until(lambda: mode() == "safe", 10, launch.check_alive), mode()
         assert commands and np.isfinite([commands[-1][1].vector.x, commands[-1][1].vector.y]).all()

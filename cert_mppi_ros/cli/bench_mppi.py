@@ -57,8 +57,14 @@ def _stats(ms):
     }
 
 
-def _drive(command, scenario, steps: int):
-    """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz on the true plant; wall-clock ms per call."""
+def _drive(command, scenario, steps: int, workers_cpu=None):
+    """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz on the true plant.
+
+    Returns wall-clock ms per call and CPU ms per call on the critical path: this process's CPU time plus,
+    with worker processes, the slowest worker's (``workers_cpu()`` gives their CPU seconds of the call).
+    On a machine other jobs also load, the CPU figure estimates the time the call takes on free cores
+    (with one torch thread; with more, it sums the threads and overestimates).
+    """
     import time
 
     import numpy as np
@@ -68,20 +74,22 @@ def _drive(command, scenario, steps: int):
 
     plant = make_plant(scenario.benchmark)
     state = scenario.initial_state.copy()
-    out = []
+    wall, cpu = [], []
     for i in range(steps):
         t = 0.05 * i
         xi = scenario.extrinsic.at(t)
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         u = np.asarray(command(t, state, xi), dtype=float)
-        out.append((time.perf_counter() - start) * 1e3)
+        wall.append((time.perf_counter() - start) * 1e3)
+        extra = max(workers_cpu(), default=0.0) if workers_cpu is not None else 0.0
+        cpu.append((time.process_time() - start_cpu + extra) * 1e3)
         for j in range(5):  # hold u for 50 ms of plant time
             state = rk4_step(plant, t + 0.01 * j, state[None], u[None], xi[None], 0.01)[0]
-    return out
+    return wall, cpu
 
 
 def _peer(controller, scenario, samples: int, steps: int, warmup: int):
-    """pytorch_mppi on the same predictor and cost; returns (ms per call, version)."""
+    """pytorch_mppi on the same predictor and cost; returns (wall ms, CPU ms per call, version)."""
     import math
     from importlib.metadata import version
 
@@ -137,8 +145,8 @@ def _peer(controller, scenario, samples: int, steps: int, warmup: int):
         with torch.no_grad():
             return peer.command(torch.as_tensor(state, dtype=dtype)).numpy()
 
-    ms = _drive(command, scenario, warmup + steps)[warmup:]
-    return ms, version("pytorch-mppi")
+    wall, cpu = _drive(command, scenario, warmup + steps)
+    return wall[warmup:], cpu[warmup:], version("pytorch-mppi")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -172,7 +180,10 @@ def run(args: argparse.Namespace) -> int:
     controller = MppiController(model, cost, config, reference=scenario_reference(scenario))
     build_s = time.perf_counter() - start
     with controller:
-        ours = _drive(controller.command, scenario, args.warmup + args.steps)[args.warmup :]
+        wall, cpu = _drive(
+            controller.command, scenario, args.warmup + args.steps, lambda: controller.worker_cpu_s
+        )
+    ours, ours_cpu = wall[args.warmup :], cpu[args.warmup :]
     report: dict[str, object] = {
         "problem": {
             "samples": config.samples,
@@ -188,11 +199,14 @@ def run(args: argparse.Namespace) -> int:
         "compiled": config.compile,
         "build_s": build_s,
         "ours": _stats(ours),
+        "ours_cpu": _stats(ours_cpu),
     }
     if not args.no_peer:
-        peer_ms, peer_version = _peer(controller, scenario, config.samples, args.peer_steps, 2)
+        peer_ms, peer_cpu, peer_version = _peer(controller, scenario, config.samples, args.peer_steps, 2)
         report["pytorch_mppi"] = {**_stats(peer_ms), "version": peer_version, "mode": "eager"}
+        report["pytorch_mppi_cpu"] = _stats(peer_cpu)
         report["speedup"] = report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]  # type: ignore[index]
+        report["speedup_cpu"] = report["pytorch_mppi_cpu"]["median_ms"] / report["ours_cpu"]["median_ms"]  # type: ignore[index]
     ours_stats = report["ours"]
     report["goals"] = {
         "median_le_8.3ms": ours_stats["median_ms"] <= 8.3,  # type: ignore[index]
@@ -226,11 +240,20 @@ def run(args: argparse.Namespace) -> int:
         f"max {s['max_ms']:.2f} ms "  # type: ignore[index]
         f"over {s['steps']} steps (build {build_s:.1f} s)"  # type: ignore[index]
     )
+    c = report["ours_cpu"]
+    print(
+        f"  CPU time on the critical path: median {c['median_ms']:.2f} ms, p95 {c['p95_ms']:.2f} ms "  # type: ignore[index]
+        "(estimates the wall time on cores no other job uses)"
+    )
     if "pytorch_mppi" in report:
         p = report["pytorch_mppi"]
         print(
             f"pytorch_mppi {p['version']} (eager), same problem: median {p['median_ms']:.2f} ms, "  # type: ignore[index]
             f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup']:.2f}x"  # type: ignore[index]
+        )
+        print(
+            f"  CPU time: median {report['pytorch_mppi_cpu']['median_ms']:.2f} ms; "  # type: ignore[index]
+            f"CPU-time ratio {report['speedup_cpu']:.2f}x"
         )
     goals = report["goals"]
     print(

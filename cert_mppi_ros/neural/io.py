@@ -30,6 +30,7 @@ FORMAT = "cert_mppi_ros.neural"
 FORMAT_VERSION = 1
 MODEL_KINDS = ("node", "csode", "icode", "residual")
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+_FILE_MODE = 0o644
 
 
 def artifact_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
@@ -91,7 +92,10 @@ def write_artifact(
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     flat = {name: t.detach().to("cpu").contiguous() for name, t in tensors.items()}
     tmp = weight_path.with_name(f".{weight_path.name}.tmp")
-    save_file(flat, str(tmp), metadata={"format": FORMAT, "model": kind})
+    # one header key: safetensors writes a multi-key header in hash order, which would make the bytes
+    # (and the recorded sha256) differ between identical trainings
+    save_file(flat, str(tmp), metadata={"format": f"{FORMAT}/{kind}"})
+    os.chmod(tmp, _FILE_MODE)  # safetensors writes 0600; an installed model must be readable by its users
     os.replace(tmp, weight_path)
     record = dict(metadata)
     record["format"] = FORMAT
