@@ -64,7 +64,7 @@ def _methods(benchmark: str) -> dict[str, Method]:
 ABLATIONS: dict[str, Method] = {
     "full": Method("full", "Full pipeline", "residual", "residual_bicycle.json", None),
     "icode_latent": Method("icode_latent", "ICODE latent (bundle)", "file", "icode_bicycle.json", None),
-    "no_bundle": Method("no_bundle", "w/o Bundle", "file", "icode_bicycle_nobundle.json", None),
+    "no_bundle": Method("no_bundle", "w/o Bundle", "file", "ablation/icode_bicycle.json", None),
     "no_icode": Method("no_icode", "w/o ICODE", "nominal", None, None),
     "no_iss": Method("no_iss", "w/o ISS", "koopman", "koopman_bicycle.npz", None),
 }
