@@ -33,7 +33,7 @@ def rows(path):
         ("tracking", ["fig2_tracking.png"], {"b1"}),
         ("duffing", ["fig3_duffing.png"], {"b2_sweep"}),
         ("table", [], {"b1", "b2"}),
-        ("ablation", ["fig4_ablation.png"], {"ablation"}),
+        ("ablation", ["fig4_ablation.png"], {"b1"}),
     ],
 )
 def test_experiment_smoke_run_writes_table_and_figures(tmp_path, name, figures, families):

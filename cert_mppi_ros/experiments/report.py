@@ -172,11 +172,11 @@ def plot_duffing(out: Path, rows: list[dict[str, str]]) -> tuple[Path | None, fl
 
 
 def ablation_numbers(rows: list[dict[str, str]]) -> dict[str, Any]:
-    groups = _group(rows, "ablation")
-    rmse = {
-        name: [_float(r, "lateral_rmse_m") for r in groups.get(name, [])]
-        for name in (*ABLATIONS, "koopman_iss")
-    }
+    from .suite import ABLATION_SOURCES
+
+    b1 = _group(rows, "b1")
+    groups = {name: b1.get(ABLATION_SOURCES.get(name, name), []) for name in (*ABLATIONS, "koopman_iss")}
+    rmse = {name: [_float(r, "lateral_rmse_m") for r in groups[name]] for name in groups}
     ratios = []
     by_seed_iss = {r["seed"]: _float(r, "cost_variance_mean") for r in groups.get("koopman_iss", [])}
     for r in groups.get("no_iss", []):

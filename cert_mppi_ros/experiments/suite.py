@@ -13,6 +13,8 @@ from .methods import ABLATIONS, METHOD_ORDER, is_available
 from .runner import EpisodeTask, run_sweep
 
 EXPERIMENTS = ("tracking", "duffing", "table", "ablation")
+# ablation variant -> the method whose b1 episodes it is
+ABLATION_SOURCES = {"full": "csode_icode_mppi", "no_iss": "koopman"}
 AMPLITUDES = tuple(round(0.1 * i, 1) for i in range(11))
 
 
@@ -51,8 +53,10 @@ def build_tasks(
             duffing(m, s) for m in METHOD_ORDER for s in seeds
         ]
     if experiment == "ablation":
-        names = [n for n, method in ABLATIONS.items() if is_available(method)] + ["koopman_iss"]
-        return [bicycle(m, s, "ablation") for m in names for s in seeds]
+        # "full" and "no_iss" are the b1 episodes of csode_icode_mppi and koopman (shared keys), so a
+        # tracking run already made them; only the other variants run anew.
+        names = [ABLATION_SOURCES.get(n, n) for n, method in ABLATIONS.items() if is_available(method)]
+        return [bicycle(m, s) for m in [*names, "koopman_iss"] for s in seeds]
     raise ValueError(f"experiment={experiment!r} is unknown; expected one of {EXPERIMENTS}")
 
 
