@@ -76,7 +76,7 @@ def test_failed_generation_leaves_no_dataset(tmp_path, monkeypatch):
         generate_dataset(DatasetSpec("duffing", 6, 1.0, shard_size=2), tmp_path / "d", progress=False)
     assert not (tmp_path / "d").exists()
     assert list(tmp_path.iterdir()) == []
-    with pytest.raises(DatasetError, match="manifest.json is missing"):
+    with pytest.raises(DatasetError, match=r"manifest\.json is missing"):
         Dataset(tmp_path / "d")
 
 

@@ -25,8 +25,6 @@ does not match. :func:`verify_certificate` is the monitor's online check.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
@@ -36,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import ArtifactError, ConfigError
+from ..core.files import atomic_write, sha256_file
 from ..koopman.estimator import (
     MEASUREMENTS,
     ResidualBound,
@@ -46,7 +45,7 @@ from ..koopman.estimator import (
     measurement_model,
     steady_state_filter,
 )
-from ..koopman.model import KoopmanModel, sha256_file
+from ..koopman.model import KoopmanModel
 from .hinf import exact_gain
 from .lmi import LmiCheck, gain_of, verify_lmi
 from .sdp import DEFAULT_MARGIN, solve_iss_sdp
@@ -403,17 +402,7 @@ def write_certificate(cert: Certificate, model_path: str | Path, path: str | Pat
         raise ArtifactError(f"model file {str(model_path)!r} does not exist")
     cert = replace(cert, model_file=model_path.name, model_sha256=sha256_file(model_path))
     path = Path(path) if path is not None else certificate_path(model_path, cert.subject)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(cert.to_json())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: handle.write(cert.to_json()))
 
 
 def load_certificate(path: str | Path, model_path: str | Path) -> Certificate:
@@ -463,10 +452,3 @@ def verify_certificate(cert: Certificate, model: KoopmanModel, rtol: float | Non
         raise ArtifactError(f"certificate P has shape {cert.P.shape}, the model's system is {system.A.shape}")
     kwargs = {} if rtol is None else {"rtol": rtol}
     return verify_lmi(cert.P, system.A, system.E, cert.gamma, **kwargs)
-
-
-def _umask() -> int:
-    """The process umask (read by setting and restoring it)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

@@ -29,6 +29,7 @@ from tqdm import tqdm
 from ..core.arrays import check_positive
 from ..core.dynamics import rk4_step
 from ..core.errors import ConfigError, DatasetError
+from ..core.files import sha256_file
 from ..core.scenario import DT
 from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant
 from ..plants.bicycle import FRICTION_RANGE, WIND_LIMIT
@@ -170,14 +171,6 @@ def _generate_shard(spec: DatasetSpec, plant: Plant, index: int, size: int) -> S
     return Shard(states.astype(np.float32), controls.astype(np.float32), extrinsic.astype(np.float32))
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def generate_dataset(
     spec: DatasetSpec, out_dir: str | Path, overwrite: bool = False, progress: bool = True
 ) -> Path:
@@ -208,7 +201,7 @@ def generate_dataset(
             shard = _generate_shard(spec, plant, index, size)
             file = partial / f"shard_{index:05d}.npz"
             np.savez(file, **shard._asdict())
-            shards.append({"file": file.name, "trajectories": size, "sha256": _sha256(file)})
+            shards.append({"file": file.name, "trajectories": size, "sha256": sha256_file(file)})
         manifest = {
             "format": FORMAT,
             "generator_version": GENERATOR_VERSION,
@@ -275,7 +268,7 @@ class Dataset:
             file = self.path / entry["file"]
             if not file.is_file():
                 raise DatasetError(f"{self.path}: shard {entry['file']} is missing")
-            if verify and _sha256(file) != entry["sha256"]:
+            if verify and sha256_file(file) != entry["sha256"]:
                 raise DatasetError(f"{file}: sha256 does not match the manifest (corrupt or modified)")
             with np.load(file, allow_pickle=False) as data:
                 shard = Shard(data["states"], data["controls"], data["extrinsic"])

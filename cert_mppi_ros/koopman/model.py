@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -39,21 +37,13 @@ import numpy as np
 from ..core.arrays import check_finite, check_shape
 from ..core.dynamics import Array
 from ..core.errors import ArtifactError, ConfigError, ShapeError
+from ..core.files import atomic_write
 from .dictionary import DictionarySpec
 from .disturbance import DisturbanceMap
 
 FORMAT = "cert_mppi_ros.koopman_model/1"
 _ARRAYS = ("A", "B", "E", "C", "Q", "R", "control_low", "control_high")
 _TEXTS = ("dictionary", "disturbance", "metadata", "format")
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _digest(arrays: dict[str, np.ndarray], texts: dict[str, str]) -> str:
@@ -260,16 +250,7 @@ class KoopmanModel:
         payload: dict[str, np.ndarray] = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
         payload.update({k: np.array(v) for k, v in texts.items()})
         payload["digest"] = np.array(_digest(arrays, texts))
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                np.savez(handle, **payload)
-            os.chmod(tmp, 0o666 & ~_umask())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda handle: np.savez(handle, **payload), binary=True)
 
     @classmethod
     def load(cls, path: str | Path) -> KoopmanModel:
@@ -334,10 +315,3 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON serializable")
-
-
-def _umask() -> int:
-    """The process umask (read by setting and restoring it)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

@@ -16,7 +16,6 @@ The shipped defaults live in ``cert_mppi_ros/models/`` and are found with :func:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 import torch
 
 from ..core.errors import ArtifactError, ConfigError
+from ..core.files import sha256_file
 
 FORMAT = "cert_mppi_ros.neural"
 FORMAT_VERSION = 1
@@ -64,14 +64,6 @@ def default_model_path(kind: str, benchmark: str) -> Path:
             f"(train one with `cert-mppi train {kind} --benchmark {benchmark} ...`)"
         )
     return meta
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def write_artifact(

@@ -112,7 +112,8 @@ class EstimatorNode(Node):
         self.measurement_kind = "lifted"
         path = Path(v["model_path"]) if v["model_path"] else default_model_path(self.benchmark)
         try:
-            from ..koopman.model import KoopmanModel, sha256_file
+            from ..core.files import sha256_file
+            from ..koopman.model import KoopmanModel
 
             self.model = KoopmanModel.load(path)
             self.model_hash = sha256_file(path)

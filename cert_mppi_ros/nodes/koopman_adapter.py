@@ -32,7 +32,8 @@ class KoopmanCheck(CertificateCheck):
     def __init__(self, path: Path, subject: str) -> None:
         super().__init__(path)
         from ..certify.certificate import certificate_path, load_certificate
-        from ..koopman.model import KoopmanModel, sha256_file
+        from ..core.files import sha256_file
+        from ..koopman.model import KoopmanModel
 
         self.subject = subject
         self.name = f"{self.path.stem}.{subject}"

@@ -33,7 +33,8 @@ def load_predictor_model(predictor: str, benchmark: str, model_path: str) -> tup
     if predictor == "nominal":
         return make_plant(benchmark), "euler", ""
     if predictor == "koopman":
-        from ..koopman.model import KoopmanModel, sha256_file
+        from ..core.files import sha256_file
+        from ..koopman.model import KoopmanModel
 
         path = (
             Path(model_path)
