@@ -18,10 +18,10 @@ from torch import nn
 from ..plants import make_plant
 from .bundle import mlp
 from .features import make_frame
-from .rollout import Windows, rollout_continuous
+from .rollout import ContinuousRolloutMixin
 
 
-class NeuralODE(nn.Module):
+class NeuralODE(ContinuousRolloutMixin, nn.Module):
     """Vanilla NODE on the physical state; ``derivative`` (B, n) like a plant.
 
     Parameters
@@ -56,19 +56,6 @@ class NeuralODE(nn.Module):
             [self.frame.raw_inputs(state, control), self.frame.extrinsic_features(time, extrinsic)], -1
         )
         return self.net(features) * self.scale
-
-    def rollout(
-        self,
-        time0: torch.Tensor,
-        state0: torch.Tensor,
-        controls: torch.Tensor,
-        extrinsic: torch.Tensor,
-        dt: float,
-    ) -> torch.Tensor:
-        return rollout_continuous(self, time0, state0, controls, extrinsic, dt)
-
-    def forward_train(self, batch: Windows, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        return self.rollout(batch.time0, batch.states[:, 0], batch.controls, batch.extrinsic, dt), {}
 
     def architecture(self) -> dict[str, Any]:
         return {"hidden": list(self.hidden), "seed": self.seed, "activation": "tanh"}

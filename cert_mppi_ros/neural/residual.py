@@ -39,7 +39,7 @@ from ..core.errors import ArtifactError, ConfigError, ShapeError
 from ..plants import Plant, make_plant
 from .features import Frame, make_frame
 from .io import default_model_path, read_artifact, write_artifact
-from .rollout import Windows, rollout_continuous
+from .rollout import ContinuousRolloutMixin
 
 NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {"bicycle": (0.9, 0.0), "duffing": (0.0,)}
 
@@ -124,7 +124,7 @@ class ResidualNet(nn.Module):
         return self.frame.to_derivative(state, out)
 
 
-class ResidualDynamics:
+class ResidualDynamics(ContinuousRolloutMixin):
     """Nominal plant at ``nominal_extrinsic`` plus a :class:`ResidualNet`; a ``ContinuousDynamics``.
 
     ``derivative(time, state, control, extrinsic) = plant.derivative(time, state, control, xi_nom)
@@ -212,21 +212,6 @@ class ResidualDynamics:
     def derivative(self, time: Array | float, state: Array, control: Array, extrinsic: Array) -> Array:
         """``dx/dt`` (B, n) for time (B,) or scalar [s], state (B, n), control (B, m), extrinsic (B, k)."""
         return self.nominal_derivative(time, state, control) + self.residual(time, state, control, extrinsic)
-
-    def rollout(
-        self,
-        time0: torch.Tensor,
-        state0: torch.Tensor,
-        controls: torch.Tensor,
-        extrinsic: torch.Tensor,
-        dt: float,
-    ) -> torch.Tensor:
-        """RK4 rollout (B, H+1, n) from state0 (B, n) under controls (B, H, m) and extrinsic (B, H, k)."""
-        return rollout_continuous(self, time0, state0, controls, extrinsic, dt)
-
-    def forward_train(self, batch: Windows, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Training hook of :func:`~cert_mppi_ros.neural.training.fit`: the rollout and no extra terms."""
-        return self.rollout(batch.time0, batch.states[:, 0], batch.controls, batch.extrinsic, dt), {}
 
     def architecture(self) -> dict[str, Any]:
         return residual_metadata(self.net, self.nominal_extrinsic)["architecture"]

@@ -127,3 +127,22 @@ def prediction_errors(
         "final": (sq_final / count).sqrt().tolist(),
         "mean": (sq_mean / count).sqrt().tolist(),
     }
+
+
+class ContinuousRolloutMixin:
+    """``rollout`` and the training hook ``forward_train`` of a model with a batched ``derivative``."""
+
+    def rollout(
+        self,
+        time0: torch.Tensor,
+        state0: torch.Tensor,
+        controls: torch.Tensor,
+        extrinsic: torch.Tensor,
+        dt: float,
+    ) -> torch.Tensor:
+        """RK4 rollout (B, H+1, n) from state0 (B, n) under controls (B, H, m) and extrinsic (B, H, k)."""
+        return rollout_continuous(self, time0, state0, controls, extrinsic, dt)  # type: ignore[arg-type]
+
+    def forward_train(self, batch: Windows, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Training hook of :func:`~cert_mppi_ros.neural.training.fit`: the rollout and no extra terms."""
+        return self.rollout(batch.time0, batch.states[:, 0], batch.controls, batch.extrinsic, dt), {}
