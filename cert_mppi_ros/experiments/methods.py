@@ -34,7 +34,7 @@ MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 class Method:
     """A rollout model for MPPI: ``loader`` is a name of :data:`cert_mppi_ros.mppi.models.MODEL_LOADERS`,
     ``file`` an artifact path relative to the package's models directory (or None for the loader's default),
-    ``certificate`` the certificate JSON that carries its LMI status (or None for no certificate)."""
+    ``certificate`` the Koopman ISS certificate JSON of that model (or None for no certificate)."""
 
     name: str
     label: str
@@ -51,12 +51,9 @@ def _methods(benchmark: str) -> dict[str, Method]:
         "koopman_iss": Method(
             "koopman_iss", "Koopman+ISS", "koopman", iss, iss.replace(".npz", ".model.cert.json")
         ),
+        # the rollout model (nominal plant + residual) carries no LMI certificate of its own
         "csode_icode_mppi": Method(
-            "csode_icode_mppi",
-            "CSODE-ICODE-MPPI",
-            "residual",
-            f"residual_{benchmark}.json",
-            f"residual_{benchmark}.json",
+            "csode_icode_mppi", "CSODE-ICODE-MPPI", "residual", f"residual_{benchmark}.json", None
         ),
     }
 
@@ -105,27 +102,17 @@ def load_method_model(benchmark: str, method: Method) -> Any:
 def certificate_status(benchmark: str, method: Method) -> dict[str, Any]:
     """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
 
-    Koopman certificates are re-verified in numpy against their model (``verify_certificate``); neural
-    artifacts report the LMI fields recorded in their metadata by the training command.
+    Only the Koopman+ISS method carries a certificate (an ISS certificate JSON beside its model); it is
+    re-verified in numpy against the model (``verify_certificate``) at every episode.
     """
     if method.certificate is None:
         return {"lmi": "none"}
-    path = MODELS_DIR / method.certificate
-    if path.suffix == ".json" and path.name.endswith(".cert.json"):
-        from ..certify.certificate import load_certificate, verify_certificate
-        from ..koopman.model import KoopmanModel
+    from ..certify.certificate import load_certificate, verify_certificate
+    from ..koopman.model import KoopmanModel
 
-        model_path = MODELS_DIR / method.file if method.file else None
-        cert = load_certificate(path, model_path)
-        if not cert.feasible:
-            return {"lmi": "infeasible", "gamma": float("nan")}
-        check = verify_certificate(cert, KoopmanModel.load(model_path))
-        return {"lmi": "feasible" if check.ok else "infeasible", "gamma": float(cert.gamma)}
-    import json
-
-    meta = json.loads(path.read_text())
-    cert = meta.get("certificate") or {}
-    feasible = cert.get("feasible")
-    if feasible is None:
-        return {"lmi": "none"}
-    return {"lmi": "feasible" if feasible else "infeasible", "gamma": float(cert.get("gamma", float("nan")))}
+    model_path = method_file(method)
+    cert = load_certificate(MODELS_DIR / method.certificate, model_path)
+    if not cert.feasible:
+        return {"lmi": "infeasible", "gamma": float("nan")}
+    check = verify_certificate(cert, KoopmanModel.load(model_path))
+    return {"lmi": "feasible" if check.ok else "infeasible", "gamma": float(cert.gamma)}
