@@ -101,6 +101,9 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
         period = 1.0 / float(params["controller"].get("control_rate", 20.0))
         params["controller"].setdefault("max_age", 2.0 * period)
         params["controller"]["max_age"] = min(float(params["controller"]["max_age"]), 2.0 * period)
+        # fuse the rollouts so that a control step fits in the control period (eager: 74-146 ms per
+        # step here, compiled: ~30 ms); costs seconds of compilation at start-up
+        params["controller"].setdefault("compile", True)
     params["controller"]["algorithm"] = config.algorithm
     for node, values in config.overrides.items():
         params[node].update(values)
