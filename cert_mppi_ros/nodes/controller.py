@@ -131,6 +131,12 @@ class ControllerNode(Node):
         self.last_input: float | None = None
         if self.benchmark == "duffing":
             self.set_scenario(None)
+        else:
+            # Build (and, with compile, compile: seconds) the nominal controller now, before the
+            # subscriptions exist: the plant waits for them, so it never starts while the controller is
+            # not ready. The reference path replaces this placeholder when /reference/path arrives.
+            self.set_scenario(ReferencePath.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])))
+            self.scenario = None
         self.gate = InputGate(
             frame_ids={topics.ESTIMATE: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
         )
@@ -186,8 +192,12 @@ class ControllerNode(Node):
             safe = DuffingPD(self.plant, scenario)
         self.scenario = scenario
         self.supervisor.safe = safe
+        nominal = self.supervisor.nominal
         try:
-            self.supervisor.nominal = build_nominal(v, self.plant, scenario)
+            if nominal is not None and hasattr(nominal, "set_scenario"):
+                nominal.set_scenario(scenario)  # keeps the built (compiled) MPPI rollouts
+            else:
+                self.supervisor.nominal = build_nominal(v, self.plant, scenario)
             self.supervisor.nominal_error = ""
         except (CertMppiError, OSError, ImportError, RuntimeError) as exc:
             self.supervisor.nominal = None

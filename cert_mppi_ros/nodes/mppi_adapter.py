@@ -91,6 +91,13 @@ class NodeMppi:
             f"{values['predictor']}:{self.model_hash[:12]}" if self.model_hash else values["predictor"]
         )
 
+    def set_scenario(self, scenario: TrackingScenario) -> None:
+        """Track ``scenario`` from now on, keeping the built (and possibly compiled) rollouts."""
+        from ..mppi import scenario_reference
+
+        self.mppi.reference = scenario_reference(scenario)
+        self.mppi.reset()
+
     def reset(self) -> None:
         self.mppi.reset()
 
