@@ -86,33 +86,17 @@ def table_one(rows: list[dict[str, str]]) -> list[dict[str, Any]]:
 
 def plot_tracking(out: Path) -> Path | None:
     """Fig. 2: lateral deviation against time (episode seed 0) per method."""
-    import matplotlib
+    from ..viz.experiments import plot_lateral_deviation
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    traces = {m: out / "traces" / f"b1_{m}_bicycle_seed0.npz" for m in METHOD_ORDER}
-    if not any(p.is_file() for p in traces.values()):
-        return None
-    fig, ax = plt.subplots(figsize=(7.5, 3.6))
-    for name, path in traces.items():
+    traces = {}
+    for name in METHOD_ORDER:
+        path = out / "traces" / f"b1_{name}_bicycle_seed0.npz"
         if path.is_file():
             with np.load(path) as data:
-                ax.plot(data["times"], data["lateral"], label=get_method("bicycle", name).label, lw=1.2)
-    ax.axvline(5.0, color="0.5", ls="--", lw=0.8)
-    ax.text(5.1, ax.get_ylim()[1] * 0.9, "μ drop", color="0.4", fontsize=8)
-    ax.set(
-        xlabel="time (s)",
-        ylabel="lateral deviation (m)",
-        title="Double lane change, friction drop at t = 5 s",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    file = out / "fig2_tracking.png"
-    fig.savefig(file, dpi=120)
-    plt.close(fig)
-    return file
+                traces[get_method("bicycle", name).label] = (data["times"], data["lateral"])
+    if not traces:
+        return None
+    return plot_lateral_deviation(traces, 5.0, out / "fig2_tracking.png")
 
 
 def duffing_sweep(rows: list[dict[str, str]]) -> dict[str, dict[float, list[float]]]:
@@ -125,10 +109,7 @@ def duffing_sweep(rows: list[dict[str, str]]) -> dict[str, dict[float, list[floa
 
 def plot_duffing(out: Path, rows: list[dict[str, str]]) -> tuple[Path | None, float]:
     """Fig. 3: Duffing position RMSE against a_w, with the certified Koopman model's gamma* a_w line."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..viz.experiments import plot_amplitude_sweep
 
     sweep = duffing_sweep(rows)
     if not sweep:
@@ -139,36 +120,12 @@ def plot_duffing(out: Path, rows: list[dict[str, str]]) -> tuple[Path | None, fl
         if r["experiment"] == "b2_sweep" and r["method"] == "koopman_iss"
     ]
     gamma = float(np.nanmedian(gammas)) if gammas else math.nan
-    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    curves = {}
     for name in METHOD_ORDER:
         if name in sweep:
             amps = sorted(sweep[name])
-            ax.plot(
-                amps,
-                [np.mean(sweep[name][a]) for a in amps],
-                marker="o",
-                ms=3,
-                label=get_method("duffing", name).label,
-            )
-    top = ax.get_ylim()[1]
-    if np.isfinite(gamma):
-        amps = np.linspace(0, 1, 50)
-        line = gamma * amps
-        keep = line <= top
-        ax.plot(amps[keep], line[keep], "k--", lw=0.8, label=f"γ* a_w (γ* = {gamma:.3g})")
-        ax.set_ylim(0, top)
-    ax.set(
-        xlabel="disturbance amplitude a_w",
-        ylabel="position RMSE (m)",
-        title="Duffing tracking vs disturbance",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    file = out / "fig3_duffing.png"
-    fig.savefig(file, dpi=120)
-    plt.close(fig)
-    return file, gamma
+            curves[get_method("duffing", name).label] = (amps, [float(np.mean(sweep[name][a])) for a in amps])
+    return plot_amplitude_sweep(curves, gamma, out / "fig3_duffing.png"), gamma
 
 
 def ablation_numbers(rows: list[dict[str, str]]) -> dict[str, Any]:
@@ -187,27 +144,15 @@ def ablation_numbers(rows: list[dict[str, str]]) -> dict[str, Any]:
 
 
 def plot_ablation(out: Path, numbers: dict[str, Any]) -> Path | None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Fig. 4: mean tracking RMSE per ablation variant that has episodes."""
+    from ..viz.experiments import plot_ablation_bars
 
     names = [n for n in ABLATIONS if numbers["rmse"].get(n)]
     if not names:
         return None
-    means = [np.nanmean(numbers["rmse"][n]) for n in names]
-    stds = [np.nanstd(numbers["rmse"][n]) for n in names]
-    fig, ax = plt.subplots(figsize=(6.5, 3.0))
-    ax.barh([ABLATIONS[n].label for n in names], means, xerr=stds, color="C3", alpha=0.8)
-    for i, m in enumerate(means):
-        ax.text(m, i, f" {m:.3f}", va="center", fontsize=8)
-    ax.set(xlabel="tracking RMSE, benchmark 1 (m)", title="Ablation")
-    ax.grid(alpha=0.3, axis="x")
-    fig.tight_layout()
-    file = out / "fig4_ablation.png"
-    fig.savefig(file, dpi=120)
-    plt.close(fig)
-    return file
+    means = [float(np.nanmean(numbers["rmse"][n])) for n in names]
+    stds = [float(np.nanstd(numbers["rmse"][n])) for n in names]
+    return plot_ablation_bars([ABLATIONS[n].label for n in names], means, stds, out / "fig4_ablation.png")
 
 
 def write_report(
