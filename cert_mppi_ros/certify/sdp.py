@@ -114,6 +114,24 @@ def _fast_cvxopt_conversion() -> Iterator[None]:
         intf.sparse2cvxopt = original
 
 
+def _spectral_infeasible(margin: float, start: float, message: str) -> SdpResult:
+    """The result for a system the spectral-radius test already rules out (no solver is called)."""
+    return SdpResult(
+        False,
+        None,
+        None,
+        "infeasible",
+        "none",
+        "spectral test",
+        margin,
+        1.0,
+        0,
+        time.perf_counter() - start,
+        0.0,
+        message,
+    )
+
+
 @dataclass(frozen=True)
 class SdpResult:
     """What the SDP returned: ``gamma`` = sqrt of the optimal value (None unless solved), ``P`` (N, N)."""
@@ -275,37 +293,17 @@ def solve_iss_sdp(
     if chosen == "reduced-dual" and rho >= 1.0:
         raise ConfigError(f"the reduced dual needs a Schur-stable A; spectral radius is {rho:.6g}")
     if chosen == "none":
-        return SdpResult(
-            False,
-            None,
-            None,
-            "infeasible",
-            "none",
-            "spectral test",
-            margin,
-            1.0,
-            0,
-            time.perf_counter() - start,
-            0.0,
-            f"spectral radius {rho:.6g} >= 1: no P > 0 satisfies A^T P A - P + I < 0",
+        return _spectral_infeasible(
+            margin, start, f"spectral radius {rho:.6g} >= 1: no P > 0 satisfies A^T P A - P + I < 0"
         )
     # margin: solve the margin-free problem for A/sqrt(1-eps), E/sqrt(1-eps), output weight (1+eps)/(1-eps)
     shrink = 1.0 / np.sqrt(1.0 - margin)
     a_m, e_m, weight = A * shrink, E * shrink, (1.0 + margin) / (1.0 - margin)
     rho_m = rho * shrink
     if chosen == "reduced-dual" and rho_m >= 1.0:
-        return SdpResult(
-            False,
-            None,
-            None,
-            "infeasible",
-            "none",
-            "spectral test",
+        return _spectral_infeasible(
             margin,
-            1.0,
-            0,
-            time.perf_counter() - start,
-            0.0,
+            start,
             f"spectral radius {rho:.9g} >= sqrt(1 - margin): infeasible within the strictness margin",
         )
     scale = _input_scale(a_m, e_m) if rho_m < 1.0 else 1.0
