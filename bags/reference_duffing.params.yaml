@@ -61,6 +61,7 @@ plant:
     - /plant/control_applied:2
     - /plant/odom_true:1
     - /clock:3
+    - /reference/path:2
     wind: 3.0
 recorder:
   ros__parameters:

@@ -18,7 +18,7 @@ common:
 node:
   hidden: [128, 128]
 residual:
-  hidden: [32, 32]     # the MPPI budget caps it at 2 x 32 whatever the data size
+  hidden: [16, 16]     # the MPPI budget (docs/mppi.md) sets 2 x 16 whatever the data size
   init_scale: 0.01
 csode:
   hidden: [64, 64]

@@ -19,7 +19,7 @@ common:
 node:
   hidden: [64, 64]
 residual:
-  hidden: [32, 32]     # MPPI evaluates it on (1500, n) batches; at most 2 x 32
+  hidden: [16, 16]     # MPPI evaluates it on (1500, n) batches 100 times a step: 2 x 16 (docs/mppi.md)
   init_scale: 0.01
 csode:
   # certified variant: kappa < 0.73 is necessary for eq. (4) to admit any A (docs/neural.md), and the

@@ -19,7 +19,7 @@ common:
 node:
   hidden: [64, 64]
 residual:
-  hidden: [32, 32]     # MPPI evaluates it on (1500, n) batches; at most 2 x 32
+  hidden: [16, 16]     # MPPI evaluates it on (1500, n) batches 100 times a step: 2 x 16 (docs/mppi.md)
   init_scale: 0.01
 csode:
   # accuracy-first: kappa 1 (eq. (4) is then infeasible for every A = -a I), no omega penalty

@@ -9,7 +9,7 @@ import pytest
 
 from cert_mppi_ros.core.errors import ConfigError
 from cert_mppi_ros.mppi import CostConfig, MppiConfig, MppiController, default_config, default_cost
-from cert_mppi_ros.mppi.noise import GaussianNoise
+from cert_mppi_ros.mppi.noise import GaussianNoise, block_seed
 from cert_mppi_ros.plants import make_plant
 
 
@@ -52,6 +52,7 @@ def _config(**kwargs: object) -> MppiConfig:
         (dict(keep_samples=5000), "keep_samples"),
         (dict(workers=0), "workers"),
         (dict(samples=1500, workers=7), "multiple of workers"),
+        (dict(samples=1500, workers=2, threads=2), "threads=2 with workers=2"),
     ],
 )
 def test_invalid_parameters_are_refused(kwargs: dict, field: str) -> None:
@@ -111,23 +112,26 @@ def test_noise_has_the_requested_covariance() -> None:
     import torch
 
     cov = np.array([[0.5, 0.2], [0.2, 0.3]])
-    noise = GaussianNoise(cov, samples=4000, steps=25, seed=3, dtype=torch.float64, zero_first=True, blocks=2)
-    out = torch.empty(2, 25, 2, 2000, dtype=torch.float64)  # (W, H, m, M/W)
+    noise = GaussianNoise(cov, samples=2000, steps=25, seed=3, dtype=torch.float64, zero_first=True)
+    out = torch.empty(25, 2, 2000, dtype=torch.float64)  # (H, m, B)
     noise.sample(out)
-    assert torch.all(out[0, :, :, 0] == 0) and not torch.all(out[1, :, :, 0] == 0)
-    draws = out[1].permute(0, 2, 1).reshape(-1, 2).numpy()
-    single = GaussianNoise(
-        cov, samples=4000, steps=25, seed=3, dtype=torch.float64, zero_first=True, blocks=1
-    )
-    whole = torch.empty(1, 25, 2, 4000, dtype=torch.float64)
-    single.sample(whole)  # rollout j gets the same perturbation whatever the number of blocks
-    assert torch.equal(whole[0], torch.cat([out[0], out[1]], -1))
+    assert torch.all(out[:, :, 0] == 0) and not torch.all(out[:, :, 1] == 0)
+    draws = out[:, :, 1:].permute(0, 2, 1).reshape(-1, 2).numpy()
     np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.02)
     noise.reset()
     again = torch.empty_like(out)
     noise.sample(again)
     assert torch.equal(out, again)
+    diagonal = GaussianNoise(np.diag([0.5, 0.3]), samples=2000, steps=25, seed=3, dtype=torch.float64)
+    np.testing.assert_allclose(
+        np.cov(diagonal.sample(out)[:, :, 1:].permute(0, 2, 1).reshape(-1, 2).numpy().T),
+        np.diag([0.5, 0.3]),
+        atol=0.02,
+    )
+    # independent streams per block, the single-block stream is the seed's own
+    assert block_seed(3, 0, 1) == 3
+    assert len({block_seed(3, i, 4) for i in range(4)} | {block_seed(4, 0, 4)}) == 5
     with pytest.raises(ConfigError, match="positive definite"):
         GaussianNoise(np.array([[1.0, 2.0], [2.0, 1.0]]), 4, 4, 0)
-    with pytest.raises(ConfigError, match="multiple"):
-        GaussianNoise(cov, 5, 4, 0, blocks=2)
+    with pytest.raises(ConfigError, match="samples"):
+        GaussianNoise(cov, 0, 4, 0)

@@ -258,33 +258,51 @@ def test_compiled_step_matches_the_eager_one(model: object) -> None:
     np.testing.assert_allclose(commands(True), commands(False), rtol=1e-4, atol=1e-4)
 
 
-def test_worker_processes_reproduce_the_in_process_rollouts() -> None:
-    """W = 2 worker processes give the W = 1 commands (same perturbation per rollout); a dead worker
-    turns into the safe command and a flag, never an exception or NaN."""
+def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
+    """W = 2 (block 0 here, block 1 in a worker process): every sampled rollout's cost equals the cost of
+    its controls rolled out in this process; the same seed reproduces the commands, also after reset();
+    a dead worker turns into the safe command and a flag, never an exception or NaN."""
+    cost = default_cost("duffing")
+    q, r, qf = (np.asarray(w) for w in (cost.state_weights, cost.control_weights, cost.terminal_weights))
+
+    def reference_at(t: float) -> np.ndarray:
+        return np.stack([np.sin(0.5 * (t + 0.02 * np.arange(11))), np.zeros(11)], -1)
 
     def run(controller: MppiController) -> list[np.ndarray]:
         x, out = np.array([0.5, 0.0]), []
         for i in range(3):
             t = 0.05 * i
-            reference = np.stack([np.sin(0.5 * (t + 0.02 * np.arange(11))), np.zeros(11)], -1)
-            result = controller.solve(t, x, np.array([0.5]), reference)
-            out += [result.command, result.costs.numpy().copy(), result.sampled_states.numpy().copy()]
+            result = controller.solve(t, x, np.array([0.5]), reference_at(t))
+            out += [result.command, result.costs.numpy().copy()]
         return out
 
-    def config(workers: int) -> MppiConfig:
-        return default_config("duffing", samples=64, horizon=0.2, seed=5, workers=workers, keep_samples=6)
-
-    single = run(MppiController(make_plant("duffing"), default_cost("duffing"), config(1)))
-    with MppiController(make_plant("duffing"), default_cost("duffing"), config(2)) as pooled:
-        parallel = run(pooled)
-        for a, b in zip(single, parallel, strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-        pooled._pool.processes[1].terminate()
-        pooled._pool.processes[1].join()
+    config = default_config("duffing", samples=64, horizon=0.2, seed=5, workers=2, keep_samples=6)
+    with MppiController(make_plant("duffing"), cost, config) as pooled:
+        first = run(pooled)
+        result = pooled.last_result
+        assert result is not None and result.ok
+        dt = config.dt
+        for j in (0, 5, 31, 32, 40, 63):  # both blocks
+            controls = result.sampled_controls[j]
+            states = pooled.predict(controls).numpy()
+            error = states[1:] - result.reference.numpy()[1:]
+            expected = (
+                dt * ((error**2 * q).sum() + (controls.numpy() ** 2 * r).sum()) + (error[-1] ** 2 * qf).sum()
+            )
+            np.testing.assert_allclose(result.costs[j].item(), expected, rtol=1e-4, atol=1e-6)
+        pooled.reset()
+        again = run(pooled)
+        for a, b in zip(first, again, strict=True):
+            np.testing.assert_array_equal(a, b)
+        pooled._pool.processes[0].terminate()
+        pooled._pool.processes[0].join()
         result = pooled.solve(0.2, np.array([0.5, 0.0]), np.array([0.5]), np.zeros((11, 2)))
         assert result.status == STATUS_WORKER_FAILED and "worker 1" in pooled.worker_error
         np.testing.assert_array_equal(result.command, [0.0])
     assert pooled._pool.processes == []  # closed by the context manager
+    with MppiController(make_plant("duffing"), cost, config) as twin:
+        for a, b in zip(first, run(twin), strict=True):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_smoothing_keeps_the_limits() -> None:

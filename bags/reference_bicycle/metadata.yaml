@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - reference_bicycle.mcap
   duration:
-    nanoseconds: 18000149721
+    nanoseconds: 14000508748
   starting_time:
-    nanoseconds_since_epoch: 1797056424296365551
-  message_count: 1110
+    nanoseconds_since_epoch: 1797063442783267349
+  message_count: 1093
   topics_with_message_count:
   - topic_metadata:
       name: /plant/odom_true
@@ -228,7 +228,7 @@ rosbag2_bagfile_information:
           sec: 0
         reliability: reliable
       type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
-    message_count: 20
+    message_count: 19
   - topic_metadata:
       name: /diagnostics
       type: diagnostic_msgs/msg/DiagnosticArray
@@ -250,16 +250,16 @@ rosbag2_bagfile_information:
           sec: 0
         reliability: reliable
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 106
+    message_count: 90
   compression_format: ''
   compression_mode: ''
   files:
   - path: reference_bicycle.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797056424296365551
+      nanoseconds_since_epoch: 1797063442783267349
     duration:
-      nanoseconds: 18000149721
-    message_count: 1110
+      nanoseconds: 14000508748
+    message_count: 1093
   custom_data:
     cert_mppi_ros.params: "certificate_monitor:\n  ros__parameters:\n    benchmark:\
       \ bicycle\n    info_models: []\n    latch_error: true\n    models: []\n    residual_timeout:\
@@ -278,7 +278,7 @@ rosbag2_bagfile_information:
       \    frame_id: odom\n    mode: lockstep\n    mu_after: 0.3\n    mu_before: 0.9\n\
       \    rate: 50.0\n    seed: 0\n    speed: 10.0\n    start_delay: 1.5\n    wait_for:\n\
       \    - /plant/odom_measured:2\n    - /plant/extrinsic:3\n    - /plant/control_applied:2\n\
-      \    - /plant/odom_true:1\n    - /clock:3\n    wind: 3.0\nrecorder:\n  ros__parameters:\n\
-      \    compression: zstd\n    flush_period: 0.5\n    fsync: false\n    output:\
-      \ bags/reference_bicycle\n"
+      \    - /plant/odom_true:1\n    - /clock:3\n    - /reference/path:2\n    wind:\
+      \ 3.0\nrecorder:\n  ros__parameters:\n    compression: zstd\n    flush_period:\
+      \ 0.5\n    fsync: false\n    output: bags/reference_bicycle\n"
   ros_distro: jazzy

@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - reference_duffing.mcap
   duration:
-    nanoseconds: 13063181981
+    nanoseconds: 11000486535
   starting_time:
-    nanoseconds_since_epoch: 1797056445628964532
-  message_count: 1098
+    nanoseconds_since_epoch: 1797063459354538038
+  message_count: 1076
   topics_with_message_count:
   - topic_metadata:
       name: /plant/odom_true
@@ -228,7 +228,7 @@ rosbag2_bagfile_information:
           sec: 0
         reliability: reliable
       type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
-    message_count: 17
+    message_count: 14
   - topic_metadata:
       name: /diagnostics
       type: diagnostic_msgs/msg/DiagnosticArray
@@ -250,16 +250,16 @@ rosbag2_bagfile_information:
           sec: 0
         reliability: reliable
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 98
+    message_count: 79
   compression_format: ''
   compression_mode: ''
   files:
   - path: reference_duffing.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797056445628964532
+      nanoseconds_since_epoch: 1797063459354538038
     duration:
-      nanoseconds: 13063181981
-    message_count: 1098
+      nanoseconds: 11000486535
+    message_count: 1076
   custom_data:
     cert_mppi_ros.params: "certificate_monitor:\n  ros__parameters:\n    benchmark:\
       \ duffing\n    info_models: []\n    latch_error: true\n    models: []\n    residual_timeout:\
@@ -278,7 +278,7 @@ rosbag2_bagfile_information:
       \    frame_id: odom\n    mode: lockstep\n    mu_after: 0.3\n    mu_before: 0.9\n\
       \    rate: 50.0\n    seed: 0\n    speed: 10.0\n    start_delay: 1.5\n    wait_for:\n\
       \    - /plant/odom_measured:2\n    - /plant/extrinsic:3\n    - /plant/control_applied:2\n\
-      \    - /plant/odom_true:1\n    - /clock:3\n    wind: 3.0\nrecorder:\n  ros__parameters:\n\
-      \    compression: zstd\n    flush_period: 0.5\n    fsync: false\n    output:\
-      \ bags/reference_duffing\n"
+      \    - /plant/odom_true:1\n    - /clock:3\n    - /reference/path:2\n    wind:\
+      \ 3.0\nrecorder:\n  ros__parameters:\n    compression: zstd\n    flush_period:\
+      \ 0.5\n    fsync: false\n    output: bags/reference_duffing\n"
   ros_distro: jazzy

@@ -37,6 +37,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-compile", action="store_true", help="time the eager rollout instead")
     parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
     parser.add_argument("--peer-steps", type=int, default=8, help="timed pytorch_mppi steps (default 8)")
+    parser.add_argument(
+        "--peer-threads",
+        type=int,
+        help="torch threads of the pytorch_mppi run (default: torch's setting at start-up, i.e. all cores)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plot", help="write a PNG of the sorted step times here")
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
@@ -60,10 +65,10 @@ def _stats(ms):
 def _drive(command, scenario, steps: int, workers_cpu=None):
     """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz on the true plant.
 
-    Returns wall-clock ms per call and CPU ms per call on the critical path: this process's CPU time plus,
-    with worker processes, the slowest worker's (``workers_cpu()`` gives their CPU seconds of the call).
-    On a machine other jobs also load, the CPU figure estimates the time the call takes on free cores
-    (with one torch thread; with more, it sums the threads and overestimates).
+    Returns wall-clock ms per call and CPU ms per call on the critical path: this process's CPU time or,
+    with worker processes running beside it, the slowest worker's if larger (``workers_cpu()`` gives their
+    CPU seconds of the call). On a machine other jobs also load, the CPU figure estimates the time the call
+    takes on free cores (with one torch thread; with more, it sums the threads and overestimates).
     """
     import time
 
@@ -81,15 +86,16 @@ def _drive(command, scenario, steps: int, workers_cpu=None):
         start, start_cpu = time.perf_counter(), time.process_time()
         u = np.asarray(command(t, state, xi), dtype=float)
         wall.append((time.perf_counter() - start) * 1e3)
-        extra = max(workers_cpu(), default=0.0) if workers_cpu is not None else 0.0
-        cpu.append((time.process_time() - start_cpu + extra) * 1e3)
+        slowest_worker = max(workers_cpu(), default=0.0) if workers_cpu is not None else 0.0
+        cpu.append(max(time.process_time() - start_cpu, slowest_worker) * 1e3)
         for j in range(5):  # hold u for 50 ms of plant time
             state = rk4_step(plant, t + 0.01 * j, state[None], u[None], xi[None], 0.01)[0]
     return wall, cpu
 
 
-def _peer(controller, scenario, samples: int, steps: int, warmup: int):
-    """pytorch_mppi on the same predictor and cost; returns (wall ms, CPU ms per call, version)."""
+def _peer(controller, scenario, samples: int, steps: int, warmup: int, threads: int):
+    """pytorch_mppi on the same predictor and cost with ``threads`` torch threads (restored afterwards);
+    returns (wall ms, CPU ms per call, version)."""
     import math
     from importlib.metadata import version
 
@@ -145,7 +151,12 @@ def _peer(controller, scenario, samples: int, steps: int, warmup: int):
         with torch.no_grad():
             return peer.command(torch.as_tensor(state, dtype=dtype)).numpy()
 
-    wall, cpu = _drive(command, scenario, warmup + steps)
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        wall, cpu = _drive(command, scenario, warmup + steps)
+    finally:
+        torch.set_num_threads(previous_threads)
     return wall[warmup:], cpu[warmup:], version("pytorch-mppi")
 
 
@@ -160,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
     from ..mppi.models import load_named_model
 
+    peer_threads = args.peer_threads or torch.get_num_threads()  # before our controller sets its threads
     scenario = double_lane_change_scenario()
     model = load_named_model(args.model, "bicycle", args.model_file)
     overrides: dict[str, object] = dict(
@@ -202,8 +214,15 @@ def run(args: argparse.Namespace) -> int:
         "ours_cpu": _stats(ours_cpu),
     }
     if not args.no_peer:
-        peer_ms, peer_cpu, peer_version = _peer(controller, scenario, config.samples, args.peer_steps, 2)
-        report["pytorch_mppi"] = {**_stats(peer_ms), "version": peer_version, "mode": "eager"}
+        peer_ms, peer_cpu, peer_version = _peer(
+            controller, scenario, config.samples, args.peer_steps, 2, peer_threads
+        )
+        report["pytorch_mppi"] = {
+            **_stats(peer_ms),
+            "version": peer_version,
+            "mode": "eager",
+            "threads": peer_threads,
+        }
         report["pytorch_mppi_cpu"] = _stats(peer_cpu)
         report["speedup"] = report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]  # type: ignore[index]
         report["speedup_cpu"] = report["pytorch_mppi_cpu"]["median_ms"] / report["ours_cpu"]["median_ms"]  # type: ignore[index]
@@ -248,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
     if "pytorch_mppi" in report:
         p = report["pytorch_mppi"]
         print(
-            f"pytorch_mppi {p['version']} (eager), same problem: median {p['median_ms']:.2f} ms, "  # type: ignore[index]
+            f"pytorch_mppi {p['version']} (eager, torch threads {p['threads']}), same problem: "  # type: ignore[index]
+            f"median {p['median_ms']:.2f} ms, "  # type: ignore[index]
             f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup']:.2f}x"  # type: ignore[index]
         )
         print(

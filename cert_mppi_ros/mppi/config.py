@@ -59,11 +59,14 @@ class MppiConfig:
     seed : seed of the perturbation generator (the same seed gives the same commands).
     dtype : 'float32' (fast) or 'float64' of the rollouts.
     compile : fuse the rollout step with ``torch.compile`` (needs a C++ compiler; seconds at construction).
-    threads : torch intra-op threads to set at construction (process-wide), or None to leave them.
+    threads : torch intra-op threads to set at construction (process-wide), or None to leave them; must
+        be None or 1 with ``workers > 1``.
     workers : rollout processes W >= 1; M must be a multiple of W. W = 1 rolls out in the calling process;
-        W > 1 splits the rollouts into W column blocks run by W worker processes (one torch thread each) on
-        shared memory: one message per control step and worker, no OpenMP barrier per kernel. The same
-        seed gives the same commands for the same W.
+        W > 1 splits the rollouts into W column blocks: the calling process runs block 0 and W - 1 worker
+        processes the others, each with one torch thread, on shared memory: one message per control step
+        and worker, no OpenMP barrier per kernel. Each block draws its own perturbations from its own
+        generator, so the same seed gives the same commands for the same W (and different ones for another
+        W).
     keep_samples : how many sampled state trajectories to keep for inspection (0..M; -1 = all).
     """
 
@@ -151,6 +154,11 @@ class MppiConfig:
             raise ConfigError(f"workers={workers!r} must be an integer >= 1")
         if self.samples % workers:
             raise ConfigError(f"samples={self.samples} must be a multiple of workers={workers}")
+        if workers > 1 and self.threads not in (None, 1):
+            raise ConfigError(
+                f"threads={self.threads} with workers={workers}: every rollout process uses one torch thread; "
+                "set threads to None or 1"
+            )
         if not isinstance(self.seed, int | np.integer) or isinstance(self.seed, bool):
             raise ConfigError(f"seed={self.seed!r} must be an integer")
         keep = self.keep_samples

@@ -84,13 +84,15 @@ class TerminalCritic(_StateError):
 
 
 class PerturbationCritic:
-    """Adds ``w lambda_T sum_k u_nom,k^T Sigma_u^{-1} du_k`` (Williams et al. 2017) for the applied
-    perturbations du (H, m, M) around the nominal sequence (H, m)."""
+    """Adds ``w lambda_T sum_k u_nom,k^T Sigma_u^{-1} (u_k - u_nom,k)`` (Williams et al. 2017) for the applied
+    controls u (H, m, B) of a block of rollouts around the nominal sequence (H, m)."""
 
     def __init__(self, weight: float, temperature: float, sigma_inverse: torch.Tensor) -> None:
         self.scale = float(weight) * float(temperature)
         self.sigma_inverse = sigma_inverse
 
-    def __call__(self, cost: torch.Tensor, nominal: torch.Tensor, perturbation: torch.Tensor) -> torch.Tensor:
-        projected = nominal @ self.sigma_inverse  # (H, m)
-        return cost + self.scale * torch.einsum("hc,hcm->m", projected, perturbation)
+    def __call__(self, cost: torch.Tensor, nominal: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        projected = (nominal @ self.sigma_inverse).reshape(-1)  # (H m,)
+        steps, m, batch = controls.shape
+        applied = projected @ controls.reshape(steps * m, batch)  # one matrix-vector product
+        return cost + self.scale * (applied - projected @ nominal.reshape(-1))

@@ -1,10 +1,10 @@
 r"""Seeded Gaussian control perturbations ``du ~ N(0, Sigma_u)`` (eq. 8), drawn into a preallocated buffer.
 
-The buffer is (W, H, m, M/W): W blocks of rollouts (one per worker), time-major and column-wise inside a
-block, so the rollout step ``k`` of a block reads one contiguous (m, M/W) slab (one column per rollout).
-The draws are made in the canonical (H, m, M) order and then split into blocks, so rollout ``j`` gets the
-same perturbation whatever the number of blocks. A diagonal ``Sigma_u`` is applied as an element-wise scale; a full one
-through its Cholesky factor ``L`` (``du = L z`` with ``z ~ N(0, I)``).
+Every rollout block (one per rollout process, ``MppiConfig.workers``) owns one generator and draws its
+(H, m, B) perturbations itself, time-major and column-wise (one column per rollout), so the rollout step
+``k`` reads one contiguous (m, B) slab and the W blocks draw in parallel. Block ``i`` of ``W`` is seeded by
+:func:`block_seed`; the same seed and W give the same draws. A diagonal ``Sigma_u`` is applied as an
+element-wise scale; a full one through its Cholesky factor ``L`` (``du = L z`` with ``z ~ N(0, I)``).
 """
 
 from __future__ import annotations
@@ -15,17 +15,24 @@ import torch
 from ..core.errors import ConfigError
 
 
+def block_seed(seed: int, index: int, blocks: int) -> int:
+    """Generator seed of rollout block ``index`` of ``blocks``: ``seed`` itself with one block, else a
+    SeedSequence child of ``(seed, blocks, index)`` (independent streams per block)."""
+    if blocks == 1:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed) % 2**63, int(blocks), int(index)]).generate_state(1)[0])
+
+
 class GaussianNoise:
     """Perturbation generator with its own ``torch.Generator`` (reproducible from ``seed``).
 
     Parameters
     ----------
     covariance : (m, m) symmetric positive definite ``Sigma_u``
-    samples, steps : M and H of the buffer
+    samples, steps : B (rollouts of the block) and H of the buffer
     seed : generator seed
     dtype : torch dtype of the draws
-    zero_first : keep sample 0 (block 0, column 0) at zero (the warm-started nominal sequence is rollout 0)
-    blocks : number W of rollout blocks (M must be a multiple)
+    zero_first : keep column 0 at zero (the warm-started nominal sequence is rollout 0)
     """
 
     def __init__(
@@ -36,15 +43,15 @@ class GaussianNoise:
         seed: int,
         dtype: torch.dtype = torch.float32,
         zero_first: bool = True,
-        blocks: int = 1,
     ) -> None:
         cov = np.asarray(covariance, dtype=float)
-        m = cov.shape[0]
         try:
             chol = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:
             raise ConfigError(f"noise covariance {cov.tolist()} is not positive definite") from None
-        self.control_dim = m
+        if samples < 1 or steps < 1:
+            raise ConfigError(f"samples={samples} and steps={steps} must be >= 1")
+        self.control_dim = cov.shape[0]
         self.samples = int(samples)
         self.steps = int(steps)
         self.seed = int(seed)
@@ -55,27 +62,20 @@ class GaussianNoise:
         self.chol = torch.as_tensor(chol, dtype=dtype)
         self.inverse = torch.as_tensor(np.linalg.inv(cov), dtype=dtype)
         self.generator = torch.Generator().manual_seed(self.seed)
-        if blocks < 1 or self.samples % blocks:
-            raise ConfigError(f"samples={samples} must be a multiple of blocks={blocks}")
-        self.blocks = int(blocks)
-        self._standard = torch.empty(self.steps, m, self.samples, dtype=dtype)
-        self._scaled = torch.empty_like(self._standard) if self.blocks > 1 else None
+        self._standard = torch.empty(self.steps, self.control_dim, self.samples, dtype=dtype)
 
     def reset(self) -> None:
         """Restart the generator from ``seed``."""
         self.generator.manual_seed(self.seed)
 
     def sample(self, out: torch.Tensor) -> torch.Tensor:
-        """Fill ``out`` (W, H, m, M/W) with fresh perturbations and return it."""
-        torch.randn(self._standard.shape, generator=self.generator, dtype=self.dtype, out=self._standard)
-        target = out[0] if self._scaled is None else self._scaled
+        """Fill ``out`` (H, m, B) with fresh perturbations and return it."""
         if self.diagonal:
-            torch.mul(self._standard, self.std, out=target)
+            torch.randn(out.shape, generator=self.generator, dtype=self.dtype, out=out)
+            out.mul_(self.std)
         else:
-            torch.matmul(self.chol, self._standard, out=target)
+            torch.randn(self._standard.shape, generator=self.generator, dtype=self.dtype, out=self._standard)
+            torch.matmul(self.chol, self._standard, out=out)
         if self.zero_first:
-            target[:, :, 0].zero_()
-        if self._scaled is not None:
-            H, m, M = target.shape
-            out.copy_(target.view(H, m, self.blocks, M // self.blocks).permute(2, 0, 1, 3))
+            out[:, :, 0].zero_()
         return out

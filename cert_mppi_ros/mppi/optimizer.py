@@ -39,10 +39,8 @@ import torch
 from ..core.arrays import check_shape
 from ..core.errors import ConfigError, ShapeError
 from .config import CostConfig, MppiConfig
-from .critics import PerturbationCritic
-from .noise import GaussianNoise
 from .predictors import make_predictor, rollout
-from .rollouts import RolloutBlock, SharedBuffers, WorkerPool, evaluate_rollouts, make_step
+from .rollouts import RolloutBlock, SharedBuffers, WorkerPool, evaluate_rollouts, make_chunk, make_step
 
 STATUS_OK = "ok"
 STATUS_NONFINITE_INPUT = "nonfinite_input"
@@ -58,6 +56,7 @@ __all__ = [
     "MppiResult",
     "ReferenceProvider",
     "evaluate_rollouts",
+    "make_chunk",
     "make_step",
     "mppi_update",
     "mppi_weights",
@@ -123,7 +122,9 @@ def mppi_update(weights: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
     """``U* = sum_m w_m u^(m)`` (H, m) from weights (M,) and saturated controls (H, m, M) (eq. 9), or
     from weights (W, B) and controls in blocks (W, H, m, B)."""
     if controls.dim() == 4:
-        return torch.einsum("whcb,wb->hc", controls, weights)
+        blocks, steps, m, batch = controls.shape
+        per_block = torch.bmm(controls.reshape(blocks, steps * m, batch), weights.reshape(blocks, batch, 1))
+        return per_block.sum(0).reshape(steps, m)
     return controls @ weights
 
 
@@ -162,8 +163,10 @@ class MppiController:
     config : sampler settings; validated at construction
     reference : provider of the horizon reference for :meth:`command` (not needed by :meth:`solve`)
 
-    With ``config.workers > 1`` the rollouts run in worker processes; call :meth:`close` (or use the
-    controller as a context manager) to stop them early; they also stop with the controller or the process.
+    With ``config.workers = W > 1`` the calling process runs rollout block 0 and W - 1 worker processes the
+    others, each with one torch thread (the controller sets the calling process's torch threads to 1); call
+    :meth:`close` (or use the controller as a context manager) to stop the workers early; they also stop
+    with the controller or the process.
 
     Raises
     ------
@@ -188,6 +191,8 @@ class MppiController:
         self.reference = reference
         if config.threads is not None:
             torch.set_num_threads(config.threads)
+        if config.workers > 1:
+            torch.set_num_threads(1)  # block 0 runs here, beside W - 1 single-threaded workers
         dtype = torch.float32 if config.dtype == "float32" else torch.float64
         self.dtype = dtype
         predictor = make_predictor(model, config.dt, config.integrator)
@@ -202,7 +207,7 @@ class MppiController:
             )
         self.predictor = predictor
         self.state_dim, self.control_dim, self.extrinsic_dim = n, m, k
-        M, H, dt = config.samples, config.steps, config.dt
+        H, dt = config.steps, config.dt
         self.steps = H
         self._low = torch.tensor(config.control_low, dtype=dtype)
         self._high = torch.tensor(config.control_high, dtype=dtype)
@@ -211,35 +216,19 @@ class MppiController:
             None if config.rate_limit is None else torch.tensor(config.rate_limit, dtype=dtype) * dt
         )
         W = config.workers
-        self.noise = GaussianNoise(
-            np.asarray(config.noise_covariance),
-            M,
-            H,
-            config.seed,
-            dtype,
-            zero_first=config.include_nominal,
-            blocks=W,
-        )
-        self._perturbation = (
-            PerturbationCritic(cost.perturbation_weight, config.temperature, self.noise.inverse)
-            if cost.perturbation_weight > 0
-            else None
-        )
         self._smoother = (
             torch.as_tensor(savgol_matrix(H, config.smoothing_window), dtype=dtype)
             if config.smoothing_window
             else None
         )
         self.buffers = SharedBuffers.allocate((n, m, k), config, dtype)
-        self._noise_buf = torch.empty_like(self.buffers.proposals)
         self._offsets = torch.arange(H, dtype=torch.float64) * dt
         self._pool: WorkerPool | None = None
-        self._block: RolloutBlock | None = None
         self.worker_error: str | None = None
-        if W == 1:
-            self._block = RolloutBlock(model, cost, config, self.buffers, 0)
-        else:
+        if W > 1:
             self.buffers.share_memory_()
+        self._block = RolloutBlock(model, cost, config, self.buffers, 0)
+        if W > 1:
             self._pool = WorkerPool(model, cost, config, self.buffers)
             self._finalizer = weakref.finalize(self, WorkerPool.close, self._pool)
         self.reset()
@@ -254,7 +243,8 @@ class MppiController:
         self.last_result: MppiResult | None = None
         self.last_state: np.ndarray | None = None
         self.last_extrinsic: np.ndarray | None = None
-        self.noise.reset()
+        self._block.noise.reset()
+        self._reset_workers = True  # the workers restart their generators with the next step
 
     def close(self) -> None:
         """Stop the worker processes, if any (idempotent); the controller cannot solve afterwards."""
@@ -276,7 +266,7 @@ class MppiController:
     @property
     def compiled(self) -> bool:
         """Whether the rollout step runs compiled (in the workers too)."""
-        return self.config.compile and (self._block is None or self._block.compiled)
+        return self.config.compile and self._block.compiled
 
     def _check_command(self, command: np.ndarray) -> np.ndarray:
         command = np.asarray(command, dtype=float).reshape(-1)
@@ -340,21 +330,15 @@ class MppiController:
             b.previous.copy_(torch.as_tensor(self.previous_command, dtype=self.dtype))
             b.reference.copy_(torch.as_tensor(reference, dtype=self.dtype))
             b.times.copy_(self._offsets + time)
-            self.noise.sample(self._noise_buf)
-            torch.add(self.nominal[None, :, :, None], self._noise_buf, out=b.proposals)
-            if self._block is not None:
+            b.nominal.copy_(self.nominal)
+            if self._pool is None:
                 self._block.run()
             else:
-                assert self._pool is not None
-                error = self._pool.run(timeout=max(1.0, 50 * self.config.horizon))
+                error = self._run_blocks()
                 if error is not None:
                     self.worker_error = error
                     return self._fallback(time, STATUS_WORKER_FAILED, reference)
             costs = b.costs.reshape(-1)
-            if self._perturbation is not None:
-                costs = self._perturbation(
-                    costs, self.nominal, self._sampled_controls() - self.nominal[:, :, None]
-                )
             weights, variance, best, effective = mppi_weights(costs, self.config.temperature)
             if effective == 0.0:
                 self.last_state, self.last_extrinsic = state, extrinsic
@@ -388,6 +372,19 @@ class MppiController:
         )
         self.last_result = result
         return result
+
+    def _run_blocks(self) -> str | None:
+        """Block 0 here while the workers run theirs; the first worker error, or None."""
+        assert self._pool is not None
+        error = self._pool.start(reset=self._reset_workers)
+        if error is not None:
+            return error
+        self._reset_workers = False
+        try:
+            self._block.run()
+        finally:
+            error = self._pool.wait(timeout=max(1.0, 50 * self.config.horizon))
+        return error
 
     def _sampled_controls(self) -> torch.Tensor:
         """Saturated controls (H, m, M) (a view with one block, a copy with several)."""

@@ -4,12 +4,15 @@ The M rollouts are split into W equal blocks of columns (``MppiConfig.workers``)
 (W, ..., M/W) so each block is contiguous, and column-wise inside a block (states (n, M/W), controls
 (m, M/W): one column per rollout) so each state component is a contiguous row the compiler vectorizes.
 
-* :func:`make_step` builds the fused step (saturation, model step, running cost; eq. 8).
-* :func:`evaluate_rollouts` runs it over the horizon.
-* :class:`RolloutBlock` owns one block: its predictor, its (optionally compiled) step, its private buffers.
-* :class:`WorkerPool` runs blocks in W worker processes on shared-memory buffers: one message per control
-  step and worker, instead of an OpenMP fork/join per kernel (which stalls whenever another process holds
-  a core). With ``workers=1`` the single block runs in the calling process.
+* :func:`make_step` builds the fused step (saturation, model step, running cost; eq. 8), and
+  :func:`make_chunk` ``L`` consecutive steps as one function (compiled as one graph: one call per ``L``
+  steps instead of per step).
+* :func:`evaluate_rollouts` runs the chunks over the horizon.
+* :class:`RolloutBlock` owns one block: its predictor, its noise generator, its (optionally compiled)
+  step and its private buffers; it draws its perturbations and adds the terminal and perturbation costs.
+* :class:`WorkerPool` runs blocks 1..W-1 in worker processes on shared-memory buffers while the calling
+  process runs block 0: one message per control step and worker, instead of an OpenMP fork/join per
+  kernel (which stalls whenever another process holds a core), and no more processes than blocks.
 """
 
 from __future__ import annotations
@@ -25,13 +28,16 @@ import numpy as np
 import torch
 
 from ..core.errors import ConfigError
+from .columnize import columnize
 from .config import CostConfig, MppiConfig
-from .critics import ControlCritic, TerminalCritic, TrackingCritic
+from .critics import ControlCritic, PerturbationCritic, TerminalCritic, TrackingCritic
+from .noise import GaussianNoise, block_seed
 from .predictors import Predictor, make_predictor
 
 StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
 
 WORKER_START_TIMEOUT_S = 600.0  # spawning, importing torch and compiling can take minutes on a busy machine
+CHUNK_STEPS = 2  # rollout steps per call of the (compiled) chunk: fewer calls, a longer compilation
 
 
 def make_step(
@@ -73,8 +79,42 @@ def make_step(
     return step
 
 
+def chunk_length(steps: int, limit: int = CHUNK_STEPS) -> int:
+    """The largest divisor of ``steps`` (the horizon H) that is at most ``limit``."""
+    return max(d for d in range(1, min(steps, limit) + 1) if steps % d == 0)
+
+
+def make_chunk(step: StepFn, length: int) -> StepFn:
+    """``length`` consecutive calls of ``step`` as one function
+    ``(times, x, u_prev, proposals, references, cost, xi, u_out, x_out) -> (x_next, u)``.
+
+    Same arguments as the step's, with a leading ``length`` axis on ``times`` (L,), ``proposals`` and
+    ``u_out`` (L, m, B), ``references`` (L, n) (the references the L steps end at) and ``x_out``
+    (L, n, keep). Traced, the loop unrolls into one graph.
+    """
+
+    def chunk(times, state, previous, proposals, references, cost, extrinsic, controls_out, states_out):  # type: ignore[no-untyped-def]
+        control = previous
+        for j in range(length):
+            state, control = step(
+                times[j],
+                state,
+                control,
+                proposals[j],
+                references[j],
+                cost,
+                extrinsic,
+                controls_out[j],
+                states_out[j],
+            )
+        return state, control
+
+    return chunk
+
+
 def evaluate_rollouts(
-    step: StepFn,
+    chunk: StepFn,
+    length: int,
     times: torch.Tensor,
     state0: torch.Tensor,
     previous: torch.Tensor,
@@ -89,7 +129,7 @@ def evaluate_rollouts(
 
     Parameters
     ----------
-    step : from :func:`make_step`
+    chunk, length : from :func:`make_chunk` (``length`` must divide H; a step is a chunk of length 1)
     times : (H,) rollout times [s]; state0 : (n, B); previous : (m, B) last applied command
     proposals : (H, m, B) ``U_nom + du`` before saturation; reference : (H+1, n); extrinsic : (k, B)
     cost : (B,) zeros on entry, running costs on return; controls_out : (H, m, B) receives the saturated
@@ -99,20 +139,23 @@ def evaluate_rollouts(
     -------
     final states (n, B).
     """
+    steps = proposals.shape[0]
+    if steps % length:
+        raise ConfigError(f"chunk length {length} does not divide the horizon of {steps} steps")
     keep = states_out.shape[2]
     state, control = state0, previous
     states_out[0].copy_(state0[:, :keep])
-    for k in range(proposals.shape[0]):
-        state, control = step(
-            times[k],
+    for k in range(0, steps, length):
+        state, control = chunk(
+            times[k : k + length],
             state,
             control,
-            proposals[k],
-            reference[k + 1],
+            proposals[k : k + length],
+            reference[k + 1 : k + 1 + length],
             cost,
             extrinsic,
-            controls_out[k],
-            states_out[k + 1],
+            controls_out[k : k + length],
+            states_out[k + 1 : k + 1 + length],
         )
     return state
 
@@ -122,9 +165,10 @@ class SharedBuffers:
     """The tensors the controller and its rollout blocks exchange (shared memory with workers).
 
     Inputs: ``state0`` (n,), ``extrinsic`` (k,), ``previous`` (m,) last command, ``reference`` (H+1, n),
-    ``times`` (H,). Per block (leading W): ``proposals`` and ``controls`` (W, H, m, B), ``costs``
-    (W, B) (running plus terminal cost), ``states`` (W, H+1, n, Kb) the states of each block's first
-    ``Kb = min(K, B)`` rollouts (so the first K rollouts overall are among them).
+    ``times`` (H,), ``nominal`` (H, m) the warm-started sequence. Per block (leading W): ``controls``
+    (W, H, m, B) the saturated sampled controls, ``costs`` (W, B) (running, terminal and perturbation
+    cost), ``states`` (W, H+1, n, Kb) the states of each block's first ``Kb = min(K, B)`` rollouts (so the
+    first K rollouts overall are among them).
     """
 
     state0: torch.Tensor
@@ -132,7 +176,7 @@ class SharedBuffers:
     previous: torch.Tensor
     reference: torch.Tensor
     times: torch.Tensor
-    proposals: torch.Tensor
+    nominal: torch.Tensor
     controls: torch.Tensor
     costs: torch.Tensor
     states: torch.Tensor
@@ -149,7 +193,7 @@ class SharedBuffers:
             previous=torch.zeros(m, dtype=dtype),
             reference=torch.zeros(H + 1, n, dtype=dtype),
             times=torch.zeros(H, dtype=dtype),
-            proposals=torch.zeros(W, H, m, B, dtype=dtype),
+            nominal=torch.zeros(H, m, dtype=dtype),
             controls=torch.zeros(W, H, m, B, dtype=dtype),
             costs=torch.zeros(W, B, dtype=dtype),
             states=torch.zeros(W, H + 1, n, kept, dtype=dtype),
@@ -162,10 +206,13 @@ class SharedBuffers:
 
 
 class RolloutBlock:
-    """Block ``index`` of the rollouts: predictor, fused (optionally compiled) step and private buffers.
+    """Block ``index`` of the rollouts: predictor, noise generator, fused (optionally compiled) step and
+    private buffers.
 
-    :meth:`run` reads the inputs and the block's proposals from ``buffers`` and writes the block's
-    saturated controls, costs (running + terminal) and kept states.
+    :meth:`run` reads the inputs from ``buffers``, draws the block's perturbations (its generator is seeded
+    by :func:`~.noise.block_seed`; column 0 of block 0 is the nominal sequence itself when
+    ``config.include_nominal``), and writes the block's saturated controls, costs (running + terminal +
+    perturbation) and kept states.
     """
 
     def __init__(
@@ -174,10 +221,23 @@ class RolloutBlock:
         self.predictor = make_predictor(model, config.dt, config.integrator)
         n, m, k = self.predictor.state_dim, self.predictor.control_dim, self.predictor.extrinsic_dim
         self.dims = (n, m, k)
-        self.dtype = buffers.proposals.dtype
+        self.dtype = buffers.controls.dtype
         self.buffers, self.index = buffers, index
-        B = buffers.proposals.shape[-1]
+        B = buffers.controls.shape[-1]
         dtype = self.dtype
+        self.noise = GaussianNoise(
+            np.asarray(config.noise_covariance),
+            B,
+            config.steps,
+            block_seed(config.seed, index, config.workers),
+            dtype,
+            zero_first=config.include_nominal and index == 0,
+        )
+        self.perturbation = (
+            PerturbationCritic(cost.perturbation_weight, config.temperature, self.noise.inverse)
+            if cost.perturbation_weight > 0
+            else None
+        )
         low = torch.tensor(config.control_low, dtype=dtype)[:, None]
         high = torch.tensor(config.control_high, dtype=dtype)[:, None]
         rate = (
@@ -186,7 +246,8 @@ class RolloutBlock:
             else torch.tensor(config.rate_limit, dtype=dtype)[:, None] * config.dt
         )
         self.terminal = TerminalCritic(cost, dtype)
-        self._step = make_step(
+        self.chunk_length = chunk_length(config.steps)
+        step = make_step(
             self.predictor,
             TrackingCritic(cost, config.dt, dtype),
             ControlCritic(cost, config.dt, dtype),
@@ -195,6 +256,8 @@ class RolloutBlock:
             rate,
             buffers.states.shape[-1],
         )
+        self._chunk = make_chunk(step, self.chunk_length)
+        self._proposals = torch.zeros(config.steps, m, B, dtype=dtype)
         self._state0 = torch.zeros(n, B, dtype=dtype)
         self._previous = torch.zeros(m, B, dtype=dtype)
         self._extrinsic = torch.zeros(k, B, dtype=dtype)
@@ -203,73 +266,92 @@ class RolloutBlock:
         if config.compile:
             self._compile()
 
-    def run(self) -> None:
-        """Roll this block out for the current inputs (no autograd)."""
+    def run(self, reset: bool = False) -> None:
+        """Roll this block out for the current inputs (no autograd); ``reset`` first restarts the
+        generator."""
         b, i = self.buffers, self.index
         with torch.no_grad():
+            if reset:
+                self.noise.reset()
+            self.noise.sample(self._proposals)
+            self._proposals.add_(b.nominal[:, :, None])
             self._state0.copy_(b.state0[:, None])
             self._previous.copy_(b.previous[:, None])
             self._extrinsic.copy_(b.extrinsic[:, None])
             costs = b.costs[i]
             costs.zero_()
             final = evaluate_rollouts(
-                self._step,
+                self._chunk,
+                self.chunk_length,
                 b.times,
                 self._state0,
                 self._previous,
-                b.proposals[i],
+                self._proposals,
                 b.reference,
                 self._extrinsic,
                 costs,
                 b.controls[i],
                 b.states[i],
             )
-            costs.copy_(self.terminal(costs, final, b.reference[-1]))
+            total = self.terminal(costs, final, b.reference[-1])
+            if self.perturbation is not None:
+                total = self.perturbation(total, b.nominal, b.controls[i])
+            costs.copy_(total)
 
-    def _dummy_step_args(self) -> list[torch.Tensor]:
+    def _dummy_chunk_args(self) -> list[torch.Tensor]:
         n, m, k = self.dims
-        B = self.buffers.proposals.shape[-1]
+        B, L = self.buffers.controls.shape[-1], self.chunk_length
         generator = torch.Generator().manual_seed(0)
         state = 0.1 * torch.randn(n, B, generator=generator, dtype=self.dtype)
         return [
-            torch.zeros((), dtype=self.dtype),
+            0.02 * torch.arange(L, dtype=self.dtype),
             state,
             torch.zeros(m, B, dtype=self.dtype),
-            0.1 * torch.randn(m, B, generator=generator, dtype=self.dtype),
-            torch.zeros(n, dtype=self.dtype),
+            0.1 * torch.randn(L, m, B, generator=generator, dtype=self.dtype),
+            torch.zeros(L, n, dtype=self.dtype),
             torch.zeros(B, dtype=self.dtype),
             torch.as_tensor(self._extrinsic_hint, dtype=self.dtype)[:, None].expand(k, B).contiguous(),
-            torch.zeros(m, B, dtype=self.dtype),
-            torch.zeros(n, self.buffers.states.shape[-1], dtype=self.dtype),
+            torch.zeros(L, m, B, dtype=self.dtype),
+            torch.zeros(L, n, self.buffers.states.shape[-1], dtype=self.dtype),
         ]
 
     def _compile(self) -> None:
-        """Trace the step to one ATen graph and compile it with Inductor (weights frozen).
+        """Trace the chunk of steps to one ATen graph and compile it with Inductor (weights frozen).
 
-        ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the step is always called
-        with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call, 5 ms per
-        control step) buy nothing. Freezing folds the network weights into prepacked constants (the
-        largest single gain on CPU); the exp-based tanh is several times faster than Inductor's
-        vectorized one. The compiled step is checked against the eager one, and fed its own outputs,
-        before it is used.
+        ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the chunk is always called
+        with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call) buy nothing;
+        a chunk of up to ``CHUNK_STEPS`` steps per call divides the remaining per-call cost (~25 us) by as
+        much. :func:`~.columnize.columnize` expands the small dense layers into per-column arithmetic, so
+        the network, the plant and the cost fuse into a few vectorized loops (no GEMM calls, activations
+        in registers: 9.2 -> 5.5 ms per block of 750 rollouts with the 2 x 16 residual); freezing folds
+        the remaining weights into constants; the exp-based tanh is several times faster than Inductor's
+        vectorized one; the C++ wrapper calls the kernels without a Python statement per kernel and
+        buffer (~18 us a step). The compiled chunk is checked against the eager
+        one, and fed its own outputs, before it is used.
         """
         try:
             import torch._inductor.config as inductor_config
             from torch._inductor import compile as inductor_compile
+            from torch._subclasses.fake_tensor import FakeTensorMode
             from torch.fx.experimental.proxy_tensor import make_fx
+            from torch.fx.passes.fake_tensor_prop import FakeTensorProp
 
-            args = self._dummy_step_args()
+            args = self._dummy_chunk_args()
 
             def fresh() -> list[torch.Tensor]:
                 return [a.clone() for a in args]
 
             with torch.no_grad():
-                self._step(*fresh())  # eager first: lets models fill lazy caches outside the graph
-                graph = make_fx(self._step)(*fresh())
-                with inductor_config.patch({"cpp.use_decompose_tanh": True, "freezing": True}):
+                self._chunk(*fresh())  # eager first: lets models fill lazy caches outside the graph
+                graph = make_fx(self._chunk)(*fresh())
+                columnize(graph)
+                # One fake mode for every node's metadata: the C++ wrapper requires it.
+                FakeTensorProp(graph, mode=FakeTensorMode(allow_non_fake_inputs=True)).propagate(*fresh())
+                options = {"cpp.use_decompose_tanh": True, "freezing": True, "cpp_wrapper": True}
+                with inductor_config.patch(options):
                     compiled = inductor_compile(graph, fresh())
                 eager_args, compiled_args = fresh(), fresh()
-                expected = self._step(*eager_args)
+                expected = self._chunk(*eager_args)
                 got = compiled(*compiled_args)
                 compiled(args[0], got[0], got[1], *fresh()[3:])  # outputs must be valid next inputs
         except Exception as exc:
@@ -287,10 +369,10 @@ class RolloutBlock:
         for want, have in pairs:
             if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
                 raise ConfigError(
-                    f"compile=True: the compiled rollout step differs from the eager one by "
+                    f"compile=True: the compiled rollout chunk differs from the eager one by "
                     f"{float((want - have).abs().max()):.3g}; use compile=False"
                 )
-        self._step = compiled
+        self._chunk = compiled
         self.compiled = True
 
 
@@ -312,7 +394,10 @@ def _worker_main(
     buffers: SharedBuffers,
     index: int,
 ) -> None:
-    """Worker process: build block ``index``, then run it on every message until ``None``."""
+    """Worker process: build block ``index``, then run it on every message until ``None``.
+
+    A message is the ``reset`` flag of :meth:`RolloutBlock.run`; the reply is ``("ok", CPU seconds)``
+    or ``("error", traceback)``."""
     try:
         torch.set_num_threads(1)
         block = RolloutBlock(model, cost, config, buffers, index)
@@ -329,17 +414,18 @@ def _worker_main(
             return
         try:
             start = time.thread_time()
-            block.run()
+            block.run(reset=bool(message))
             conn.send(("ok", time.thread_time() - start))  # CPU seconds of this block's rollouts
         except BaseException:
             conn.send(("error", traceback.format_exc(limit=3)))
 
 
 class WorkerPool:
-    """W worker processes, each running one :class:`RolloutBlock` on the shared ``buffers``.
+    """Worker processes running blocks 1..W-1 (one :class:`RolloutBlock` each) on the shared ``buffers``;
+    the calling process runs block 0 between :meth:`start` and :meth:`wait`.
 
     Started with the 'spawn' method (safe with torch threads); each worker uses one torch thread. The model
-    must be picklable. :meth:`run` signals every worker and waits for all (``timeout`` seconds at most).
+    must be picklable.
     """
 
     def __init__(self, model: Any, cost: CostConfig, config: MppiConfig, buffers: SharedBuffers) -> None:
@@ -349,8 +435,9 @@ class WorkerPool:
         self.connections: list[multiprocessing.connection.Connection] = []
         self.processes: list[Any] = []
         self.last_cpu_s: list[float] = []
+        self.indices = list(range(1, config.workers))
         try:
-            for index in range(config.workers):
+            for index in self.indices:
                 parent, child = context.Pipe()
                 process = context.Process(
                     target=_worker_main,
@@ -362,7 +449,7 @@ class WorkerPool:
                 child.close()
                 self.connections.append(parent)
                 self.processes.append(process)
-            for index, conn in enumerate(self.connections):
+            for index, conn in zip(self.indices, self.connections, strict=True):
                 if not conn.poll(WORKER_START_TIMEOUT_S):
                     raise ConfigError(
                         f"MPPI worker {index} did not start within {WORKER_START_TIMEOUT_S:.0f} s"
@@ -385,31 +472,38 @@ class WorkerPool:
                 f"MPPI workers could not start ({type(exc).__name__}: {first_line}){hint}"
             ) from exc
 
-    def run(self, timeout: float) -> str | None:
-        """Run every block once; returns None, or the first worker's error text. The CPU seconds each
-        worker spent are left in :attr:`last_cpu_s`."""
+    def _exit_code(self, position: int) -> object:
+        return self.processes[position].exitcode
+
+    def start(self, reset: bool = False) -> str | None:
+        """Signal every worker to run its block once (``reset`` restarts their generators first); returns
+        None, or the first error text (a worker that is gone)."""
+        for position, conn in enumerate(self.connections):
+            try:
+                conn.send(bool(reset))
+            except (OSError, ValueError):
+                return f"worker {self.indices[position]} is gone (exit code {self._exit_code(position)})"
+        return None
+
+    def wait(self, timeout: float) -> str | None:
+        """Wait for every worker's reply (``timeout`` seconds at most each); returns None, or the first
+        error text. The CPU seconds each worker spent are left in :attr:`last_cpu_s`."""
         error = None
         self.last_cpu_s = [float("nan")] * len(self.connections)
-        for index, conn in enumerate(self.connections):
-            try:
-                conn.send(1)
-            except (OSError, ValueError):
-                error = error or f"worker {index} is gone (exit code {self.processes[index].exitcode})"
-        if error is not None:
-            return error
-        for index, conn in enumerate(self.connections):
+        for position, conn in enumerate(self.connections):
+            index = self.indices[position]
             try:
                 if not conn.poll(timeout):
                     error = error or f"worker {index} did not answer within {timeout:g} s"
                     continue
                 status, detail = conn.recv()
             except (EOFError, OSError):
-                error = error or f"worker {index} exited (exit code {self.processes[index].exitcode})"
+                error = error or f"worker {index} exited (exit code {self._exit_code(position)})"
                 continue
             if status != "ok":
                 error = error or f"worker {index}: {detail}"
             else:
-                self.last_cpu_s[index] = float(detail)
+                self.last_cpu_s[position] = float(detail)
         return error
 
     def close(self) -> None:

@@ -63,7 +63,7 @@ class ResidualNet(nn.Module):
     """
 
     def __init__(
-        self, benchmark: str, hidden: Sequence[int] = (32, 32), seed: int = 0, init_scale: float = 1e-2
+        self, benchmark: str, hidden: Sequence[int] = (16, 16), seed: int = 0, init_scale: float = 1e-2
     ) -> None:
         super().__init__()
         hidden = tuple(int(h) for h in hidden)

@@ -77,6 +77,9 @@ SPECS = (
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
     ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0),
     ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
+    ParamSpec(
+        "workers", 1, "MPPI rollout processes (>1: this node runs one block; samples must divide)", low=1
+    ),
     ParamSpec("control_rate", 20.0, "control rate [Hz] on the plant grid", low=0.1),
     ParamSpec("plant_rate", 50.0, "plant rate [Hz] (stamps are multiples of 1/plant_rate)", low=1.0),
     ParamSpec("reference_speed", 10.0, "bicycle: speed along the reference path [m/s]", low=0.1, high=40.0),

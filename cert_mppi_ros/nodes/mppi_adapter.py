@@ -77,6 +77,7 @@ class NodeMppi:
             keep_samples=min(int(values["rollouts_shown"]), int(values["samples"])),
             threads=int(values["threads"]) if values["threads"] > 0 else None,
             compile=bool(values["compile"]),
+            workers=int(values["workers"]),
         )
         if integrator == "discrete":
             overrides["integrator"] = "discrete"

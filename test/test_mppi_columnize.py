@@ -1,0 +1,82 @@
+"""The column rewrite of traced rollout graphs computes the same function with the dense layers expanded."""
+
+from __future__ import annotations
+
+import torch
+from torch.fx.experimental.proxy_tensor import make_fx
+
+from cert_mppi_ros.mppi.columnize import columnize
+from cert_mppi_ros.neural.residual import ResidualDynamics, ResidualNet
+from cert_mppi_ros.plants import make_plant
+
+aten = torch.ops.aten
+
+
+def _count(graph: torch.fx.GraphModule, *targets: object) -> int:
+    return sum(1 for node in graph.graph.nodes if node.target in targets)
+
+
+def _check(fn, *inputs: torch.Tensor, layers: int) -> None:  # type: ignore[no-untyped-def]
+    with torch.no_grad():
+        expected = fn(*inputs)
+        graph = make_fx(fn)(*inputs)
+        assert columnize(graph) == layers
+        assert _count(graph, aten.addmm.default, aten.mm.default) == 0
+        got = graph(*inputs)
+    torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-10)
+
+
+def test_residual_step_in_column_layout_is_unchanged() -> None:
+    """The MPPI view: (n, B) column buffers, the model on their transposes, the result transposed back."""
+    torch.manual_seed(0)
+    model = ResidualDynamics(
+        make_plant("bicycle"), ResidualNet("bicycle", (16, 16), seed=3, init_scale=0.5).double()
+    )
+
+    def step(state: torch.Tensor, control: torch.Tensor, extrinsic: torch.Tensor) -> torch.Tensor:
+        derivative = model.derivative(torch.zeros((), dtype=torch.float64), state.T, control.T, extrinsic.T)
+        return (state.T + 0.02 * derivative).T.contiguous()
+
+    B = 37
+    state = torch.randn(4, B, dtype=torch.float64) + torch.tensor(
+        [[0.0], [0.0], [0.0], [8.0]], dtype=torch.float64
+    )
+    control = 0.3 * torch.randn(2, B, dtype=torch.float64)
+    extrinsic = torch.stack([0.3 + 0.6 * torch.rand(B), 6 * torch.rand(B)]).double()
+    _check(step, state, control, extrinsic, layers=4)  # coupling, two hidden layers, output
+
+
+def test_duffing_residual_and_plain_layers() -> None:
+    torch.manual_seed(1)
+    model = ResidualDynamics(
+        make_plant("duffing"), ResidualNet("duffing", (16,), seed=2, init_scale=0.5).double()
+    )
+    B = 11
+    state, control = torch.randn(B, 2, dtype=torch.float64), torch.randn(B, 1, dtype=torch.float64)
+    extrinsic = torch.rand(B, 1, dtype=torch.float64)
+    _check(
+        lambda x, u, w: model.derivative(torch.tensor(0.3, dtype=torch.float64), x, u, w),
+        state,
+        control,
+        extrinsic,
+        layers=3,
+    )
+
+    layer = torch.nn.Linear(6, 5).double()
+    weight = torch.randn(5, 3, dtype=torch.float64)
+
+    def mixed(x: torch.Tensor) -> torch.Tensor:  # a layer on a plain input, a bias-free product, a reduction
+        h = torch.relu(layer(x))
+        return torch.cat([h @ weight, h.sum(-1, keepdim=True)], -1) * 2.0
+
+    _check(mixed, torch.randn(9, 6, dtype=torch.float64), layers=2)
+
+
+def test_large_layers_are_left_to_the_gemm() -> None:
+    layer = torch.nn.Linear(80, 4).double()
+    x = torch.randn(5, 80, dtype=torch.float64)
+    with torch.no_grad():
+        graph = make_fx(lambda v: torch.tanh(layer(v)))(x)
+        assert columnize(graph) == 0
+        assert _count(graph, aten.addmm.default) == 1
+        torch.testing.assert_close(graph(x), torch.tanh(layer(x)))
