@@ -123,8 +123,10 @@ def mppi_update(weights: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
     from weights (W, B) and controls in blocks (W, H, m, B)."""
     if controls.dim() == 4:
         blocks, steps, m, batch = controls.shape
-        per_block = torch.bmm(controls.reshape(blocks, steps * m, batch), weights.reshape(blocks, batch, 1))
-        return per_block.sum(0).reshape(steps, m)
+        total = torch.mv(controls[0].reshape(steps * m, batch), weights[0])
+        for block in range(1, blocks):  # one matrix-vector product per block: the fastest form measured
+            total += torch.mv(controls[block].reshape(steps * m, batch), weights[block])
+        return total.reshape(steps, m)
     return controls @ weights
 
 
