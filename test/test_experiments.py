@@ -5,6 +5,7 @@ import csv
 import pytest
 
 from cert_mppi_ros.cli.main import main
+from cert_mppi_ros.experiments import episodes
 from cert_mppi_ros.experiments.episodes import episode_scenario, run_episode
 from cert_mppi_ros.experiments.runner import EpisodeTask
 
@@ -60,6 +61,12 @@ def test_episode_is_a_pure_function_of_task():
     assert first["lateral_rmse_m"] == second["lateral_rmse_m"]
     other = run_episode(EpisodeTask("b1", "koopman", 4, task.params))
     assert other["lateral_rmse_m"] != first["lateral_rmse_m"]
+    # the process reuses its controller (reseeded): after another seed, and built afresh, the same metrics
+    assert run_episode(task)["lateral_rmse_m"] == first["lateral_rmse_m"]
+    episodes._CONTROLLERS.clear()
+    fresh = run_episode(task)
+    for key in ("lateral_rmse_m", "lateral_max_m", "cost_variance_mean"):
+        assert fresh[key] == first[key]
 
 
 def test_episode_scenarios_are_seeded_and_in_range():

@@ -80,3 +80,20 @@ def test_large_layers_are_left_to_the_gemm() -> None:
         assert columnize(graph) == 0
         assert _count(graph, aten.addmm.default) == 1
         torch.testing.assert_close(graph(x), torch.tanh(layer(x)))
+
+
+def test_a_graph_with_too_many_weights_is_left_unchanged() -> None:
+    layers = [torch.nn.Linear(32, 32).double() for _ in range(5)]  # 5 x 1024 entries > 4096
+    x = torch.randn(7, 32, dtype=torch.float64)
+
+    def deep(v: torch.Tensor) -> torch.Tensor:
+        for layer in layers:
+            v = torch.tanh(layer(v))
+        return v
+
+    with torch.no_grad():
+        graph = make_fx(deep)(x)
+        assert columnize(graph) == 0
+        assert _count(graph, aten.addmm.default) == 5
+        assert columnize(graph, max_total=5 * 1024) == 5
+        torch.testing.assert_close(graph(x), deep(x))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -260,8 +261,9 @@ def test_compiled_step_matches_the_eager_one(model: object) -> None:
 
 def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
     """W = 2 (block 0 here, block 1 in a worker process): every sampled rollout's cost equals the cost of
-    its controls rolled out in this process; the same seed reproduces the commands, also after reset();
-    a dead worker turns into the safe command and a flag, never an exception or NaN."""
+    its controls rolled out in this process; the same seed reproduces the commands, after reset() and in a
+    fresh controller built with the seed a reseed() chose; a dead worker turns into the safe command and a
+    flag, never an exception or NaN."""
     cost = default_cost("duffing")
     q, r, qf = (np.asarray(w) for w in (cost.state_weights, cost.control_weights, cost.terminal_weights))
 
@@ -294,15 +296,35 @@ def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
         again = run(pooled)
         for a, b in zip(first, again, strict=True):
             np.testing.assert_array_equal(a, b)
+        pooled.reseed(11)
+        reseeded = run(pooled)
+        assert not np.array_equal(reseeded[1], first[1])
         pooled._pool.processes[0].terminate()
         pooled._pool.processes[0].join()
         result = pooled.solve(0.2, np.array([0.5, 0.0]), np.array([0.5]), np.zeros((11, 2)))
         assert result.status == STATUS_WORKER_FAILED and "worker 1" in pooled.worker_error
         np.testing.assert_array_equal(result.command, [0.0])
     assert pooled._pool.processes == []  # closed by the context manager
-    with MppiController(make_plant("duffing"), cost, config) as twin:
-        for a, b in zip(first, run(twin), strict=True):
+    with MppiController(make_plant("duffing"), cost, dataclasses.replace(config, seed=11)) as twin:
+        for a, b in zip(reseeded, run(twin), strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_reseed_makes_a_used_controller_behave_as_a_fresh_one() -> None:
+    def run(controller: MppiController) -> list[np.ndarray]:
+        x = np.array([0.0, 0.5, 0.0, 9.0])
+        return [
+            controller.solve(
+                0.05 * i, x, np.array([0.6, 2.0]), _straight_reference(x, controller.steps)
+            ).command
+            for i in range(3)
+        ]
+
+    used = _bicycle(seed=4)
+    run(used)
+    used.reseed(7)
+    assert used.config.seed == 7
+    np.testing.assert_array_equal(run(used), run(_bicycle(seed=7)))
 
 
 def test_smoothing_keeps_the_limits() -> None:

@@ -8,7 +8,10 @@ under ``trace_dir``). The episode's randomization is drawn from ``numpy.random.d
   initial lateral offset U(-0.2, 0.2) m; the double lane change at 10 m/s;
 * Duffing: ``a_w`` U(0, 1) unless given, initial ``q`` U(-0.5, 0.5); reference ``sin(0.5 t)``.
 
-The MPPI sampling seed is the episode seed, so methods see the same noise stream.
+The MPPI sampling seed is the episode seed, so methods see the same noise stream. Each process builds (and
+with ``compile`` compiles) one controller per benchmark, method and MPPI budget and reuses it for its later
+episodes through :meth:`~cert_mppi_ros.mppi.MppiController.reseed` and a new reference, which leaves the
+episode a pure function of its task (tested against a freshly built controller).
 """
 
 from __future__ import annotations
@@ -55,12 +58,35 @@ def episode_scenario(benchmark: str, seed: int, params: dict[str, Any]) -> Track
     )
 
 
+_CONTROLLERS: dict[tuple[Any, ...], Any] = {}  # this process's built controllers (see the module docstring)
+
+
+def _controller(task: EpisodeTask) -> Any:
+    """The controller of ``task``'s benchmark, method and MPPI budget, reseeded with the task's seed."""
+    from ..mppi import MppiController, default_config, default_cost
+
+    params = task.params
+    benchmark = params["benchmark"]
+    samples, horizon = int(params.get("samples", 1500)), float(params.get("horizon", 2.0))
+    compiled = bool(params.get("compile", False))
+    key = (benchmark, task.method, samples, horizon, compiled)
+    if key not in _CONTROLLERS:
+        model = load_method_model(benchmark, get_method(benchmark, task.method))
+        config = default_config(
+            benchmark, samples=samples, horizon=horizon, seed=int(task.seed), compile=compiled, threads=1
+        )
+        _CONTROLLERS[key] = MppiController(model, default_cost(benchmark), config)
+    controller = _CONTROLLERS[key]
+    controller.reseed(int(task.seed))
+    return controller
+
+
 def run_episode(task: EpisodeTask) -> dict[str, Any]:
     """Run ``task`` and return its metrics (flat dict of numbers and short strings)."""
     import torch
 
     from ..core.simulate import run_closed_loop
-    from ..mppi import MppiController, default_config, default_cost, scenario_reference
+    from ..mppi import scenario_reference
     from ..mppi.metrics import tracking_metrics
     from ..plants import make_plant
 
@@ -69,18 +95,8 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     method = get_method(benchmark, task.method)
     scenario = episode_scenario(benchmark, task.seed, params)
     plant = make_plant(benchmark)
-    model = load_method_model(benchmark, method)
-    config = default_config(
-        benchmark,
-        samples=int(params.get("samples", 1500)),
-        horizon=float(params.get("horizon", 2.0)),
-        seed=int(task.seed),
-        compile=bool(params.get("compile", False)),
-        threads=1,
-    )
-    controller = MppiController(
-        model, default_cost(benchmark), config, reference=scenario_reference(scenario)
-    )
+    controller = _controller(task)
+    controller.reference = scenario_reference(scenario)
     variances: list[float] = []
     statuses: dict[str, int] = {}
 
@@ -98,7 +114,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
             return out
 
     start = wallclock.perf_counter()
-    with torch.inference_mode(), controller:
+    with torch.inference_mode():
         result = run_closed_loop(plant, scenario, Recording(), control_rate=float(params.get("rate", 20.0)))
     metrics = tracking_metrics(scenario, result)
     metrics["wall_s"] = wallclock.perf_counter() - start

@@ -87,6 +87,8 @@ class DisturbanceMap:
         amp = extrinsic[:, self.index : self.index + 1]
         if hasattr(time, "shape") and getattr(time, "ndim", 0) > 0:
             return amp * xp.cos(self.omega * time).reshape(-1, 1)
+        if xp is not np and isinstance(time, xp.Tensor):  # a 0-d tensor: stay in the graph (traceable)
+            return amp * xp.cos(self.omega * time.to(amp.dtype))
         return amp * float(np.cos(self.omega * float(time)))
 
     def to_dict(self) -> dict[str, Any]:

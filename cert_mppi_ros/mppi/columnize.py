@@ -107,12 +107,35 @@ def _shape(node: Any) -> tuple[int, ...] | None:
     return tuple(int(s) for s in value.shape) if isinstance(value, torch.Tensor) else None
 
 
-def columnize(gm: fx.GraphModule, max_features: int = 64) -> int:
+def _expandable(gm: fx.GraphModule, node: fx.Node, max_features: int, max_weights: int) -> int:
+    """Entries of the constant weight of a small dense layer ``node`` (addmm/mm), or 0."""
+    if node.op != "call_function" or node.target not in (aten.addmm.default, aten.mm.default):
+        return 0
+    weight = _constant_value(gm, node.args[2] if node.target is aten.addmm.default else node.args[1])
+    if (
+        weight is None
+        or weight.dim() != 2
+        or max(weight.shape) > max_features
+        or weight.numel() > max_weights
+    ):
+        return 0
+    return int(weight.numel())
+
+
+def columnize(
+    gm: fx.GraphModule, max_features: int = 64, max_weights: int = 1024, max_total: int = 4096
+) -> int:
     """Rewrite ``gm`` in place (see the module docstring); returns the number of dense layers expanded.
 
-    Only layers whose constant weight has at most ``max_features`` inputs and outputs are expanded, and
-    only tensors of at most ``max_features`` trailing elements are held as columns.
+    Only layers whose constant weight has at most ``max_features`` inputs and outputs and at most
+    ``max_weights`` entries are expanded (a 32 x 32 layer is; a 64 x 64 one stays a GEMM: its expansion
+    compiles for minutes and runs no faster), only tensors of at most ``max_features`` trailing elements
+    are held as columns, and a graph whose expandable weights exceed ``max_total`` entries in all (e.g. a
+    latent model integrated with RK4: several copies of its networks per step) is left unchanged.
     """
+    total = sum(_expandable(gm, node, max_features, max_weights) for node in gm.graph.nodes)
+    if total > max_total:
+        return 0
     old = gm.graph
     new = fx.Graph()
     env: dict[fx.Node, Any] = {}
@@ -212,8 +235,7 @@ def columnize(gm: fx.GraphModule, max_features: int = 64) -> int:
             bias = None if bias_node is None else _constant_value(gm, bias_node)
             if (
                 weight is not None
-                and weight.dim() == 2
-                and max(weight.shape) <= max_features
+                and _expandable(gm, node, max_features, max_weights)
                 and (bias_node is None or (bias is not None and bias.numel() == weight.shape[1]))
                 and len(node.args) <= 3
                 and not node.kwargs

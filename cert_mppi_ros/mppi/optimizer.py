@@ -28,6 +28,7 @@ The rollouts themselves (fused step, compilation, worker processes) live in :mod
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import weakref
 from dataclasses import dataclass
@@ -245,8 +246,14 @@ class MppiController:
         self.last_result: MppiResult | None = None
         self.last_state: np.ndarray | None = None
         self.last_extrinsic: np.ndarray | None = None
-        self._block.noise.reset()
-        self._reset_workers = True  # the workers restart their generators with the next step
+        self._block.reseed(self.config.seed)
+        self._reseed_workers: int | None = self.config.seed  # sent with the next step
+
+    def reseed(self, seed: int) -> None:
+        """Use perturbation seed ``seed`` from now on and :meth:`reset`: the controller then behaves as one
+        built with ``seed`` (reuse a compiled controller across seeded episodes)."""
+        self.config = dataclasses.replace(self.config, seed=seed)
+        self.reset()
 
     def close(self) -> None:
         """Stop the worker processes, if any (idempotent); the controller cannot solve afterwards."""
@@ -378,10 +385,10 @@ class MppiController:
     def _run_blocks(self) -> str | None:
         """Block 0 here while the workers run theirs; the first worker error, or None."""
         assert self._pool is not None
-        error = self._pool.start(reset=self._reset_workers)
+        error = self._pool.start(reseed=self._reseed_workers)
         if error is not None:
             return error
-        self._reset_workers = False
+        self._reseed_workers = None
         try:
             self._block.run()
         finally:

@@ -222,7 +222,7 @@ class RolloutBlock:
         n, m, k = self.predictor.state_dim, self.predictor.control_dim, self.predictor.extrinsic_dim
         self.dims = (n, m, k)
         self.dtype = buffers.controls.dtype
-        self.buffers, self.index = buffers, index
+        self.buffers, self.index, self.blocks = buffers, index, config.workers
         B = buffers.controls.shape[-1]
         dtype = self.dtype
         self.noise = GaussianNoise(
@@ -266,13 +266,18 @@ class RolloutBlock:
         if config.compile:
             self._compile()
 
-    def run(self, reset: bool = False) -> None:
-        """Roll this block out for the current inputs (no autograd); ``reset`` first restarts the
-        generator."""
+    def reseed(self, seed: int) -> None:
+        """Restart the generator as the block of a controller seeded with ``seed``."""
+        self.noise.seed = block_seed(seed, self.index, self.blocks)
+        self.noise.reset()
+
+    def run(self, reseed: int | None = None) -> None:
+        """Roll this block out for the current inputs (no autograd); ``reseed`` first restarts the
+        generator (:meth:`reseed`)."""
         b, i = self.buffers, self.index
         with torch.no_grad():
-            if reset:
-                self.noise.reset()
+            if reseed is not None:
+                self.reseed(reseed)
             self.noise.sample(self._proposals)
             self._proposals.add_(b.nominal[:, :, None])
             self._state0.copy_(b.state0[:, None])
@@ -396,8 +401,8 @@ def _worker_main(
 ) -> None:
     """Worker process: build block ``index``, then run it on every message until ``None``.
 
-    A message is the ``reset`` flag of :meth:`RolloutBlock.run`; the reply is ``("ok", CPU seconds)``
-    or ``("error", traceback)``."""
+    A message is the ``reseed`` argument of :meth:`RolloutBlock.run` (an int or ``False``: no reseed); the
+    reply is ``("ok", CPU seconds)`` or ``("error", traceback)``."""
     try:
         torch.set_num_threads(1)
         block = RolloutBlock(model, cost, config, buffers, index)
@@ -414,7 +419,7 @@ def _worker_main(
             return
         try:
             start = time.thread_time()
-            block.run(reset=bool(message))
+            block.run(reseed=None if message is False else int(message))
             conn.send(("ok", time.thread_time() - start))  # CPU seconds of this block's rollouts
         except BaseException:
             conn.send(("error", traceback.format_exc(limit=3)))
@@ -475,12 +480,12 @@ class WorkerPool:
     def _exit_code(self, position: int) -> object:
         return self.processes[position].exitcode
 
-    def start(self, reset: bool = False) -> str | None:
-        """Signal every worker to run its block once (``reset`` restarts their generators first); returns
-        None, or the first error text (a worker that is gone)."""
+    def start(self, reseed: int | None = None) -> str | None:
+        """Signal every worker to run its block once (``reseed``: restart their generators first for that
+        controller seed); returns None, or the first error text (a worker that is gone)."""
         for position, conn in enumerate(self.connections):
             try:
-                conn.send(bool(reset))
+                conn.send(False if reseed is None else int(reseed))
             except (OSError, ValueError):
                 return f"worker {self.indices[position]} is gone (exit code {self._exit_code(position)})"
         return None
