@@ -85,3 +85,24 @@ def test_bad_experiment_arguments_exit_2(tmp_path, capsys):
     assert (
         main(["experiment", "duffing", "--amplitudes", "1.5", "--episodes", "1", "--out", str(tmp_path)]) == 2
     )
+
+
+def test_sweep_episodes_and_the_report_shows_only_what_was_asked(tmp_path):
+    sweep = [
+        "experiment",
+        "duffing",
+        *SMOKE,
+        "--sweep-episodes",
+        "1",
+        "--amplitudes",
+        "0.5",
+        "--out",
+        str(tmp_path),
+    ]
+    assert main(sweep) == 0
+    assert {r["seed"] for r in rows(tmp_path / "episodes.csv")} == {"0"}
+    # a second run with another budget into the same CSV: the report counts only its own 4 episodes
+    other = [a if a != "32" else "16" for a in sweep]
+    assert main(other) == 0
+    assert len(rows(tmp_path / "episodes.csv")) == 8
+    assert "(4 episodes)" in (tmp_path / "results.md").read_text()

@@ -38,6 +38,9 @@ def _controller_status(diags):
 
 
 def _send_step(probe, k, state, frame="odom"):
+    # the input streams are volatile: a message sent before the controller's subscription matched is lost
+    for topic in (topics.EXTRINSIC, topics.ESTIMATE):
+        assert probe.wait_for_subscribers(topic, 1, 20), f"the controller did not subscribe to {topic}"
     probe.publisher(topics.EXTRINSIC).publish(vector_from_array([0.9, 0.0], k * STEP, "extrinsic"))
     probe.publisher(topics.ESTIMATE).publish(odometry_from_state(state, k * STEP, "bicycle", frame_id=frame))
 

@@ -16,6 +16,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("name", choices=("tracking", "duffing", "table", "ablation", "all"))
     parser.add_argument("--episodes", type=int, default=10, help="seeded episodes per method (paper: 500)")
+    parser.add_argument(
+        "--sweep-episodes",
+        type=int,
+        default=None,
+        help="episodes per method and amplitude of the Duffing sweep (default: --episodes)",
+    )
     parser.add_argument("--out", default="out/experiments", help="output directory (default out/experiments)")
     parser.add_argument("--samples", type=int, default=1500, help="MPPI rollouts M (default 1500)")
     parser.add_argument("--horizon", type=float, default=2.0, help="MPPI horizon T [s] (default 2)")
@@ -44,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ConfigError(f"episodes={args.episodes!r} must be >= 1")
+    if args.sweep_episodes is not None and args.sweep_episodes < 1:
+        raise ConfigError(f"sweep-episodes={args.sweep_episodes!r} must be >= 1")
     if args.samples < 1:
         raise ConfigError(f"samples={args.samples!r} must be >= 1")
     out = Path(args.out)
@@ -55,16 +63,27 @@ def run(args: argparse.Namespace) -> int:
     }
     names = EXPERIMENTS if args.name == "all" else (args.name,)
     timings: dict[str, float] = {}
+    keys: set[str] = set()
     for name in names:
         start = time.perf_counter()
         amplitudes = tuple(args.amplitudes) if args.amplitudes else AMPLITUDES
         for a in amplitudes:
             if not 0.0 <= a <= 1.0:
                 raise ConfigError(f"amplitude a_w={a!r} is outside [0, 1]")
-        run_experiment(name, args.episodes, out, base, workers=args.workers, amplitudes=amplitudes)
+        keys |= set(
+            run_experiment(
+                name,
+                args.episodes,
+                out,
+                base,
+                workers=args.workers,
+                amplitudes=amplitudes,
+                sweep_episodes=args.sweep_episodes,
+            )
+        )
         timings[name] = time.perf_counter() - start
         print(f"experiment {name}: {timings[name]:.1f} s wall")
     command = shlex.join(["cert-mppi", *(args.argv or [])])
-    report = write_report(out, names, command=command, timings=timings)
+    report = write_report(out, names, command=command, timings=timings, keys=keys)
     print(f"report: {report}")
     return 0

@@ -160,12 +160,15 @@ def write_report(
     experiments: tuple[str, ...] | list[str],
     command: str = "",
     timings: dict[str, float] | None = None,
+    keys: set[str] | None = None,
 ) -> Path:
     """Write ``out/results.md`` (and the figures) from ``out/episodes.csv``; returns its path.
 
-    ``timings`` maps experiment name to the wall time [s] of this invocation (0 when fully resumed)."""
+    ``timings`` maps experiment name to the wall time [s] of this invocation (0 when fully resumed);
+    ``keys``, if given, restricts the report to those tasks' rows (what the invocation asked for: other
+    seeds or settings run earlier into the same CSV are left out)."""
     out = Path(out)
-    rows = read_rows(out / "episodes.csv")
+    rows = [row for row in read_rows(out / "episodes.csv") if keys is None or row.get("key") in keys]
     lines = [
         "# Results",
         "",

@@ -24,9 +24,11 @@ def build_tasks(
     out: Path,
     base: dict[str, Any],
     amplitudes: tuple[float, ...] = AMPLITUDES,
+    sweep_episodes: int | None = None,
 ) -> list[EpisodeTask]:
-    """Tasks of ``experiment`` with ``episodes`` seeds (0..episodes-1); ``base`` holds shared params
-    (samples, horizon, durations); ``amplitudes`` are the a_w levels of the Duffing sweep. Seed 0 of
+    """Tasks of ``experiment`` with ``episodes`` seeds (0..episodes-1; the Duffing sweep ``sweep_episodes``
+    seeds per amplitude if given); ``base`` holds shared params (samples, horizon, durations);
+    ``amplitudes`` are the a_w levels of the Duffing sweep. Seed 0 of
     tracking/ablation also saves a time-series trace. Ablation variants whose artifact is not shipped are
     left out (the report lists them as unavailable)."""
     trace_dir = str(out / "traces")
@@ -47,7 +49,8 @@ def build_tasks(
     if experiment == "tracking":
         return [bicycle(m, s) for m in METHOD_ORDER for s in seeds]
     if experiment == "duffing":
-        return [duffing(m, s, a) for a in amplitudes for m in METHOD_ORDER for s in seeds]
+        sweep_seeds = range(episodes if sweep_episodes is None else sweep_episodes)
+        return [duffing(m, s, a) for a in amplitudes for m in METHOD_ORDER for s in sweep_seeds]
     if experiment == "table":
         return [bicycle(m, s) for m in METHOD_ORDER for s in seeds] + [
             duffing(m, s) for m in METHOD_ORDER for s in seeds
@@ -67,9 +70,12 @@ def run_experiment(
     base: dict[str, Any],
     workers: int | None = None,
     amplitudes: tuple[float, ...] = AMPLITUDES,
-) -> list[dict[str, str]]:
-    """Run (or resume) ``experiment`` into ``out/episodes.csv``; returns every row of that CSV."""
+    sweep_episodes: int | None = None,
+) -> list[str]:
+    """Run (or resume) ``experiment`` into ``out/episodes.csv``; returns the keys of its tasks (the rows
+    a report of this run should use)."""
     from .episodes import run_episode
 
-    tasks = build_tasks(experiment, episodes, out, base, amplitudes)
-    return run_sweep(tasks, run_episode, out / "episodes.csv", workers=workers, desc=experiment)
+    tasks = build_tasks(experiment, episodes, out, base, amplitudes, sweep_episodes)
+    run_sweep(tasks, run_episode, out / "episodes.csv", workers=workers, desc=experiment)
+    return [task.key for task in tasks]
