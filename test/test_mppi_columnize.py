@@ -73,8 +73,8 @@ def test_duffing_residual_and_plain_layers() -> None:
 
 
 def test_large_layers_are_left_to_the_gemm() -> None:
-    layer = torch.nn.Linear(80, 4).double()
-    x = torch.randn(5, 80, dtype=torch.float64)
+    layer = torch.nn.Linear(64, 4).double()
+    x = torch.randn(5, 64, dtype=torch.float64)
     with torch.no_grad():
         graph = make_fx(lambda v: torch.tanh(layer(v)))(x)
         assert columnize(graph) == 0

@@ -123,15 +123,17 @@ def _expandable(gm: fx.GraphModule, node: fx.Node, max_features: int, max_weight
 
 
 def columnize(
-    gm: fx.GraphModule, max_features: int = 64, max_weights: int = 1024, max_total: int = 4096
+    gm: fx.GraphModule, max_features: int = 32, max_weights: int = 1024, max_total: int = 4096
 ) -> int:
     """Rewrite ``gm`` in place (see the module docstring); returns the number of dense layers expanded.
 
     Only layers whose constant weight has at most ``max_features`` inputs and outputs and at most
-    ``max_weights`` entries are expanded (a 32 x 32 layer is; a 64 x 64 one stays a GEMM: its expansion
-    compiles for minutes and runs no faster), only tensors of at most ``max_features`` trailing elements
-    are held as columns, and a graph whose expandable weights exceed ``max_total`` entries in all (e.g. a
-    latent model integrated with RK4: several copies of its networks per step) is left unchanged.
+    ``max_weights`` entries are expanded, only tensors of at most ``max_features`` trailing elements are
+    held as columns, and a graph whose expandable weights exceed ``max_total`` entries in all (e.g. a
+    latent model integrated with RK4: several copies of its networks per step) is left unchanged. Wider
+    networks stay GEMMs: measured on the 2 x 64 vanilla NODE (RK4), expanding its 5 -> 64 and 64 -> 4
+    layers around the 64 x 64 GEMM doubled the rollout time (79.5 vs 39.8 ms per control step) and
+    compiled 3x longer.
     """
     total = sum(_expandable(gm, node, max_features, max_weights) for node in gm.graph.nodes)
     if total > max_total:
