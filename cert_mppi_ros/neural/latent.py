@@ -29,7 +29,7 @@ from ..core.errors import ConfigError
 from ..plants import Plant, make_plant
 from .bundle import BundleLift
 from .features import Frame, make_frame
-from .rollout import Windows
+from .rollout import Windows, rollout_continuous
 
 
 class _LatentField:
@@ -114,11 +114,7 @@ class LatentODE(nn.Module):
     ) -> torch.Tensor:
         """Latent trajectory (B, H+1, r) from state0 (B, n), controls (B, H, m), extrinsic (B, H, k)."""
         z = self.encode(state0, state0, extrinsic[:, 0])
-        out = [z]
-        for k in range(controls.shape[1]):
-            z = rk4_step(self._field, time0 + k * dt, z, controls[:, k], extrinsic[:, k], dt)
-            out.append(z)
-        return torch.stack(out, 1)
+        return rollout_continuous(self._field, time0, z, controls, extrinsic, dt)  # type: ignore[arg-type]
 
     def rollout(
         self,
