@@ -62,7 +62,10 @@ class GaussianNoise:
         self.chol = torch.as_tensor(chol, dtype=dtype)
         self.inverse = torch.as_tensor(np.linalg.inv(cov), dtype=dtype)
         self.generator = torch.Generator().manual_seed(self.seed)
-        self._standard = torch.empty(self.steps, self.control_dim, self.samples, dtype=dtype)
+        # standard normals before L z (a diagonal Sigma scales the draws in place)
+        self._standard = (
+            None if self.diagonal else torch.empty(self.steps, self.control_dim, self.samples, dtype=dtype)
+        )
 
     def reset(self) -> None:
         """Restart the generator from ``seed``."""
@@ -70,7 +73,7 @@ class GaussianNoise:
 
     def sample(self, out: torch.Tensor) -> torch.Tensor:
         """Fill ``out`` (H, m, B) with fresh perturbations and return it."""
-        if self.diagonal:
+        if self._standard is None:
             torch.randn(out.shape, generator=self.generator, dtype=self.dtype, out=out)
             out.mul_(self.std)
         else:
