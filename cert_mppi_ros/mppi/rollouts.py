@@ -7,7 +7,7 @@ The M rollouts are split into W equal blocks of columns (``MppiConfig.workers``)
 * :func:`make_step` builds the fused step (saturation, model step, running cost; eq. 8), and
   :func:`make_chunk` ``L`` consecutive steps as one function (compiled as one graph: one call per ``L``
   steps instead of per step).
-* :func:`evaluate_rollouts` runs the chunks over the horizon.
+* :func:`evaluate_rollouts` runs the chunks over the horizon, on the buffer views of :func:`chunk_views`.
 * :class:`RolloutBlock` owns one block: its predictor, its noise generator, its (optionally compiled)
   step and its private buffers; it draws its perturbations and adds the terminal and perturbation costs.
 * :class:`WorkerPool` runs blocks 1..W-1 in worker processes on shared-memory buffers while the calling
@@ -112,50 +112,65 @@ def make_chunk(step: StepFn, length: int) -> StepFn:
     return chunk
 
 
-def evaluate_rollouts(
-    chunk: StepFn,
+ChunkViews = list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def chunk_views(
     length: int,
     times: torch.Tensor,
-    state0: torch.Tensor,
-    previous: torch.Tensor,
     proposals: torch.Tensor,
     reference: torch.Tensor,
-    extrinsic: torch.Tensor,
-    cost: torch.Tensor,
     controls_out: torch.Tensor,
     states_out: torch.Tensor,
+) -> ChunkViews:
+    """Per chunk of ``length`` steps, the views ``(times, proposals, references, controls_out, states_out)``
+    a chunk reads and writes (see :func:`make_chunk`). The buffers are preallocated, so a block builds the
+    views once instead of slicing them at every control step.
+
+    times : (H,) [s]; proposals and controls_out : (H, m, B); reference : (H+1, n); states_out : (H+1, n, K)
+    """
+    steps = proposals.shape[0]
+    if steps % length:
+        raise ConfigError(f"chunk length {length} does not divide the horizon of {steps} steps")
+    return [
+        (
+            times[k : k + length],
+            proposals[k : k + length],
+            reference[k + 1 : k + 1 + length],
+            controls_out[k : k + length],
+            states_out[k + 1 : k + 1 + length],
+        )
+        for k in range(0, steps, length)
+    ]
+
+
+def evaluate_rollouts(
+    chunk: StepFn,
+    views: ChunkViews,
+    state0: torch.Tensor,
+    previous: torch.Tensor,
+    extrinsic: torch.Tensor,
+    cost: torch.Tensor,
+    first_states: torch.Tensor,
 ) -> torch.Tensor:
     """Roll a block of B proposals out and accumulate the running cost (8) into ``cost``.
 
     Parameters
     ----------
-    chunk, length : from :func:`make_chunk` (``length`` must divide H; a step is a chunk of length 1)
-    times : (H,) rollout times [s]; state0 : (n, B); previous : (m, B) last applied command
-    proposals : (H, m, B) ``U_nom + du`` before saturation; reference : (H+1, n); extrinsic : (k, B)
-    cost : (B,) zeros on entry, running costs on return; controls_out : (H, m, B) receives the saturated
-    controls; states_out : (H+1, n, K) receives the first K rollouts' states (K may be 0)
+    chunk : from :func:`make_chunk`; views : from :func:`chunk_views` over the block's buffers
+    state0 : (n, B); previous : (m, B) last applied command; extrinsic : (k, B)
+    cost : (B,) zeros on entry, running costs on return; first_states : (n, K) receives the first K
+    rollouts' initial states (the rest of the kept states are written through ``views``)
 
     Returns
     -------
     final states (n, B).
     """
-    steps = proposals.shape[0]
-    if steps % length:
-        raise ConfigError(f"chunk length {length} does not divide the horizon of {steps} steps")
-    keep = states_out.shape[2]
+    first_states.copy_(state0[:, : first_states.shape[1]])
     state, control = state0, previous
-    states_out[0].copy_(state0[:, :keep])
-    for k in range(0, steps, length):
+    for times, proposals, references, controls_out, states_out in views:
         state, control = chunk(
-            times[k : k + length],
-            state,
-            control,
-            proposals[k : k + length],
-            reference[k + 1 : k + 1 + length],
-            cost,
-            extrinsic,
-            controls_out[k : k + length],
-            states_out[k + 1 : k + 1 + length],
+            times, state, control, proposals, references, cost, extrinsic, controls_out, states_out
         )
     return state
 
@@ -262,6 +277,14 @@ class RolloutBlock:
         self._previous = torch.zeros(m, B, dtype=dtype)
         self._extrinsic = torch.zeros(k, B, dtype=dtype)
         self._extrinsic_hint = _midpoint_extrinsic(self.predictor, k)
+        self._views = chunk_views(
+            self.chunk_length,
+            buffers.times,
+            self._proposals,
+            buffers.reference,
+            buffers.controls[index],
+            buffers.states[index],
+        )
         self.compiled = False
         if config.compile:
             self._compile()
@@ -286,17 +309,7 @@ class RolloutBlock:
             costs = b.costs[i]
             costs.zero_()
             final = evaluate_rollouts(
-                self._chunk,
-                self.chunk_length,
-                b.times,
-                self._state0,
-                self._previous,
-                self._proposals,
-                b.reference,
-                self._extrinsic,
-                costs,
-                b.controls[i],
-                b.states[i],
+                self._chunk, self._views, self._state0, self._previous, self._extrinsic, costs, b.states[i, 0]
             )
             total = self.terminal(costs, final, b.reference[-1])
             if self.perturbation is not None:
