@@ -36,6 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the rollouts in each worker")
+    parser.add_argument(
+        "--models",
+        default=None,
+        help="models directory with the shipped layout (default: the shipped models; `cert-mppi paper` "
+        "trains one at paper scale)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -55,8 +61,14 @@ def run(args: argparse.Namespace) -> int:
     if args.samples < 1:
         raise ConfigError(f"samples={args.samples!r} must be >= 1")
     out = Path(args.out)
+    models = None
+    if args.models is not None:
+        models = Path(args.models).resolve()
+        if not models.is_dir():
+            raise ConfigError(f"models={args.models!r} is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     base = {
+        "models": None if models is None else str(models),
         "mppi": {"samples": args.samples, "horizon": args.horizon, "compile": args.compile},
         "bicycle": {"duration": args.bicycle_duration},
         "duffing": {"duration": args.duffing_duration},
@@ -84,6 +96,6 @@ def run(args: argparse.Namespace) -> int:
         timings[name] = time.perf_counter() - start
         print(f"experiment {name}: {timings[name]:.1f} s wall")
     command = shlex.join(["cert-mppi", *(args.argv or [])])
-    report = write_report(out, names, command=command, timings=timings, keys=keys)
+    report = write_report(out, names, command=command, timings=timings, keys=keys, models_dir=models)
     print(f"report: {report}")
     return 0

@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "certify": "cert_mppi_ros.cli.certify",
     "dictionary-sweep": "cert_mppi_ros.cli.dictionary_sweep",
     "experiment": "cert_mppi_ros.cli.experiment",
+    "paper": "cert_mppi_ros.cli.paper",
 }
 
 

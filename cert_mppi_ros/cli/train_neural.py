@@ -39,6 +39,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         )
         parser.add_argument("--seed", type=int, default=None, help="override the configuration's seed")
         parser.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
+        parser.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            dest="overrides",
+            metavar="KEY=VALUE",
+            help="override one training option after the configuration file (YAML value; repeatable), "
+            "e.g. --set bundle_weight=0",
+        )
         parser.add_argument("--name", default=None, help="artifact stem (default {model}_{benchmark})")
         parser.add_argument("--force", action="store_true", help="replace an existing artifact")
         parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -57,7 +66,27 @@ def _command(args: argparse.Namespace) -> list[str]:
     ):
         if value is not None:
             argv += [flag, str(value)]
+    for item in args.overrides:
+        argv += ["--set", item]
     return argv
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["key=value", ...]`` -> ``{key: YAML-parsed value}`` (ConfigError naming a malformed item)."""
+    import yaml
+
+    from ..core.errors import ConfigError
+
+    overrides = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            overrides[key.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({exc})") from None
+    return overrides
 
 
 def dataset_command(manifest: dict, out: str) -> list[str]:
@@ -103,7 +132,9 @@ def run(args: argparse.Namespace) -> int:
     from ..plants import make_plant
 
     make_plant(args.benchmark)  # validates the name
-    config = load_config(args.config, args.model, {"seed": args.seed, "epochs": args.epochs})
+    overrides = parse_overrides(args.overrides)
+    overrides |= {k: v for k, v in (("seed", args.seed), ("epochs", args.epochs)) if v is not None}
+    config = load_config(args.config, args.model, overrides)
     stem = args.name or f"{args.model}_{args.benchmark}"
     meta_path, _ = artifact_paths(Path(args.out) / stem)
     if meta_path.exists() and not args.force:

@@ -46,3 +46,16 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def config_dirs() -> list[Path]:
+    """Where the package's YAML files are looked for, in order: ``./config``, the source tree's
+    ``config/``, and (after ``colcon build``) the installed ``share/cert_mppi_ros/config``."""
+    candidates = [Path("config"), Path(__file__).resolve().parents[2] / "config"]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory("cert_mppi_ros")) / "config")
+    except Exception:  # not installed with colcon: no share directory
+        pass
+    return candidates

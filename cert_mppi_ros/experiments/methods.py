@@ -17,6 +17,9 @@ beside ``koopman_iss`` for Proposition 2's cost-variance ratio). The bundle loss
 ICODE model (eq. 5 with the encoder/decoder lifting), not to the residual, so the bundle ablation compares
 that model with (``icode_latent``) and without (``no_bundle``) the bundle loss as MPPI's rollout model.
 A variant whose artifact is not shipped is reported as unavailable, never faked.
+
+Artifacts are looked up in a models directory with this layout: the package's shipped models by default,
+or the directory ``cert-mppi paper`` trains at paper scale (``experiment --models DIR``).
 """
 
 from __future__ import annotations
@@ -76,30 +79,30 @@ def get_method(benchmark: str, name: str) -> Method:
     return table[name]
 
 
-def is_available(method: Method) -> bool:
-    """Whether the package ships the method's artifact (methods without a file always are)."""
-    return method.file is None or (MODELS_DIR / method.file).is_file()
+def is_available(method: Method, models_dir: Path = MODELS_DIR) -> bool:
+    """Whether ``models_dir`` has the method's artifact (methods without a file always are)."""
+    return method.file is None or (Path(models_dir) / method.file).is_file()
 
 
-def method_file(method: Method) -> Path | None:
-    """Absolute path of the method's artifact (ArtifactError if the package does not ship it)."""
+def method_file(method: Method, models_dir: Path = MODELS_DIR) -> Path | None:
+    """Path of the method's artifact in ``models_dir`` (ArtifactError if it is not there)."""
     if method.file is None:
         return None
-    path = MODELS_DIR / method.file
+    path = Path(models_dir) / method.file
     if not path.is_file():
-        raise ArtifactError(f"method {method.name!r}: artifact {path} is not shipped")
+        raise ArtifactError(f"method {method.name!r}: artifact {path} does not exist")
     return path
 
 
-def load_method_model(benchmark: str, method: Method) -> Any:
-    """The rollout model (Continuous- or DiscreteDynamics) of ``method``."""
+def load_method_model(benchmark: str, method: Method, models_dir: Path = MODELS_DIR) -> Any:
+    """The rollout model (Continuous- or DiscreteDynamics) of ``method``, from ``models_dir``."""
     from ..mppi.models import load_named_model
 
-    path = method_file(method)
+    path = method_file(method, models_dir)
     return load_named_model(method.loader, benchmark, None if path is None else str(path))
 
 
-def certificate_status(benchmark: str, method: Method) -> dict[str, Any]:
+def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS_DIR) -> dict[str, Any]:
     """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
 
     Only the Koopman+ISS method carries a certificate (an ISS certificate JSON beside its model); it is
@@ -110,8 +113,8 @@ def certificate_status(benchmark: str, method: Method) -> dict[str, Any]:
     from ..certify.certificate import load_certificate, verify_certificate
     from ..koopman.model import KoopmanModel
 
-    model_path = method_file(method)
-    cert = load_certificate(MODELS_DIR / method.certificate, model_path)
+    model_path = method_file(method, models_dir)
+    cert = load_certificate(Path(models_dir) / method.certificate, model_path)
     if not cert.feasible:
         return {"lmi": "infeasible", "gamma": float("nan")}
     check = verify_certificate(cert, KoopmanModel.load(model_path))

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .methods import ABLATIONS, METHOD_ORDER, get_method, is_available
+from .methods import ABLATIONS, METHOD_ORDER, MODELS_DIR, get_method, is_available
 
 # Table I and the text of the paper (claims, quoted verbatim for comparison).
 PAPER_CLAIMS: dict[str, dict[str, str]] = {
@@ -161,12 +161,14 @@ def write_report(
     command: str = "",
     timings: dict[str, float] | None = None,
     keys: set[str] | None = None,
+    models_dir: Path | None = None,
 ) -> Path:
     """Write ``out/results.md`` (and the figures) from ``out/episodes.csv``; returns its path.
 
     ``timings`` maps experiment name to the wall time [s] of this invocation (0 when fully resumed);
     ``keys``, if given, restricts the report to those tasks' rows (what the invocation asked for: other
-    seeds or settings run earlier into the same CSV are left out)."""
+    seeds or settings run earlier into the same CSV are left out); ``models_dir`` is the models directory the
+    episodes used (default: the shipped models)."""
     out = Path(out)
     rows = [row for row in read_rows(out / "episodes.csv") if keys is None or row.get("key") in keys]
     lines = [
@@ -230,8 +232,8 @@ def write_report(
         lines += ["| variant | RMSE (m) | paper |", "|---|---|---|"]
         for name, method in ABLATIONS.items():
             value = _mean_std(numbers["rmse"].get(name, []))
-            if not is_available(method):
-                value = f"unavailable: `{method.file}` is not shipped"
+            if not is_available(method, models_dir or MODELS_DIR):
+                value = f"unavailable: `{method.file}` is not in the models directory"
             paper = f"{PAPER_ABLATION[name]:.3f}" if name in PAPER_ABLATION else "—"
             lines.append(f"| {method.label} | {value} | {paper} |")
         ratios = numbers["variance_ratios"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .methods import ABLATIONS, METHOD_ORDER, is_available
+from .methods import ABLATIONS, METHOD_ORDER, MODELS_DIR, is_available
 from .runner import EpisodeTask, run_sweep
 
 EXPERIMENTS = ("tracking", "duffing", "table", "ablation")
@@ -32,15 +32,16 @@ def build_tasks(
     tracking/ablation also saves a time-series trace. Ablation variants whose artifact is not shipped are
     left out (the report lists them as unavailable)."""
     trace_dir = str(out / "traces")
+    models = {"models": base["models"]} if base.get("models") else {}
 
     def bicycle(method: str, seed: int, family: str = "b1") -> EpisodeTask:
-        params = {"benchmark": "bicycle", **base.get("bicycle", {}), **base["mppi"]}
+        params = {"benchmark": "bicycle", **base.get("bicycle", {}), **base["mppi"], **models}
         if seed == 0:
             params |= {"trace": True, "trace_dir": trace_dir}
         return EpisodeTask(family, method, seed, params)
 
     def duffing(method: str, seed: int, amplitude: float | None = None) -> EpisodeTask:
-        params = {"benchmark": "duffing", **base.get("duffing", {}), **base["mppi"]}
+        params = {"benchmark": "duffing", **base.get("duffing", {}), **base["mppi"], **models}
         if amplitude is None:
             return EpisodeTask("b2", method, seed, params)
         return EpisodeTask("b2_sweep", method, seed, params | {"amplitude": amplitude})
@@ -58,7 +59,10 @@ def build_tasks(
     if experiment == "ablation":
         # "full" and "no_iss" are the b1 episodes of csode_icode_mppi and koopman (shared keys), so a
         # tracking run already made them; only the other variants run anew.
-        names = [ABLATION_SOURCES.get(n, n) for n, method in ABLATIONS.items() if is_available(method)]
+        models_dir = Path(base["models"]) if base.get("models") else MODELS_DIR
+        names = [
+            ABLATION_SOURCES.get(n, n) for n, method in ABLATIONS.items() if is_available(method, models_dir)
+        ]
         return [bicycle(m, s) for m in [*names, "koopman_iss"] for s in seeds]
     raise ValueError(f"experiment={experiment!r} is unknown; expected one of {EXPERIMENTS}")
 

@@ -18,6 +18,7 @@ import numpy as np
 import yaml
 
 from ..core.errors import ConfigError
+from ..core.files import config_dirs
 from ..data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
 from . import topics
 from .launch import NODE_MODULES, Launch, domain_id_for, load_params
@@ -69,14 +70,7 @@ def find_config_dir(given: Path | None = None) -> Path | None:
         if not (given / "plant.yaml").is_file():
             raise ConfigError(f"config directory {str(given)!r} has no plant.yaml")
         return given
-    candidates = [Path("config"), Path(__file__).resolve().parents[2] / "config"]
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        candidates.append(Path(get_package_share_directory("cert_mppi_ros")) / "config")
-    except Exception:  # not installed with colcon: no share directory
-        pass
-    return next((c for c in candidates if (c / "plant.yaml").is_file()), None)
+    return next((c for c in config_dirs() if (c / "plant.yaml").is_file()), None)
 
 
 def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:

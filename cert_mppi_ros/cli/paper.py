@@ -1,0 +1,93 @@
+"""``cert-mppi paper``: the paper-scale run in one command (datasets, model fits, the experiments)."""
+
+from __future__ import annotations
+
+import argparse
+
+# experiment options passed through to `cert-mppi experiment all` (flag -> argparse dest)
+EXPERIMENT_FLAGS = {
+    "--samples": "samples",
+    "--horizon": "horizon",
+    "--bicycle-duration": "bicycle_duration",
+    "--duffing-duration": "duffing_duration",
+    "--sweep-episodes": "sweep_episodes",
+    "--workers": "workers",
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "paper",
+        help="the paper-scale run in one command: datasets, model fits, experiments (resumable)",
+        description="Generate the paper's datasets (8000 training and 500 test trajectories of 30 s per "
+        "benchmark), fit every model the experiments use (Koopman with and without the ISS procedure, NODE, "
+        "ICODE residual, latent ICODE with and without the bundle loss) with config/train_paper.yaml into "
+        "OUT/models, then run `cert-mppi experiment all --models OUT/models` with 500 episodes. Each stage is "
+        "skipped when its artifact exists, so re-running resumes; every stage's command, status and wall "
+        "time go to OUT/pipeline.json and its output to OUT/logs/.",
+    )
+    parser.add_argument("--out", default="out/paper", help="output directory (default out/paper)")
+    parser.add_argument("--trajectories", type=int, default=8000, help="training trajectories (8000)")
+    parser.add_argument("--test-trajectories", type=int, default=500, help="test trajectories (500)")
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds per trajectory (30)")
+    parser.add_argument("--episodes", type=int, default=500, help="episodes per method (500)")
+    parser.add_argument(
+        "--train-config", default=None, help="training YAML (default config/train_paper.yaml)"
+    )
+    parser.add_argument(
+        "--epochs", type=int, default=None, help="override the training configuration's epochs"
+    )
+    parser.add_argument("--jobs", type=int, default=2, help="commands of a phase run at once (default 2)")
+    parser.add_argument(
+        "--phases", nargs="+", default=None, help="run only these of data, fit, experiment (default all)"
+    )
+    parser.add_argument("--samples", type=int, default=None, help="MPPI rollouts M (experiment default 1500)")
+    parser.add_argument("--horizon", type=float, default=None, help="MPPI horizon T [s] (default 2)")
+    parser.add_argument("--bicycle-duration", type=float, default=None, help="episode seconds (default 12)")
+    parser.add_argument("--duffing-duration", type=float, default=None, help="episode seconds (default 15)")
+    parser.add_argument("--sweep-episodes", type=int, default=None, help="Duffing sweep episodes per level")
+    parser.add_argument("--amplitudes", type=float, nargs="+", default=None, help="a_w levels of the sweep")
+    parser.add_argument("--workers", type=int, default=None, help="experiment processes (default CPU count)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the MPPI rollouts")
+    parser.add_argument("--dry-run", action="store_true", help="print the stages' commands, run nothing")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import shlex
+    from pathlib import Path
+
+    from ..experiments.pipeline import PHASES, PaperScale, build_stages, find_train_config, run_stages
+
+    extra: list[str] = []
+    for flag, dest in EXPERIMENT_FLAGS.items():
+        if getattr(args, dest) is not None:
+            extra += [flag, str(getattr(args, dest))]
+    if args.amplitudes:
+        extra += ["--amplitudes", *(f"{a:g}" for a in args.amplitudes)]
+    if args.compile:
+        extra.append("--compile")
+    scale = PaperScale(
+        trajectories=args.trajectories,
+        test_trajectories=args.test_trajectories,
+        duration=args.duration,
+        episodes=args.episodes,
+        epochs=args.epochs,
+        experiment_args=tuple(extra),
+    )
+    out = Path(args.out).resolve()
+    stages = build_stages(out, scale, find_train_config(args.train_config))
+    if args.dry_run:
+        for stage in stages:
+            done = stage.artifact is not None and stage.artifact.exists()
+            print(f"[{stage.phase}] {'(done) ' if done else ''}{shlex.join(['cert-mppi', *stage.argv])}")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    records = run_stages(stages, out, jobs=args.jobs, phases=args.phases or PHASES)
+    total = sum(r["seconds"] for r in records)
+    print(
+        f"paper pipeline: {len(records)} stages, {total:.0f} s of stage wall time; log {out / 'pipeline.json'}"
+    )
+    if "experiment" in (args.phases or PHASES):
+        print(f"report: {out / 'experiments' / 'results.md'}")
+    return 0
