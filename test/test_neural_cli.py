@@ -52,6 +52,8 @@ def test_train_command_writes_artifact_with_provenance(kind, tiny_duffing, tmp_p
         assert "nominal_prediction" in meta["metrics"]
     model = load_model(meta_path)
     assert model.metadata["model"] == kind
+    assert meta["training"]["resumed_from_checkpoint"] is False
+    assert not list((tmp_path / "m").glob(".*checkpoint*"))  # removed once the artifact is written
     # an existing artifact is not overwritten without --force (exit 2 with the message)
     assert main([*argv, "--config", str(config), "--quiet"]) == 2
     assert "--force" in capsys.readouterr().err
@@ -61,3 +63,67 @@ def test_train_command_rejects_a_dataset_of_another_benchmark(tiny_duffing, tmp_
     argv = ["train", "node", "--benchmark", "bicycle", "--data", str(tiny_duffing), "--out", str(tmp_path)]
     assert main([*argv, "--quiet", "--epochs", "1"]) == 2
     assert "duffing" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["icode", "residual"])
+def test_an_interrupted_fit_resumes_from_its_checkpoint_to_the_same_weights(kind, tiny_duffing, tmp_path):
+    import torch
+
+    from cert_mppi_ros.core.errors import ArtifactError
+    from cert_mppi_ros.neural import training
+    from cert_mppi_ros.neural.models import build_model
+    from cert_mppi_ros.neural.rollout import cut_windows, load_shard, split_trajectories
+
+    overrides = {
+        "epochs": 4,
+        "batch_size": 16,
+        "horizon": 5,
+        "stride": 5,
+        "val_fraction": 0.34,
+        "patience": 9,
+    }
+    config = training.load_config(
+        None, kind, overrides | {"hidden": (8,), "latent_dim": 3, "lift_hidden": (4,)}
+    )
+    dataset = Dataset(tiny_duffing)
+    train_shard, val_shard = split_trajectories(load_shard(dataset, "duffing"), config.val_fraction, 0)
+    train = cut_windows(train_shard, config.horizon, config.stride, dataset.dt)
+    val = cut_windows(val_shard, config.horizon, config.stride, dataset.dt)
+    batches_per_epoch = -(-len(train) // config.batch_size)
+
+    def fitted(checkpoint=None, fingerprint=None):
+        torch.manual_seed(0)
+        model = build_model(kind, "duffing", config)
+        module = model.net if kind == "residual" else model
+        result = training.fit(
+            model, train, val, config, dataset.dt, module, False, kind, checkpoint, fingerprint
+        )
+        return module.state_dict(), result
+
+    reference, reference_result = fitted()
+    checkpoint = tmp_path / "fit.pt"
+    original, calls = training._losses, []
+
+    def interrupted(*args):
+        calls.append(1)
+        if len(calls) > 2 * batches_per_epoch:  # killed during epoch 3: the epoch-2 checkpoint is on disk
+            raise KeyboardInterrupt
+        return original(*args)
+
+    training._losses = interrupted
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            fitted(checkpoint, {"run": 1})
+    finally:
+        training._losses = original
+    assert torch.load(checkpoint, weights_only=True)["epoch"] == 2
+    with pytest.raises(ArtifactError, match="another configuration"):
+        fitted(checkpoint, {"run": 2})
+    state, result = fitted(checkpoint, {"run": 1})
+    assert result.epochs_run == reference_result.epochs_run == 4
+    assert result.history == reference_result.history
+    for name, tensor in reference.items():
+        assert torch.equal(state[name], tensor), name
+    checkpoint.write_bytes(b"not a checkpoint")
+    with pytest.raises(ArtifactError, match="unreadable"):
+        fitted(checkpoint, {"run": 1})

@@ -50,6 +50,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         )
         parser.add_argument("--name", default=None, help="artifact stem (default {model}_{benchmark})")
         parser.add_argument("--force", action="store_true", help="replace an existing artifact")
+        parser.add_argument(
+            "--no-checkpoint",
+            action="store_true",
+            help="do not write OUT/.{name}.checkpoint.pt after every epoch (it lets an interrupted run resume)",
+        )
         parser.add_argument("--quiet", action="store_true", help="no progress bar")
         parser.set_defaults(func=run, model=kind)
 
@@ -150,6 +155,12 @@ def run(args: argparse.Namespace) -> int:
     val = cut_windows(val_shard, config.horizon, config.stride, dt)
     model = build_model(args.model, args.benchmark, config)
     module = model.net if args.model == "residual" else model
+    checkpoint = None if args.no_checkpoint else Path(args.out) / f".{stem}.checkpoint.pt"
+    resumed = checkpoint is not None and checkpoint.is_file()
+    if resumed:
+        print(f"resuming from {checkpoint}")
+    elif checkpoint is not None:
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
     result = fit(
         model,
         train,
@@ -159,6 +170,13 @@ def run(args: argparse.Namespace) -> int:
         module=module,
         progress=not args.quiet,
         description=f"{args.model} {args.benchmark}",
+        checkpoint=checkpoint,
+        fingerprint={
+            "model": args.model,
+            "benchmark": args.benchmark,
+            "config": config.to_dict(),
+            "data": dataset.content_hash,
+        },
     )
     if args.test_data is not None:
         test_set = Dataset(args.test_data)
@@ -197,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
             },
             "fit": result.to_dict(),
             "total_seconds": seconds,
+            "resumed_from_checkpoint": resumed,
             "threads": config.threads,
             "torch": torch.__version__,
             "python": platform.python_version(),
@@ -205,6 +224,8 @@ def run(args: argparse.Namespace) -> int:
         "metrics": metrics,
     }
     path = save_model(Path(args.out) / stem, model, extra)
+    if checkpoint is not None:
+        checkpoint.unlink(missing_ok=True)
     print(
         f"{args.model} {args.benchmark}: val rollout loss {result.initial_val_loss:.4g} -> {result.best_val_loss:.4g} "
         f"(epoch {result.best_epoch}/{result.epochs_run}, {result.seconds:.1f} s fit, {seconds:.1f} s total)"

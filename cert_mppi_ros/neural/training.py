@@ -164,6 +164,37 @@ def load_config(path: str | Path | None, model: str, overrides: dict[str, Any] |
     return config_from_mapping(values, source)
 
 
+def _fingerprint_text(fingerprint: dict[str, Any] | None) -> str:
+    import json
+
+    return json.dumps(fingerprint or {}, sort_keys=True)
+
+
+def _save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
+    from ..core.files import atomic_write
+
+    atomic_write(path, lambda handle: torch.save(state, handle), binary=True)
+
+
+def _load_checkpoint(path: str | Path, fingerprint: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The checkpoint at ``path`` (None if there is none); ArtifactError if it is unreadable or was written
+    for another configuration or dataset."""
+    from ..core.errors import ArtifactError
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # a truncated or foreign file: refuse it, never train from garbage
+        raise ArtifactError(f"checkpoint {path}: unreadable ({exc}); remove it to start over") from None
+    if not isinstance(state, dict) or state.get("fingerprint") != _fingerprint_text(fingerprint):
+        raise ArtifactError(
+            f"checkpoint {path} was written for another configuration or dataset; remove it to start over"
+        )
+    return state
+
+
 @dataclass
 class FitResult:
     """What :func:`fit` did: validation losses, the history per epoch, timing."""
@@ -229,11 +260,19 @@ def fit(
     module: torch.nn.Module | None = None,
     progress: bool = True,
     description: str = "train",
+    checkpoint: str | Path | None = None,
+    fingerprint: dict[str, Any] | None = None,
 ) -> FitResult:
     """Train ``model`` in place on ``train`` windows with early stopping on ``val``; see the module doc.
 
     ``module`` holds the parameters (defaults to ``model`` itself, which must then be a ``torch.nn.Module``).
     The best epoch's weights are restored before returning.
+
+    ``checkpoint``: a file written (atomically) after every epoch with everything the loop carries (weights,
+    Adam and schedule state, best weights, history, early-stopping counters, random generators); if it
+    exists, training resumes after its epoch and ends exactly as an uninterrupted run would. ``fingerprint``
+    (JSON values: configuration, data hash) is stored with it; a checkpoint with another fingerprint is
+    refused (ArtifactError). The caller removes the file once the artifact is written.
     """
     module = module if module is not None else model
     if not isinstance(module, torch.nn.Module):
@@ -249,12 +288,39 @@ def fit(
         optimizer, T_max=config.epochs, eta_min=config.learning_rate * config.lr_final_fraction
     )
     start = time.perf_counter()
-    module.eval()
-    initial = evaluate_loss(model, val, dt, scale)
-    best_val, best_epoch, best_state = initial["rollout"], 0, copy.deepcopy(module.state_dict())
-    history: list[dict[str, float]] = []
-    stale, stopped_early, epoch = 0, False, 0
-    bar = tqdm(range(1, config.epochs + 1), desc=description, unit="epoch", disable=not progress)
+    model_generator = getattr(model, "generator", None)
+    generators = {"shuffle": generator}
+    if isinstance(model_generator, torch.Generator):
+        generators["model"] = model_generator
+    stale, stopped_early, epoch, first_epoch, elapsed_before = 0, False, 0, 1, 0.0
+    resumed = _load_checkpoint(checkpoint, fingerprint) if checkpoint is not None else None
+    if resumed is None:
+        module.eval()
+        initial = evaluate_loss(model, val, dt, scale)
+        best_val, best_epoch, best_state = initial["rollout"], 0, copy.deepcopy(module.state_dict())
+        history: list[dict[str, float]] = []
+    else:
+        module.load_state_dict(resumed["module"])
+        optimizer.load_state_dict(resumed["optimizer"])
+        schedule.load_state_dict(resumed["schedule"])
+        for name, state in resumed["generators"].items():
+            generators[name].set_state(state)
+        torch.set_rng_state(resumed["torch_rng"])
+        initial = {"rollout": resumed["initial_val"]}
+        best_val, best_epoch, best_state = resumed["best_val"], resumed["best_epoch"], resumed["best_state"]
+        history, stale = resumed["history"], resumed["stale"]
+        epoch = resumed["epoch"]
+        first_epoch, elapsed_before = epoch + 1, resumed["seconds"]
+        stopped_early = stale >= config.patience  # the checkpointed epoch ended the run
+    last_epoch = epoch if stopped_early else config.epochs
+    bar = tqdm(
+        range(first_epoch, last_epoch + 1),
+        desc=description,
+        unit="epoch",
+        disable=not progress,
+        initial=first_epoch - 1,
+        total=config.epochs,
+    )
     for epoch in bar:
         module.train()
         order = torch.randperm(len(train), generator=generator)
@@ -287,7 +353,28 @@ def fit(
             stale += 1
             if stale >= config.patience:
                 stopped_early = True
-                break
+        if checkpoint is not None:
+            _save_checkpoint(
+                checkpoint,
+                {
+                    "fingerprint": _fingerprint_text(fingerprint),
+                    "epoch": epoch,
+                    "module": module.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "schedule": schedule.state_dict(),
+                    "generators": {name: g.get_state() for name, g in generators.items()},
+                    "torch_rng": torch.get_rng_state(),
+                    "initial_val": float(initial["rollout"]),
+                    "best_val": float(best_val),
+                    "best_epoch": best_epoch,
+                    "best_state": best_state,
+                    "history": history,
+                    "stale": stale,
+                    "seconds": elapsed_before + time.perf_counter() - start,
+                },
+            )
+        if stopped_early:
+            break
     bar.close()
     module.load_state_dict(best_state)
     module.eval()
@@ -297,7 +384,7 @@ def fit(
         best_epoch=best_epoch,
         epochs_run=epoch,
         stopped_early=stopped_early,
-        seconds=time.perf_counter() - start,
+        seconds=elapsed_before + time.perf_counter() - start,
         state_scale=scale.tolist(),
         history=history,
     )
