@@ -32,7 +32,7 @@ def rows(path):
     ("name", "figures", "families"),
     [
         ("tracking", ["fig2_tracking.png"], {"b1"}),
-        ("duffing", ["fig3_duffing.png"], {"b2_sweep"}),
+        ("duffing", ["fig3_duffing.png"], {"b2_estimation"}),
         ("table", [], {"b1", "b2"}),
         ("ablation", ["fig4_ablation.png"], {"b1"}),
     ],
@@ -48,6 +48,9 @@ def test_experiment_smoke_run_writes_table_and_figures(tmp_path, name, figures, 
     episodes = rows(tmp_path / "episodes.csv")
     assert {r["experiment"] for r in episodes} == families
     assert all(r["seed"] in {"0", "1"} for r in episodes)
+    if name == "duffing":  # 4 methods x 2 amplitudes x 2 integrators, each over 2 held-out trajectories
+        assert len(episodes) == 16 and {r["trajectories"] for r in episodes} == {"2"}
+        assert "Fig. 3b" not in report  # the closed-loop sweep runs only with --sweep-episodes
     if name == "ablation":
         assert "Proposition 2" in report and "median" in report
     # resumable: a second run finds every episode done and adds nothing
@@ -100,9 +103,30 @@ def test_sweep_episodes_and_the_report_shows_only_what_was_asked(tmp_path):
         str(tmp_path),
     ]
     assert main(sweep) == 0
-    assert {r["seed"] for r in rows(tmp_path / "episodes.csv")} == {"0"}
-    # a second run with another budget into the same CSV: the report counts only its own 4 episodes
+    first = rows(tmp_path / "episodes.csv")
+    closed_loop = [r for r in first if r["experiment"] == "b2_sweep"]
+    assert len(closed_loop) == 4 and {r["seed"] for r in closed_loop} == {"0"}
+    assert len(first) == 4 + 8  # and the 8 estimation tasks (4 methods x 2 integrators)
+    report = (tmp_path / "results.md").read_text()
+    assert "Fig. 3b" in report and "fig3b_duffing_tracking.png" in report
+    # a second run with another MPPI budget into the same CSV: the closed-loop episodes run anew, the
+    # estimation tasks (no MPPI) are shared, and the report counts only this run's 12 rows
     other = [a if a != "32" else "16" for a in sweep]
     assert main(other) == 0
-    assert len(rows(tmp_path / "episodes.csv")) == 8
-    assert "(4 episodes)" in (tmp_path / "results.md").read_text()
+    assert len(rows(tmp_path / "episodes.csv")) == 16
+    assert "(12 episodes)" in (tmp_path / "results.md").read_text()
+
+
+def test_estimation_error_is_seeded_and_measures_the_model():
+    from cert_mppi_ros.experiments import estimation
+
+    first = estimation.prediction_rmse("duffing", "koopman", 0.5, 3, duration=4.0)
+    again = estimation.prediction_rmse("duffing", "koopman", 0.5, 3, duration=4.0)
+    assert first.shape == (3,) and (first == again).all() and (first > 0).all()
+    # the nominal plant (the "w/o ICODE" model) is the simulator at a_w = 0, integrated with the same RK4:
+    # its error is rounding only when there is no forcing, and the forcing's whole effect at a_w = 1
+    exact = estimation.prediction_rmse("duffing", "no_icode", 0.0, 3, duration=4.0)
+    blind = estimation.prediction_rmse("duffing", "no_icode", 1.0, 3, duration=4.0)
+    assert exact.max() < 1e-4 and blind.min() > 100 * exact.max()
+    euler = estimation.prediction_rmse("duffing", "no_icode", 0.0, 3, duration=4.0, integrator="euler")
+    assert euler.min() > 10 * exact.max()  # Euler's discretization error is counted with integrator="euler"

@@ -20,7 +20,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--sweep-episodes",
         type=int,
         default=None,
-        help="episodes per method and amplitude of the Duffing sweep (default: --episodes)",
+        help="closed-loop episodes per method and amplitude of the Duffing tracking sweep (Fig. 3b; "
+        "default: none; Fig. 3 itself is the prediction error on --episodes held-out trajectories)",
     )
     parser.add_argument("--out", default="out/experiments", help="output directory (default out/experiments)")
     parser.add_argument("--samples", type=int, default=1500, help="MPPI rollouts M (default 1500)")

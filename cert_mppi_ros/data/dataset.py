@@ -171,6 +171,22 @@ def _generate_shard(spec: DatasetSpec, plant: Plant, index: int, size: int) -> S
     return Shard(states.astype(np.float32), controls.astype(np.float32), extrinsic.astype(np.float32))
 
 
+def _shard_sizes(spec: DatasetSpec) -> list[int]:
+    return [
+        min(spec.shard_size, spec.trajectories - start)
+        for start in range(0, spec.trajectories, spec.shard_size)
+    ]
+
+
+def simulate_trajectories(spec: DatasetSpec) -> Shard:
+    """All of ``spec``'s trajectories in memory: the same numbers ``generate_dataset(spec, ...)`` writes
+    (shard by shard, each from its own seeded generator), concatenated. For held-out sets small enough to
+    keep in memory (500 x 15 s of Duffing is 6 MB)."""
+    plant = make_plant(spec.benchmark)
+    shards = [_generate_shard(spec, plant, index, size) for index, size in enumerate(_shard_sizes(spec))]
+    return Shard(*(np.concatenate(parts) for parts in zip(*shards, strict=True)))
+
+
 def generate_dataset(
     spec: DatasetSpec, out_dir: str | Path, overwrite: bool = False, progress: bool = True
 ) -> Path:
@@ -189,10 +205,7 @@ def generate_dataset(
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir()
     plant = make_plant(spec.benchmark)
-    sizes = [
-        min(spec.shard_size, spec.trajectories - start)
-        for start in range(0, spec.trajectories, spec.shard_size)
-    ]
+    sizes = _shard_sizes(spec)
     shards = []
     try:
         for index, size in enumerate(

@@ -99,25 +99,37 @@ def plot_tracking(out: Path) -> Path | None:
     return plot_lateral_deviation(traces, 5.0, out / "fig2_tracking.png")
 
 
-def duffing_sweep(rows: list[dict[str, str]]) -> dict[str, dict[float, list[float]]]:
+# Fig. 3 (the paper's: prediction error on held-out trajectories) and Fig. 3b (closed-loop tracking)
+DUFFING_SWEEPS = {
+    "b2_estimation": ("estimation_rmse_mean", "fig3_duffing.png", "Duffing q estimation (2 s prediction)"),
+    "b2_sweep": ("position_rmse_m", "fig3b_duffing_tracking.png", "Duffing closed-loop tracking"),
+}
+
+
+def duffing_sweep(
+    rows: list[dict[str, str]], family: str = "b2_estimation", integrator: str = "rk4"
+) -> dict[str, dict[float, list[float]]]:
+    """``{method: {a_w: [values]}}`` of a Duffing sweep family (one value per estimation task of the given
+    ``integrator``, i.e. the mean over its held-out trajectories; or one per closed-loop episode)."""
+    metric = DUFFING_SWEEPS[family][0]
     sweep: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
     for row in rows:
-        if row["experiment"] == "b2_sweep":
-            sweep[row["method"]][_float(row, "param_amplitude")].append(_float(row, "position_rmse_m"))
+        if row["experiment"] == family and row.get("param_integrator") in (None, "", integrator):
+            sweep[row["method"]][_float(row, "param_amplitude")].append(_float(row, metric))
     return sweep
 
 
-def plot_duffing(out: Path, rows: list[dict[str, str]]) -> tuple[Path | None, float]:
-    """Fig. 3: Duffing position RMSE against a_w, with the certified Koopman model's gamma* a_w line."""
+def plot_duffing(
+    out: Path, rows: list[dict[str, str]], family: str = "b2_estimation"
+) -> tuple[Path | None, float]:
+    """Fig. 3 (or 3b): Duffing position RMSE against a_w, with the certified Koopman model's gamma* a_w line."""
     from ..viz.experiments import plot_amplitude_sweep
 
-    sweep = duffing_sweep(rows)
+    sweep = duffing_sweep(rows, family)
     if not sweep:
         return None, math.nan
     gammas = [
-        _float(r, "cert_gamma")
-        for r in rows
-        if r["experiment"] == "b2_sweep" and r["method"] == "koopman_iss"
+        _float(r, "cert_gamma") for r in rows if r["experiment"] == family and r["method"] == "koopman_iss"
     ]
     gamma = float(np.nanmedian(gammas)) if gammas else math.nan
     curves = {}
@@ -125,7 +137,22 @@ def plot_duffing(out: Path, rows: list[dict[str, str]]) -> tuple[Path | None, fl
         if name in sweep:
             amps = sorted(sweep[name])
             curves[get_method("duffing", name).label] = (amps, [float(np.mean(sweep[name][a])) for a in amps])
-    return plot_amplitude_sweep(curves, gamma, out / "fig3_duffing.png"), gamma
+    _, file, title = DUFFING_SWEEPS[family]
+    return plot_amplitude_sweep(curves, gamma, out / file, title), gamma
+
+
+def _sweep_table(rows: list[dict[str, str]], family: str, integrator: str = "rk4") -> list[str]:
+    sweep = duffing_sweep(rows, family, integrator)
+    lines = [
+        "| a_w | " + " | ".join(get_method("duffing", m).label for m in METHOD_ORDER) + " |",
+        "|---|" + "---|" * len(METHOD_ORDER),
+    ]
+    for amp in sorted({a for m in sweep.values() for a in m}):
+        cells = [
+            f"{np.mean(sweep[m][amp]):.4f}" if sweep.get(m, {}).get(amp) else "n/a" for m in METHOD_ORDER
+        ]
+        lines.append(f"| {amp:.1f} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def ablation_numbers(rows: list[dict[str, str]]) -> dict[str, Any]:
@@ -203,26 +230,38 @@ def write_report(
             f"![fig2]({fig2.name})",
             "",
         ]
-    fig3, gamma = plot_duffing(out, rows)
+    fig3, gamma = plot_duffing(out, rows, "b2_estimation")
     if fig3:
+        counts = sorted({r.get("trajectories", "?") for r in rows if r["experiment"] == "b2_estimation"})
         lines += [
-            "## Fig. 3: Duffing position RMSE against a_w",
+            "## Fig. 3: Duffing position (q) estimation RMSE against a_w",
             "",
             f"![fig3]({fig3.name})",
             "",
-            f"The certified Koopman model's gain is γ* = {gamma:.4g} (from w to the lifted state z), so the "
+            "Each method's MPPI rollout model predicts q open loop over windows of the MPPI horizon "
+            f"restarted from the measured state, on {', '.join(counts)} held-out trajectories per level (the "
+            "forcing amplitude known to every model); mean over trajectories of each trajectory's RMSE (m). "
+            "Continuous-time models integrated with RK4, the rule they were trained with (the figure and "
+            "this table); the second table integrates them with MPPI's Euler rule. "
+            f"The certified Koopman model's gain is γ* = {gamma:.4g} (from w to the lifted state z); the "
             "line γ* a_w is drawn only where it fits the axes.",
             "",
-            "| a_w | " + " | ".join(get_method("duffing", m).label for m in METHOD_ORDER) + " |",
-            "|---|" + "---|" * len(METHOD_ORDER),
+            *_sweep_table(rows, "b2_estimation", "rk4"),
+            "As MPPI rolls them out (Euler at the control step):",
+            "",
+            *_sweep_table(rows, "b2_estimation", "euler"),
         ]
-        sweep = duffing_sweep(rows)
-        for amp in sorted({a for m in sweep.values() for a in m}):
-            cells = [
-                f"{np.mean(sweep[m][amp]):.3f}" if sweep.get(m, {}).get(amp) else "n/a" for m in METHOD_ORDER
-            ]
-            lines.append(f"| {amp:.1f} | " + " | ".join(cells) + " |")
-        lines.append("")
+    fig3b, _ = plot_duffing(out, rows, "b2_sweep")
+    if fig3b:
+        lines += [
+            "## Fig. 3b: Duffing closed-loop tracking RMSE against a_w",
+            "",
+            f"![fig3b]({fig3b.name})",
+            "",
+            "MPPI with each method tracking q_ref = sin(0.5 t) for 15 s at fixed a_w; mean over episodes (m).",
+            "",
+            *_sweep_table(rows, "b2_sweep"),
+        ]
     numbers = ablation_numbers(rows)
     fig4 = plot_ablation(out, numbers)
     if fig4 or any(numbers["rmse"].values()):

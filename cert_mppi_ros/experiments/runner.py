@@ -51,11 +51,12 @@ def run_sweep(
 ) -> list[dict[str, str]]:
     """Run every task not yet in ``csv_file`` with ``episode_fn`` (a picklable top-level function), in
     ``workers`` processes (default: the CPU count; 1 runs in-process), appending one CSV row per task
-    as it finishes. Returns all rows of the CSV (earlier runs included)."""
+    as it finishes. Tasks run in order of their seed (stable: the given order within a seed). Returns all rows of the CSV (earlier runs included)."""
     csv_file = Path(csv_file)
     csv_file.parent.mkdir(parents=True, exist_ok=True)
     done, _ = _read_done(csv_file)
-    pending = [t for t in tasks if t.key not in done]
+    # seed-major order: an interrupted sweep leaves every method and setting with the same seeds done
+    pending = sorted((t for t in tasks if t.key not in done), key=lambda t: t.seed)
     workers = workers or os.cpu_count() or 1
     bar = tqdm(total=len(pending), desc=desc, unit="ep")
 

@@ -16,6 +16,8 @@ EXPERIMENTS = ("tracking", "duffing", "table", "ablation")
 # ablation variant -> the method whose b1 episodes it is
 ABLATION_SOURCES = {"full": "csode_icode_mppi", "no_iss": "koopman"}
 AMPLITUDES = tuple(round(0.1 * i, 1) for i in range(11))
+# Fig. 3 integrates the continuous-time models with the rule they were trained with, and with MPPI's
+ESTIMATION_INTEGRATORS = ("rk4", "euler")
 
 
 def build_tasks(
@@ -26,8 +28,9 @@ def build_tasks(
     amplitudes: tuple[float, ...] = AMPLITUDES,
     sweep_episodes: int | None = None,
 ) -> list[EpisodeTask]:
-    """Tasks of ``experiment`` with ``episodes`` seeds (0..episodes-1; the Duffing sweep ``sweep_episodes``
-    seeds per amplitude if given); ``base`` holds shared params (samples, horizon, durations);
+    """Tasks of ``experiment`` with ``episodes`` seeds (0..episodes-1); for ``duffing`` one estimation task
+    per method and amplitude over ``episodes`` held-out trajectories (:mod:`.estimation`), plus the
+    closed-loop tracking sweep with ``sweep_episodes`` seeds per amplitude if given; ``base`` holds shared params (samples, horizon, durations);
     ``amplitudes`` are the a_w levels of the Duffing sweep. Seed 0 of
     tracking/ablation also saves a time-series trace. Ablation variants whose artifact is not shipped are
     left out (the report lists them as unavailable)."""
@@ -50,8 +53,19 @@ def build_tasks(
     if experiment == "tracking":
         return [bicycle(m, s) for m in METHOD_ORDER for s in seeds]
     if experiment == "duffing":
-        sweep_seeds = range(episodes if sweep_episodes is None else sweep_episodes)
-        return [duffing(m, s, a) for a in amplitudes for m in METHOD_ORDER for s in sweep_seeds]
+        # Fig. 3: the prediction error on `episodes` held-out trajectories (test seed 1) per amplitude, and
+        # the closed-loop tracking sweep only when asked for (sweep_episodes)
+        duration = base.get("duffing", {}).get("duration", 15.0)
+        estimation = {"benchmark": "duffing", "trajectories": episodes, "duration": duration}
+        estimation |= {"window": base["mppi"].get("horizon", 2.0), **models}
+        tasks = [
+            EpisodeTask("b2_estimation", m, 1, estimation | {"amplitude": a, "integrator": rule})
+            for rule in ESTIMATION_INTEGRATORS
+            for a in amplitudes
+            for m in METHOD_ORDER
+        ]
+        sweep_seeds = range(sweep_episodes or 0)
+        return tasks + [duffing(m, s, a) for a in amplitudes for m in METHOD_ORDER for s in sweep_seeds]
     if experiment == "table":
         return [bicycle(m, s) for m in METHOD_ORDER for s in seeds] + [
             duffing(m, s) for m in METHOD_ORDER for s in seeds
@@ -79,7 +93,15 @@ def run_experiment(
     """Run (or resume) ``experiment`` into ``out/episodes.csv``; returns the keys of its tasks (the rows
     a report of this run should use)."""
     from .episodes import run_episode
+    from .estimation import run_estimation
 
     tasks = build_tasks(experiment, episodes, out, base, amplitudes, sweep_episodes)
-    run_sweep(tasks, run_episode, out / "episodes.csv", workers=workers, desc=experiment)
+    estimation = [t for t in tasks if t.experiment == "b2_estimation"]
+    closed_loop = [t for t in tasks if t.experiment != "b2_estimation"]
+    if estimation:
+        run_sweep(
+            estimation, run_estimation, out / "episodes.csv", workers=workers, desc=f"{experiment} estimation"
+        )
+    if closed_loop:
+        run_sweep(closed_loop, run_episode, out / "episodes.csv", workers=workers, desc=experiment)
     return [task.key for task in tasks]

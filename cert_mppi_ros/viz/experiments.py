@@ -38,7 +38,10 @@ def plot_lateral_deviation(
 
 
 def plot_amplitude_sweep(
-    curves: dict[str, tuple[list[float], list[float]]], gamma: float, file: Path
+    curves: dict[str, tuple[list[float], list[float]]],
+    gamma: float,
+    file: Path,
+    title: str = "Duffing q estimation vs disturbance",
 ) -> Path:
     """Fig. 3: ``{label: (a_w values, mean RMSE [m])}`` and the line ``gamma * a_w`` where it fits."""
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
@@ -53,7 +56,7 @@ def plot_amplitude_sweep(
     ax.set(
         xlabel="disturbance amplitude a_w",
         ylabel="position RMSE (m)",
-        title="Duffing tracking vs disturbance",
+        title=title,
     )
     ax.legend(fontsize=8)
     return _save(fig, ax, file)
