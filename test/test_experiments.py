@@ -130,3 +130,24 @@ def test_estimation_error_is_seeded_and_measures_the_model():
     assert exact.max() < 1e-4 and blind.min() > 100 * exact.max()
     euler = estimation.prediction_rmse("duffing", "no_icode", 0.0, 3, duration=4.0, integrator="euler")
     assert euler.min() > 10 * exact.max()  # Euler's discretization error is counted with integrator="euler"
+
+
+def test_a_second_sweep_into_the_same_csv_is_refused_while_the_first_runs(tmp_path):
+    import os
+
+    from cert_mppi_ros.core.errors import ConfigError
+    from cert_mppi_ros.experiments.runner import run_sweep
+
+    csv_file = tmp_path / "episodes.csv"
+    lock = tmp_path / ".episodes.csv.lock"
+    task = EpisodeTask("x", "m", 0, {})
+    lock.write_text(str(os.getpid()))  # a live holder
+    with pytest.raises(ConfigError, match=f"being written by process {os.getpid()}"):
+        run_sweep([task], _constant_episode, csv_file, workers=1)
+    lock.write_text("999999999")  # a holder that is gone: its lock is taken over, and released after
+    assert [r["value"] for r in run_sweep([task], _constant_episode, csv_file, workers=1)] == ["1"]
+    assert not lock.exists()
+
+
+def _constant_episode(task):
+    return {"value": 1}

@@ -101,7 +101,11 @@ def plot_tracking(out: Path) -> Path | None:
 
 # Fig. 3 (the paper's: prediction error on held-out trajectories) and Fig. 3b (closed-loop tracking)
 DUFFING_SWEEPS = {
-    "b2_estimation": ("estimation_rmse_mean", "fig3_duffing.png", "Duffing q estimation (2 s prediction)"),
+    "b2_estimation": (
+        "estimation_rmse_mean",
+        "fig3_duffing.png",
+        "Duffing q estimation (open-loop prediction)",
+    ),
     "b2_sweep": ("position_rmse_m", "fig3b_duffing_tracking.png", "Duffing closed-loop tracking"),
 }
 

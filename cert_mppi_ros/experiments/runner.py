@@ -11,13 +11,16 @@ from __future__ import annotations
 import csv
 import json
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
+
+from ..core.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,53 @@ def run_sweep(
     as it finishes. Tasks run in order of their seed (stable: the given order within a seed). Returns all rows of the CSV (earlier runs included)."""
     csv_file = Path(csv_file)
     csv_file.parent.mkdir(parents=True, exist_ok=True)
+    with _exclusive(csv_file):
+        _run_pending(tasks, episode_fn, csv_file, workers, desc)
+    return _read_done(csv_file)[1]
+
+
+@contextmanager
+def _exclusive(csv_file: Path) -> Iterator[None]:
+    """Hold ``.<csv name>.lock`` (our pid) while writing ``csv_file``: a second sweep into the same file
+    would interleave rows and rewrites, so it is refused while the holder lives (a stale lock is taken)."""
+    lock = csv_file.with_name(f".{csv_file.name}.lock")
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            holder = lock.read_text().strip()
+            if holder.isdigit() and _alive(int(holder)):
+                raise ConfigError(
+                    f"{csv_file} is being written by process {holder}; wait for it or use another --out"
+                ) from None
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as handle:
+            handle.write(str(os.getpid()))
+        break
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def _run_pending(
+    tasks: Iterable[EpisodeTask],
+    episode_fn: Callable[[EpisodeTask], dict[str, Any]],
+    csv_file: Path,
+    workers: int | None,
+    desc: str,
+) -> None:
     done, _ = _read_done(csv_file)
     # seed-major order: an interrupted sweep leaves every method and setting with the same seeds done
     pending = sorted((t for t in tasks if t.key not in done), key=lambda t: t.seed)
@@ -77,7 +127,6 @@ def run_sweep(
                     write(futures[future], future.result())
     finally:
         bar.close()
-    return _read_done(csv_file)[1]
 
 
 def _limit_threads() -> None:
