@@ -151,3 +151,28 @@ def test_a_second_sweep_into_the_same_csv_is_refused_while_the_first_runs(tmp_pa
 
 def _constant_episode(task):
     return {"value": 1}
+
+
+def test_several_experiments_in_one_invocation_share_one_report(tmp_path):
+    tiny = ["--episodes", "1", "--samples", "16", "--bicycle-duration", "1", "--duffing-duration", "2"]
+    assert (
+        main(
+            [
+                "experiment",
+                "table",
+                "duffing",
+                *tiny,
+                "--amplitudes",
+                "0",
+                "--workers",
+                "1",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
+    report = (tmp_path / "results.md").read_text()
+    assert "## Table I" in report and "## Fig. 3: Duffing position (q) estimation" in report
+    assert "table" in report.split("Wall time of this invocation:")[1].split("\n")[0]
+    assert {r["experiment"] for r in rows(tmp_path / "episodes.csv")} == {"b1", "b2", "b2_estimation"}

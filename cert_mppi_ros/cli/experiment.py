@@ -14,7 +14,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "per-episode results in OUT/episodes.csv, then writes PNG figures and OUT/results.md (our numbers "
         "beside the paper's claims). Re-running skips finished episodes.",
     )
-    parser.add_argument("name", choices=("tracking", "duffing", "table", "ablation", "all"))
+    parser.add_argument(
+        "names",
+        nargs="+",
+        choices=("tracking", "duffing", "table", "ablation", "all"),
+        metavar="{tracking,duffing,table,ablation,all}",
+        help="one or more experiments, run in the order given into one report (all: the four)",
+    )
     parser.add_argument("--episodes", type=int, default=10, help="seeded episodes per method (paper: 500)")
     parser.add_argument(
         "--sweep-episodes",
@@ -74,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         "bicycle": {"duration": args.bicycle_duration},
         "duffing": {"duration": args.duffing_duration},
     }
-    names = EXPERIMENTS if args.name == "all" else (args.name,)
+    names = EXPERIMENTS if "all" in args.names else tuple(dict.fromkeys(args.names))
     timings: dict[str, float] = {}
     keys: set[str] = set()
     for name in names:
