@@ -137,9 +137,11 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
 
     from cert_mppi_ros.nodes.conversions import ns_to_stamp
 
+    # (counted from before the clock jump: the watchdog may already stop at the new clock time when the last
+    # valid input is older than stale_timeout, as on a loaded machine, and it stops once per clock time)
+    n3 = len(commands)
     probe.publisher(topics.CLOCK).publish(Clock(clock=ns_to_stamp(10 * 10**9)))
     probe.spin(0.3)
-    n3 = len(commands)
     _send_step(probe, 18, np.array([3.0, 0.0, 0.0, 10.0]))  # 0.36 s, 9.6 s behind the clock
     assert probe.spin_until(
         lambda: any("dropped_stale" in status_values(s) for s in _controller_status(diags)),
