@@ -22,6 +22,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="one or more experiments, run in the order given into one report (all: the four)",
     )
     parser.add_argument("--episodes", type=int, default=10, help="seeded episodes per method (paper: 500)")
+    parser.add_argument("--out", default="out/experiments", help="output directory (default out/experiments)")
+    parser.add_argument(
+        "--models",
+        default=None,
+        help="models directory with the shipped layout (default: the shipped models; `cert-mppi paper` "
+        "trains one at paper scale)",
+    )
+    add_run_options(parser)
+    parser.set_defaults(func=run)
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """The options of an experiment run (MPPI budget, durations, sweep, processes), shared with
+    ``cert-mppi paper``, which passes them on (:func:`run_options_argv`)."""
     parser.add_argument(
         "--sweep-episodes",
         type=int,
@@ -29,7 +43,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="closed-loop episodes per method and amplitude of the Duffing tracking sweep (Fig. 3b; "
         "default: none; Fig. 3 itself is the prediction error on --episodes held-out trajectories)",
     )
-    parser.add_argument("--out", default="out/experiments", help="output directory (default out/experiments)")
     parser.add_argument("--samples", type=int, default=1500, help="MPPI rollouts M (default 1500)")
     parser.add_argument("--horizon", type=float, default=2.0, help="MPPI horizon T [s] (default 2)")
     parser.add_argument("--bicycle-duration", type=float, default=12.0, help="seconds (default 12)")
@@ -43,13 +56,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the rollouts in each worker")
-    parser.add_argument(
-        "--models",
-        default=None,
-        help="models directory with the shipped layout (default: the shipped models; `cert-mppi paper` "
-        "trains one at paper scale)",
-    )
-    parser.set_defaults(func=run)
+
+
+def run_options_argv(args: argparse.Namespace) -> list[str]:
+    """The command-line flags that reproduce ``args``' run options (those :func:`add_run_options` adds)."""
+    argv = ["--samples", str(args.samples), "--horizon", f"{args.horizon:g}"]
+    argv += [
+        "--bicycle-duration",
+        f"{args.bicycle_duration:g}",
+        "--duffing-duration",
+        f"{args.duffing_duration:g}",
+    ]
+    if args.sweep_episodes is not None:
+        argv += ["--sweep-episodes", str(args.sweep_episodes)]
+    if args.amplitudes:
+        argv += ["--amplitudes", *(f"{a:g}" for a in args.amplitudes)]
+    if args.workers is not None:
+        argv += ["--workers", str(args.workers)]
+    return [*argv, "--compile"] if args.compile else argv
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,15 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-# experiment options passed through to `cert-mppi experiment all` (flag -> argparse dest)
-EXPERIMENT_FLAGS = {
-    "--samples": "samples",
-    "--horizon": "horizon",
-    "--bicycle-duration": "bicycle_duration",
-    "--duffing-duration": "duffing_duration",
-    "--sweep-episodes": "sweep_episodes",
-    "--workers": "workers",
-}
+from .experiment import add_run_options, run_options_argv
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,14 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--phases", nargs="+", default=None, help="run only these of data, fit, experiment (default all)"
     )
-    parser.add_argument("--samples", type=int, default=None, help="MPPI rollouts M (experiment default 1500)")
-    parser.add_argument("--horizon", type=float, default=None, help="MPPI horizon T [s] (default 2)")
-    parser.add_argument("--bicycle-duration", type=float, default=None, help="episode seconds (default 12)")
-    parser.add_argument("--duffing-duration", type=float, default=None, help="episode seconds (default 15)")
-    parser.add_argument("--sweep-episodes", type=int, default=None, help="Duffing sweep episodes per level")
-    parser.add_argument("--amplitudes", type=float, nargs="+", default=None, help="a_w levels of the sweep")
-    parser.add_argument("--workers", type=int, default=None, help="experiment processes (default CPU count)")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the MPPI rollouts")
+    add_run_options(parser)
     parser.add_argument("--dry-run", action="store_true", help="print the stages' commands, run nothing")
     parser.set_defaults(func=run)
 
@@ -59,21 +44,13 @@ def run(args: argparse.Namespace) -> int:
 
     from ..experiments.pipeline import PHASES, PaperScale, build_stages, find_train_config, run_stages
 
-    extra: list[str] = []
-    for flag, dest in EXPERIMENT_FLAGS.items():
-        if getattr(args, dest) is not None:
-            extra += [flag, str(getattr(args, dest))]
-    if args.amplitudes:
-        extra += ["--amplitudes", *(f"{a:g}" for a in args.amplitudes)]
-    if args.compile:
-        extra.append("--compile")
     scale = PaperScale(
         trajectories=args.trajectories,
         test_trajectories=args.test_trajectories,
         duration=args.duration,
         episodes=args.episodes,
         epochs=args.epochs,
-        experiment_args=tuple(extra),
+        experiment_args=tuple(run_options_argv(args)),
     )
     out = Path(args.out).resolve()
     stages = build_stages(out, scale, find_train_config(args.train_config))
