@@ -51,7 +51,8 @@ def plot_amplitude_sweep(
     if np.isfinite(gamma):
         amps = np.linspace(0, 1, 50)
         keep = gamma * amps <= top
-        ax.plot(amps[keep], gamma * amps[keep], "k--", lw=0.8, label=f"γ* a_w (γ* = {gamma:.3g})")
+        if keep.sum() > 1:  # a line only where it fits the axes (γ* a_w can be far above every curve)
+            ax.plot(amps[keep], gamma * amps[keep], "k--", lw=0.8, label=f"γ* a_w (γ* = {gamma:.3g})")
         ax.set_ylim(0, top)
     ax.set(
         xlabel="disturbance amplitude a_w",
