@@ -176,3 +176,12 @@ def test_several_experiments_in_one_invocation_share_one_report(tmp_path):
     assert "## Table I" in report and "## Fig. 3: Duffing position (q) estimation" in report
     assert "table" in report.split("Wall time of this invocation:")[1].split("\n")[0]
     assert {r["experiment"] for r in rows(tmp_path / "episodes.csv")} == {"b1", "b2", "b2_estimation"}
+
+
+def test_report_only_runs_nothing_and_says_how_much_is_done(tmp_path, capsys):
+    tiny = ["--samples", "16", "--bicycle-duration", "1", "--workers", "1", "--out", str(tmp_path)]
+    assert main(["experiment", "tracking", "--episodes", "1", *tiny]) == 0
+    assert main(["experiment", "tracking", "--episodes", "3", *tiny, "--report-only"]) == 0
+    assert "4 of the 12 tasks of this command are done" in capsys.readouterr().out
+    assert len(rows(tmp_path / "episodes.csv")) == 4  # nothing ran
+    assert "(n=1)" in (tmp_path / "results.md").read_text()

@@ -30,6 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "trains one at paper scale)",
     )
     add_run_options(parser)
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the report from the episodes of these tasks already in OUT/episodes.csv "
+        "(e.g. while or after a long run; the report says how many of its tasks are done)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -82,8 +88,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..core.errors import ConfigError
-    from ..experiments.report import write_report
-    from ..experiments.suite import AMPLITUDES, EXPERIMENTS, run_experiment
+    from ..experiments.report import read_rows, write_report
+    from ..experiments.suite import AMPLITUDES, EXPERIMENTS, build_tasks, run_experiment
 
     if args.episodes < 1:
         raise ConfigError(f"episodes={args.episodes!r} must be >= 1")
@@ -107,12 +113,24 @@ def run(args: argparse.Namespace) -> int:
     names = EXPERIMENTS if "all" in args.names else tuple(dict.fromkeys(args.names))
     timings: dict[str, float] = {}
     keys: set[str] = set()
+    amplitudes = tuple(args.amplitudes) if args.amplitudes else AMPLITUDES
+    for a in amplitudes:
+        if not 0.0 <= a <= 1.0:
+            raise ConfigError(f"amplitude a_w={a!r} is outside [0, 1]")
+    command = shlex.join(["cert-mppi", *(args.argv or [])])
+    if args.report_only:
+        for name in names:
+            tasks = build_tasks(name, args.episodes, out, base, amplitudes, args.sweep_episodes)
+            keys |= {task.key for task in tasks}
+        done = sum(row.get("key") in keys for row in read_rows(out / "episodes.csv"))
+        note = (
+            f"Report only: {done} of the {len(keys)} tasks of this command are done (the rest not run yet)."
+        )
+        report = write_report(out, names, command=command, keys=keys, models_dir=models, note=note)
+        print(f"{note}\nreport: {report}")
+        return 0
     for name in names:
         start = time.perf_counter()
-        amplitudes = tuple(args.amplitudes) if args.amplitudes else AMPLITUDES
-        for a in amplitudes:
-            if not 0.0 <= a <= 1.0:
-                raise ConfigError(f"amplitude a_w={a!r} is outside [0, 1]")
         keys |= set(
             run_experiment(
                 name,
@@ -126,7 +144,6 @@ def run(args: argparse.Namespace) -> int:
         )
         timings[name] = time.perf_counter() - start
         print(f"experiment {name}: {timings[name]:.1f} s wall")
-    command = shlex.join(["cert-mppi", *(args.argv or [])])
     report = write_report(out, names, command=command, timings=timings, keys=keys, models_dir=models)
     print(f"report: {report}")
     return 0

@@ -193,13 +193,14 @@ def write_report(
     timings: dict[str, float] | None = None,
     keys: set[str] | None = None,
     models_dir: Path | None = None,
+    note: str = "",
 ) -> Path:
     """Write ``out/results.md`` (and the figures) from ``out/episodes.csv``; returns its path.
 
     ``timings`` maps experiment name to the wall time [s] of this invocation (0 when fully resumed);
     ``keys``, if given, restricts the report to those tasks' rows (what the invocation asked for: other
     seeds or settings run earlier into the same CSV are left out); ``models_dir`` is the models directory the
-    episodes used (default: the shipped models)."""
+    episodes used (default: the shipped models); ``note`` a line printed under the header."""
     out = Path(out)
     rows = [row for row in read_rows(out / "episodes.csv") if keys is None or row.get("key") in keys]
     lines = [
@@ -209,6 +210,8 @@ def write_report(
         f"({len(rows)} episodes). Command: `{command}`.",
         "",
     ]
+    if note:
+        lines += [note, ""]
     if timings:
         lines += [
             "Wall time of this invocation: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()) + ".",
