@@ -16,7 +16,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ICODE residual, latent ICODE with and without the bundle loss) with config/train_paper.yaml into "
         "OUT/models, then run `cert-mppi experiment all --models OUT/models` with 500 episodes. Each stage is "
         "skipped when its artifact exists, so re-running resumes; every stage's command, status and wall "
-        "time go to OUT/pipeline.json and its output to OUT/logs/.",
+        "time go to OUT/pipeline.json and its output to OUT/logs/ (follow a stage with tail -f).",
     )
     parser.add_argument("--out", default="out/paper", help="output directory (default out/paper)")
     parser.add_argument("--trajectories", type=int, default=8000, help="training trajectories (8000)")

@@ -158,7 +158,7 @@ def run_stages(
     progress: bool = True,
 ) -> list[dict[str, Any]]:
     """Run the ``stages`` of ``phases`` in phase order, up to ``jobs`` commands of a phase at once, each
-    logging to ``out/logs/<stage>.log``; skip those whose artifact exists. Appends every outcome to
+    appending its output to ``out/logs/<stage>.log`` (follow one with ``tail -f``); skip those whose artifact exists. Appends every outcome to
     ``out/pipeline.json`` (command, status, seconds) and returns this call's records. Raises
     :class:`StageError` after the phase in which a stage failed (its finished siblings are kept)."""
     from tqdm import tqdm
@@ -181,7 +181,11 @@ def run_stages(
             return record | {"status": "skipped", "seconds": 0.0}
         log = logs / (stage.name.replace(" ", "_") + ".log")
         start = time.perf_counter()
-        with open(log, "w") as handle:
+        with open(log, "a") as handle:  # a resumed stage adds to the log of its earlier attempts
+            handle.write(
+                f"== {datetime.now(UTC).isoformat(timespec='seconds')} cert-mppi {' '.join(stage.argv)}\n"
+            )
+            handle.flush()
             code = subprocess.call(
                 [sys.executable, "-m", "cert_mppi_ros.cli.main", *stage.argv], stdout=handle, stderr=handle
             )
