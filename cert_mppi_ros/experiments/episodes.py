@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
-from .methods import MODELS_DIR, certificate_status, get_method, load_method_model
+from .methods import certificate_status, get_method, load_method_model, models_dir_of
 from .runner import EpisodeTask
 
 
@@ -62,10 +62,6 @@ def episode_scenario(benchmark: str, seed: int, params: dict[str, Any]) -> Track
 _CONTROLLERS: dict[tuple[Any, ...], Any] = {}  # this process's built controllers (see the module docstring)
 
 
-def _models_dir(params: dict[str, Any]) -> Path:
-    return Path(params["models"]) if params.get("models") else MODELS_DIR
-
-
 def _controller(task: EpisodeTask) -> Any:
     """The controller of ``task``'s benchmark, method and MPPI budget, reseeded with the task's seed."""
     from ..mppi import MppiController, default_config, default_cost
@@ -74,7 +70,7 @@ def _controller(task: EpisodeTask) -> Any:
     benchmark = params["benchmark"]
     samples, horizon = int(params.get("samples", 1500)), float(params.get("horizon", 2.0))
     compiled = bool(params.get("compile", False))
-    models_dir = _models_dir(params)
+    models_dir = models_dir_of(params)
     key = (benchmark, task.method, samples, horizon, compiled, str(models_dir))
     if key not in _CONTROLLERS:
         model = load_method_model(benchmark, get_method(benchmark, task.method), models_dir)
@@ -128,7 +124,9 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     metrics["cost_variance_median"] = float(np.median(variances)) if variances else float("nan")
     metrics["steps_ok_fraction"] = statuses.get("ok", 0) / max(sum(statuses.values()), 1)
     metrics["diverged"] = bool(not np.isfinite(result.states).all() or np.abs(result.states).max() > 1e6)
-    metrics |= {f"cert_{k}": v for k, v in certificate_status(benchmark, method, _models_dir(params)).items()}
+    metrics |= {
+        f"cert_{k}": v for k, v in certificate_status(benchmark, method, models_dir_of(params)).items()
+    }
     metrics["extrinsic_final"] = ";".join(f"{v:.3f}" for v in scenario.extrinsic.values[-1])
     if params.get("trace"):
         trace_dir = Path(params["trace_dir"])

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..core.errors import ConfigError
 from ..data.dataset import DatasetSpec, simulate_trajectories
-from .methods import MODELS_DIR, certificate_status, get_method, load_method_model
+from .methods import MODELS_DIR, certificate_status, get_method, load_method_model, models_dir_of
 from .runner import EpisodeTask
 
 
@@ -84,7 +84,7 @@ def run_estimation(task: EpisodeTask) -> dict[str, Any]:
     ``trajectories``, ``duration``, ``window``, ``integrator``, optional ``models``): summary of
     :func:`prediction_rmse`."""
     params = task.params
-    models_dir = Path(params["models"]) if params.get("models") else MODELS_DIR
+    models_dir = models_dir_of(params)
     start = wallclock.perf_counter()
     errors = prediction_rmse(
         params["benchmark"],

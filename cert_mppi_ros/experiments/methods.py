@@ -79,6 +79,11 @@ def get_method(benchmark: str, name: str) -> Method:
     return table[name]
 
 
+def models_dir_of(params: dict[str, Any]) -> Path:
+    """The models directory named by a task's (or run's) ``params["models"]``; the shipped one if unset."""
+    return Path(params["models"]) if params.get("models") else MODELS_DIR
+
+
 def is_available(method: Method, models_dir: Path = MODELS_DIR) -> bool:
     """Whether ``models_dir`` has the method's artifact (methods without a file always are)."""
     return method.file is None or (Path(models_dir) / method.file).is_file()

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .methods import ABLATIONS, METHOD_ORDER, MODELS_DIR, is_available
+from .methods import ABLATIONS, METHOD_ORDER, is_available, models_dir_of
 from .runner import EpisodeTask, run_sweep
 
 EXPERIMENTS = ("tracking", "duffing", "table", "ablation")
@@ -73,7 +73,7 @@ def build_tasks(
     if experiment == "ablation":
         # "full" and "no_iss" are the b1 episodes of csode_icode_mppi and koopman (shared keys), so a
         # tracking run already made them; only the other variants run anew.
-        models_dir = Path(base["models"]) if base.get("models") else MODELS_DIR
+        models_dir = models_dir_of(base)
         names = [
             ABLATION_SOURCES.get(n, n) for n, method in ABLATIONS.items() if is_available(method, models_dir)
         ]
