@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import io
 import os
+import shutil
 import time as wallclock
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -39,6 +40,10 @@ SCHEMA_ENCODING = "ros2msg"
 MESSAGE_ENCODING = "cdr"
 METADATA = "metadata.yaml"
 PARAMS_KEY = "cert_mppi_ros.params"  # custom_data key holding the node parameters of the recorded run
+MAGIC = b"\x89MCAP0\r\n"
+LIBRARY = "cert_mppi_ros.data.bag"
+MAX_CHUNK_BYTES = 1 << 31  # a chunk claiming more uncompressed bytes than this is treated as damaged
+_FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary start, summary offset start, crc
 
 
 class BagError(CertMppiError, ValueError):
@@ -66,7 +71,9 @@ class TopicInfo:
 
 @dataclass(frozen=True)
 class BagInfo:
-    """Summary of a bag. ``complete`` is False for a file that ends before its footer (a crash)."""
+    """Summary of a bag. ``complete`` is False for a file that ends before its footer (a crash) or that has
+    damaged chunks or records; :attr:`problems` says which. ``repaired_from`` / ``backup``: set by
+    :func:`repair_bag` (the original's info, i.e. what the repair skipped, and where the original is)."""
 
     path: Path
     topics: tuple[TopicInfo, ...]
@@ -74,6 +81,15 @@ class BagInfo:
     end_ns: int
     complete: bool
     custom_data: dict[str, str] = field(default_factory=dict)
+    chunks: int = 0  # chunks read
+    footer: bool = True
+    truncated_bytes: int = 0  # an incomplete record at the end (a crash mid-write)
+    skipped_chunks: int = 0  # damaged chunks skipped
+    skipped_messages: int | None = 0  # messages in them, from their message indexes (None: unknown)
+    damaged_records: int = 0
+    orphan_messages: int = 0  # readable messages whose channel definition was lost (not returned)
+    repaired_from: BagInfo | None = None
+    backup: Path | None = None
 
     @property
     def message_count(self) -> int:
@@ -85,6 +101,18 @@ class BagInfo:
 
     def count(self, topic: str) -> int:
         return next((t.count for t in self.topics if t.name == topic), 0)
+
+    @property
+    def problems(self) -> str:
+        """One line saying why the bag is not complete ('' if it is)."""
+        return _problems(
+            self.footer,
+            self.truncated_bytes,
+            self.skipped_chunks,
+            self.skipped_messages,
+            self.damaged_records,
+            self.orphan_messages,
+        )
 
 
 @cache
@@ -192,7 +220,8 @@ class BagWriter:
             chunk_size=int(chunk_size),
             compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE,
         )
-        self._writer.start(profile=PROFILE, library="cert_mppi_ros.data.bag")
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._file.flush()  # the magic and header are on disk at once: a crash leaves a readable bag
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str, str]] = {}  # topic -> (channel id, msgtype, qos yaml)
         self._counts: dict[str, int] = {}
@@ -395,28 +424,287 @@ def _custom_data(path: Path) -> dict[str, str]:
     return {str(k): str(v) for k, v in (info.get("custom_data") or {}).items()}
 
 
-def _records(file: Path, allow_truncated: bool) -> Iterator[tuple[Any, bool]]:
-    """MCAP records in file order; the last item is (None, complete)."""
-    from mcap.records import Footer
-    from mcap.stream_reader import StreamReader
+@dataclass
+class _Scan:
+    """What one pass over an MCAP file found besides its messages (filled in while reading)."""
 
+    file: Path
+    size: int = 0
+    library: str = ""
+    schemas: dict[int, str] = field(default_factory=dict)
+    channels: dict[int, tuple[str, str, dict[str, str]]] = field(default_factory=dict)  # topic, type, meta
+    footer: bool = False  # the footer and the closing magic were reached
+    chunks: int = 0  # chunks read
+    skipped_chunks: int = 0
+    skipped_messages: int | None = 0  # what the message indexes of the skipped chunks name (None: unknown)
+    damaged_records: int = 0  # records outside chunks that did not parse, or unreadable stretches
+    truncated_bytes: int = 0  # bytes of a record cut off at the end of the file
+    orphans: int = 0  # messages on a channel whose definition was lost with a damaged chunk
+
+
+class _Summary(NamedTuple):
+    chunk_offsets: list[int]
+    schemas: dict[int, str]
+    channels: dict[int, Any]
+
+
+def _u64(buf: Any, at: int) -> int:
+    return int.from_bytes(buf[at : at + 8], "little")
+
+
+def _parse_record(opcode: int, content: bytes) -> Any:
+    """One MCAP record outside a chunk (None for an opcode that is not read here)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, ChunkIndex, DataEnd, Footer, Header, Message, MessageIndex, Schema
+
+    readers = {
+        Opcode.HEADER: Header.read,
+        Opcode.FOOTER: Footer.read,
+        Opcode.SCHEMA: Schema.read,
+        Opcode.CHANNEL: Channel.read,
+        Opcode.MESSAGE_INDEX: MessageIndex.read,
+        Opcode.CHUNK_INDEX: ChunkIndex.read,
+        Opcode.DATA_END: DataEnd.read,
+    }
+    stream = ReadDataStream(io.BytesIO(content))
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(content))
+    return readers[opcode](stream) if opcode in readers else None
+
+
+def _chunk_records(content: bytes) -> list[Any]:
+    """The records of one chunk record's content; raises on any damage (CRC, compression, structure)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+    from mcap.stream_reader import breakup_chunk
+
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(content)))
+    if chunk.compression not in ("", "zstd", "lz4") or chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise ValueError(f"chunk header: compression {chunk.compression!r}, {chunk.uncompressed_size} bytes")
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def _summary(buf: Any, size: int) -> _Summary | None:
+    """Chunk offsets, schemas and channels from a complete file's summary section (None if unreadable)."""
+    from mcap.records import Channel, ChunkIndex, Schema
+
+    at = size - len(MAGIC) - _FOOTER_BYTES
+    if (
+        at < len(MAGIC)
+        or buf[size - len(MAGIC) : size] != MAGIC
+        or buf[at] != 0x02
+        or _u64(buf, at + 1) != 20
+    ):
+        return None
+    start = _u64(buf, at + 9)
+    if not len(MAGIC) <= start <= at:
+        return None
+    found = _Summary([], {}, {})
+    pos = start
+    try:
+        while pos + 9 <= at:
+            opcode, end = buf[pos], pos + 9 + _u64(buf, pos + 1)
+            if end > at:
+                break
+            record = _parse_record(opcode, bytes(buf[pos + 9 : end]))
+            if isinstance(record, ChunkIndex):
+                found.chunk_offsets.append(record.chunk_start_offset)
+            elif isinstance(record, Schema):
+                found.schemas[record.id] = record.name
+            elif isinstance(record, Channel):
+                found.channels[record.id] = record
+            pos = end
+    except Exception:  # a damaged summary: use what was read before it
+        pass
+    found.chunk_offsets.sort()
+    return found
+
+
+def _looks_like_chunk(buf: Any, at: int, size: int) -> bool:
+    """Whether a well-formed chunk record header starts at ``at`` (the CRC is checked when it is read)."""
+    if buf[at] != 0x06 or at + 9 + 40 > size:
+        return False
+    length = _u64(buf, at + 1)
+    if at + 9 + length > size:
+        return False
+    base = at + 9 + 28
+    name_len = int.from_bytes(buf[base : base + 4], "little")
+    if name_len > 4 or bytes(buf[base + 4 : base + 4 + name_len]) not in (b"", b"zstd", b"lz4"):
+        return False
+    data_len = _u64(buf, base + 4 + name_len)
+    return 28 + 4 + name_len + 8 + data_len == length
+
+
+def _next_chunk(buf: Any, size: int, start: int, known: list[int]) -> int | None:
+    """Offset of the first chunk record at or after ``start``: from the summary, else by scanning."""
+    if known:
+        return next((o for o in known if o >= start and _looks_like_chunk(buf, o, size)), None)
+    at = start
+    while (at := buf.find(b"\x06", at, max(start, size - 9))) >= 0:
+        if _looks_like_chunk(buf, at, size):
+            return at
+        at += 1
+    return None
+
+
+def _metadata_topics(file: Path) -> list[tuple[str, str]]:
+    """(topic, type) rows of ``metadata.yaml`` beside ``file``, in its order ([] if none)."""
+    meta = file.parent / METADATA
+    try:
+        info = yaml.safe_load(meta.read_text("utf8"))["rosbag2_bagfile_information"]
+        return [
+            (str(t["topic_metadata"]["name"]), str(t["topic_metadata"]["type"]))
+            for t in info.get("topics_with_message_count") or []
+        ]
+    except Exception:
+        return []
+
+
+def _scan_messages(file: Path, scan: _Scan) -> Iterator[tuple[int, Any]]:
+    """Yield (channel id, mcap Message) in file order, skipping damaged chunks; fills in ``scan``.
+
+    Raises :class:`BagError` (naming the file) for a file that is not MCAP at all: empty, without the
+    magic, or without a header record. A damaged chunk (CRC, compression or structure) is skipped and
+    reading resumes at the next chunk (from the summary's chunk index if the file has one, else by
+    scanning for the next well-formed chunk record); a record cut off at the end is a truncation.
+    """
+    import mmap
+
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, DataEnd, Footer, Header, Message, MessageIndex, Schema
+
+    opcodes = frozenset(int(o) for o in Opcode)
     with open(file, "rb") as handle:
-        reader = StreamReader(handle, validate_crcs=True)
-        complete = False
-        try:
-            for record in reader.records:
-                if isinstance(record, Footer):
-                    complete = True
-                yield record, True
-        except Exception as exc:
-            # a record cut short raises mcap's EndOfFile (or a struct error inside a partial record), a
-            # damaged chunk a CRC error; a complete file never gets here: its footer is the last record.
-            if not allow_truncated:
+        size = scan.size = os.fstat(handle.fileno()).st_size
+        if size < len(MAGIC):
+            raise BagError(f"{file}: not an MCAP file ({size} bytes{': empty' if not size else ''})")
+        with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            if buf[: len(MAGIC)] != MAGIC:
                 raise BagError(
-                    f"{file}: truncated or corrupt MCAP ({type(exc).__name__}: {exc}); "
-                    "read it with allow_truncated=True or repair it with repair_bag()"
-                ) from None
-        yield None, complete
+                    f"{file}: not an MCAP file (it starts with {bytes(buf[:8])!r}, not the MCAP magic)"
+                )
+            summary = _summary(buf, size)
+            known = summary.chunk_offsets if summary else []
+            fallback = _metadata_topics(file)
+            pos = len(MAGIC)
+            lost: list[int] | None = None  # message-index counts after the chunk just skipped
+
+            def settle() -> None:  # account for the messages of the chunk just skipped
+                nonlocal lost
+                if lost is not None:
+                    if not lost:
+                        scan.skipped_messages = None  # no message index after it: unknown
+                    elif scan.skipped_messages is not None:
+                        scan.skipped_messages += sum(lost)
+                lost = None
+
+            while pos < size:
+                if size - pos < 9:
+                    scan.truncated_bytes = size - pos
+                    break
+                opcode, end = buf[pos], pos + 9 + _u64(buf, pos + 1)
+                if pos == len(MAGIC) and (opcode != Opcode.HEADER or end > size):
+                    raise BagError(f"{file}: not an MCAP file (no header record after the magic)")
+                if opcode not in opcodes or end > size:
+                    resume = _next_chunk(buf, size, pos + 1, known)
+                    if resume is None and opcode in opcodes:
+                        scan.truncated_bytes = size - pos  # the last record, cut off
+                    else:
+                        scan.damaged_records += 1  # a damaged record header: skip to the next chunk
+                    settle()
+                    if resume is None:
+                        break
+                    pos = resume
+                    continue
+                content = bytes(buf[pos + 9 : end])
+                if opcode == Opcode.CHUNK:
+                    try:
+                        records = _chunk_records(content)
+                    except Exception:
+                        settle()
+                        scan.skipped_chunks += 1
+                        lost = []  # its message indexes follow it and say what was lost
+                        pos = end
+                        continue
+                    settle()
+                    scan.chunks += 1
+                else:
+                    try:
+                        record = _parse_record(opcode, content)
+                    except Exception:
+                        scan.damaged_records += 1
+                        pos = end
+                        continue
+                    if isinstance(record, MessageIndex):
+                        if lost is not None:
+                            lost.append(len(record.records))
+                        pos = end
+                        continue
+                    settle()
+                    records = [record]
+                for record in records:
+                    if isinstance(record, Header):
+                        scan.library = record.library
+                    elif isinstance(record, Schema):
+                        scan.schemas.setdefault(record.id, record.name)
+                    elif isinstance(record, Channel):
+                        if record.id not in scan.channels:
+                            msgtype = scan.schemas.get(record.schema_id) or (
+                                summary.schemas.get(record.schema_id, "") if summary else ""
+                            )
+                            scan.channels[record.id] = (record.topic, msgtype, dict(record.metadata))
+                    elif isinstance(record, Message):
+                        if record.channel_id not in scan.channels:
+                            if summary and record.channel_id in summary.channels:
+                                c = summary.channels[record.channel_id]
+                                scan.channels[record.channel_id] = (
+                                    c.topic,
+                                    summary.schemas.get(c.schema_id, ""),
+                                    dict(c.metadata),
+                                )
+                            elif scan.library.startswith(LIBRARY) and 0 < record.channel_id <= len(fallback):
+                                # our writer numbers channels 1, 2, ... in the order metadata.yaml lists them
+                                topic, msgtype = fallback[record.channel_id - 1]
+                                scan.channels[record.channel_id] = (topic, normalize_msgtype(msgtype), {})
+                            else:
+                                scan.orphans += 1
+                                continue
+                        yield record.channel_id, record
+                    elif isinstance(record, Footer):
+                        scan.footer = bytes(buf[end : end + len(MAGIC)]) == MAGIC
+                        if not scan.footer:
+                            scan.truncated_bytes = size - end
+                    elif isinstance(record, DataEnd):
+                        pass
+                if scan.footer:
+                    break
+                pos = end
+            settle()
+
+
+def _problems(footer: bool, truncated: int, chunks: int, lost: int | None, records: int, orphans: int) -> str:
+    """One line saying what is wrong with a bag ('' if nothing)."""
+    out = []
+    if not footer:
+        out.append(
+            "truncated: no footer (the recording was cut off"
+            + (
+                f"; its last {truncated} bytes are an incomplete record)"
+                if truncated
+                else " after its last chunk)"
+            )
+        )
+    elif truncated:
+        out.append(f"truncated: {truncated} bytes missing after the footer")
+    if chunks:
+        what = "message count unknown" if lost is None else f"{lost} messages"
+        out.append(f"{chunks} damaged chunk{'s' if chunks != 1 else ''} skipped ({what})")
+    if records:
+        out.append(f"{records} damaged record{'s' if records != 1 else ''} skipped")
+    if orphans:
+        out.append(f"{orphans} messages on channels whose definition was lost")
+    return "; ".join(out)
 
 
 def read_bag(
@@ -424,94 +712,137 @@ def read_bag(
 ) -> Iterator[BagMessage]:
     """Yield the messages of a bag (directory or ``.mcap`` file) in file order (= arrival order).
 
-    A file cut off by a crash is read up to its last complete chunk when ``allow_truncated`` (else
-    :class:`BagError`). ``topics`` restricts the output to those topic names.
+    A file cut off by a crash is read up to its last complete chunk, and a damaged chunk is skipped
+    (reading resumes at the next one), when ``allow_truncated``; otherwise either raises
+    :class:`BagError` after the messages before it. A file that is not MCAP (empty, no magic, no header)
+    always raises :class:`BagError`. ``topics`` restricts the output to those topic names.
     """
-    from mcap.records import Channel, Message, Schema
-
     file = _mcap_file(path)
     wanted = None if topics is None else set(topics)
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
-    for record, _ in _records(file, allow_truncated):
-        if isinstance(record, Schema):
-            schemas[record.id] = record.name
-        elif isinstance(record, Channel):
-            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-        elif isinstance(record, Message):
-            if record.channel_id not in channels:
-                raise BagError(f"{file}: message on unknown channel {record.channel_id}")
-            topic, msgtype = channels[record.channel_id]
-            if wanted is None or topic in wanted:
-                yield BagMessage(topic, msgtype, record.log_time, record.publish_time, bytes(record.data))
+    scan = _Scan(file)
+    for channel_id, record in _scan_messages(file, scan):
+        topic, msgtype, _ = scan.channels[channel_id]
+        if wanted is None or topic in wanted:
+            yield BagMessage(topic, msgtype, record.log_time, record.publish_time, bytes(record.data))
+    if not allow_truncated:
+        problems = _scan_problems(scan)
+        if problems:
+            raise BagError(
+                f"{file}: truncated or damaged MCAP ({problems}); "
+                "read it with allow_truncated=True or repair it with repair_bag()"
+            )
+
+
+def _scan_problems(scan: _Scan) -> str:
+    return _problems(
+        scan.footer,
+        scan.truncated_bytes,
+        scan.skipped_chunks,
+        scan.skipped_messages,
+        scan.damaged_records,
+        scan.orphans,
+    )
+
+
+def _info_from_scan(scan: _Scan, counts: dict[int, int], start: int, end: int) -> BagInfo:
+    topics = tuple(
+        TopicInfo(scan.channels[c][0], scan.channels[c][1], counts.get(c, 0)) for c in sorted(scan.channels)
+    )
+    return BagInfo(
+        scan.file.parent,
+        topics,
+        start if end else 0,
+        end,
+        not _scan_problems(scan),
+        _custom_data(scan.file.parent),
+        chunks=scan.chunks,
+        footer=scan.footer,
+        truncated_bytes=scan.truncated_bytes,
+        skipped_chunks=scan.skipped_chunks,
+        skipped_messages=scan.skipped_messages,
+        damaged_records=scan.damaged_records,
+        orphan_messages=scan.orphans,
+    )
 
 
 def bag_info(path: str | Path) -> BagInfo:
-    """Scan a bag (complete or truncated) and summarize its topics, counts and time span."""
-    from mcap.records import Channel, Message, Schema
-
+    """Scan a bag (complete, truncated or with damaged chunks) and summarize its topics, counts, time span
+    and what is wrong with it (:attr:`BagInfo.problems`). Raises :class:`BagError` for a non-MCAP file."""
     file = _mcap_file(path)
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
+    scan = _Scan(file)
     counts: dict[int, int] = {}
-    start, end, complete = 2**63 - 1, 0, False
-    for record, flag in _records(file, allow_truncated=True):
-        if record is None:
-            complete = flag
-        elif isinstance(record, Schema):
-            schemas[record.id] = record.name
-        elif isinstance(record, Channel):
-            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-            counts.setdefault(record.id, 0)
-        elif isinstance(record, Message):
-            counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
-            start, end = min(start, record.log_time), max(end, record.log_time)
-    topics = tuple(TopicInfo(channels[c][0], channels[c][1], counts.get(c, 0)) for c in channels)
-    return BagInfo(file.parent, topics, start if end else 0, end, complete, _custom_data(file.parent))
+    start, end = 2**63 - 1, 0
+    for channel_id, record in _scan_messages(file, scan):
+        counts[channel_id] = counts.get(channel_id, 0) + 1
+        start, end = min(start, record.log_time), max(end, record.log_time)
+    return _info_from_scan(scan, counts, start, end)
+
+
+def _backup_path(file: Path, suffix: str) -> Path:
+    backup = file.with_name(file.name + suffix)
+    n = 1
+    while backup.exists():
+        backup = file.with_name(f"{file.name}{suffix}.{n}")
+        n += 1
+    return backup
 
 
 def repair_bag(path: str | Path) -> BagInfo:
-    """Rewrite a bag whose MCAP file was cut off (a crashed recorder) as a complete bag, in place.
+    """Rewrite a bag that a crash cut off or whose chunks are partly damaged as a complete bag, in place.
 
-    Everything up to the last complete chunk is kept; the original file is kept beside it as
-    ``<name>.mcap.truncated``. A complete bag is left untouched. Returns the repaired bag's info.
+    Every readable chunk is kept (a damaged one is skipped, reading resumes at the next), and so is
+    everything up to the point a crash cut the file off. The repaired file is written beside the
+    original and then renamed over it; the original stays as ``<name>.mcap.truncated`` (cut off) or
+    ``<name>.mcap.damaged`` (damaged chunks or records), so a repair never leaves the bag unreadable. A
+    complete bag is left untouched. Returns the repaired bag's info, with ``repaired_from`` (the
+    original's info: what was skipped) and ``backup`` set. A file that is not MCAP raises
+    :class:`BagError` and is left alone.
     """
     from mcap.writer import CompressionType, Writer
 
     file = _mcap_file(path)
-    info = bag_info(file.parent)
-    if info.complete:
-        return info
     bag_dir = file.parent
-    messages = list(read_bag(file, allow_truncated=True))
-    types = {t.name: t.msgtype for t in info.topics}
-    backup = file.with_name(file.name + ".truncated")
-    file.replace(backup)
-    buffer = io.BytesIO()
-    writer = Writer(buffer, compression=CompressionType.ZSTD)
-    writer.start(profile=PROFILE, library="cert_mppi_ros.data.bag (repaired)")
-    schema_ids: dict[str, int] = {}
-    channel_ids: dict[str, int] = {}
-    qos = _qos_yaml()
-    for topic, msgtype in types.items():
-        if msgtype not in schema_ids:
-            text, _ = message_definition(msgtype)
-            schema_ids[msgtype] = writer.register_schema(msgtype, SCHEMA_ENCODING, text.encode())
-        channel_ids[topic] = writer.register_channel(
-            topic, MESSAGE_ENCODING, schema_ids[msgtype], {"offered_qos_profiles": qos}
-        )
-    for m in messages:
-        writer.add_message(channel_ids[m.topic], m.log_time, m.data, m.publish_time)
-    writer.finish()
-    file.write_bytes(buffer.getvalue())
-    counts = {t: 0 for t in types}
-    for m in messages:
-        counts[m.topic] += 1
-    start = min((m.log_time for m in messages), default=0)
-    end = max((m.log_time for m in messages), default=0)
-    custom = _custom_data(bag_dir)
+    scan = _Scan(file)
+    messages = list(_scan_messages(file, scan))
+    counts: dict[int, int] = {}
+    for channel_id, _ in messages:
+        counts[channel_id] = counts.get(channel_id, 0) + 1
+    times = [m.log_time for _, m in messages]
+    before = _info_from_scan(scan, counts, min(times, default=0), max(times, default=0))
+    if before.complete:
+        return before
+    tmp = file.with_name(f".{file.name}.repairing")
+    rows: list[tuple[str, str, str, int]] = []
+    with open(tmp, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library=f"{LIBRARY} (repaired)")
+        schema_ids: dict[str, int] = {}
+        channel_ids: dict[int, int] = {}
+        for old_id in sorted(scan.channels):
+            topic, msgtype, meta = scan.channels[old_id]
+            msgtype = normalize_msgtype(msgtype)
+            if msgtype not in schema_ids:
+                text, _ = message_definition(msgtype)
+                schema_ids[msgtype] = writer.register_schema(msgtype, SCHEMA_ENCODING, text.encode())
+            qos = meta.get("offered_qos_profiles") or _qos_yaml()
+            channel_ids[old_id] = writer.register_channel(
+                topic, MESSAGE_ENCODING, schema_ids[msgtype], {"offered_qos_profiles": qos}
+            )
+            rows.append((topic, msgtype, qos, counts.get(old_id, 0)))
+        for channel_id, m in messages:
+            writer.add_message(channel_ids[channel_id], m.log_time, bytes(m.data), m.publish_time)
+        writer.finish()
+        out.flush()
+        os.fsync(out.fileno())
+    damaged = before.skipped_chunks or before.damaged_records or before.orphan_messages
+    backup = _backup_path(file, ".damaged" if damaged else ".truncated")
+    try:
+        os.link(file, backup)  # keep the original under a new name; the bag's own name stays readable
+    except OSError:
+        shutil.copy2(file, backup)
+    tmp.replace(file)
     _write_yaml_atomic(
         bag_dir / METADATA,
-        _metadata_dict(file.name, [(t, types[t], qos, counts[t]) for t in types], start, end, custom),
+        _metadata_dict(file.name, rows, before.start_ns, before.end_ns, _custom_data(bag_dir)),
     )
-    return bag_info(bag_dir)
+    return replace(bag_info(bag_dir), repaired_from=before, backup=backup)

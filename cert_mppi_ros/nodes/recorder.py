@@ -9,7 +9,8 @@ published before the recorder started.
 SIGINT/SIGTERM finalize the bag (summary, footer, final metadata). The writer closes a chunk and flushes
 at least every ``flush_period`` seconds, so after a crash (SIGKILL) everything up to the last flush is
 readable with :func:`cert_mppi_ros.data.bag.read_bag`, and ``recorder --repair BAG`` turns such a bag
-into a complete one (no ROS needed; nor for ``recorder --info BAG``).
+into a complete one, skipping damaged chunks but keeping every readable one (no ROS needed; nor for
+``recorder --info BAG``). A file that is not a bag (empty, random bytes) is an error (exit 2).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy
 
 from ..core.errors import ConfigError
-from ..data.bag import PARAMS_KEY, BagWriter, bag_info, repair_bag
+from ..data.bag import PARAMS_KEY, BagInfo, BagWriter, bag_info, repair_bag
 from . import qos, topics
 from .diagnostics import DiagnosticsReporter
 from .params import ParamSpec, declare
@@ -32,7 +33,9 @@ from .runtime import wall_timer
 DESCRIPTION = """Record topics to a rosbag2-compatible MCAP bag directory (metadata.yaml + .mcap) that rosbags,
 the mcap readers, ros2 bag and Foxglove open. SIGINT/SIGTERM finalize the bag; a crash leaves everything
 up to the last flush readable. Without ROS: `recorder --info BAG` prints a bag's topics and counts,
-`recorder --repair BAG` completes a bag that a crash cut off."""
+`recorder --repair BAG` completes a bag that a crash cut off or whose chunks are partly damaged (every
+readable chunk is kept, the original stays beside it). Exit: --info 0 complete, 1 truncated/damaged;
+--repair 0 repaired or already complete; 2 not a bag (missing, empty, not MCAP)."""
 
 SPECS = (
     ParamSpec("output", "", "bag directory to create (must not exist); empty: bags/run_<UTC time>"),
@@ -145,8 +148,24 @@ class RecorderNode(Node):
         )
 
 
+def _print_info(info: BagInfo) -> None:
+    print(
+        f"bag: {info.path}  complete: {info.complete}  duration: {info.duration_s:.3f} s  "
+        f"messages: {info.message_count} in {info.chunks} chunks"
+    )
+    if info.problems:
+        print(f"  problems: {info.problems}")
+    for topic in info.topics:
+        print(f"  {topic.name}  {topic.msgtype}  {topic.count}")
+
+
 def _offline(argv: list[str]) -> int | None:
-    """``--info BAG`` / ``--repair BAG`` (no ROS); None if neither was asked for."""
+    """``--info BAG`` / ``--repair BAG`` (no ROS); None if neither was asked for.
+
+    Exit status: ``--info`` 0 for a complete bag, 1 for a truncated or damaged one (the problems are
+    printed); ``--repair`` 0 when the bag is complete afterwards (what was skipped is printed); both 2
+    for a path that is not a bag (missing, empty, not MCAP) or cannot be read, with a one-line error.
+    """
     for flag in ("--info", "--repair"):
         if flag in argv:
             i = argv.index(flag)
@@ -160,10 +179,21 @@ def _offline(argv: list[str]) -> int | None:
             except CertMppiError as exc:
                 print(f"recorder: error: {exc}", file=sys.stderr)
                 return 2
-            print(f"bag: {info.path}  complete: {info.complete}  duration: {info.duration_s:.3f} s")
-            for topic in info.topics:
-                print(f"  {topic.name}  {topic.msgtype}  {topic.count}")
-            return 0
+            except OSError as exc:
+                print(
+                    f"recorder: error: {exc.filename or argv[i + 1]}: {exc.strerror or exc}", file=sys.stderr
+                )
+                return 2
+            before = info.repaired_from
+            if flag == "--repair" and before is None:
+                print(f"bag: {info.path} is complete; nothing to repair")
+            elif before is not None:
+                print(
+                    f"repaired {info.path}: kept {info.message_count} messages from {before.chunks} readable "
+                    f"chunks; skipped: {before.problems}; original kept as {info.backup}"
+                )
+            _print_info(info)
+            return 0 if info.complete else 1
     return None
 
 
