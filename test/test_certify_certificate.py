@@ -9,6 +9,7 @@ from cert_mppi_ros.certify.certificate import (
     Certificate,
     certificate_path,
     certify_model,
+    content_hash,
     load_certificate,
     verify_certificate,
     write_certificate,
@@ -102,7 +103,16 @@ def test_tampered_certificate_fails_the_numpy_check(duffing_model, tmp_path):
     data["P"] = (-np.asarray(data["P"])).tolist()
     bad = tmp_path / "bad.cert.json"
     bad.write_text(json.dumps(data))
+    assert main(["certify", str(path), "--check", str(bad)]) == 2  # refused: content_sha256 does not match
+    with pytest.raises(ArtifactError, match="content_sha256 recorded"):
+        load_certificate(bad, path)
+    data["content_sha256"] = content_hash(data)  # a forger who recomputes the hash: the numpy check fails
+    bad.write_text(json.dumps(data))
     assert main(["certify", str(path), "--check", str(bad)]) == 1
+    del data["content_sha256"]
+    bad.write_text(json.dumps(data))
+    with pytest.raises(ArtifactError, match="no content_sha256"):
+        load_certificate(bad, path)
     data["format"] = "something else"
     bad.write_text(json.dumps(data))
     assert main(["certify", str(path), "--check", str(bad)]) == 2

@@ -18,8 +18,13 @@ Subjects (``Certificate.subject``):
 
 A certificate is computed by :func:`certify_model` (exact gamma* by the pencil method, the SDP, then a numpy
 re-verification of the SDP's P), written as JSON beside the model by :func:`write_certificate` (with the
-model file's sha256) and read back by :func:`load_certificate`, which refuses a certificate whose model hash
-does not match. :func:`verify_certificate` is the monitor's online check.
+model file's sha256 and ``content_sha256``, a sha256 over the canonical JSON of everything else in the file)
+and read back by :func:`load_certificate`, which refuses a certificate without that content hash, with one
+that does not match its content (an edited number) or whose model hash does not match.
+:func:`verify_certificate` is the monitor's online check of (P, gamma); :func:`derive_residual_bound`
+re-derives every number of the residual bound from the loaded model (the gain, R, d_bar, the norms,
+tr(P Sigma)) and checks gamma against the gain its P certifies, so nothing the monitor uses is taken
+from the file unchecked.
 """
 
 from __future__ import annotations
@@ -49,6 +54,9 @@ from ..koopman.model import KoopmanModel
 from .hinf import exact_gain
 from .lmi import LmiCheck, gain_of, verify_lmi
 from .sdp import DEFAULT_MARGIN, solve_iss_sdp
+
+DERIVE_RTOL = 1e-6  # relative agreement of a stored residual-bound number with its re-derivation
+GAMMA_RTOL = 1e-3  # gamma may exceed the gain its P certifies by this much (the SDP's margin is ~1e-7)
 
 FORMAT = "cert_mppi_ros.koopman_certificate/1"
 SUBJECTS = ("model", "estimator")
@@ -140,6 +148,7 @@ class Certificate:
     data_content_hash: str | None = None
     created: str = field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
     created_by: str = ""
+    content_sha256: str | None = None
 
     @property
     def gamma_exact(self) -> float | None:
@@ -222,6 +231,16 @@ class Certificate:
             if cert.gamma is None or not (np.isfinite(cert.gamma) and cert.gamma > 0):
                 raise ArtifactError(f"certificate: feasible but gamma={cert.gamma!r}")
         return cert
+
+
+def content_hash(data: dict[str, Any]) -> str:
+    """sha256 (hex) of the canonical JSON (sorted keys, no whitespace) of a certificate's JSON dict
+    without its ``content_sha256`` field."""
+    import hashlib
+
+    body = {k: v for k, v in data.items() if k != "content_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _sanitize(obj: Any) -> Any:
@@ -400,7 +419,10 @@ def write_certificate(cert: Certificate, model_path: str | Path, path: str | Pat
     model_path = Path(model_path)
     if not model_path.is_file():
         raise ArtifactError(f"model file {str(model_path)!r} does not exist")
-    cert = replace(cert, model_file=model_path.name, model_sha256=sha256_file(model_path))
+    cert = replace(
+        cert, model_file=model_path.name, model_sha256=sha256_file(model_path), content_sha256=None
+    )
+    cert = replace(cert, content_sha256=content_hash(json.loads(cert.to_json())))
     path = Path(path) if path is not None else certificate_path(model_path, cert.subject)
     return atomic_write(path, lambda handle: handle.write(cert.to_json()))
 
@@ -411,8 +433,9 @@ def load_certificate(path: str | Path, model_path: str | Path) -> Certificate:
     Raises
     ------
     ArtifactError
-        if the file is missing or malformed, or the sha256 of ``model_path`` differs from the one recorded
-        (a certificate of another or a modified model is never accepted).
+        if the file is missing or malformed, has no ``content_sha256`` or one that does not match its
+        content (a number edited after it was written), or the sha256 of ``model_path`` differs from the one
+        recorded (a certificate of another or a modified model is never accepted).
     """
     path, model_path = Path(path), Path(model_path)
     if not path.is_file():
@@ -421,6 +444,18 @@ def load_certificate(path: str | Path, model_path: str | Path) -> Certificate:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ArtifactError(f"{path}: invalid certificate JSON ({exc})") from None
+    if isinstance(data, dict) and data.get("format") == FORMAT:
+        stored, actual_content = data.get("content_sha256"), content_hash(data)
+        if stored is None:
+            raise ArtifactError(
+                f"{path}: certificate has no content_sha256 (written before content hashes; re-write it with "
+                "`cert-mppi certify MODEL --subject SUBJECT --write`)"
+            )
+        if stored != actual_content:
+            raise ArtifactError(
+                f"{path}: certificate content was modified after it was written: content_sha256 recorded "
+                f"{stored}, the content has {actual_content}"
+            )
     try:
         cert = Certificate.from_dict(data)
     except ConfigError as exc:
@@ -452,3 +487,62 @@ def verify_certificate(cert: Certificate, model: KoopmanModel, rtol: float | Non
         raise ArtifactError(f"certificate P has shape {cert.P.shape}, the model's system is {system.A.shape}")
     kwargs = {} if rtol is None else {"rtol": rtol}
     return verify_lmi(cert.P, system.A, system.E, cert.gamma, **kwargs)
+
+
+def derive_residual_bound(cert: Certificate, model: KoopmanModel, rtol: float = DERIVE_RTOL) -> ResidualBound:
+    """Re-derive the :class:`ResidualBound` of a feasible estimator certificate from ``model`` and check
+    the certificate's stored numbers against it; returns the re-derived bound (what the monitor uses).
+
+    Re-derived: R (the lifted R_L from the model's reference states, or R_s), the steady-state gain and
+    posterior covariance (DARE on the model's A, Q), ``r_bar`` (the model's ``residual_norm_rms``),
+    ``v_bar = sqrt(tr R)``, ``d_bar = hypot(r_bar, v_bar)``, ``||C A||``, ``||[C I]||`` and
+    ``tr(P Sigma)``. gamma must not exceed the gain its P certifies (:func:`~cert_mppi_ros.certify.lmi.gain_of`
+    of the error system) by more than :data:`GAMMA_RTOL` (a larger gamma passes the LMI but loosens the
+    bound). Costs the filter design (0.3-0.8 s for a nonlinear dictionary: the reference states).
+
+    Raises ArtifactError naming the field, the stored and the derived value when they differ by more than
+    ``rtol`` (relative), and ConfigError for a certificate that has no residual bound.
+    """
+    bound = cert.residual()  # ConfigError unless a feasible estimator certificate with a bound
+    estimator = cert.estimator or {}
+    measurement = estimator.get("measurement", "state")
+    meas = measurement_model(model, measurement)
+    steady = steady_state_filter(model.A, meas.C, model.Q, meas.R)
+    _agree("estimator.gain", np.asarray(estimator.get("gain"), dtype=np.float64), steady.gain, rtol)
+    a_e, e_e = error_system(model.A, meas.C, steady.gain)
+    certified = gain_of(cert.P, a_e, e_e)
+    if not cert.gamma <= certified * (1.0 + GAMMA_RTOL):
+        raise ArtifactError(
+            f"certificate gamma={cert.gamma!r} exceeds the gain {certified!r} its P certifies for the model's "
+            f"error system by more than {GAMMA_RTOL:g} (relative): gamma was edited"
+        )
+    r_bar = float(model.metadata.get("residual_norm_rms", np.sqrt(max(np.trace(model.Q), 0.0))))
+    v_bar = float(np.sqrt(np.trace(meas.R)))
+    _agree("estimator.residual_rms", estimator.get("residual_rms"), r_bar, rtol)
+    _agree("estimator.noise_rms", estimator.get("noise_rms"), v_bar, rtol)
+    derived = innovation_bound(
+        cert.gamma, model.A, meas.C, np.hypot(r_bar, v_bar), cert.P, steady.posterior_cov
+    )
+    for name, value in asdict(derived).items():
+        _agree(f"residual_bound.{name}", getattr(bound, name), value, rtol)
+    return derived
+
+
+def _agree(name: str, stored: Any, derived: Any, rtol: float) -> None:
+    """ArtifactError unless ``stored`` equals ``derived`` to ``rtol`` relative to the largest |derived|."""
+    try:
+        a = np.asarray(stored, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ArtifactError(f"certificate field {name}={stored!r} is not numeric") from None
+    b = np.asarray(derived, dtype=np.float64)
+    scale = max(float(np.max(np.abs(b))) if b.size else 0.0, 1e-300)
+    if (
+        a.shape != b.shape
+        or not np.isfinite(a).all()
+        or float(np.max(np.abs(a - b), initial=0.0)) > rtol * scale
+    ):
+        shown = (lambda x: f"{float(x):.10g}") if b.ndim == 0 else (lambda x: f"array{np.shape(x)}")
+        raise ArtifactError(
+            f"certificate field {name}={shown(a) if a.shape == b.shape else a.shape} differs from the value "
+            f"{shown(b)} re-derived from the model (relative tolerance {rtol:g})"
+        )

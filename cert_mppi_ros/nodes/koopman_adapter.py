@@ -3,7 +3,8 @@
 A Koopman model ``MODEL.npz`` carries its certificates beside it, ``MODEL.<subject>.cert.json`` with
 subject ``estimator`` (the lifted Kalman filter's error dynamics: what the estimator node runs) and/or
 ``model`` (the predictor itself). Each is loaded with :func:`~cert_mppi_ros.certify.certificate.load_certificate`
-(refused if its recorded model sha256 differs from the file's) and re-verified with
+(refused if its recorded model sha256 differs from the file's, or its content sha256 from its content) and
+re-verified with
 :func:`~cert_mppi_ros.certify.certificate.verify_certificate` (Psi_K < 0 and P > 0 in numpy, rebuilt from
 the loaded model). Roles: the certificate of the model's primary subject (its metadata
 ``primary_subject``: bicycle 'estimator', Duffing 'model') and any estimator certificate (the estimator node
@@ -11,7 +12,10 @@ runs that filter) gate the monitor; the others are only reported (the bicycle pr
 infeasible by construction, its positions integrate, and nothing online relies on it). The estimator
 certificate also gives the residual bound the monitor compares the
 estimator's one-step prediction residual with: the RMS of ``||nu||`` over a window of T updates must stay
-below :meth:`~cert_mppi_ros.koopman.estimator.ResidualBound.bound` ``(T)``.
+below :meth:`~cert_mppi_ros.koopman.estimator.ResidualBound.bound` ``(T)``. That bound is re-derived from
+the loaded model at load time (:func:`~cert_mppi_ros.certify.certificate.derive_residual_bound`: gain, R,
+d_bar, norms, tr(P Sigma), and gamma against the gain its P certifies); a certificate whose stored numbers
+disagree with it is refused (a failed check naming the field).
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ class KoopmanCheck(CertificateCheck):
 
     def __init__(self, path: Path, subject: str) -> None:
         super().__init__(path)
-        from ..certify.certificate import certificate_path, load_certificate
+        from ..certify.certificate import certificate_path, derive_residual_bound, load_certificate
         from ..core.files import sha256_file
         from ..koopman.model import KoopmanModel
 
@@ -42,7 +46,7 @@ class KoopmanCheck(CertificateCheck):
         self.certificate = load_certificate(certificate_path(self.path, subject), self.path)
         self.gamma = self.certificate.gamma
         if subject == "estimator" and self.certificate.feasible and self.certificate.residual_bound:
-            self.residual_bound = self.certificate.residual()
+            self.residual_bound = derive_residual_bound(self.certificate, self.model)
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
         from ..certify.certificate import verify_certificate
