@@ -258,18 +258,35 @@ def innovation_bound(
     return ResidualBound(float(gamma), ca, direct, float(disturbance_rms), float(np.trace(P @ posterior_cov)))
 
 
+def chi_square_gate(probability: float, dof: int) -> float:
+    """The innovation gate: the ``probability`` quantile of the chi-square distribution with ``dof``
+    degrees of freedom (a consistent filter's NIS exceeds it with probability ``1 - probability``)."""
+    from scipy.stats import chi2
+
+    if not (0.0 < float(probability) < 1.0):
+        raise ConfigError(f"gate_probability={probability!r} must be in (0, 1)")
+    if int(dof) < 1:
+        raise ConfigError(f"dof={dof!r} must be an integer >= 1")
+    return float(chi2.ppf(float(probability), int(dof)))
+
+
 @dataclass(frozen=True)
 class Estimate:
     """Filter output: ``state`` (n,) and ``covariance`` (n, n) in state units, the state part of the
     innovation (n,) in state units (angles wrapped to (-pi, pi]), and ``residual_norm`` = ``||nu||``, the
     norm of the whole innovation in scaled units (N components for the lifted measurement, n for 'state'):
-    the quantity the :class:`ResidualBound` is about. ``innovation``/``residual_norm`` are NaN before the
-    first update."""
+    the quantity the :class:`ResidualBound` is about. ``nis`` = ``nu_x^T S_x^-1 nu_x``, the normalized
+    innovation squared of the state part ``nu_x`` (n,) of the innovation (scaled units) with its
+    covariance ``S_x`` (:meth:`LiftedKalmanFilter.innovation_cov`): dimensionless, chi-square with n
+    degrees of freedom for a consistent filter with Gaussian noise; ``rejected``: the update was refused by the innovation gate (the estimate is the
+    prediction). ``innovation``/``residual_norm``/``nis`` are NaN before the first update."""
 
     state: np.ndarray
     covariance: np.ndarray
     innovation: np.ndarray
     residual_norm: float
+    nis: float = float("nan")
+    rejected: bool = False
 
 
 class LiftedKalmanFilter:
@@ -314,6 +331,17 @@ class LiftedKalmanFilter:
         self._cov = self.steady.posterior_cov.copy()
         self._innovation = np.full(n, np.nan)
         self._residual = float("nan")
+        self._nis = float("nan")
+        self._rejected = False
+
+    def innovation_cov(self) -> np.ndarray:
+        """``S_x = C_x Sigma C_x^T + R_x`` (n, n, scaled units): the covariance of the state part of the
+        innovation (the first n measured components, the scaled state ``y / scale``, for both measurement
+        kinds) for the current (prior) covariance Sigma; ``C_x``/``R_x`` are those rows of C and R."""
+        n = self.model.state_dim
+        c = self.C[:n]
+        s_cov = c @ self._cov @ c.T + self.R[:n, :n]
+        return 0.5 * (s_cov + s_cov.T)
 
     def reset(self, state: np.ndarray, covariance: np.ndarray | None = None) -> Estimate:
         """Start from ``state`` (n,) [state units]; ``covariance`` (N, N) lifted (default: steady posterior)."""
@@ -330,6 +358,8 @@ class LiftedKalmanFilter:
             self._cov = 0.5 * (cov + cov.T)
         self._innovation = np.full(self.model.state_dim, np.nan)
         self._residual = float("nan")
+        self._nis = float("nan")
+        self._rejected = False
         return self.estimate()
 
     def predict(self, control: np.ndarray, disturbance: np.ndarray) -> Estimate:
@@ -348,9 +378,13 @@ class LiftedKalmanFilter:
             self._cov = a @ self._cov @ a.T + self.Q
         return self.estimate()
 
-    def update(self, measurement: np.ndarray) -> Estimate:
+    def update(self, measurement: np.ndarray, gate: float | None = None) -> Estimate:
         """Measurement update with the measured state y (n,) [state units]; returns the estimate, whose
-        ``innovation``/``residual_norm`` are this step's one-step prediction residual."""
+        ``innovation``/``residual_norm``/``nis`` are this step's one-step prediction residual.
+
+        ``gate``: an NIS threshold (e.g. :func:`chi_square_gate`); a measurement whose NIS exceeds it is
+        rejected: the state and covariance stay the prediction and ``Estimate.rejected`` is True. Without
+        a gate (None) or below it the update is the plain Kalman update (the same arithmetic)."""
         y = np.asarray(measurement, dtype=np.float64).reshape(-1)
         check_shape("measurement", y, (self.model.state_dim,))
         check_finite("measurement", y)
@@ -362,6 +396,16 @@ class LiftedKalmanFilter:
         if len(self._angles):  # the raw angle observables: innovation modulo 2 pi
             a, s = self._angles, self._scale[self._angles]
             nu[a] = ((nu[a] * s + np.pi) % (2 * np.pi) - np.pi) / s
+        try:  # NIS of the state part: its noise is the Gaussian state noise (g(y) of it is not Gaussian)
+            nis = float(nu[:n] @ np.linalg.solve(self.innovation_cov(), nu[:n]))
+        except np.linalg.LinAlgError:
+            nis = float("inf")
+        self._nis = nis if np.isfinite(nis) else float("inf")
+        self._rejected = gate is not None and not self._nis <= float(gate)
+        if self._rejected:  # predict-only step: the measurement is not absorbed into the estimate
+            self._innovation = nu[:n] * self._scale
+            self._residual = float(np.linalg.norm(nu))
+            return self.estimate()
         if self.steady_state:
             gain = self.steady.gain
             self._cov = self.steady.posterior_cov.copy()
@@ -381,7 +425,7 @@ class LiftedKalmanFilter:
         state = self._z[: self.model.state_dim] * self._scale
         n = self.model.state_dim
         cov = self._cov[:n, :n] * self._scale[:, None] * self._scale[None, :]
-        return Estimate(state, cov, self._innovation.copy(), self._residual)
+        return Estimate(state, cov, self._innovation.copy(), self._residual, self._nis, self._rejected)
 
     @property
     def lifted_state(self) -> np.ndarray:

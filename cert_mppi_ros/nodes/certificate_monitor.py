@@ -5,7 +5,18 @@ At start-up and every ``reverify_period`` seconds each model's certificate is re
 (``/estimator/residual``, x = ``||nu||`` in the filter's scaled units) is compared with what the Koopman
 estimator certificate allows (:mod:`cert_mppi_ros.nodes.koopman_adapter`): the RMS of the last ``window``
 residuals must stay below ``ResidualBound.bound(window)``; ``violations`` consecutive steps above it are a
-violation. Steps where the estimator re-initialized (z = 1) restart the window.
+violation. Steps where the estimator re-initialized (z = 1) restart the window; measurements its
+innovation gate rejected (z = 2) are kept out of it and counted instead.
+
+Faults in the estimator's data (each ERROR is latched like a residual violation when ``latch_error``):
+
+* ``max_gated`` of the last ``window`` measurements rejected by the innovation gate: ERROR "measurements
+  the estimator cannot explain" (a persistent gross measurement fault: 5 consecutive at 50 Hz, 0.1 s of
+  stamps after its onset). Fewer (isolated outliers): WARN while one is among the last ``window`` steps.
+* more than ``max_resets`` re-initializations within ``reset_window`` seconds of stamps: ERROR (the
+  estimate is then the raw measurement and the residual check keeps restarting, checking nothing).
+* residuals arriving but none checked (all resets or rejections) for ``residual_timeout`` seconds of
+  stamps: WARN "no residual checked" (never OK "certificates hold" while checking nothing).
 
 Published: ``/diagnostics`` (one status per model with gamma, margins and model hash, plus the overall
 status) and the overall status on the latched ``/certificate/status`` (diagnostic_msgs/DiagnosticStatus;
@@ -68,9 +79,24 @@ SPECS = (
         "WARN when the residual is missing this long [s] (module docstring)",
         low=0.01,
     ),
+    ParamSpec(
+        "max_gated",
+        5,
+        "this many of the last `window` measurements rejected by the estimator's innovation gate: ERROR",
+        low=1,
+    ),
+    ParamSpec(
+        "max_resets", 3, "more estimator re-initializations than this within reset_window: ERROR", low=1
+    ),
+    ParamSpec("reset_window", 5.0, "window for max_resets [s of stamps]", low=0.01),
     ParamSpec("watch_residual", True, "compare the estimator residual with the ISS bound"),
     ParamSpec("latch_error", True, "once ERROR from a residual violation, stay ERROR until restarted"),
-    ParamSpec("status_period", 1.0, "period of /diagnostics [s]", low=0.05),
+    ParamSpec(
+        "status_period",
+        1.0,
+        "period of /diagnostics and of the /certificate/status republication [s wall]",
+        low=0.05,
+    ),
 )
 
 
@@ -102,6 +128,14 @@ class CertificateMonitorNode(Node):
             (c.residual_bound for c, r in self.checks if r == "gating" and c.residual_bound is not None), None
         )
         self.recent: deque[float] = deque(maxlen=v["window"])
+        self.flags: deque[int] = deque(maxlen=v["window"])  # z of the last `window` residual messages
+        self.reset_stamps: deque[int] = deque()  # stamps of the re-initializations within reset_window
+        self.resets = 0
+        self.gated = 0
+        self.gate_error = ""
+        self.reset_error = ""
+        self.first_residual_stamp: int | None = None
+        self.last_checked_stamp: int | None = None  # stamp of the last residual compared with the bound
         self.drops = 0
         self.over = 0
         self.residual_error = ""
@@ -126,21 +160,63 @@ class CertificateMonitorNode(Node):
     # -- residual -------------------------------------------------------------------------------
     def on_residual(self, msg: Vector3Stamped) -> None:
         try:
-            residual, _, reset = array_from_vector(msg, 3)
+            residual, _, flag = array_from_vector(msg, 3)
+            if flag not in (0.0, 1.0, 2.0):
+                raise CertMppiError(f"z={flag!r} is not a step kind (0 update, 1 reset, 2 rejected)")
         except CertMppiError as exc:
             self.drops += 1
             self.get_logger().warning(f"dropped input: {topics.RESIDUAL}: {exc}", throttle_duration_sec=1.0)
             return
-        self.last_residual_stamp = stamp_to_ns(msg.header.stamp)
+        stamp = stamp_to_ns(msg.header.stamp)
+        self.last_residual_stamp = stamp
+        if self.first_residual_stamp is None:
+            self.first_residual_stamp = stamp
         if self.bound is None or not self.values["watch_residual"]:
             return
-        if reset:
-            self.recent.clear()
-            return
-        self.recent.append(float(residual))
+        before = self.overall()[0]
+        self.flags.append(int(flag))
+        if flag == 1.0:
+            self._on_reset(stamp)
+        elif flag == 2.0:
+            self._on_rejected(stamp)
+        else:
+            self._check(stamp, float(residual))
+        if self.gate_error and not self.values["latch_error"] and 2 not in self.flags:
+            self.gate_error = ""
+        if self.overall()[0] != before:
+            self.publish()
+
+    def _on_reset(self, stamp: int) -> None:
+        self.recent.clear()
+        self.resets += 1
+        self.reset_stamps.append(stamp)
+        horizon = stamp - int(self.values["reset_window"] * 1e9)
+        while self.reset_stamps and self.reset_stamps[0] <= horizon:
+            self.reset_stamps.popleft()
+        count = len(self.reset_stamps)
+        if count > self.values["max_resets"] and not self.reset_error:
+            self.reset_error = (
+                f"estimator re-initialized {count} times within {self.values['reset_window']:g} s up to "
+                f"t={stamp * 1e-9:.2f} s: its estimate is the raw measurement and the residual check restarts "
+                "each time"
+            )
+        elif self.reset_error and not self.values["latch_error"] and count <= self.values["max_resets"]:
+            self.reset_error = ""
+
+    def _on_rejected(self, stamp: int) -> None:
+        self.gated += 1
+        recent = self.flags.count(2)
+        if recent >= self.values["max_gated"] and not self.gate_error:
+            self.gate_error = (
+                f"measurements the estimator cannot explain: {recent} of the last {len(self.flags)} rejected "
+                f"by its innovation gate (t={stamp * 1e-9:.2f} s)"
+            )
+
+    def _check(self, stamp: int, residual: float) -> None:
+        self.last_checked_stamp = stamp
+        self.recent.append(residual)
         rms = float(np.sqrt(np.mean(np.square(self.recent))))
         bound = float(self.bound.bound(len(self.recent)))
-        stamp = stamp_to_ns(msg.header.stamp)
         self.residual_count += 1
         self.last_residual = (rms, bound)
         self.max_ratio = max(self.max_ratio, rms / bound if bound > 0 else np.inf)
@@ -150,10 +226,8 @@ class CertificateMonitorNode(Node):
                 f"residual RMS {rms:.4g} over {len(self.recent)} steps above the ISS bound {bound:.4g} "
                 f"for {self.over} steps (t={stamp * 1e-9:.2f} s)"
             )
-            self.publish()
         elif self.residual_error and not self.values["latch_error"] and self.over == 0:
             self.residual_error = ""
-            self.publish()
 
     # -- status -----------------------------------------------------------------------------------
     def overall(self) -> tuple[str, str, dict]:
@@ -183,18 +257,45 @@ class CertificateMonitorNode(Node):
             )
         if self.drops:
             values["dropped_residuals"] = self.drops
+        if self.first_residual_stamp is not None:
+            values.update(estimator_resets=self.resets, gated_measurements=self.gated)
         if not gating:
             return "ERROR", "no gating certificate configured or shipped", values
         if failed_gating:
             r = failed_gating[0]
             return "ERROR", f"certificate {r.name} failed: {r.message}", values
-        if self.residual_error:
-            return "ERROR", self.residual_error, values
+        for error in (self.gate_error, self.reset_error, self.residual_error):
+            if error:
+                return "ERROR", error, values
         if failed_info:
             r = failed_info[0]
             return "WARN", f"informational certificate {r.name} failed: {r.message}", values
         if self.values["watch_residual"] and self.bound is not None:
             timeout = self.values["residual_timeout"]
+            rejected = list(self.flags).count(2)
+            if rejected:
+                values["gated_recent"] = rejected
+                return (
+                    "WARN",
+                    f"{rejected} measurement(s) of the last {len(self.flags)} rejected by the estimator's "
+                    "innovation gate (isolated outliers)",
+                    values,
+                )
+            if self.last_residual_stamp is not None:
+                since = (
+                    self.last_checked_stamp
+                    if self.last_checked_stamp is not None
+                    else self.first_residual_stamp
+                )
+                unchecked = (self.last_residual_stamp - since) * 1e-9
+                if unchecked > timeout:
+                    values["unchecked_s"] = unchecked
+                    return (
+                        "WARN",
+                        f"no residual checked for {unchecked:.3g} s of estimator steps ({self.resets} resets, "
+                        f"{self.gated} rejected measurements)",
+                        values,
+                    )
             if self.last_residual_stamp is None:
                 silent = wallclock.monotonic() - self.started
             else:

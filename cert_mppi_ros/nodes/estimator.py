@@ -7,13 +7,20 @@ Inputs, synchronized by stamp (:class:`~cert_mppi_ros.nodes.gate.StampSync`): ``
 (:class:`cert_mppi_ros.koopman.estimator.LiftedKalmanFilter`, with the steady-state gain and the
 measurement kind, lifted ``g(y)`` or the state ``y``, of the model's estimator certificate: the filter
 the monitor's certificate is about); the first step (or one after a gap) initializes the filter at the
-measurement.
+measurement. Stamps (:mod:`cert_mppi_ros.koopman.online`): a stamp within ``period_tolerance`` of n
+periods after the previous one is n model steps (jitter; n = 2 bridges one lost measurement with a
+prediction at the held control), a gap beyond ``max_gap`` re-initializes (WARN), a measurement within half
+a period of the previous is dropped (``dropped_early``). The innovation gate rejects a measurement whose
+NIS exceeds ``nis_gate`` (predict-only step, ``gated_measurements``, WARN naming the stamp and the NIS for
+1 s); after ``reinit_after`` consecutive rejections the filter re-initializes at the measurement.
 
 Outputs, stamped t_k: ``/estimator/odom`` (nav_msgs/Odometry, the estimate with its n x n covariance,
 layout in :mod:`cert_mppi_ros.nodes.conversions`) and ``/estimator/residual`` (Vector3Stamped: x = the
 one-step prediction residual ``||nu / scale||`` in the filter's scaled units, the quantity the ISS
 residual bound is about; y = ``||nu||`` in state units; z = 1 if the filter was re-initialized at this
-step, else 0). A missing or corrupt model file leaves the node up with ERROR on ``/diagnostics`` and no
+step, 2 if the innovation gate rejected the measurement (then x and y are those of the rejected
+innovation), else 0) and ``/estimator/innovation`` (Vector3Stamped: x = the NIS of the state part of the
+innovation, y = the gate (0: none), z = consecutive rejected measurements). A missing or corrupt model file leaves the node up with ERROR on ``/diagnostics`` and no
 estimate (so the controller's inputs go stale and it stops).
 """
 
@@ -45,6 +52,9 @@ from .runtime import code_hash
 
 CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.nodes.conversions")
 
+INNOVATION = "/estimator/innovation"  # Vector3Stamped: x = NIS, y = gate (0: none), z = rejected in a row
+WARN_HOLD_NS = 1_000_000_000  # a gap or gate WARN is held this long (stamp time) after its last event
+
 DESCRIPTION = """State estimator: a Kalman filter on the certified Koopman model (lifted coordinates), fed with the
 noisy measured odometry, the applied control and xi. Publishes the estimate as nav_msgs/Odometry with
 covariance on /estimator/odom and the one-step prediction residual on /estimator/residual (watched by
@@ -67,8 +77,28 @@ SPECS = (
         False,
         "R from the measured odometry's covariance instead of the model's R (the certified filter uses the model's)",
     ),
+    ParamSpec("plant_rate", 50.0, "measurement rate [Hz]; 1/plant_rate must be the model's dt", low=1.0),
     ParamSpec(
-        "plant_rate", 50.0, "plant rate [Hz]; a stamp gap other than 1/plant_rate re-initializes", low=1.0
+        "period_tolerance",
+        0.5,
+        "a stamp gap within this fraction of a period of n periods is n model steps [1]",
+        low=0.0,
+        high=0.5,
+    ),
+    ParamSpec(
+        "max_gap", 0.05, "a larger stamp gap re-initializes the filter (WARN) [s]; >= 1/plant_rate", low=0.0
+    ),
+    ParamSpec(
+        "nis_gate",
+        100.0,
+        "reject a measurement whose state-innovation NIS exceeds this (chi-square, n dof) [1]; 0: no gate",
+        low=0.0,
+    ),
+    ParamSpec(
+        "reinit_after",
+        25,
+        "re-initialize at the measurement after this many consecutive rejected ones; 0: never",
+        low=0,
     ),
     ParamSpec("frame_id", "odom", "frame_id the measured odometry must carry"),
     ParamSpec("child_frame_id", "base_link", "child_frame_id of the published estimate"),
@@ -129,13 +159,22 @@ class EstimatorNode(Node):
             frame_ids={topics.ODOM_MEASURED: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
         )
         self.sync = StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
-        self.previous: tuple[int, np.ndarray] | None = None  # (stamp, xi) of the last processed step
+        self.online = None
+        if self.filter is not None:
+            try:
+                self.online = self._make_online(self.filter)
+            except CertMppiError as exc:
+                self.filter, self.model_error = None, f"{type(exc).__name__}: {exc}"
+                self.get_logger().error(
+                    f"bad timing or gate parameters, publishing nothing: {self.model_error}"
+                )
         self.measurement_cov: np.ndarray | None = None
         self.steps = 0
-        self.resets = 0
         self.last_residual = float("nan")
+        self.warn_until: int | None = None  # stamp [ns] until which a gap / gate WARN is held
         self.pub_estimate = self.create_publisher(Odometry, topics.ESTIMATE, qos.STREAM)
         self.pub_residual = self.create_publisher(Vector3Stamped, topics.RESIDUAL, qos.STREAM)
+        self.pub_innovation = self.create_publisher(Vector3Stamped, INNOVATION, qos.STREAM)
         self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_measured, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.CONTROL_APPLIED, self.on_control, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
@@ -149,6 +188,19 @@ class EstimatorNode(Node):
             measurement_cov=measurement_cov,
             steady_state=self.values["steady_state"],
             measurement=self.measurement_kind,
+        )
+
+    def _make_online(self, kf: object) -> object:
+        from ..koopman.online import OnlineEstimator
+
+        v = self.values
+        return OnlineEstimator(
+            kf,
+            self.dt_ns,
+            period_tolerance=v["period_tolerance"],
+            max_gap_ns=seconds_to_ns(v["max_gap"]),
+            nis_gate=v["nis_gate"] or None,
+            reinit_after=v["reinit_after"],
         )
 
     # -- inputs ----------------------------------------------------------------------------------
@@ -194,7 +246,7 @@ class EstimatorNode(Node):
             try:
                 self.step(stamp, y, cov, inputs[topics.CONTROL_APPLIED], inputs[topics.EXTRINSIC])
             except CertMppiError as exc:  # e.g. a covariance that is not positive definite
-                self.previous = None
+                self.online.restart()
                 self.diag.drop("rejected", f"step t={stamp * 1e-9:.3f} s: {exc}")
 
     def step(self, stamp: int, y: np.ndarray, cov: np.ndarray, control: np.ndarray, xi: np.ndarray) -> None:
@@ -202,21 +254,34 @@ class EstimatorNode(Node):
             if self.measurement_cov is None or not np.array_equal(cov, self.measurement_cov):
                 self.filter = self._make_filter(cov)
                 self.measurement_cov = cov.copy()
-                self.previous = None
-        reset = self.previous is None or stamp - self.previous[0] != self.dt_ns
-        if reset:
-            if self.previous is not None:
-                self.diag.report(
-                    "WARN", f"gap in the measurements before t={stamp * 1e-9:.3f} s; re-initialized"
+                self.online.restart(self.filter)
+        result = self.online.step(stamp, y, control, xi)
+        t = f"t={stamp * 1e-9:.3f} s"
+        if result.kind == "early":
+            self.diag.drop(
+                "early", f"{topics.ODOM_MEASURED}: {t} only {result.gap_ns * 1e-6:.3f} ms after the previous"
+            )
+            return
+        estimate, reset = result.estimate, result.reset
+        gate = self.online.nis_gate or 0.0
+        if result.kind == "gap":
+            self._warn(
+                stamp, f"gap of {result.gap_ns * 1e-9:.4g} s in the measurements before {t}; re-initialized"
+            )
+        elif result.kind == "reinit":
+            self._warn(
+                stamp,
+                f"{result.rejected_in_a_row} consecutive measurements rejected by the innovation gate up to "
+                f"{t} (NIS {result.nis:.4g} > {gate:.4g}); re-initialized at the measurement",
+            )
+        elif result.kind == "rejected":
+            self.diag.update(last_rejected_time=f"{stamp * 1e-9:.3f}", last_rejected_nis=result.nis)
+            if not (self.diag.level == "WARN" and "innovation gate" in self.diag.message):
+                self._warn(
+                    stamp,
+                    f"measurement at {t} rejected by the innovation gate: NIS {result.nis:.4g} > {gate:.4g}",
                 )
-            estimate = self.filter.reset(y)
-            self.resets += 1
-        else:
-            previous_stamp, previous_xi = self.previous
-            w = self.model.disturbance(previous_stamp * 1e-9, previous_xi[None])[0]
-            self.filter.predict(control, w)
-            estimate = self.filter.update(y)
-        self.previous = (stamp, xi)
+            self.warn_until = stamp + WARN_HOLD_NS
         self.steps += 1
         frame, child = self.values["frame_id"], self.values["child_frame_id"]
         self.pub_estimate.publish(
@@ -224,11 +289,37 @@ class EstimatorNode(Node):
         )
         residual = 0.0 if reset else estimate.residual_norm
         innovation = 0.0 if reset else float(np.linalg.norm(estimate.innovation))
-        self.pub_residual.publish(vector_from_array([residual, innovation, float(reset)], stamp, "estimator"))
+        flag = 1.0 if reset else 2.0 if result.kind == "rejected" else 0.0
+        self.pub_residual.publish(vector_from_array([residual, innovation, flag], stamp, "estimator"))
+        nis = 0.0 if result.kind in ("init", "gap") else result.nis
+        self.pub_innovation.publish(
+            vector_from_array([nis, gate, float(self.online.rejected_in_a_row)], stamp, "estimator")
+        )
         self.last_residual = residual
-        if not reset and self.diag.level == "WARN" and self.diag.message.startswith("gap"):
+        if (
+            result.kind == "update"
+            and self.diag.level == "WARN"
+            and (self.warn_until is None or stamp >= self.warn_until)
+        ):
+            self.warn_until = None
             self.report()
-        self.diag.update(steps=self.steps, resets=self.resets, residual=residual, time=f"{stamp * 1e-9:.2f}")
+        counts = self.online.counts
+        self.diag.update(
+            steps=self.steps,
+            resets=self.online.resets,
+            gated_measurements=counts["rejected"],
+            rejected_in_a_row=self.online.rejected_in_a_row,
+            multi_step_updates=self.online.multi_steps,
+            nis=nis,
+            nis_gate=gate,
+            residual=residual,
+            time=f"{stamp * 1e-9:.2f}",
+        )
+
+    def _warn(self, stamp: int, message: str) -> None:
+        self.warn_until = stamp + WARN_HOLD_NS
+        self.diag.report("WARN", message)
+        self.get_logger().warning(message)
 
     def report(self) -> None:
         if self.filter is None:
