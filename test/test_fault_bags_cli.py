@@ -152,3 +152,54 @@ def test_a_recording_is_readable_from_its_first_moment(tmp_path):
     finally:
         writer.close()
     assert bag_info(tmp_path / "r").complete
+
+
+def _one_line_error(capsys, argv: list[str]) -> str:
+    """Run ``cert-mppi argv``; assert exit 2 with a one-line error and no traceback; return the line."""
+    from cert_mppi_ros.cli.main import main
+
+    status = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert status == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_track_path_binary_file_is_a_one_line_error(tmp_path, capsys):
+    file = tmp_path / "path.csv"
+    file.write_bytes(b"x,y\n" + bytes(range(256)) * 4)
+    line = _one_line_error(capsys, ["track", "--path", str(file), "--quiet"])
+    assert str(file) in line and "not a text CSV" in line
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        ("0,0\n1e300,0\n", r":3: x=1e\+300 m is beyond the bound \|x\|, \|y\| <= 1e\+06 m"),
+        ("0,0\n1e8,0\n", r":3: x=1e\+08 m is beyond the bound"),
+        ("0,0\n9e5,0\n-9e5,0\n", r"path length 2\.7e\+06 m exceeds the maximum 100000 m"),
+    ],
+    ids=["1e300", "1e8", "too-long"],
+)
+def test_track_path_far_coordinates_are_a_one_line_error(tmp_path, capsys, rows, message):
+    import re
+
+    file = tmp_path / "far.csv"
+    file.write_text("x,y\n" + rows)
+    line = _one_line_error(capsys, ["track", "--path", str(file), "--quiet"])
+    assert str(file) in line and re.search(message, line), line
+
+
+def test_demo_config_with_bad_yaml_is_a_one_line_error_naming_file_and_line(tmp_path, capsys):
+    config = tmp_path / "config"
+    config.mkdir()
+    (config / "plant.yaml").write_text("plant:\n  ros__parameters:\n    duration: [1.0, 2.0\n    rate: 50\n")
+    args = ["demo", "--config", str(config), "--bags", str(tmp_path / "bags"), "--name", "x", "--no-plot"]
+    line = _one_line_error(capsys, args)
+    assert str(config / "plant.yaml") in line and "line 4" in line and "not valid YAML" in line
+    (config / "plant.yaml").write_text("- just\n- a list\n")
+    line = _one_line_error(capsys, args)
+    assert str(config / "plant.yaml") in line and "expected a mapping" in line
+    (config / "plant.yaml").write_bytes(b"plant: \xff\xfe\n")
+    assert "not UTF-8" in _one_line_error(capsys, args)
+    assert not (tmp_path / "bags" / "x").exists()  # nothing started, nothing recorded

@@ -80,3 +80,41 @@ def test_default_scenario_has_friction_drop_at_five_seconds():
     sc = double_lane_change_scenario()
     assert sc.extrinsic.at(4.98)[0] == 0.9 and sc.extrinsic.at(5.0)[0] == 0.3
     assert sc.steps == 600
+
+
+@pytest.mark.parametrize(
+    ("points", "spacing", "message"),
+    [
+        ([[0.0, 0.0], [1e300, 0.0]], 0.25, r"x=1e\+300 m is beyond the bound \|x\|, \|y\| <= 1e\+06 m"),
+        ([[0.0, 0.0], [1e8, 0.0]], 0.25, r"row 1: x=1e\+08 m is beyond the bound"),
+        ([[0.0, 0.0], [0.0, -2e6]], 0.25, r"y=-2e\+06 m is beyond"),
+        ([[0.0, 0.0], [np.inf, 0.0]], 0.25, "non-finite coordinate in row 1"),
+        ([[-9e5, 0.0], [9e5, 0.0]], 0.25, r"path length 1\.8e\+06 m exceeds the maximum 100000 m"),
+        ([[0.0, 0.0], [5e4, 0.0]], 0.01, r"would take 5e\+06 points, more than the maximum 1000000"),
+        ([[0.0, 0.0], [1.0, 0.0]], 0.0, "spacing=0.0 must be"),
+    ],
+    ids=["1e300", "1e8", "y-2e6", "inf", "too-long", "too-many-points", "zero-spacing"],
+)
+def test_far_or_huge_paths_are_refused_before_allocating(points, spacing, message):
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        with pytest.raises(PathError, match=message):
+            ReferencePath.from_waypoints(np.array(points), spacing=spacing)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, f"{peak} bytes allocated before refusing"
+
+
+def test_a_path_just_within_the_limits_is_built():
+    from cert_mppi_ros.core.paths import MAX_COORDINATE, MAX_PATH_LENGTH
+
+    corner = MAX_PATH_LENGTH / 2 - 1.0
+    points = np.array(
+        [[MAX_COORDINATE, 0.0], [MAX_COORDINATE - corner, 0.0], [MAX_COORDINATE - corner, corner]]
+    )
+    path = ReferencePath.from_waypoints(points, spacing=10.0)
+    assert path.length == pytest.approx(2 * corner, rel=1e-4)  # the corner is cut by < 1 spacing
+    assert len(path.s) == int(np.ceil(2 * corner / 10.0)) + 1

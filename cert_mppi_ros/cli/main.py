@@ -1,7 +1,8 @@
 """``cert-mppi``: the umbrella command. ``cert-mppi <command> --help`` documents each command.
 
 Exit status: 0 success; 1 a negative answer the command documents (e.g. an infeasible certificate);
-2 bad input or another error (the message names the field and the value).
+2 bad input or another error (the message names the field and the value; a file that cannot be read or
+written and a YAML value that does not parse are reported the same way, in one line).
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+
+import yaml
 
 from ..core.errors import CertMppiError
 
@@ -50,6 +53,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         status = args.func(args)
     except CertMppiError as exc:
         print(f"cert-mppi {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except yaml.YAMLError as exc:  # a YAML value that does not parse (e.g. a --set value)
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        print(f"cert-mppi {args.command}: error: not valid YAML{where} ({problem})", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that cannot be opened, read or written: one line naming it
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"cert-mppi {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"cert-mppi {args.command}: interrupted", file=sys.stderr)

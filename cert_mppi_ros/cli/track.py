@@ -81,6 +81,10 @@ def build_scenario(args: argparse.Namespace):
         return scenario
     if args.amplitude:
         raise ConfigError("--amplitude applies to Duffing, not the bicycle")
+    if not (np.isfinite(args.speed) and args.speed > 0):
+        raise ConfigError(f"--speed {args.speed!r}: must be a finite speed > 0 m/s")
+    if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"--duration {args.duration!r}: must be a finite number of seconds > 0")
     if args.path is None:
         base = double_lane_change_scenario(speed=args.speed, duration=args.duration or 12.0)
         path, duration, name = base.path, base.duration, base.name

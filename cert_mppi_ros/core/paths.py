@@ -10,6 +10,12 @@ whose two tanh steps overlap: the path rises to y ~ 3.5 m near x ~ 53 m, then mo
 at y = 4.05 - 5.7 = -1.65 m beyond x ~ 100 m. Its peak curvature is about 0.027 1/m, i.e. 2.7 m/s^2 of
 lateral acceleration at 10 m/s: close to the mu = 0.3 limit (2.94 m/s^2), so after a friction drop the
 tyres work near saturation.
+
+Limits (checked by :meth:`ReferencePath.from_waypoints` and :func:`load_waypoints_csv` before anything
+that grows with the coordinates is allocated; a violation is a :class:`~.errors.PathError` naming the
+value and the limit): every coordinate finite with |x|, |y| <= ``MAX_COORDINATE`` = 1e6 m, path length
+<= ``MAX_PATH_LENGTH`` = 100 km, at most ``MAX_SAMPLES`` = 1e6 resampled points (length / spacing + 2;
+400 001 for 100 km at the default 0.25 m).
 """
 
 from __future__ import annotations
@@ -21,6 +27,10 @@ from pathlib import Path as FilePath
 import numpy as np
 
 from .errors import PathError
+
+MAX_COORDINATE = 1e6  # [m] bound on |x| and |y| of a waypoint
+MAX_PATH_LENGTH = 100e3  # [m] longest path (100 km)
+MAX_SAMPLES = 1_000_000  # most resampled points of a path (length / spacing + 2)
 
 
 @dataclass(frozen=True)
@@ -39,16 +49,45 @@ class ReferencePath:
 
     @classmethod
     def from_waypoints(cls, points: np.ndarray, spacing: float = 0.25) -> ReferencePath:
-        """Build a path from (P, 2) waypoints [m], resampled every ``spacing`` metres of arc length."""
-        points = np.asarray(points, dtype=float)
+        """Build a path from (P, 2) waypoints [m], resampled every ``spacing`` metres of arc length.
+
+        Raises :class:`PathError` (naming the value and the limit), before allocating anything that grows
+        with the coordinates, for a non-finite coordinate, one beyond :data:`MAX_COORDINATE`, a path
+        longer than :data:`MAX_PATH_LENGTH` or one that would take more than :data:`MAX_SAMPLES` points.
+        """
+        try:
+            points = np.asarray(points, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise PathError(f"waypoints: not an array of numbers ({exc})") from None
         if points.ndim != 2 or points.shape[1] != 2:
             raise PathError(f"waypoints: expected shape (P, 2), got {points.shape}")
         if len(points) < 2:
             raise PathError(f"waypoints: need at least 2 points, got {len(points)}")
+        spacing = float(spacing)
+        if not (np.isfinite(spacing) and spacing > 0):
+            raise PathError(f"spacing={spacing!r} must be a finite number of metres > 0")
         if not np.isfinite(points).all():
             row = int(np.argwhere(~np.isfinite(points))[0][0])
             raise PathError(f"waypoints: non-finite coordinate in row {row}: {points[row].tolist()}")
+        far = np.abs(points) > MAX_COORDINATE
+        if far.any():
+            row, col = (int(i) for i in np.argwhere(far)[0])
+            raise PathError(
+                f"waypoints: row {row}: {'xy'[col]}={points[row, col]:g} m is beyond the bound "
+                f"|x|, |y| <= {MAX_COORDINATE:g} m"
+            )
         seg = np.hypot(*np.diff(points, axis=0).T)
+        length = float(seg.sum())
+        if length > MAX_PATH_LENGTH:
+            raise PathError(
+                f"waypoints: path length {length:.6g} m exceeds the maximum {MAX_PATH_LENGTH:g} m"
+            )
+        samples = length / spacing + 2
+        if samples > MAX_SAMPLES:
+            raise PathError(
+                f"waypoints: {length:.6g} m at spacing {spacing:g} m would take {samples:.3g} points, "
+                f"more than the maximum {MAX_SAMPLES}"
+            )
         if np.any(seg <= 1e-9):
             row = int(np.argmax(seg <= 1e-9))
             raise PathError(f"waypoints: rows {row} and {row + 1} coincide at {points[row].tolist()}")
@@ -121,31 +160,61 @@ def load_waypoints_csv(file: str | FilePath, spacing: float = 0.25) -> Reference
     Raises
     ------
     PathError
-        naming the file, the line number and the offending text for any malformed row.
+        naming the file, the line number and the offending text for any malformed row, a coordinate
+        beyond :data:`MAX_COORDINATE`, a file that is not UTF-8 text (a binary file) or a path beyond
+        the limits of :meth:`ReferencePath.from_waypoints`.
     """
     file = FilePath(file)
     if not file.is_file():
         raise PathError(f"waypoint file {str(file)!r} does not exist")
     rows: list[tuple[float, float]] = []
-    with open(file, newline="") as handle:
-        for lineno, row in enumerate(csv.reader(handle), start=1):
-            cells = [c.strip() for c in row]
-            if not cells or not any(cells) or cells[0].startswith("#"):
-                continue
-            if lineno == 1 and not _is_number(cells[0]):
-                continue  # header
-            if len(cells) < 2:
-                raise PathError(f"{file}:{lineno}: expected 2 columns x,y, got {row!r}")
-            try:
-                x, y = float(cells[0]), float(cells[1])
-            except ValueError:
-                raise PathError(f"{file}:{lineno}: not a number in {row!r}") from None
-            if not (np.isfinite(x) and np.isfinite(y)):
-                raise PathError(f"{file}:{lineno}: non-finite coordinate in {row!r}")
-            rows.append((x, y))
+    try:
+        with open(file, newline="", encoding="utf-8") as handle:
+            for lineno, row in enumerate(csv.reader(handle), start=1):
+                rows.extend(_waypoint_row(file, lineno, row))
+    except UnicodeDecodeError as exc:
+        raise PathError(
+            f"{file}: not a text CSV file (byte {exc.object[exc.start]:#04x} at offset {exc.start} is not UTF-8)"
+        ) from None
+    except csv.Error as exc:
+        raise PathError(f"{file}: not a CSV file ({exc})") from None
+    except OSError as exc:
+        raise PathError(f"waypoint file {str(file)!r}: {exc.strerror or exc}") from None
     if len(rows) < 2:
         raise PathError(f"{file}: need at least 2 waypoints, found {len(rows)}")
-    return ReferencePath.from_waypoints(np.array(rows), spacing=spacing)
+    try:
+        return ReferencePath.from_waypoints(np.array(rows), spacing=spacing)
+    except PathError as exc:
+        raise PathError(f"{file}: {exc}") from None
+
+
+def _waypoint_row(file: FilePath, lineno: int, row: list[str]) -> list[tuple[float, float]]:
+    """The waypoint of one CSV row ([] for a blank, comment or header row); PathError if malformed."""
+    cells = [c.strip() for c in row]
+    if not cells or not any(cells) or cells[0].startswith("#"):
+        return []
+    if lineno == 1 and not _is_number(cells[0]):
+        return []  # header
+    if len(cells) < 2:
+        raise PathError(f"{file}:{lineno}: expected 2 columns x,y, got {_show(row)}")
+    try:
+        x, y = float(cells[0]), float(cells[1])
+    except ValueError:
+        raise PathError(f"{file}:{lineno}: not a number in {_show(row)}") from None
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise PathError(f"{file}:{lineno}: non-finite coordinate in {_show(row)}")
+    for name, value in (("x", x), ("y", y)):
+        if abs(value) > MAX_COORDINATE:
+            raise PathError(
+                f"{file}:{lineno}: {name}={value:g} m is beyond the bound |x|, |y| <= {MAX_COORDINATE:g} m"
+            )
+    return [(x, y)]
+
+
+def _show(row: list[str], limit: int = 60) -> str:
+    """``repr`` of a CSV row, shortened to ``limit`` characters (a binary file makes long rows)."""
+    text = repr(row)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _is_number(text: str) -> bool:

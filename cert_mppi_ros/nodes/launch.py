@@ -42,10 +42,30 @@ def load_params(files: list[str | Path], node: str) -> dict[str, Any]:
         file = Path(file)
         if not file.is_file():
             raise ConfigError(f"parameter file {str(file)!r} does not exist")
-        data = yaml.safe_load(file.read_text("utf8")) or {}
+        try:
+            data = yaml.safe_load(file.read_text("utf8")) or {}
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"parameter file {str(file)!r}: not UTF-8 text (offset {exc.start})") from None
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+            where = f", line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+            problem = getattr(exc, "problem", None) or type(exc).__name__
+            raise ConfigError(f"parameter file {str(file)!r}{where}: not valid YAML ({problem})") from None
+        except OSError as exc:
+            raise ConfigError(f"parameter file {str(file)!r}: {exc.strerror or exc}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(
+                f"parameter file {str(file)!r}: expected a mapping of node names, got {type(data).__name__}"
+            )
         for key in ("/**", node, f"/{node}"):
             section = data.get(key) or {}
-            merged.update(section.get("ros__parameters") or {})
+            params = section.get("ros__parameters") if isinstance(section, dict) else section
+            if not isinstance(params or {}, dict):
+                raise ConfigError(
+                    f"parameter file {str(file)!r}: {key}.ros__parameters must be a mapping, "
+                    f"got {type(params).__name__}"
+                )
+            merged.update(params or {})
     return merged
 
 
