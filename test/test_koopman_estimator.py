@@ -319,3 +319,100 @@ def test_shipped_bound_holds_nominally_and_a_gross_plant_change_crosses_it(shipp
         changed = simulate_batch(make_plant("duffing"), states[:, 0], controls, big, model.dt)
         worst = max(max_window_rms(n, 50) for n in _innovations(model, kf, changed, controls, big, seed=1))
         assert worst > bound.bound(50)
+
+
+# ------------------------------------------------------------ stamps, jitter and the innovation gate
+def test_model_steps_maps_jittered_gaps_to_the_period_grid_with_integer_arithmetic():
+    from cert_mppi_ros.koopman.online import model_steps
+
+    dt, tol, max_gap = 20_000_000, 10_000_000, 50_000_000
+    assert model_steps(dt, dt, tol, max_gap) == 1
+    assert model_steps(dt + 9_999_999, dt, tol, max_gap) == 1  # +-tolerance: one step
+    assert model_steps(dt - 10_000_000, dt, tol, max_gap) == 1
+    assert model_steps(9_999_999, dt, tol, max_gap) == 0  # under half a period: dropped
+    assert model_steps(2 * dt + 3, dt, tol, max_gap) == 2  # one lost measurement: two steps
+    assert model_steps(max_gap + 1, dt, tol, max_gap) == -1  # a gap: re-initialize
+    assert model_steps(dt + 6_000_000, dt, 5_000_000, max_gap) == -1  # off the grid for a tighter tolerance
+    big = 1_800_000_000 * 10**9  # wall-clock stamps: the gap, not the stamp, enters
+    assert model_steps((big + dt + 7) - big, dt, tol, max_gap) == 1
+
+
+def _online(model, **kwargs):
+    from cert_mppi_ros.koopman.online import OnlineEstimator
+
+    return OnlineEstimator(LiftedKalmanFilter(model), 20_000_000, **kwargs)
+
+
+def test_online_estimator_exact_steps_equal_the_offline_filter_and_jitter_is_filtered():
+    x, u, w, _, v = simulate(400, seed=3)
+    model = linear_model()
+    y = x + v
+    offline = run_filter(LiftedKalmanFilter(model), y, u, w)
+    online = _online(model, nis_gate=None)
+    stamps = [5 * 10**17 + k * 20_000_000 for k in range(len(y))]  # exact periods, large stamps
+    states = [
+        online.step(s, y[k], u[k - 1] if k else np.zeros(1), w[min(k, len(w) - 1)]).estimate.state
+        for k, s in enumerate(stamps)
+    ]
+    np.testing.assert_array_equal(np.array(states), offline.states)  # bit-identical to the offline filter
+    jitter = np.random.default_rng(4).integers(-5_000_000, 5_000_000, size=len(y))  # gaps 10-30 ms
+    online = _online(model, nis_gate=None)
+    results = [
+        online.step(s + int(jitter[k]), y[k], u[k - 1] if k else np.zeros(1), w[min(k, len(w) - 1)])
+        for k, s in enumerate(stamps)
+    ]
+    assert [r.kind for r in results].count("update") == len(y) - 1 and online.resets == 1
+    np.testing.assert_allclose(np.array([r.estimate.state for r in results]), offline.states)
+
+
+def test_online_estimator_bridges_a_lost_measurement_drops_early_ones_and_resets_on_gaps():
+    x, u, w, _, v = simulate(20, seed=5)
+    y = x + v
+    online = _online(linear_model(), max_gap_ns=50_000_000)
+    assert online.step(0, y[0], np.zeros(1), w[0]).kind == "init"
+    bridged = online.step(40_000_000, y[2], u[0], w[0])  # measurement 1 lost: two model steps, held u
+    assert bridged.kind == "update" and bridged.model_steps == 2 and online.multi_steps == 1
+    early = online.step(45_000_000, y[2], u[1], w[1])
+    assert early.kind == "early" and early.estimate is None and online.counts["early"] == 1
+    gap = online.step(100_000_000, y[5], u[4], w[4])
+    assert gap.kind == "gap" and gap.reset and online.resets == 2
+    np.testing.assert_array_equal(gap.estimate.state, y[5])
+
+
+def test_the_innovation_gate_rejects_gross_faults_keeps_the_prediction_and_reinitializes_after_k():
+    from cert_mppi_ros.koopman.estimator import chi_square_gate
+
+    x, u, w, _, v = simulate(200, seed=6)
+    y = x + v
+    gate = chi_square_gate(1 - 1e-6, 2)
+    assert gate == pytest.approx(27.631, rel=1e-4)  # chi-square quantile, 2 degrees of freedom
+    online = _online(linear_model(), nis_gate=gate, reinit_after=3)
+    nis = []
+    for k in range(150):
+        result = online.step(k * 20_000_000, y[k], u[k - 1] if k else np.zeros(1), w[k])
+        if k:
+            nis.append(result.nis)
+    assert online.counts["rejected"] == 0 and 1.0 < np.mean(nis) < 3.0  # consistent: E[NIS] = 2
+    before = online.kf.lifted_state
+    bad = y[150] + [5.0, 0.0]  # 100 sigma
+    rejected = online.step(150 * 20_000_000, bad, u[149], w[149])
+    assert rejected.kind == "rejected" and rejected.estimate.rejected and rejected.nis > 100 * gate
+    prior = linear_model().predict_lifted(before[None], u[149][None], w[149][None])[0]
+    np.testing.assert_allclose(online.kf.lifted_state, prior)  # the fault did not enter the estimate
+    kinds = [online.step(k * 20_000_000, y[k] + [5.0, 0], u[k - 1], w[k - 1]).kind for k in (151, 152)]
+    assert kinds == ["rejected", "reinit"] and online.rejected_in_a_row == 0 and online.resets == 2
+    np.testing.assert_array_equal(online.kf.estimate().state, y[152] + [5.0, 0])  # at the measurement
+
+
+def test_online_estimator_parameter_checks():
+    model = linear_model()
+    with pytest.raises(ConfigError, match="period_tolerance"):
+        _online(model, period_tolerance=0.7)
+    with pytest.raises(ConfigError, match="nis_gate"):
+        _online(model, nis_gate=-1.0)
+    with pytest.raises(ConfigError, match="max_gap_ns"):
+        _online(model, max_gap_ns=1)
+    from cert_mppi_ros.koopman.online import OnlineEstimator
+
+    with pytest.raises(ConfigError, match="model's dt"):
+        OnlineEstimator(LiftedKalmanFilter(model), 10_000_000)
