@@ -3,6 +3,10 @@ controller processes to within the replay tolerances (a changed model or control
 
 from __future__ import annotations
 
+import itertools
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,10 +14,30 @@ import pytest
 from cert_mppi_ros.data.bag import PARAMS_KEY, bag_info
 from cert_mppi_ros.nodes import topics
 from cert_mppi_ros.nodes.launch import domain_id_for
-from cert_mppi_ros.nodes.replay import replay_bag
+from cert_mppi_ros.nodes.replay import Comparison, ReplayReport, _load, recorded_episode_steps, replay_bag
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 REFERENCE = ("reference_bicycle", "reference_duffing")
+_offsets = itertools.count(171)
+
+
+def _truncated_copy(tmp_path: Path, name: str, fraction: float = 0.5) -> Path:
+    """A copy of reference bag ``name`` whose .mcap is cut after ``fraction`` of its bytes."""
+    bag = tmp_path / name
+    shutil.copytree(BAGS / name, bag)
+    file = bag / f"{name}.mcap"
+    data = file.read_bytes()
+    file.write_bytes(data[: int(len(data) * fraction)])
+    return bag
+
+
+def _replay_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "cert_mppi_ros.cli.main", "replay", *args],
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
 
 
 @pytest.mark.parametrize("name", REFERENCE)
@@ -49,3 +73,51 @@ def test_reference_bag_replays_within_tolerance(name, tmp_path):
         f"{report.text()}\n\nIf the change of the model or controller is intended, re-record the reference "
         "bags with the commands in bags/README.md."
     )
+
+
+@pytest.mark.parametrize("name", REFERENCE)
+def test_truncated_bag_has_fewer_readable_steps_than_its_episode(name, tmp_path):
+    episode = bag_info(BAGS / name).count(topics.ODOM_MEASURED)
+    params, steps, *_ = _load(BAGS / name)
+    assert len(steps) == recorded_episode_steps(BAGS / name, params) == episode
+    bag = _truncated_copy(tmp_path, name)
+    params, steps, *_ = _load(bag)
+    assert recorded_episode_steps(bag, params) == episode  # from the plant's /diagnostics
+    assert 0 < len(steps) < 0.6 * episode
+    assert "truncated" in bag_info(bag).problems
+
+
+def test_report_of_a_truncated_bag_is_not_a_pass():
+    agree = Comparison("estimate state", 1e-6)
+    agree.add(0, [1.0], [1.0])
+    report = ReplayReport("b", 76, [agree], {}, readable_steps=76, recorded_steps=151)
+    assert report.matches and report.truncated and not report.ok
+    assert "INCOMPLETE BAG" in report.text() and "76 of 151 recorded plant steps" in report.text()
+    assert "PASSED" not in report.text()
+    whole = ReplayReport("b", 151, [agree], {}, readable_steps=151, recorded_steps=151)
+    assert whole.ok and "PASSED" in whole.text() and "truncated" not in whole.text()
+
+
+@pytest.mark.ros
+def test_replay_of_a_truncated_bag_says_so_and_exits_3(tmp_path):
+    name = "reference_bicycle"
+    bag = _truncated_copy(tmp_path, name)
+    readable = len(_load(bag)[1])
+    episode = bag_info(BAGS / name).count(topics.ODOM_MEASURED)
+    domain = str(domain_id_for(offset=next(_offsets) * 7))
+    proc = _replay_cli(str(bag), "--domain-id", domain, "--logs", str(tmp_path / "logs"))
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert "INCOMPLETE BAG" in proc.stdout and "PASSED" not in proc.stdout, proc.stdout
+    assert f"{readable} of {episode} recorded plant steps readable" in proc.stdout, proc.stdout
+    assert "truncated: no footer" in proc.stdout and "the replayed steps agree" in proc.stdout
+
+
+@pytest.mark.ros
+def test_allow_truncated_still_reports_the_truncation(tmp_path):
+    bag = _truncated_copy(tmp_path, "reference_duffing")
+    domain = str(domain_id_for(offset=next(_offsets) * 7))
+    proc = _replay_cli(
+        str(bag), "--steps", "5", "--allow-truncated", "--domain-id", domain, "--logs", str(tmp_path / "l")
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "bag truncated/incomplete" in proc.stdout and "5 steps" in proc.stdout, proc.stdout

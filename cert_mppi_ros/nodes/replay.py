@@ -13,6 +13,11 @@ Compared per step (absolute tolerances, :class:`Tolerances`): the estimate (stat
 estimator residual, and the command. A changed model, filter or controller shows up as a failed replay
 whose report names the first diverging step with the recorded and replayed values, the largest error
 per quantity, and the model and code hashes recorded vs now.
+
+A truncated or damaged bag (a crashed recorder, a cut copy: :attr:`~..data.bag.BagInfo.complete` is
+False) or one with fewer replayable plant steps than the recorded episode had (the plant's ``steps`` on
+/diagnostics, else the recorded plant ``duration`` x ``rate``; plus the initial step) is replayed as far
+as it goes and reported as incomplete: :attr:`ReplayReport.truncated`, never a plain pass.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import ConfigError
-from ..data.bag import BagError, deserialize, read_bag
+from ..data.bag import BagError, bag_info, deserialize, read_bag
 from . import topics
 from .conversions import (
     array_from_vector,
@@ -94,15 +99,36 @@ class ReplayReport:
     hashes: dict[str, tuple[str, str]]  # "node model"/"node code" -> (recorded hash, replayed hash)
     wall_s: float = 0.0
     note: str = ""
+    readable_steps: int = 0  # complete plant steps (all inputs) in the bag
+    recorded_steps: int | None = None  # plant steps of the recorded episode (None: not known)
+    bag_problems: str = ""  # why the bag file is not complete ('' if it is)
+
+    @property
+    def matches(self) -> bool:
+        """Every replayed step agrees with the recording (says nothing about steps the bag lacks)."""
+        return all(c.ok for c in self.comparisons) and not self.note
+
+    @property
+    def truncated(self) -> bool:
+        """The bag is cut off or damaged, or holds fewer plant steps than the recorded episode had."""
+        short = self.recorded_steps is not None and self.readable_steps < self.recorded_steps
+        return bool(self.bag_problems) or short
 
     @property
     def ok(self) -> bool:
-        return all(c.ok for c in self.comparisons) and not self.note
+        """A pass: every step of a complete bag agrees."""
+        return self.matches and not self.truncated
 
     def text(self) -> str:
-        lines = [
-            f"replay of {self.bag}: {self.steps} steps, {'PASSED' if self.ok else 'FAILED'} ({self.wall_s:.1f} s)"
-        ]
+        verdict = "FAILED" if not self.matches else "INCOMPLETE BAG" if self.truncated else "PASSED"
+        lines = [f"replay of {self.bag}: {self.steps} steps, {verdict} ({self.wall_s:.1f} s)"]
+        if self.truncated:
+            of = "?" if self.recorded_steps is None else str(self.recorded_steps)
+            lines.append(
+                f"  bag truncated/incomplete: {self.readable_steps} of {of} recorded plant steps readable"
+                + (f"; {self.bag_problems}" if self.bag_problems else "")
+                + ("; the replayed steps agree" if self.matches else "")
+            )
         if self.note:
             lines.append(f"  {self.note}")
         for node, (recorded, replayed) in sorted(self.hashes.items()):
@@ -183,6 +209,28 @@ def _load(bag: Path) -> tuple[dict, list[_Step], dict, list[bytes], bytes | None
     return params, complete, recorded, initial_status, path
 
 
+def recorded_episode_steps(bag: Path, params: dict[str, dict[str, Any]]) -> int | None:
+    """Plant steps (including step 0) of the recorded episode: the plant's ``steps`` on /diagnostics,
+    else ``round(duration * rate) + 1`` from the recorded plant parameters; None if neither is there."""
+    planned = None
+    for m in read_bag(bag, [topics.DIAGNOSTICS]):
+        for s in deserialize(m.data, m.msgtype).status:
+            if s.name == "cert_mppi_ros/plant":
+                value = next((kv.value for kv in s.values if kv.key == "steps"), None)
+                if value is not None and value.isdigit():
+                    planned = int(value)
+    if planned is not None:
+        return planned + 1
+    plant = params.get("plant") or {}
+    try:
+        duration, rate = float(plant["duration"]), float(plant.get("rate", 50.0))
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not (np.isfinite(duration) and np.isfinite(rate) and duration >= 0 and rate > 0):
+        return None
+    return int(round(duration * rate)) + 1
+
+
 def _level(data: bytes) -> int:
     level = deserialize(data, "diagnostic_msgs/msg/DiagnosticStatus").level
     return level[0] if isinstance(level, bytes | bytearray) else int(level)
@@ -202,7 +250,9 @@ def replay_bag(
     start = wallclock.monotonic()
     bag = Path(bag)
     tol = tolerances or Tolerances()
+    info = bag_info(bag)
     params, steps, recorded, initial_status, path = _load(bag)
+    readable_steps, recorded_steps = len(steps), recorded_episode_steps(bag, params)
     if max_steps is not None:
         steps = steps[: int(max_steps)]
     benchmark = params["estimator"].get("benchmark", "bicycle")
@@ -355,6 +405,9 @@ def replay_bag(
         hashes,
         wallclock.monotonic() - start,
         note,
+        readable_steps,
+        recorded_steps,
+        info.problems,
     )
 
 
