@@ -15,7 +15,7 @@ controller:
     safe_speed_scale: 0.5     # safe mode: pure pursuit at half the reference speed
     brake_accel: -2.0         # m/s^2, the stop command when inputs are stale
     require_certificate: true # safe mode until the certificate monitor has reported OK/WARN
-    stale_timeout: 0.5        # s wall
+    stale_timeout: 0.4        # s wall
     startup_grace: 30.0       # s wall: no stop command before the first estimate during start-up
     max_age: 1.0              # s
     frame_id: odom

@@ -62,7 +62,7 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     # topics missing at start-up: after the grace period the controller commands a stop and says why
     assert probe.spin_until(lambda: len(commands) >= 1, 20, launch.check_alive), "no stop command at start-up"
     stop = array_from_vector(commands[0][1], 2)
-    np.testing.assert_allclose(stop, [0.0, -2.0])
+    np.testing.assert_allclose(stop, [0.0, 0.0])  # no speed known yet: no braking into reverse
     assert probe.spin_until(
         lambda: any("stop command" in s.message for s in _controller_status(diags)), 5, launch.check_alive
     )
@@ -151,7 +151,9 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     assert probe.spin_until(lambda: len(commands) > n3, 5)
     stop = commands[-1][1]
     assert stamp_to_ns(stop.header.stamp) == 10 * 10**9
-    np.testing.assert_allclose(array_from_vector(stop, 2), [0.0, -2.0])
+    # the stop brakes towards zero speed from the dead-reckoned one: 6 m/s at t = 0.3 s, then the safe
+    # mode's -1 m/s^2 held to t = 10 s gives -3.7 m/s (rolling backwards), so it accelerates forwards
+    np.testing.assert_allclose(array_from_vector(stop, 2), [0.0, 2.0])
     probe.spin(0.5)
     assert len(commands) == n3 + 1, "a stop command is not repeated while the clock stands still"
     assert launch.nodes["controller"].alive()

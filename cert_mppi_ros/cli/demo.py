@@ -20,8 +20,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Bring up recorder, certificate_monitor, estimator, controller and plant as separate "
         "processes on a private ROS_DOMAIN_ID, run the double lane change (friction 0.9 -> 0.3 at t = 5 s, "
         "3 m/s wind), record to BAGS/NAME, shut down cleanly and print lateral RMSE, compute time per "
-        "control step and the monitor's final status. Exit 0 on success, 1 if the episode did not finish "
-        "or a node failed, 2 on bad input.",
+        "control step and the monitor's final status. Exit 0: the run was clean (or, with --fault, every "
+        "fault reached its documented safe state in time); 3: it finished but degraded (stale inputs, skipped "
+        "steps, safe/stop mode, deadline misses or late ticks in real time, a monitor not OK; listed in the "
+        "printout); 1: the episode did not finish, a node died or a fault check failed; 2: bad input.",
     )
     parser.add_argument("--benchmark", choices=("bicycle", "duffing"), default="bicycle")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -40,6 +42,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--timeout", type=float, default=170.0, help="give up after this many seconds")
     parser.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (default: from the pid)")
     parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="NODE:SIGNAL@T",
+        help="inject a fault at simulated time T [s]: NODE:KILL|TERM|INT|STOP@T (STOP stalls the process) or "
+        "mute:TOPIC@T (the plant stops publishing TOPIC); checked against its documented safe state "
+        "(docs/ros.md, 'Faults and what each node does'). Repeatable.",
+    )
     parser.set_defaults(func=run)
 
 
@@ -48,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..core.errors import ConfigError
-    from ..nodes.episode import DemoConfig, run_demo
+    from ..nodes.episode import EXIT_CODES, DemoConfig, run_demo
+    from ..nodes.faults import Fault
 
     overrides: dict[str, dict[str, object]] = {}
     for item in args.set:
@@ -71,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         domain_id=args.domain_id or None,
         plot=not args.no_plot,
+        faults=tuple(Fault.parse(text) for text in args.fault),
     )
     summary = run_demo(config)
     print(summary["text"])
-    return 0 if summary["ok"] else 1
+    return EXIT_CODES[summary["verdict"]]

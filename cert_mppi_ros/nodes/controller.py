@@ -10,6 +10,13 @@ stamped like the estimate on ``/controller/command`` (Vector3Stamped: bicycle x 
 (visualization_msgs/MarkerArray). Modes (nominal / safe / stop) are those of
 :mod:`cert_mppi_ros.nodes.supervisor`; the mode and the compute time per control step are on
 ``/diagnostics``.
+
+Watchdogs (wall clock, every ``watchdog_period``): no complete input set (estimate and xi of one stamp)
+for ``stale_timeout`` s -> stop (brake to zero speed and hold), the reason naming the input that is
+missing; no ``/certificate/status`` for ``certificate_timeout`` s after one was received (or at all,
+with ``require_certificate``) -> the certificate counts as unknown -> safe mode. Degradation (inputs
+dropped as stale, deadline misses, skipped control steps, incomplete input sets, callback errors) in the
+last ``degraded_window`` s makes the status WARN ("degraded: ...") with cumulative counters.
 """
 
 from __future__ import annotations
@@ -26,7 +33,8 @@ from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
 from ..control.baseline import DuffingPD, PurePursuit
-from ..core.errors import CertMppiError
+from ..control.stop import BrakeToHold
+from ..core.errors import CertMppiError, ConfigError
 from ..core.paths import ReferencePath
 from ..core.scenario import Schedule, TrackingScenario
 from ..plants import make_plant
@@ -44,10 +52,10 @@ from .conversions import (
     vector_from_array,
 )
 from .diagnostics import DiagnosticsReporter
-from .gate import InputGate, StampSync, is_call_stamp, reason_kind
+from .gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
 from .params import ParamSpec, declare
 from .runtime import code_hash, wall_timer
-from .supervisor import NOMINAL, STOP, Supervisor
+from .supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
 
 # the code a replay diff names (code_hash on /diagnostics)
 CODE = (
@@ -64,8 +72,8 @@ DESCRIPTION = """Track the reference with ICODE-MPPI on the state estimate and t
 command (geometry_msgs/Vector3Stamped: bicycle x = steering angle [rad], y = acceleration [m/s^2];
 Duffing x = u), the optimal trajectory (nav_msgs/Path) and sampled rollouts
 (visualization_msgs/MarkerArray). Falls back to the documented safe mode (pure pursuit at reduced speed)
-when the certificate monitor reports ERROR or the model cannot be loaded, and to a stop command when its
-inputs are stale."""
+when the certificate monitor reports ERROR, stops republishing its status, or the model cannot be loaded,
+and to a stop command (brake to zero speed and hold, never reverse) when its inputs are stale."""
 
 SPECS = (
     ParamSpec("benchmark", "bicycle", "plant being controlled", choices=("bicycle", "duffing")),
@@ -75,10 +83,14 @@ SPECS = (
     ParamSpec("samples", 1500, "MPPI rollouts per step M", low=1),
     ParamSpec("horizon", 2.0, "MPPI horizon T [s]", low=0.02, high=10.0),
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
-    ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0),
+    ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0, high=64),
     ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
     ParamSpec(
-        "workers", 1, "MPPI rollout processes (>1: this node runs one block; samples must divide)", low=1
+        "workers",
+        1,
+        "MPPI rollout processes (>1: this node runs one block; samples must divide)",
+        low=1,
+        high=64,
     ),
     ParamSpec("control_rate", 20.0, "control rate [Hz] on the plant grid", low=0.1),
     ParamSpec("plant_rate", 50.0, "plant rate [Hz] (stamps are multiples of 1/plant_rate)", low=1.0),
@@ -86,12 +98,34 @@ SPECS = (
     ParamSpec("ref_amplitude", 1.0, "duffing: q_ref = A sin(omega t), A [m]", low=0.0),
     ParamSpec("ref_omega", 0.5, "duffing: omega [rad/s]", low=0.0),
     ParamSpec("safe_speed_scale", 0.5, "safe mode: fraction of the reference speed", low=0.0, high=1.0),
-    ParamSpec("brake_accel", -2.0, "stop command: acceleration [m/s^2]", low=-4.0, high=0.0),
+    ParamSpec(
+        "brake_accel", -2.0, "stop command: strongest braking to zero speed [m/s^2]", low=-4.0, high=-0.1
+    ),
     ParamSpec("require_certificate", False, "stay in safe mode until the monitor has reported OK or WARN"),
     ParamSpec(
-        "stale_timeout", 0.5, "publish the stop command after this long without inputs [s wall]", low=0.01
+        "certificate_timeout",
+        3.0,
+        "safe mode when /certificate/status has not been republished for this long [s wall]",
+        low=0.1,
     ),
-    ParamSpec("startup_grace", 10.0, "no stop command before this long after start-up [s wall]", low=0.0),
+    ParamSpec(
+        "stale_timeout", 0.4, "publish the stop command after this long without inputs [s wall]", low=0.01
+    ),
+    ParamSpec(
+        "watchdog_period", 0.02, "period of the input and certificate watchdogs [s wall]", low=0.005, high=0.5
+    ),
+    ParamSpec(
+        "degraded_window",
+        5.0,
+        "WARN while stale drops, misses or skips happened this recently [s wall]",
+        low=0.1,
+    ),
+    ParamSpec(
+        "startup_grace",
+        10.0,
+        "no stop command before this long after start-up while no input has come [s wall]",
+        low=0.0,
+    ),
     ParamSpec("max_age", 1.0, "drop an estimate older than this relative to /clock [s]", low=0.0),
     ParamSpec("frame_id", "odom", "frame_id the estimate and the path must carry"),
     ParamSpec("command_frame_id", "base_link", "frame_id of the published command"),
@@ -121,17 +155,26 @@ class ControllerNode(Node):
         self.benchmark = v["benchmark"]
         self.plant = make_plant(self.benchmark)
         self.dt = 1.0 / v["plant_rate"]
-        stop = np.zeros(self.plant.control_dim)
-        if self.benchmark == "bicycle":
-            stop[1] = v["brake_accel"]
-        self.supervisor = Supervisor(safe=_Unready(), stop_command=stop)
+        if v["control_rate"] > v["plant_rate"]:
+            raise ConfigError(
+                f"parameter control_rate={v['control_rate']!r} Hz must not exceed plant_rate={v['plant_rate']!r} Hz"
+            )
+        bicycle = self.benchmark == "bicycle"
+        # the stop is held until the next one: the next control step, or the next watchdog tick
+        hold = max(2.0 / v["control_rate"], 2.0 * v["watchdog_period"])
+        stopper = BrakeToHold(
+            self.plant.control_dim, 1 if bicycle else None, brake_accel=v["brake_accel"], hold_time=hold
+        )
+        self.supervisor = Supervisor(safe=_Unready(), stopper=stopper, speed_state=3 if bicycle else None)
         self.supervisor.certificate_ok = not v["require_certificate"]
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
         self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
         self.diag.update(code_hash=code_hash(*CODE)[:16])
         self.scenario: TrackingScenario | None = None
         self.started = wallclock.monotonic()
-        self.last_input: float | None = None
+        self.last_input: float | None = None  # wall time of the last complete input set
+        self.last_seen: dict[str, float] = {}  # wall time of the last valid message per input topic
+        self.certificate_seen: float | None = None  # wall time of the last /certificate/status
         if self.benchmark == "duffing":
             self.set_scenario(None)
         else:
@@ -144,12 +187,17 @@ class ControllerNode(Node):
             frame_ids={topics.ESTIMATE: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
         )
         self.sync = StampSync([topics.ESTIMATE, topics.EXTRINSIC])
+        # MPPI's clock: seconds since the first estimate (bicycle: its models are time-invariant, and a
+        # wall-clock stamp of ~1.8e9 s would lose precision in float32); Duffing's reference is timed
+        self.epoch_ns: int | None = None if bicycle else 0
         self.last_heading: float | None = None
         self.last_command_stamp = -1  # stamp of the last published command (any mode)
-        self.last_answered = -1  # stamp of the last step answered by the supervisor
-        self.compute_ms: list[float] = []
+        self.last_answered = -1  # plant step of the last step answered by the supervisor
+        self.compute = ComputeStats()
         self.visual_count = 0
         self.deadline_misses = 0
+        self.skipped_steps = 0
+        self.events = DegradationLog(v["degraded_window"])
         self.mode = ""
         self.mode_reason = ""
 
@@ -163,7 +211,8 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, topics.ESTIMATE, self.on_estimate, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
         self.started = wallclock.monotonic()
-        wall_timer(self, 0.1, self.watchdog)
+        wall_timer(self, v["watchdog_period"], self.watchdog)
+        wall_timer(self, v["diagnostics_period"], self.refresh)
         self.report()
 
     # -- reference ---------------------------------------------------------------------------
@@ -202,7 +251,7 @@ class ControllerNode(Node):
             else:
                 self.supervisor.nominal = build_nominal(v, self.plant, scenario)
             self.supervisor.nominal_error = ""
-        except (CertMppiError, OSError, ImportError, RuntimeError) as exc:
+        except (CertMppiError, OSError, ImportError, RuntimeError, MemoryError) as exc:
             self.supervisor.nominal = None
             self.supervisor.nominal_error = f"{type(exc).__name__}: {exc}"
             self.get_logger().error(f"nominal controller unavailable, safe mode: {exc}")
@@ -222,19 +271,20 @@ class ControllerNode(Node):
             return
         try:
             path = ReferencePath.from_waypoints(points_from_path(msg))
-        except CertMppiError as exc:
+        except (CertMppiError, ValueError) as exc:
             self.diag.drop("bad_path", f"{topics.REFERENCE_PATH}: {exc}")
             return
         self.set_scenario(path)
         self.report()
 
     def on_certificate(self, msg: DiagnosticStatus) -> None:
+        self.certificate_seen = wallclock.monotonic()
         level = status_level(msg)
-        self.supervisor.certificate_ok = level in ("OK", "WARN")
-        self.supervisor.certificate_reason = (
-            "" if self.supervisor.certificate_ok else f"{level}: {msg.message}"
-        )
-        self.report()
+        ok = level in ("OK", "WARN")
+        reason = "" if ok else f"{level}: {msg.message}"
+        if (ok, reason) != (self.supervisor.certificate_ok, self.supervisor.certificate_reason):
+            self.supervisor.certificate_ok, self.supervisor.certificate_reason = ok, reason
+            self.report()
 
     # -- inputs ---------------------------------------------------------------------------------
     def now_ns(self) -> int:
@@ -244,7 +294,10 @@ class ControllerNode(Node):
         stamp = stamp_to_ns(msg.header.stamp)
         reason = self.gate.check(topics.ESTIMATE, stamp, msg.header.frame_id, self.now_ns())
         if reason is not None:
-            self.diag.drop(reason_kind(reason), reason)
+            kind = reason_kind(reason)
+            self.diag.drop(kind, reason)
+            if kind == "stale":
+                self.events.add("stale input")
             return
         try:
             state = state_from_odometry(msg, self.benchmark)
@@ -256,7 +309,7 @@ class ControllerNode(Node):
             if self.last_heading is not None:
                 state[2] = unwrap_to(state[2], self.last_heading)
             self.last_heading = float(state[2])
-        self.last_input = wallclock.monotonic()
+        self.last_seen[topics.ESTIMATE] = wallclock.monotonic()
         self.process(self.sync.add(topics.ESTIMATE, stamp, state))
 
     def on_extrinsic(self, msg: Vector3Stamped) -> None:
@@ -265,29 +318,49 @@ class ControllerNode(Node):
         except CertMppiError as exc:
             self.diag.drop("non_finite", f"{topics.EXTRINSIC}: {exc}")
             return
+        self.last_seen[topics.EXTRINSIC] = wallclock.monotonic()
         self.process(self.sync.add(topics.EXTRINSIC, stamp_to_ns(msg.header.stamp), xi))
 
     # -- control ----------------------------------------------------------------------------------
     def process(self, ready: list) -> None:
+        discarded = self.sync.discarded
+        if discarded > self.diag.values.get("incomplete_steps", 0):
+            self.events.add("incomplete input sets")
+            self.diag.update(incomplete_steps=discarded)
         for stamp, inputs in ready:
-            if is_call_stamp(stamp, self.dt, self.values["control_rate"]) and stamp > self.last_answered:
-                self.control(stamp, inputs[topics.ESTIMATE], inputs[topics.EXTRINSIC])
+            self.last_input = wallclock.monotonic()
+            k = step_index(stamp, self.dt)
+            if k > self.last_answered and is_call_step(k, self.dt, self.values["control_rate"]):
+                if self.last_answered >= 0:
+                    skipped = calls_between(self.last_answered, k, self.dt, self.values["control_rate"])
+                    if skipped:
+                        self.skipped_steps += skipped
+                        self.events.add("skipped control steps", skipped)
+                self.control(stamp, k, inputs[topics.ESTIMATE], inputs[topics.EXTRINSIC])
 
-    def control(self, stamp: int, state: np.ndarray, xi: np.ndarray) -> None:
-        self.last_answered = stamp
+    def seconds(self, stamp_ns: int) -> float:
+        """Controller time [s] of a stamp (relative to :attr:`epoch_ns`, set by the first estimate)."""
+        if self.epoch_ns is None:
+            self.epoch_ns = int(stamp_ns)
+        return (int(stamp_ns) - self.epoch_ns) * 1e-9
+
+    def control(self, stamp: int, k: int, state: np.ndarray, xi: np.ndarray) -> None:
+        self.last_answered = k
+        time = self.seconds(stamp)
         if self.scenario is None:
-            decision = self.supervisor.stop("no reference path received yet")
+            decision = self.supervisor.stop(time, "no reference path received yet")
         else:
             start = wallclock.perf_counter()
-            decision = self.supervisor.command(stamp * 1e-9, state, xi)
+            decision = self.supervisor.command(time, state, xi)
             elapsed = (wallclock.perf_counter() - start) * 1e3
-            self.compute_ms.append(elapsed)
+            self.compute.add(elapsed)
             if elapsed > 1e3 / self.values["control_rate"]:
                 self.deadline_misses += 1
+                self.events.add("deadline misses")
         self.publish_command(stamp, decision.command)
         if decision.mode == NOMINAL:
             self.publish_visuals(stamp)
-        if decision.mode != self.mode or decision.reason:
+        if decision.mode != self.mode or decision.reason != self.mode_reason:
             self.mode = decision.mode
             self.mode_reason = decision.reason
             self.report()
@@ -313,42 +386,84 @@ class ControllerNode(Node):
             rollouts = np.asarray(rollouts)[:shown, :, :2]
             self.pub_rollouts.publish(rollout_markers(rollouts, stamp, self.values["frame_id"]))
 
+    def stale_reason(self, now: float) -> str | None:
+        """Why the inputs are stale (None: a complete input set arrived within ``stale_timeout``)."""
+        v = self.values
+        since = now - (self.last_input if self.last_input is not None else self.started)
+        if not self.last_seen and now - self.started < v["startup_grace"]:
+            return None  # nothing has arrived yet: start-up (any input ends the grace)
+        if since <= v["stale_timeout"]:
+            return None
+        limit = f"{v['stale_timeout']:g} s"
+        missing = []
+        for topic in (topics.ESTIMATE, topics.EXTRINSIC):
+            seen = self.last_seen.get(topic)
+            if seen is None:
+                missing.append(f"no {topic} received yet")
+            elif now - seen > v["stale_timeout"]:
+                missing.append(f"no {topic} for over {limit}")
+        if not missing:
+            missing.append(f"no complete input set (estimate and xi of one stamp) for over {limit}")
+        return "; ".join(missing)
+
     def watchdog(self) -> None:
         now = wallclock.monotonic()
-        since = now - (self.last_input if self.last_input is not None else self.started)
-        in_grace = self.last_input is None and now - self.started < self.values["startup_grace"]
-        if since > self.values["stale_timeout"] and not in_grace:
-            stamp = self.now_ns()
-            if stamp > self.last_command_stamp:
-                reason = (
-                    f"no estimate for {since:.2f} s"
-                    if self.last_input is not None
-                    else "no estimate received yet"
+        v = self.values
+        # the certificate heartbeat: a monitor that stops republishing is a certificate nobody checks
+        sup = self.supervisor
+        if self.certificate_seen is not None and not sup.certificate_reason.startswith("no "):
+            silent = now - self.certificate_seen
+            if silent > v["certificate_timeout"]:
+                sup.certificate_ok = False
+                sup.certificate_reason = (
+                    f"no {topics.CERTIFICATE_STATUS} for {silent:.1f} s (monitor dead or unreachable)"
                 )
-                decision = self.supervisor.stop(reason)
-                self.publish_command(stamp, decision.command)
-                if self.mode != STOP:
-                    self.mode, self.mode_reason = STOP, reason
-                    self.report()
-        self.diag.update(**self.stats())
+                self.report()
+        reason = self.stale_reason(now)
+        if reason is None:
+            return
+        stamp = self.now_ns()
+        if stamp > self.last_command_stamp:
+            time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
+            decision = self.supervisor.stop(time, reason)
+            self.publish_command(stamp, decision.command)
+            if self.mode != STOP or self.mode_reason != reason:
+                self.mode, self.mode_reason = STOP, reason
+                self.report()
+
+    def on_callback_error(self, exc: BaseException) -> None:
+        """A callback raised (caught by the runtime): command a stop now, count it as degradation."""
+        self.events.add("callback errors")
+        stamp = max(self.now_ns(), self.last_command_stamp + 1)
+        time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
+        decision = self.supervisor.stop(time, f"callback raised {type(exc).__name__}")
+        self.publish_command(stamp, decision.command)
+        self.mode, self.mode_reason = STOP, decision.reason
+        self.report()
 
     # -- diagnostics ---------------------------------------------------------------------------------
     def stats(self) -> dict:
-        ms = np.asarray(self.compute_ms)
         out = {
-            "calls": len(ms),
+            "calls": self.compute.count,
             "deadline_misses": self.deadline_misses,
+            "skipped_steps": self.skipped_steps,
+            "stale_drops": self.gate.drops.get("stale", 0),
             **{f"steps_{k}": n for k, n in self.supervisor.counts.items()},
+            **self.compute.summary(),
         }
-        if len(ms):
-            out.update(
-                compute_ms_median=float(np.median(ms)),
-                compute_ms_p95=float(np.percentile(ms, 95)),
-                compute_ms_max=float(ms.max()),
-            )
+        speed = self.supervisor.speed.value
+        if speed is not None:
+            out["speed_estimate"] = round(speed, 3)
         return out
 
-    def report(self) -> None:
+    def refresh(self) -> None:
+        """Periodic: counters, and the level when degradation starts or ends."""
+        self.diag.update(**self.stats())
+        level, _ = self.level()
+        if level != self.diag.level:
+            self.report()
+
+    def level(self) -> tuple[str, list[str]]:
         sup = self.supervisor
         mode = self.mode or "waiting"
         level, parts = "OK", []
@@ -363,8 +478,20 @@ class ControllerNode(Node):
         if not sup.certificate_ok and mode != "safe":
             level = "ERROR" if level == "ERROR" else "WARN"
             parts.append(f"will use safe mode: {sup.certificate_reason}")
+        recent = self.events.recent(wallclock.monotonic())
+        if recent:
+            level = "ERROR" if level == "ERROR" else "WARN"
+            parts.append(
+                f"degraded (last {self.values['degraded_window']:g} s): "
+                + ", ".join(f"{n} {what}" for what, n in recent.items())
+            )
         if not parts:
             parts = ["waiting for inputs" if mode == "waiting" else f"{self.values['algorithm']} running"]
+        return level, parts
+
+    def report(self) -> None:
+        sup = self.supervisor
+        level, parts = self.level()
         extra = {}
         if sup.nominal is not None and getattr(sup.nominal, "model_hash", ""):
             extra["model_hash"] = sup.nominal.model_hash[:16]
@@ -372,7 +499,7 @@ class ControllerNode(Node):
         self.diag.report(
             level,
             "; ".join(parts),
-            mode=mode,
+            mode=self.mode or "waiting",
             algorithm=self.values["algorithm"],
             reference=self.scenario is not None,
             certificate_ok=sup.certificate_ok,

@@ -4,6 +4,14 @@
 RMSE, estimator error, compute time per control step, the monitor's final status) and is what the demo
 prints. The node parameters of the run are stored in the bag (``custom_data``), so a bag is
 self-describing and ``cert-mppi replay`` can restart the estimator and controller exactly as they ran.
+
+Faults (``DemoConfig.faults``, ``cert-mppi demo --fault``, see :mod:`cert_mppi_ros.nodes.faults`) are
+injected at a simulated time: a signal to a node process (KILL, TERM, STOP = stall) or a plant output
+muted; after the run each fault is checked against its documented safe state and reaction time, from
+the bag. The verdict (:func:`verdict`): ``ok`` (exit 0), ``degraded`` (exit 3: the run finished but
+something degraded the control: stale inputs, skipped steps, safe/stop mode, deadline misses or late
+plant ticks in real time, the plant braking on its own, callback errors, a monitor not OK, an
+incomplete bag), ``failed`` (exit 1: the episode did not finish, a node died, or a fault check failed).
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from ..core.errors import ConfigError
 from ..core.files import config_dirs
 from ..data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
 from . import topics
+from .faults import Fault, check_faults, plant_mutes
 from .launch import NODE_MODULES, Launch, domain_id_for, load_params
 
 START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "plant")
@@ -48,6 +57,7 @@ class DemoConfig:
     timeout: float = 170.0
     domain_id: int | None = None
     plot: bool = True
+    faults: tuple[Fault, ...] = ()
 
     def __post_init__(self) -> None:
         if self.benchmark not in ("bicycle", "duffing"):
@@ -61,6 +71,27 @@ class DemoConfig:
             raise ConfigError(
                 f"overrides for unknown nodes {sorted(unknown)}; nodes are {sorted(NODE_MODULES)}"
             )
+        for node, values in self.overrides.items():
+            check_parameter_names(node, values, "--set")
+
+
+def node_specs(node: str) -> tuple:
+    """The declared parameters (ParamSpec) of ``node`` (imports its module)."""
+    import importlib
+
+    return tuple(importlib.import_module(NODE_MODULES[node]).SPECS)
+
+
+def check_parameter_names(node: str, values: dict[str, Any], where: str) -> None:
+    """Refuse parameter names ``node`` does not declare (ROS would ignore them silently)."""
+    import difflib
+
+    declared = [spec.name for spec in node_specs(node)] + ["use_sim_time", "params_file"]
+    for name in values:
+        if name not in declared:
+            close = difflib.get_close_matches(name, declared, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"{where}: {node} has no parameter {name!r}{hint}")
 
 
 def find_config_dir(given: Path | None = None) -> Path | None:
@@ -84,6 +115,8 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
             else []
         )
         params[node] = load_params(files, node)
+        for file in files:
+            check_parameter_names(node, params[node], str(file))
     for node in ("plant", "estimator", "controller", "certificate_monitor"):
         params[node]["benchmark"] = config.benchmark
     for node in ("estimator", "controller", "certificate_monitor"):
@@ -113,6 +146,9 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     ]
     params["plant"].setdefault("start_delay", 1.5)
     params["recorder"]["output"] = str(config.bag)
+    mutes = plant_mutes(config.faults)
+    if mutes:
+        params["plant"]["mute"] = list(params["plant"].get("mute") or []) + mutes
     return params
 
 
@@ -134,8 +170,10 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     finished = False
     failure = ""
     codes: dict[str, int] = {}
+    injected: list[dict[str, Any]] = []
     with Launch(domain, logs) as launch, Probe(domain, name="demo_driver") as probe:
         diags = probe.subscribe(topics.DIAGNOSTICS)
+        clock = probe.subscribe(topics.CLOCK) if config.faults else []
         for node in START_ORDER:
             if node == "plant":
                 # nothing may be published before the recorder has matched the other nodes' publishers
@@ -146,23 +184,53 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             if node == "recorder":  # the recorder must be up before anything it records is published
                 probe.spin_until(lambda: _recording(diags), 30, launch.check_alive)
         deadline = start + config.timeout
+        signals = [f for f in config.faults if f.signal]
+        faulted: set[str] = set()
+
+        def check() -> None:
+            # inject the faults that are due (simulated time from /clock); a faulted node may exit
+            now = _clock_seconds(clock)
+            for fault in signals:
+                if (
+                    fault.label not in {i["fault"] for i in injected}
+                    and now is not None
+                    and now >= fault.time
+                ):
+                    injected.append(fault.inject(launch, probe, now))
+                    faulted.add(fault.node)
+            for name, proc in launch.nodes.items():
+                if name not in faulted and not proc.alive():
+                    launch.check_alive()
+
+        def episode_over() -> bool:
+            if _plant_finished(diags):
+                return True
+            # the plant itself was faulted: nothing finishes the episode, settle 5 s after the fault
+            return any(i["node"] == "plant" and wallclock.monotonic() > i["wall"] + 5.0 for i in injected)
+
         try:
-            finished = probe.spin_until(
-                lambda: _plant_finished(diags), max(1.0, deadline - wallclock.monotonic()), launch.check_alive
-            )
+            finished = probe.spin_until(episode_over, max(1.0, deadline - wallclock.monotonic()), check)
             if not finished:
                 failure = f"the episode did not finish within {config.timeout:.0f} s"
             probe.spin(1.0)  # the last command and diagnostics reach the recorder
         except ConfigError as exc:
             failure = str(exc)
+        for fault in signals:  # a stalled node must run again to shut down cleanly
+            if fault.node in launch.nodes:
+                launch.nodes[fault.node].signal(__import__("signal").SIGCONT)
         codes = launch.stop_all()
-    bad = {name: code for name, code in codes.items() if code != 0}
+    faulted_nodes = {i["node"] for i in injected}
+    bad = {name: code for name, code in codes.items() if code != 0 and name not in faulted_nodes}
     if bad and not failure:
         failure = f"nodes exited with non-zero codes: {bad} (logs in {logs})"
     summary = summarize_bag(bag)
     summary["wall_s"] = wallclock.monotonic() - start
-    summary["ok"] = bool(finished and not failure)
     summary["failure"] = failure
+    if config.faults:
+        summary["faults"] = check_faults(bag, config.faults, injected, params)
+    summary["degraded"] = degradation(summary)
+    summary["verdict"] = verdict(summary)
+    summary["ok"] = summary["verdict"] != "failed"
     summary["logs"] = str(logs)
     if config.plot and summary.get("arrays"):
         from ..viz.episode import plot_episode
@@ -173,6 +241,57 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     (bag.parent / f"{bag.name}.summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     summary["arrays"] = arrays
     return summary
+
+
+def _clock_seconds(clock: list) -> float | None:
+    if not clock:
+        return None
+    stamp = clock[-1][1].clock
+    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
+
+
+EXIT_CODES = {"ok": 0, "failed": 1, "degraded": 3}
+
+
+def degradation(summary: dict[str, Any]) -> list[str]:
+    """What degraded a finished run (empty: clean), from the summary of its bag."""
+    out = []
+    if summary.get("complete") is False:
+        out.append("the bag is incomplete")
+    c = summary.get("controller", {})
+    realtime = summary.get("mode") == "realtime" or "plant" in summary
+    for key, what in (
+        ("steps_safe", "control steps in safe mode"),
+        ("steps_stop", "stop commands"),
+        ("stale_drops", "estimates dropped as stale"),
+        ("skipped_steps", "control steps skipped"),
+        ("incomplete_steps", "incomplete input sets"),
+    ):
+        if int(float(c.get(key, 0) or 0)) > 0:
+            out.append(f"{int(float(c[key]))} {what}")
+    if realtime and int(float(c.get("deadline_misses", 0) or 0)) > 0:
+        out.append(f"{int(float(c['deadline_misses']))} controller deadline misses")
+    p = summary.get("plant", {})
+    if int(float(p.get("deadline_misses", 0) or 0)) > 0:
+        out.append(f"{int(float(p['deadline_misses']))} late plant ticks")
+    if int(float(summary.get("plant_own_stop_steps", 0) or 0)) > 0:
+        out.append(f"the plant braked on its own for {summary['plant_own_stop_steps']} steps")
+    for node, errors in summary.get("callback_errors", {}).items():
+        if errors:
+            out.append(f"{node}: {errors} callback errors")
+    m = summary.get("monitor")
+    if m and m["level"] != "OK":
+        out.append(f"certificate monitor ended {m['level']}: {m['message']}")
+    return out
+
+
+def verdict(summary: dict[str, Any]) -> str:
+    """``failed`` (a failure, or a fault not handled as documented), ``degraded`` or ``ok``."""
+    if summary.get("failure") or any(not f["ok"] for f in summary.get("faults", [])):
+        return "failed"
+    if summary.get("faults"):
+        return "ok"  # a fault run is degraded by design; its verdict is the fault checks
+    return "degraded" if summary.get("degraded") else "ok"
 
 
 def _statuses(diags: list, name: str) -> list:
@@ -271,8 +390,16 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
             err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
         out["estimate_rmse"] = np.sqrt(np.mean(err**2, axis=0)).tolist()
         arrays.update(estimate_times=times[common], estimate_error=err)
-    diags = _messages(bag, topics.DIAGNOSTICS)
-    controller = _last_values(_statuses([(0, a) for a in diags], "controller"))
+    timed = [(m.log_time, deserialize(m.data, m.msgtype)) for m in read_bag(bag, [topics.DIAGNOSTICS])]
+    diags = [a for _, a in timed]
+    # the controller as the episode ended: its inputs go stale once the plant has finished, and the
+    # stop that follows (stale_timeout later) is the end of the run, not a fault in it
+    finish = next(
+        (t for t, a in timed for s in a.status if s.name == "cert_mppi_ros/plant" and s.message == "finished"),
+        None,
+    )
+    during = [(t, a) for t, a in timed if finish is None or t <= finish + 200_000_000]
+    controller = _last_values(_statuses(during, "controller"))
     plant_diag = _last_values(_statuses([(0, a) for a in diags], "plant"))
     out["controller"] = {
         k: controller[k]
@@ -287,12 +414,25 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
             "steps_nominal",
             "steps_safe",
             "steps_stop",
+            "stale_drops",
+            "skipped_steps",
+            "incomplete_steps",
         )
         if k in controller
     }
+    out["mode"] = params.get("plant", {}).get("mode", "lockstep")
     if "deadline_misses" in plant_diag:
         keys = ("deadline_misses", "ticks", "max_interval_ms", "realtime_factor")
         out["plant"] = {k: plant_diag[k] for k in keys if k in plant_diag}
+    if "own_stop_steps" in plant_diag:
+        out["plant_own_stop_steps"] = int(plant_diag["own_stop_steps"])
+    runtime = {}
+    for array in diags:
+        for status in array.status:
+            if status.name.endswith(": runtime"):
+                values = {kv.key: kv.value for kv in status.values}
+                runtime[status.name.split(":")[0]] = int(values.get("callback_errors", 0))
+    out["callback_errors"] = runtime
     statuses = _messages(bag, topics.CERTIFICATE_STATUS)
     if statuses:
         last = statuses[-1]
@@ -328,7 +468,8 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"controller ({c.get('algorithm')}): compute per control step median {float(c['compute_ms_median']):.2f} ms, "
             f"p95 {float(c['compute_ms_p95']):.2f} ms, max {float(c['compute_ms_max']):.2f} ms over {c.get('calls')} "
             f"steps; modes nominal/safe/stop {c.get('steps_nominal')}/{c.get('steps_safe')}/{c.get('steps_stop')}; "
-            f"deadline misses {c.get('deadline_misses')}"
+            f"stale estimates dropped {c.get('stale_drops', 0)}, control steps skipped {c.get('skipped_steps', 0)}"
+            + (f"; deadline misses {c.get('deadline_misses')}" if summary.get("mode") == "realtime" else "")
         )
     if "plant" in summary:
         p = summary["plant"]
@@ -342,6 +483,14 @@ def format_summary(summary: dict[str, Any]) -> str:
         gamma = m["values"].get("gamma")
         lines.append(
             f"certificate monitor: {m['level']}: {m['message']}" + (f" (gamma {gamma})" if gamma else "")
+        )
+    for f in summary.get("faults", []):
+        lines.append(f"fault {f['fault']}: {'OK' if f['ok'] else 'FAILED'}: {f['message']}")
+    if "verdict" in summary:
+        bad = summary.get("degraded") or []
+        lines.append(
+            f"verdict: {summary['verdict']} (exit {EXIT_CODES[summary['verdict']]})"
+            + (": degraded by " + "; ".join(bad) if bad else "")
         )
     if "wall_s" in summary:
         lines.append(f"wall time {summary['wall_s']:.1f} s")

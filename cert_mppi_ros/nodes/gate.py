@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from functools import lru_cache
+from fractions import Fraction
 
 import numpy as np
 
@@ -115,30 +115,51 @@ class StampSync:
         self.pending.clear()
 
 
-def call_steps(steps: int, dt: float, control_rate: float) -> frozenset[int]:
-    """Plant steps at which the controller is called: the first step at or after each multiple of
-    ``1 / control_rate`` seconds (20 Hz on 50 Hz: 0, 3, 5, 8, 10, ...), exactly as
-    :func:`cert_mppi_ros.core.simulate.run_closed_loop` calls it."""
+def _steps_per_call(dt: float, control_rate: float) -> Fraction:
+    """Plant steps per controller call, ``plant_rate / control_rate`` as an exact fraction (>= 1)."""
     plant_rate = 1.0 / dt
-    if not (np.isfinite(control_rate) and 0 < control_rate <= plant_rate):
+    if not (np.isfinite(control_rate) and 0 < control_rate <= plant_rate * (1 + 1e-12)):
         raise ConfigError(f"control_rate={control_rate!r} Hz must be in (0, {plant_rate:g}] (the plant rate)")
-    duration = steps * dt
-    return frozenset(
-        np.unique(np.ceil(np.arange(0.0, duration, 1.0 / control_rate) * plant_rate - 1e-9))
-        .astype(int)
-        .tolist()
-    )
+    ratio = (Fraction(plant_rate) / Fraction(control_rate)).limit_denominator(1_000_000)
+    return max(ratio, Fraction(1))
+
+
+def call_steps(steps: int, dt: float, control_rate: float) -> frozenset[int]:
+    """Plant steps below ``steps`` at which the controller is called: the first step at or after each
+    multiple of ``1 / control_rate`` seconds (20 Hz on 50 Hz: 0, 3, 5, 8, 10, ...), exactly as
+    :func:`cert_mppi_ros.core.simulate.run_closed_loop` calls it (memory grows with ``steps``: for an
+    episode's plant; a node tests single stamps with :func:`is_call_step`)."""
+    ratio = _steps_per_call(dt, control_rate)
+    return frozenset(k for k in range(int(steps)) if _is_call(k, ratio))
+
+
+def _is_call(k: int, ratio: Fraction) -> bool:
+    # k is a call step iff some j has ceil(j r) == k, i.e. an integer j in ((k-1)/r, k/r]
+    p, q = ratio.numerator, ratio.denominator
+    return (k * q) // p > ((k - 1) * q) // p
+
+
+def step_index(stamp_ns: int, dt: float) -> int:
+    """The plant step nearest to ``stamp_ns`` (integer arithmetic: exact for any stamp magnitude)."""
+    dt_ns = int(round(dt * 1e9))
+    return (int(stamp_ns) + dt_ns // 2) // dt_ns
+
+
+def is_call_step(k: int, dt: float, control_rate: float) -> bool:
+    """Whether plant step ``k`` is a controller call step (O(1) time and memory for any ``k``)."""
+    return _is_call(int(k), _steps_per_call(dt, control_rate))
+
+
+def calls_between(first: int, last: int, dt: float, control_rate: float) -> int:
+    """Number of controller call steps k with ``first < k < last`` (O(1); 0 when ``last <= first + 1``)."""
+    if last <= first + 1:
+        return 0
+    ratio = _steps_per_call(dt, control_rate)
+    p, q = ratio.numerator, ratio.denominator
+    # call steps k <= n number floor(n q / p) + 1 for n >= 0 (j = 0 .. floor(n / r))
+    return max(0, ((last - 1) * q) // p - (first * q) // p)
 
 
 def is_call_stamp(stamp_ns: int, dt: float, control_rate: float) -> bool:
     """Whether the plant step stamped ``stamp_ns`` (a multiple of ``dt``) is a controller call step."""
-    k = int(round(stamp_ns * 1e-9 / dt))
-    size = 1024
-    while size <= k:
-        size *= 2
-    return k in _grid(size, float(dt), float(control_rate))
-
-
-@lru_cache(maxsize=16)
-def _grid(steps: int, dt: float, control_rate: float) -> frozenset[int]:
-    return call_steps(steps, dt, control_rate)
+    return is_call_step(step_index(stamp_ns, dt), dt, control_rate)

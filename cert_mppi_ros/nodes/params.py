@@ -147,3 +147,65 @@ def declare(
 
     node.add_on_set_parameters_callback(_on_set)
     return values
+
+
+# parameters every rclpy node understands without declaring them here
+_ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+_ROS_PREFIXES = ("qos_overrides.",)
+
+
+def unknown_parameters(node: Any, specs: Sequence[ParamSpec]) -> list[str]:
+    """Warnings for parameters given to ``node`` (``-p``, params files) that it does not declare.
+
+    ROS ignores such a value silently, so a typo (``sampels``) would run with the default; each warning
+    names the parameter and the closest declared name.
+    """
+    import difflib
+
+    declared = [spec.name for spec in specs]
+    given = getattr(node, "_parameter_overrides", None) or {}
+    out = []
+    for name in sorted(given):
+        if name in declared or name in _ROS_PARAMETERS or name.startswith(_ROS_PREFIXES):
+            continue
+        close = difflib.get_close_matches(name, declared, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        out.append(f"unknown parameter {name!r} ignored{hint}")
+    return out
+
+
+def params_file_warnings(files: Sequence[str], node_name: str, namespace: str = "/") -> list[str]:
+    """Warnings for params files that hold no section for this node (e.g. a misspelt ``controler:``).
+
+    A section applies when its key is the node's name or fully qualified name, or a wildcard pattern
+    (``/**``, ``/**/controller``, ``*``) that matches it.
+    """
+    import difflib
+    import fnmatch
+
+    import yaml
+
+    fqn = (namespace.rstrip("/") + "/" + node_name) if namespace else "/" + node_name
+    out = []
+    for file in files:
+        try:
+            with open(file, encoding="utf8") as handle:
+                data = yaml.safe_load(handle)
+        except (OSError, yaml.YAMLError):
+            continue  # reported (and fatal) before rclpy starts
+        if not isinstance(data, dict):
+            out.append(f"params file {file!r} is not a mapping of node names to ros__parameters")
+            continue
+        keys = [str(k) for k in data]
+
+        def applies(key: str) -> bool:
+            pattern = key if key.startswith("/") else "/" + key
+            return key in (node_name, fqn) or fnmatch.fnmatchcase(fqn, pattern.replace("**", "*"))
+
+        if not any(applies(k) for k in keys):
+            close = difflib.get_close_matches(node_name, keys, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            out.append(
+                f"params file {file!r} has no section for node {fqn!r}: sections {keys}{hint}; its values are ignored"
+            )
+    return out

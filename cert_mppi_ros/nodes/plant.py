@@ -14,6 +14,13 @@ periods after the previous one counts as a deadline miss, and the real-time fact
 is reported, both
 deadline misses on ``/diagnostics``). The simulation is the same RK4 step of the same plant class as
 every offline experiment.
+
+Like a vehicle's base, the plant stops on its own when commands stop arriving: in real time when the
+newest command is older than ``command_timeout`` (simulated seconds), in lockstep when the command of a
+call step has not come for ``lockstep_timeout`` wall seconds, it applies
+:class:`~cert_mppi_ros.control.stop.BrakeToHold` on its true speed (brake at up to ``brake_accel`` to
+zero speed and hold; never reverse) and reports WARN until commands return. ``mute`` silences chosen
+output topics from a simulated time on (fault injection: ``'/plant/extrinsic@8'``).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
+from ..control.stop import BrakeToHold
 from ..core.dynamics import rk4_step
 from ..core.errors import CertMppiError, ConfigError
 from ..core.paths import load_waypoints_csv
@@ -103,7 +111,25 @@ SPECS = (
     ParamSpec(
         "lockstep_warn_after", 2.0, "lockstep: WARN when a command is awaited longer [s wall]", low=0.01
     ),
-    ParamSpec("command_timeout", 0.25, "realtime: WARN when the newest command is older [s sim]", low=0.0),
+    ParamSpec(
+        "command_timeout",
+        0.25,
+        "realtime: brake to a stop when the newest command is older than this [s sim]",
+        low=0.0,
+    ),
+    ParamSpec(
+        "lockstep_timeout",
+        5.0,
+        "lockstep: brake to a stop when a call step's command has not come for this long [s wall]",
+        low=0.01,
+    ),
+    ParamSpec("brake_accel", -2.0, "own stop: strongest braking [m/s^2]", low=-4.0, high=-0.1),
+    ParamSpec(
+        "mute",
+        [],
+        "fault injection: stop publishing 'topic@t' from simulated time t [s] on",
+        array_of="string",
+    ),
 )
 
 
@@ -221,6 +247,16 @@ class PlantNode(Node):
         self.rt_start: float | None = None
         self.last_tick: float | None = None
         self.finished_logged = False
+        self.mute = [_parse_mute(item) for item in v["mute"]]
+        bicycle = benchmark == "bicycle"
+        self.stopper = BrakeToHold(
+            self.sim.plant.control_dim,
+            1 if bicycle else None,
+            brake_accel=v["brake_accel"],
+            hold_time=2.0 * self.sim.dt,
+        )
+        self.speed_state = 3 if bicycle else None
+        self.own_stops = 0  # steps the plant braked on its own (no command)
 
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, qos.CLOCK)
         self.pub_true = self.create_publisher(Odometry, topics.ODOM_TRUE, qos.STREAM)
@@ -272,6 +308,7 @@ class PlantNode(Node):
         self.publish_step()
         if self.lockstep:
             self.advance()
+            wall_timer(self, 0.05, self.poll_lockstep)
         else:
             self.rt_start = wallclock.monotonic()
             self.rt_timer = wall_timer(self, self.sim.dt, self.realtime_tick)
@@ -280,21 +317,27 @@ class PlantNode(Node):
     def publish_step(self) -> None:
         v, sim = self.values, self.sim
         stamp = seconds_to_ns(sim.time)
+        muted = {topic for topic, start in self.mute if sim.time >= start - 1e-9}
         clock = Clock()
         clock.clock = ns_to_stamp(stamp)
-        self.pub_clock.publish(clock)
+        if topics.CLOCK not in muted:
+            self.pub_clock.publish(clock)
         bench = v["benchmark"]
-        self.pub_true.publish(
-            odometry_from_state(sim.state, stamp, bench, v["frame_id"], v["child_frame_id"])
-        )
-        self.pub_measured.publish(
-            odometry_from_state(
-                sim.measure(), stamp, bench, v["frame_id"], v["child_frame_id"], self.noise_cov
+        if topics.ODOM_TRUE not in muted:
+            self.pub_true.publish(
+                odometry_from_state(sim.state, stamp, bench, v["frame_id"], v["child_frame_id"])
             )
-        )
-
-        self.pub_extrinsic.publish(vector_from_array(sim.extrinsic, stamp, "extrinsic"))
-        self.pub_applied.publish(vector_from_array(sim.applied, stamp, v["command_frame_id"]))
+        measured = sim.measure()  # drawn even when muted: the noise sequence does not depend on faults
+        if topics.ODOM_MEASURED not in muted:
+            self.pub_measured.publish(
+                odometry_from_state(
+                    measured, stamp, bench, v["frame_id"], v["child_frame_id"], self.noise_cov
+                )
+            )
+        if topics.EXTRINSIC not in muted:
+            self.pub_extrinsic.publish(vector_from_array(sim.extrinsic, stamp, "extrinsic"))
+        if topics.CONTROL_APPLIED not in muted:
+            self.pub_applied.publish(vector_from_array(sim.applied, stamp, v["command_frame_id"]))
         self.diag.update(time=f"{sim.time:.2f}", step=sim.k)
         if sim.k >= sim.steps:
             self.finish()
@@ -354,16 +397,37 @@ class PlantNode(Node):
         while self.started and not self.done_stepping():
             if sim.k in self.calls:
                 stamp = seconds_to_ns(sim.time)
-                if stamp not in self.commands:
+                if stamp in self.commands:
+                    self.held = self.commands.pop(stamp)
+                    self.waiting_since = None
+                    for s in [s for s in self.commands if s < stamp]:
+                        del self.commands[s]
+                    if self.own_stopping:
+                        self.own_stopping = False
+                        self.diag.report("OK", "running")
+                else:
+                    now = wallclock.monotonic()
                     if self.waiting_since is None:
-                        self.waiting_since = wallclock.monotonic()
-                    return
-                self.held = self.commands.pop(stamp)
-                self.waiting_since = None
-                for s in [s for s in self.commands if s < stamp]:
-                    del self.commands[s]
+                        self.waiting_since = now
+                    # once braking on its own, the plant waits one control period per call step (about
+                    # real time), so a controller that comes back takes over again
+                    limit = 0.05 if self.own_stopping else self.values["lockstep_timeout"]
+                    if now - self.waiting_since < limit:
+                        return
+                    self.waiting_since = None
+                    self.start_own_stop(
+                        f"no command for t={sim.time:.2f} s within lockstep_timeout "
+                        f"{self.values['lockstep_timeout']:g} s"
+                    )
+            if self.own_stopping:
+                self.held = self.own_stop_command()
             sim.step(self.held)
             self.publish_step()
+
+    def poll_lockstep(self) -> None:
+        """Lockstep: re-check a call step whose command is late (the own stop after lockstep_timeout)."""
+        if self.waiting_since is not None:
+            self.advance()
 
     def realtime_tick(self) -> None:
         sim = self.sim
@@ -376,17 +440,35 @@ class PlantNode(Node):
         self.max_interval = max(self.max_interval, interval)
         if interval > 1.5 * sim.dt:
             self.deadline_misses += 1
-        if self.latest is not None:
-            stamp, command = self.latest
-            age = sim.time - stamp / 1e9
-            if age > self.values["command_timeout"]:
-                self.diag.report("WARN", f"newest command is {age:.3f} s old; holding it")
-            elif self.diag.level == "WARN":
+        stamp, command = self.latest if self.latest is not None else (0, self.held)
+        age = sim.time - stamp / 1e9
+        if age > self.values["command_timeout"]:
+            self.start_own_stop(
+                f"newest command is older than command_timeout {self.values['command_timeout']:g} s"
+            )
+            self.held = self.own_stop_command()
+        else:
+            if self.own_stopping:
+                self.own_stopping = False
                 self.diag.report("OK", "running")
             self.held = command
         sim.step(self.held)
         self.publish_step()
         self.diag.update(**self.realtime_stats())
+
+    own_stopping = False
+
+    def start_own_stop(self, reason: str) -> None:
+        """Commands stopped arriving: brake to zero speed and hold, on the plant's own true speed."""
+        if not self.own_stopping:
+            self.own_stopping = True
+            self.diag.report("WARN", f"braking to a stop on its own: {reason}")
+
+    def own_stop_command(self) -> np.ndarray:
+        self.own_stops += 1
+        self.diag.update(own_stop_steps=self.own_stops)
+        speed = None if self.speed_state is None else float(self.sim.state[self.speed_state])
+        return self.stopper.command(speed)
 
     def realtime_stats(self) -> dict:
         """Deadline misses (ticks > 1.5 periods after the previous), the longest tick interval and the
@@ -408,6 +490,17 @@ class PlantNode(Node):
                 )
         elif self.diag.level == "WARN" and self.diag.message.startswith("lockstep"):
             self.diag.report("OK", "running")
+
+
+def _parse_mute(item: str) -> tuple[str, float]:
+    topic, _, start = item.rpartition("@")
+    try:
+        t = float(start)
+    except ValueError:
+        raise ConfigError(f"mute entry {item!r} must look like '/topic@seconds'") from None
+    if not topic.startswith("/") or not np.isfinite(t) or t < 0:
+        raise ConfigError(f"mute entry {item!r} must look like '/topic@seconds' (seconds >= 0)")
+    return topic, t
 
 
 def _parse_wait(item: str) -> tuple[str, int]:

@@ -4,19 +4,27 @@
 table without starting ROS; otherwise rclpy is initialized with the command line (so ``--ros-args -p``
 and ``--params-file`` work), the node spins on a single-threaded executor, and SIGINT/SIGTERM end the
 spin loop so the node's ``close()`` runs (the recorder finalizes its bag there) before ``rclpy.shutdown()``
-(rclpy 7.1 / Jazzy: try/finally, not ``with rclpy.init()``). Exit status 0, or 2 with the message for an
-invalid configuration.
+(rclpy 7.1 / Jazzy: try/finally, not ``with rclpy.init()``). Exit status 0, or 2 with a one-line message
+for an invalid configuration (a parameter out of range, a params file that is missing or not YAML).
+
+A node never dies on a callback: an exception raised in any callback (a subscription, a timer) is caught
+here, counted, logged on ``/rosout`` and reported as ERROR on ``/diagnostics`` (status
+``<node>: runtime``), and the node's ``on_callback_error(exc)`` hook runs (the controller publishes its
+stop command there); the node spins on. The same status warns about parameters the node does not declare
+(a typo such as ``sampels`` is ignored by ROS) and about params files with no section for this node.
 """
 
 from __future__ import annotations
 
 import signal
 import sys
+import time as wallclock
+import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from ..core.errors import CertMppiError
-from .params import ParamSpec, help_text
+from .params import ParamSpec, help_text, params_file_warnings, unknown_parameters
 
 
 def wants_help(argv: Sequence[str]) -> bool:
@@ -48,16 +56,29 @@ def run_node(
         del frame
         stopping["signal"] = signum
 
-    rclpy.init(args=[prog, *argv], signal_handler_options=SignalHandlerOptions.NO)
+    for problem in params_file_problems(argv):
+        print(f"{prog}: error: {problem}", file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=[prog, *argv], signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # rcl refuses the command line (e.g. a malformed --ros-args)
+        print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     node = None
     status = 0
     try:
         node = factory()
+        health = RuntimeHealth(node, specs, argv)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while stopping["signal"] is None and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
+            try:
+                executor.spin_once(timeout_sec=0.05)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                raise
+            except Exception as exc:  # a callback raised: report, count, keep the node alive
+                health.callback_failed(exc)
             if getattr(node, "done", False):
                 break
     except CertMppiError as exc:
@@ -79,6 +100,95 @@ def run_node(
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return status
+
+
+def params_file_problems(argv: Sequence[str]) -> list[str]:
+    """One line per ``--params-file`` argument that is missing or not valid YAML (rcl would abort)."""
+    import yaml
+
+    problems = []
+    for file in _params_files(argv):
+        try:
+            with open(file, encoding="utf8") as handle:
+                yaml.safe_load(handle)
+        except OSError as exc:
+            problems.append(f"params file {file!r}: {exc.strerror or exc}")
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+            problems.append(f"params file {file!r} is not valid YAML{where}: {getattr(exc, 'problem', exc)}")
+    return problems
+
+
+def _params_files(argv: Sequence[str]) -> list[str]:
+    args = list(argv)
+    return [args[i + 1] for i, a in enumerate(args[:-1]) if a == "--params-file"]
+
+
+class RuntimeHealth:
+    """The ``<node>: runtime`` status on ``/diagnostics``: callback errors and ignored parameters.
+
+    Republished every second (volatile topic: late subscribers see it too); ERROR for a callback error in
+    the last 10 s, WARN while unknown parameters are set, else OK.
+    """
+
+    def __init__(self, node: Any, specs: Sequence[ParamSpec], argv: Sequence[str]) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from . import qos, topics
+
+        self.node = node
+        self.errors = 0
+        self.last_error = ""
+        self.last_error_wall = -1e9
+        self.warnings = unknown_parameters(node, specs)
+        self.warnings += params_file_warnings(_params_files(argv), node.get_name(), node.get_namespace())
+        for line in self.warnings:
+            node.get_logger().warning(line)
+        self.publisher = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
+        self._array = DiagnosticArray
+        wall_timer(node, 1.0, self.publish)
+        self.publish()
+
+    def callback_failed(self, exc: BaseException) -> None:
+        """Count and report ``exc`` raised by a callback; run the node's ``on_callback_error`` hook."""
+        self.errors += 1
+        self.last_error = f"{type(exc).__name__}: {str(exc)[:300]}"
+        self.last_error_wall = wallclock.monotonic()
+        where = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+        at = f" at {where[0].filename.rsplit('/', 1)[-1]}:{where[0].lineno}" if where else ""
+        self.node.get_logger().error(f"callback raised {self.last_error}{at} ({self.errors} so far)")
+        hook = getattr(self.node, "on_callback_error", None)
+        if hook is not None:
+            try:
+                hook(exc)
+            except Exception as again:  # the hook itself must not take the node down
+                self.node.get_logger().error(f"on_callback_error raised {type(again).__name__}: {again}")
+        self.publish()
+
+    def publish(self) -> None:
+        from .conversions import make_status
+
+        values: dict[str, object] = {"callback_errors": self.errors}
+        if self.last_error:
+            values["last_error"] = self.last_error
+        if wallclock.monotonic() - self.last_error_wall < 10.0:
+            level, message = "ERROR", f"callback raised {self.last_error} ({self.errors} in all)"
+        elif self.warnings:
+            level, message = "WARN", "; ".join(self.warnings)
+        else:
+            level, message = (
+                "OK",
+                "running" if not self.errors else f"{self.errors} callback errors (none recent)",
+            )
+        if self.warnings:
+            values["ignored"] = "; ".join(self.warnings)
+        array = self._array()
+        array.header.stamp = self.node.get_clock().now().to_msg()
+        array.status = [
+            make_status(f"{self.node.get_name()}: runtime", level, message, values, "cert_mppi_ros")
+        ]
+        self.publisher.publish(array)
 
 
 def wall_timer(node: Any, period: float, callback: Callable[[], None]) -> Any:

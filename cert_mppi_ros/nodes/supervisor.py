@@ -11,17 +11,22 @@ Modes (reported on ``/diagnostics`` as ``mode``):
     nominal controller could not be built (missing or corrupt model file), and for any step in which the
     nominal controller returns a non-finite command or raises.
 ``stop``
-    the safe command for stale inputs: no estimate for ``stale_timeout`` seconds (or none yet after the
-    start-up grace). Bicycle: steering 0, acceleration ``brake_accel`` (a gentle straight stop);
-    Duffing: u = 0. Published on a wall-clock watchdog, since stale inputs produce no step to answer.
+    the safe command for stale inputs: no complete input set (estimate and xi) for ``stale_timeout``
+    seconds (or none yet after the start-up grace), or a non-finite state. Bicycle: steering 0 and
+    :class:`~cert_mppi_ros.control.stop.BrakeToHold`: brake at up to ``brake_accel`` to zero speed and
+    hold it there, never reversing (the speed is the newest estimate dead-reckoned with the commanded
+    accelerations, :class:`~cert_mppi_ros.control.stop.SpeedTracker`; unknown speed: a = 0); Duffing:
+    u = 0. Published on a wall-clock watchdog, since stale inputs produce no step to answer.
 """
 
 from __future__ import annotations
 
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..control.stop import BrakeToHold, SpeedTracker
 from ..core.simulate import Controller
 
 NOMINAL, SAFE, STOP = "nominal", "safe", "stop"
@@ -41,11 +46,14 @@ class Supervisor:
     """Choose between the nominal controller, the safe controller and the stop command.
 
     ``nominal`` may be None (it failed to build: ``nominal_error`` says why). ``certificate_ok`` is
-    updated from the monitor's status.
+    updated from the monitor's status. ``speed_state`` is the index of the speed in the state (None: the
+    plant has none); every command given is recorded in ``speed`` so that a stop knows the speed.
     """
 
     safe: Controller
-    stop_command: np.ndarray
+    stopper: BrakeToHold
+    speed_state: int | None = None
+    speed: SpeedTracker = field(default_factory=SpeedTracker)
     nominal: Controller | None = None
     nominal_error: str = ""
     certificate_ok: bool = True
@@ -60,9 +68,9 @@ class Supervisor:
     def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> Decision:
         """The command for ``state`` (n,) and ``extrinsic`` (k,) at ``time`` [s]."""
         if not (np.isfinite(state).all() and np.isfinite(extrinsic).all()):
-            return self._count(
-                Decision(self.stop_command.copy(), STOP, "non-finite state or extrinsic input")
-            )
+            return self.stop(time, "non-finite state or extrinsic input")
+        if self.speed_state is not None:
+            self.speed.measured(time, float(state[self.speed_state]))
         reason = ""
         if self.nominal is None:
             reason = f"nominal controller unavailable: {self.nominal_error}"
@@ -75,19 +83,70 @@ class Supervisor:
                 reason = f"nominal controller raised {type(exc).__name__}: {exc}"
             else:
                 flag = getattr(self.nominal, "last_flag", "")
-                if np.isfinite(command).all() and command.shape == self.stop_command.shape and not flag:
-                    return self._count(Decision(command, NOMINAL))
+                if np.isfinite(command).all() and command.shape == (self.stopper.control_dim,) and not flag:
+                    return self._count(Decision(command, NOMINAL, ""), time)
                 reason = f"nominal controller returned {command.tolist()}" + (f" ({flag})" if flag else "")
-        command = np.asarray(self.safe.command(time, state, extrinsic), dtype=float)
-        if not np.isfinite(command).all():
-            return self._count(
-                Decision(self.stop_command.copy(), STOP, "safe controller returned non-finite")
-            )
-        return self._count(Decision(command, SAFE, reason))
+        try:
+            command = np.asarray(self.safe.command(time, state, extrinsic), dtype=float)
+        except Exception as exc:  # the safe mode must not fail open either
+            return self.stop(time, f"{reason}; safe controller raised {type(exc).__name__}: {exc}")
+        if not np.isfinite(command).all() or command.shape != (self.stopper.control_dim,):
+            return self.stop(time, f"{reason}; safe controller returned {command.tolist()}")
+        return self._count(Decision(command, SAFE, reason), time)
 
-    def stop(self, reason: str) -> Decision:
-        return self._count(Decision(self.stop_command.copy(), STOP, reason))
+    def stop(self, time: float, reason: str) -> Decision:
+        """The stop command at ``time`` [s]: brake to zero speed and hold (never reverse)."""
+        return self._count(Decision(self.stopper.command(self.speed.speed(time)), STOP, reason), time)
 
-    def _count(self, decision: Decision) -> Decision:
+    def _count(self, decision: Decision, time: float) -> Decision:
         self.counts[decision.mode] += 1
+        if self.stopper.speed_index is not None:
+            self.speed.commanded(time, float(decision.command[self.stopper.speed_index]))
         return decision
+
+
+class ComputeStats:
+    """Compute time per control step [ms]: count, and median / p95 / max over the last ``keep`` steps
+    (bounded memory for runs of any length; the max is over the whole run)."""
+
+    def __init__(self, keep: int = 20_000) -> None:
+        self.recent: deque[float] = deque(maxlen=keep)
+        self.count = 0
+        self.max = 0.0
+
+    def add(self, ms: float) -> None:
+        self.recent.append(float(ms))
+        self.count += 1
+        self.max = max(self.max, float(ms))
+
+    def summary(self) -> dict[str, float]:
+        if not self.recent:
+            return {}
+        ms = np.fromiter(self.recent, float, len(self.recent))
+        return {
+            "compute_ms_median": float(np.median(ms)),
+            "compute_ms_p95": float(np.percentile(ms, 95)),
+            "compute_ms_max": self.max,
+        }
+
+
+class DegradationLog:
+    """Events that degrade control (stale drops, deadline misses, skipped steps...) with their wall time;
+    ``recent(now)`` counts those of the last ``window`` seconds per kind (at most ``keep`` kept)."""
+
+    def __init__(self, window: float, keep: int = 10_000) -> None:
+        self.window = float(window)
+        self.events: deque[tuple[float, str, int]] = deque(maxlen=keep)
+
+    def add(self, kind: str, count: int = 1, now: float | None = None) -> None:
+        import time as wallclock
+
+        self.events.append((wallclock.monotonic() if now is None else now, kind, int(count)))
+
+    def recent(self, now: float) -> dict[str, int]:
+        while self.events and self.events[0][0] < now - self.window:
+            self.events.popleft()
+        counts: Counter[str] = Counter()
+        for _, kind, count in self.events:
+            counts[kind] += count
+        return dict(counts)

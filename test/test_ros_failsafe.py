@@ -1,0 +1,235 @@
+"""Fail-safe behaviour of the controller as a real process against inputs we did not produce (issue 12).
+
+Wall-clock stamps, far and non-finite waypoints, a missing xi stream, a certificate monitor that goes
+silent, input bursts, bad parameters and params files: each ends in the documented safe state, is
+reported on /diagnostics, and never takes the node down.
+"""
+
+from __future__ import annotations
+
+import itertools
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from cert_mppi_ros.core.paths import double_lane_change
+from cert_mppi_ros.nodes import topics
+from cert_mppi_ros.nodes.conversions import (
+    array_from_vector,
+    make_status,
+    odometry_from_state,
+    path_from_points,
+    status_values,
+    vector_from_array,
+)
+from cert_mppi_ros.nodes.launch import Launch, domain_id_for
+from cert_mppi_ros.nodes.probe import Probe
+
+pytestmark = pytest.mark.ros
+_offsets = itertools.count(211)
+STEP = 20_000_000  # 50 Hz in ns
+
+
+@pytest.fixture
+def ros(tmp_path):
+    domain = domain_id_for(offset=next(_offsets) * 7)
+    with Launch(domain, tmp_path / "logs") as launch, Probe(domain) as probe:
+        yield launch, probe
+
+
+def _status(diags, name="cert_mppi_ros/controller"):
+    return [s for _, a in diags for s in a.status if s.name == name]
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as handle:
+        line = next(x for x in handle if x.startswith("VmRSS:"))
+    return int(line.split()[1]) / 1024
+
+
+def _publish_path(probe, points=None):
+    if points is None:
+        path = double_lane_change(140.0)
+        points, headings = np.stack([path.x, path.y], -1), path.heading
+    else:
+        headings = None
+    assert probe.wait_for_subscribers(topics.REFERENCE_PATH, 1, 20)
+    probe.publisher(topics.REFERENCE_PATH).publish(path_from_points(points, 0, "odom", headings=headings))
+
+
+def _wait_inputs(probe):
+    for topic in (topics.EXTRINSIC, topics.ESTIMATE):
+        assert probe.wait_for_subscribers(topic, 1, 20), f"the controller did not subscribe to {topic}"
+
+
+def _send(probe, stamp_ns, state, xi=(0.9, 0.0), extrinsic=True):
+    if extrinsic:
+        probe.publisher(topics.EXTRINSIC).publish(vector_from_array(list(xi), stamp_ns, "extrinsic"))
+    probe.publisher(topics.ESTIMATE).publish(odometry_from_state(np.asarray(state), stamp_ns, "bicycle"))
+
+
+PURE_PURSUIT = {"algorithm": "pure_pursuit", "startup_grace": 1.0, "stale_timeout": 0.4}
+
+
+def test_wall_clock_stamps_and_far_waypoints_do_not_kill_the_controller(ros):
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    commands = probe.subscribe(topics.COMMAND)
+    proc = launch.start("controller", {**PURE_PURSUIT, "use_sim_time": False})
+    _publish_path(probe)
+    _wait_inputs(probe)
+    assert probe.spin_until(
+        lambda: any(status_values(s).get("reference") == "True" for s in _status(diags)), 20, launch.check_alive
+    )
+    rss0 = _rss_mb(proc.process.pid)
+    # a foreign vehicle: wall-clock stamps (~1.8e9 s), 50 Hz, off the controller's grid by a few ms
+    start = time.time_ns()
+    n0 = len(commands)
+    for k in range(50):
+        _send(probe, start + k * STEP + 3_000_000, [0.1 * k, 0.0, 0.0, 10.0])
+        probe.spin(0.02)
+    assert probe.spin_until(lambda: len(commands) - n0 >= 15, 10, launch.check_alive), (
+        f"{len(commands) - n0} commands for 50 wall-clock-stamped estimates"
+    )
+    assert all(np.isfinite(array_from_vector(m, 2)).all() for _, m in commands[n0:])
+    # far and non-finite waypoints are refused (reported), not allocated
+    for far in (1e8, 1e300):
+        _publish_path(probe, np.array([[0.0, 0.0], [far, 0.0]]))
+    assert probe.spin_until(
+        lambda: any("dropped_bad_path" in status_values(s) for s in _status(diags)), 10, launch.check_alive
+    ), "far waypoints were not reported as a dropped path"
+    probe.spin(0.5)
+    assert proc.alive()
+    assert _rss_mb(proc.process.pid) - rss0 < 150.0, "memory grew with the stamp or waypoint magnitude"
+
+
+def test_missing_extrinsic_stream_stops_and_says_which_input(ros):
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    commands = probe.subscribe(topics.COMMAND)
+    launch.start("controller", {**PURE_PURSUIT, "use_sim_time": False, "startup_grace": 30.0})
+    _publish_path(probe)
+    _wait_inputs(probe)
+    start = time.time_ns()
+    # estimates keep arriving, xi never does: no complete input set, so a stop within stale_timeout
+    first = time.monotonic()
+    for k in range(60):
+        _send(probe, start + k * STEP, [0.1 * k, 0.0, 0.0, 5.0], extrinsic=False)
+        probe.spin(0.02)
+        if any(status_values(s).get("mode") == "stop" for s in _status(diags)):
+            break
+    stop = [s for s in _status(diags) if status_values(s).get("mode") == "stop"]
+    assert stop, "no stop while /plant/extrinsic is missing"
+    assert topics.EXTRINSIC in stop[0].message, stop[0].message
+    assert time.monotonic() - first < 0.4 + 0.5, "the stop came later than stale_timeout plus slack"
+    assert commands and launch.nodes["controller"].alive()
+
+
+def test_silent_certificate_monitor_is_a_certificate_nobody_checks(ros):
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    commands = probe.subscribe(topics.COMMAND)
+    launch.start(
+        "controller", {**PURE_PURSUIT, "use_sim_time": False, "certificate_timeout": 1.0, "stale_timeout": 5.0}
+    )
+    _publish_path(probe)
+    _wait_inputs(probe)
+    status = probe.publisher(topics.CERTIFICATE_STATUS)
+    start = time.time_ns()
+    k = 0
+
+    def run(seconds, heartbeat):
+        nonlocal k
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if heartbeat and k % 10 == 0:  # the monitor republishes at 5 Hz here
+                status.publish(make_status("cert_mppi_ros/certificate_monitor", "OK", "certificates hold"))
+            _send(probe, start + k * STEP, [0.1 * k, 0.0, 0.0, 10.0])
+            k += 1
+            probe.spin(0.02)
+            launch.check_alive()
+
+    run(1.5, heartbeat=True)
+    assert any(status_values(s).get("mode") == "nominal" for s in _status(diags))
+    silent_from = time.monotonic()
+    run(2.0, heartbeat=False)  # the monitor dies: no more status
+    unsafe = [s for s in _status(diags) if status_values(s).get("certificate_ok") == "False"]
+    assert unsafe, "a silent monitor went unnoticed"
+    assert "no /certificate/status" in unsafe[0].message
+    assert any(status_values(s).get("mode") == "safe" for s in _status(diags)), "no safe mode"
+    assert time.monotonic() - silent_from < 3.0
+    run(1.0, heartbeat=True)  # the monitor is back: nominal again
+    last = _status(diags)[-1]
+    assert status_values(last).get("certificate_ok") == "True", last.message
+    assert len(commands) > 50  # the controller answered all along (about 20 Hz)
+
+
+def test_input_burst_is_counted_as_skipped_steps_and_degrades(ros):
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    commands = probe.subscribe(topics.COMMAND)
+    launch.start("controller", {**PURE_PURSUIT, "use_sim_time": False, "stale_timeout": 5.0})
+    _publish_path(probe)
+    _wait_inputs(probe)
+    start = time.time_ns() - 2 * 10**9
+    for k in range(1000):  # 20 s of inputs in a burst, far more than the queue holds
+        _send(probe, start + k * STEP, [0.01 * k, 0.0, 0.0, 10.0])
+    assert probe.spin_until(
+        lambda: any(int(status_values(s).get("skipped_steps", 0)) > 0 for s in _status(diags)),
+        20,
+        launch.check_alive,
+    ), "the burst's lost control steps were not counted"
+    settled = [len(commands), time.monotonic()]
+
+    def quiet() -> bool:  # no new command for 1.5 s: the burst is worked off
+        if len(commands) != settled[0]:
+            settled[:] = [len(commands), time.monotonic()]
+        return time.monotonic() - settled[1] > 1.5
+
+    assert probe.spin_until(quiet, 30, launch.check_alive)
+    probe.spin(1.0)  # the next periodic status carries the final counters
+    degraded = [s for s in _status(diags) if "degraded" in s.message]
+    assert degraded and degraded[-1].level == b"\x01", "a burst must be visible as WARN"
+    answered = len(commands)
+    skipped = max(int(status_values(s).get("skipped_steps", 0)) for s in _status(diags))
+    # 1000 inputs hold 400 control steps: each was answered or counted as skipped (up to the last answered)
+    assert answered + skipped >= 350, (answered, skipped)
+
+
+def test_bad_parameters_are_one_line_errors_and_unknown_ones_warn(tmp_path, ros):
+    launch, probe = ros
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("controller:\n  ros__parameters:\n    samples: [1,\n")
+    cases = [
+        ["--params-file", str(bad_yaml)],
+        ["--params-file", str(tmp_path / "missing.yaml")],
+        ["-p", "threads:=100000"],
+        ["-p", "control_rate:=100.0"],
+    ]
+    for extra in cases:
+        run = subprocess.run(
+            [sys.executable, "-m", "cert_mppi_ros.nodes.controller", "--ros-args", *extra],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={**launch.env, "ROS_DOMAIN_ID": str(launch.domain_id)},
+        )
+        assert run.returncode == 2, (extra, run.returncode, run.stderr[-500:])
+        lines = [line for line in run.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("controller: error:"), (extra, run.stderr[-500:])
+        assert "Traceback" not in run.stderr
+    # a typo in a parameter name and a params file for a misspelt node: warnings, not silence
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("controler:\n  ros__parameters:\n    samples: 10\n")
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    proc = launch.start("controller", {"algorithm": "pure_pursuit", "sampels": 10}, params_files=[typo])
+    runtime = lambda: [s for _, a in diags for s in a.status if s.name == "controller: runtime"]  # noqa: E731
+    assert probe.spin_until(lambda: any(s.level == b"\x01" for s in runtime()), 30, launch.check_alive)
+    message = next(s.message for s in runtime() if s.level == b"\x01")
+    assert "'sampels'" in message and "did you mean 'samples'" in message, message
+    assert "'controler'" in message, message
+    assert proc.alive()
+    assert "unknown parameter 'sampels'" in proc.log()  # also on /rosout via the logger
