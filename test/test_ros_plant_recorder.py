@@ -169,3 +169,57 @@ def test_plant_drops_bad_commands_and_stays_up(ros):
     )
     assert launch.nodes["plant"].alive()
     assert any(status_level(s) == "WARN" for s in _statuses(diags, "plant"))
+
+
+def test_repair_of_a_live_recording_with_a_damaged_chunk_keeps_every_intact_chunk(ros, tmp_path):
+    import random
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+
+    launch, probe = ros
+    pub = probe.publisher(topics.EXTRINSIC)
+    bag_dir = tmp_path / "live"
+    rec = launch.start(
+        "recorder",
+        {"output": str(bag_dir), "flush_period": 0.1, "topics": [topics.EXTRINSIC]},
+        name="rec_live",
+    )
+    assert probe.wait_for_subscribers(topics.EXTRINSIC, 1, 20), launch.nodes["rec_live"].log()
+    sent = 0
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        pub.publish(vector_from_array([0.9, 1.0], sent * 20_000_000))
+        sent += 1
+        probe.spin(0.01)
+    probe.spin(0.5)
+    rec.signal(signal.SIGTERM)
+    assert rec.process.wait(10) == 0
+    file = bag_dir / "live.mcap"
+    with open(file, "rb") as handle:
+        chunks = make_reader(handle).get_summary().chunk_indexes
+    assert len(chunks) >= 5, f"only {len(chunks)} chunks in 2 s at flush_period 0.1 s"
+    bad = chunks[len(chunks) // 2]
+    stamps = [(m.log_time, deserialize(m.data, m.msgtype).header.stamp) for m in read_bag(bag_dir)]
+    assert len(stamps) == sent
+    kept = [s for t, s in stamps if not bad.message_start_time <= t <= bad.message_end_time]
+    assert 0 < len(kept) < sent
+    data = bytearray(file.read_bytes())
+    first = bad.chunk_start_offset + 9 + 40 + len(bad.compression) + 8  # the compressed data
+    for at in random.Random(3).sample(range(first, first + bad.compressed_size), 4):
+        data[at] ^= 0xFF
+    file.write_bytes(bytes(data))
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "cert_mppi_ros.nodes.recorder", "--repair", str(bag_dir)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert f"kept {len(kept)} messages" in proc.stdout and f"({sent - len(kept)} messages)" in proc.stdout
+    info = bag_info(bag_dir)
+    assert info.complete and info.count(topics.EXTRINSIC) == len(kept)
+    assert [deserialize(m.data, m.msgtype).header.stamp for m in read_bag(bag_dir)] == kept
+    assert (bag_dir / "live.mcap.damaged").is_file()
