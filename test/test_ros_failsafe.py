@@ -82,7 +82,9 @@ def test_wall_clock_stamps_and_far_waypoints_do_not_kill_the_controller(ros):
     _publish_path(probe)
     _wait_inputs(probe)
     assert probe.spin_until(
-        lambda: any(status_values(s).get("reference") == "True" for s in _status(diags)), 20, launch.check_alive
+        lambda: any(status_values(s).get("reference") == "True" for s in _status(diags)),
+        20,
+        launch.check_alive,
     )
     rss0 = _rss_mb(proc.process.pid)
     # a foreign vehicle: wall-clock stamps (~1.8e9 s), 50 Hz, off the controller's grid by a few ms
@@ -133,7 +135,8 @@ def test_silent_certificate_monitor_is_a_certificate_nobody_checks(ros):
     diags = probe.subscribe(topics.DIAGNOSTICS)
     commands = probe.subscribe(topics.COMMAND)
     launch.start(
-        "controller", {**PURE_PURSUIT, "use_sim_time": False, "certificate_timeout": 1.0, "stale_timeout": 5.0}
+        "controller",
+        {**PURE_PURSUIT, "use_sim_time": False, "certificate_timeout": 1.0, "stale_timeout": 5.0},
     )
     _publish_path(probe)
     _wait_inputs(probe)

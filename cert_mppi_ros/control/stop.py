@@ -1,9 +1,9 @@
 """The stop command: brake to zero speed and hold it, never reverse (no rclpy; the controller node's stop).
 
 A vehicle commanded by acceleration keeps accelerating backwards under a constant braking command once it
-has stopped, so a stop must know the speed. :class:`SpeedTracker` keeps the newest measured speed and
-dead-reckons it forward with the accelerations the controller has commanded since (what the vehicle was
-told to do), so the stop keeps working when the estimate that triggered it is the input that went stale.
+has stopped, so a stop must know the speed. :class:`SpeedTracker` keeps the newest estimate and
+dead-reckons it forward through the plant model with the commands the controller has given since (what
+the vehicle was told to do), so the stop keeps working when the estimate is the input that went stale.
 :class:`BrakeToHold` turns that speed into the command: full braking (``brake_accel``) while the speed
 is high, a deadbeat ramp ``a = -v / hold_time`` near zero (no overshoot when the command is held for up
 to ``hold_time`` seconds), ``a = 0`` once stopped, and a positive acceleration back to zero if the
@@ -18,40 +18,74 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.dynamics import ContinuousDynamics, rk4_step
 from ..core.errors import ConfigError
 
 
 @dataclass
 class SpeedTracker:
-    """Speed [m/s] now, from the last measured speed plus the commanded accelerations since.
+    """Speed [m/s] now: the last measured state rolled forward through the plant model with the commands
+    the controller has given since (dead reckoning; what the vehicle was told to do).
 
-    ``measured(t, v)`` records a measurement at time ``t`` [s]; ``commanded(t, a)`` records that ``a``
-    [m/s^2] is held from ``t`` on; ``speed(t)`` integrates the held acceleration from the newest of the
-    two to ``t``. Times are the controller clock's; only differences are used (any epoch).
+    ``measured(t, state, xi)`` records an estimate at time ``t`` [s]; ``commanded(t, u)`` records that
+    ``u`` (m,) is held from ``t`` on; ``speed(t)`` integrates ``dynamics`` (RK4, steps of at most
+    ``max_step`` s, at most ``horizon`` s past the estimate) and returns the state's ``speed_index``
+    entry. Times are the controller clock's; only differences are used (any epoch). The plant model is
+    the one the controller already holds (for the bicycle its friction-limited braking, at the last xi);
+    for a vehicle whose braking differs the prediction is only as good as that model, which is why the
+    vehicle side stops on its own too (the plant node's command timeout).
     """
 
+    dynamics: ContinuousDynamics
+    speed_index: int
+    max_step: float = 0.02
+    horizon: float = 60.0
     time: float | None = None
-    value: float | None = None
-    accel: float = 0.0
+    state: np.ndarray | None = None
+    extrinsic: np.ndarray | None = None
+    control: np.ndarray | None = None
+    since: float = 0.0  # seconds integrated past the last estimate
 
-    def measured(self, time: float, speed: float) -> None:
-        if math.isfinite(time) and math.isfinite(speed):
-            self.time, self.value = float(time), float(speed)
+    @property
+    def value(self) -> float | None:
+        return None if self.state is None else float(self.state[self.speed_index])
 
-    def commanded(self, time: float, accel: float) -> None:
-        if self.time is None or not (math.isfinite(time) and math.isfinite(accel)):
+    def measured(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> None:
+        state, extrinsic = np.asarray(state, dtype=float), np.asarray(extrinsic, dtype=float)
+        if math.isfinite(time) and np.isfinite(state).all() and np.isfinite(extrinsic).all():
+            self.time, self.state, self.extrinsic, self.since = (
+                float(time),
+                state.copy(),
+                extrinsic.copy(),
+                0.0,
+            )
+
+    def commanded(self, time: float, control: np.ndarray) -> None:
+        control = np.asarray(control, dtype=float)
+        if self.time is None or not (math.isfinite(time) and np.isfinite(control).all()):
             return
-        self.value = self.speed(time)
+        self.state, self.since = self._roll(time), self.since + max(0.0, float(time) - self.time)
         self.time = max(self.time, float(time))
-        self.accel = float(accel)
+        self.control = control.copy()
 
     def speed(self, time: float) -> float | None:
-        """The dead-reckoned speed at ``time`` (None before the first measurement)."""
-        if self.value is None or self.time is None:
+        """The dead-reckoned speed at ``time`` (None before the first estimate)."""
+        if self.state is None or self.time is None:
             return None
-        if not math.isfinite(time):
-            return self.value
-        return self.value + self.accel * max(0.0, float(time) - self.time)
+        return float(self._roll(time)[self.speed_index])
+
+    def _roll(self, time: float) -> np.ndarray:
+        assert self.state is not None and self.time is not None and self.extrinsic is not None
+        span = min(float(time) - self.time, self.horizon - self.since) if math.isfinite(time) else 0.0
+        if span <= 0 or self.control is None:
+            return self.state
+        steps = max(1, math.ceil(span / self.max_step))
+        h = span / steps
+        x = self.state[None]
+        u, xi = self.control[None], self.extrinsic[None]
+        for i in range(steps):
+            x = rk4_step(self.dynamics, self.time + i * h, x, u, xi, h)
+        return x[0]
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
 from ..control.baseline import DuffingPD, PurePursuit
-from ..control.stop import BrakeToHold
+from ..control.stop import BrakeToHold, SpeedTracker
 from ..core.errors import CertMppiError, ConfigError
 from ..core.paths import ReferencePath
 from ..core.scenario import Schedule, TrackingScenario
@@ -165,7 +165,8 @@ class ControllerNode(Node):
         stopper = BrakeToHold(
             self.plant.control_dim, 1 if bicycle else None, brake_accel=v["brake_accel"], hold_time=hold
         )
-        self.supervisor = Supervisor(safe=_Unready(), stopper=stopper, speed_state=3 if bicycle else None)
+        speed = SpeedTracker(self.plant, speed_index=3) if bicycle else None
+        self.supervisor = Supervisor(safe=_Unready(), stopper=stopper, speed=speed)
         self.supervisor.certificate_ok = not v["require_certificate"]
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
         self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
@@ -451,9 +452,9 @@ class ControllerNode(Node):
             **{f"steps_{k}": n for k, n in self.supervisor.counts.items()},
             **self.compute.summary(),
         }
-        speed = self.supervisor.speed.value
-        if speed is not None:
-            out["speed_estimate"] = round(speed, 3)
+        tracker = self.supervisor.speed
+        if tracker is not None and tracker.value is not None:
+            out["speed_estimate"] = round(tracker.value, 3)
         return out
 
     def refresh(self) -> None:

@@ -291,7 +291,8 @@ def verdict(summary: dict[str, Any]) -> str:
         return "failed"
     if summary.get("faults"):
         return "ok"  # a fault run is degraded by design; its verdict is the fault checks
-    return "degraded" if summary.get("degraded") else "ok"
+    degraded = summary["degraded"] if "degraded" in summary else degradation(summary)
+    return "degraded" if degraded else "ok"
 
 
 def _statuses(diags: list, name: str) -> list:
@@ -395,7 +396,12 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
     # the controller as the episode ended: its inputs go stale once the plant has finished, and the
     # stop that follows (stale_timeout later) is the end of the run, not a fault in it
     finish = next(
-        (t for t, a in timed for s in a.status if s.name == "cert_mppi_ros/plant" and s.message == "finished"),
+        (
+            t
+            for t, a in timed
+            for s in a.status
+            if s.name == "cert_mppi_ros/plant" and s.message == "finished"
+        ),
         None,
     )
     during = [(t, a) for t, a in timed if finish is None or t <= finish + 200_000_000]

@@ -46,14 +46,13 @@ class Supervisor:
     """Choose between the nominal controller, the safe controller and the stop command.
 
     ``nominal`` may be None (it failed to build: ``nominal_error`` says why). ``certificate_ok`` is
-    updated from the monitor's status. ``speed_state`` is the index of the speed in the state (None: the
-    plant has none); every command given is recorded in ``speed`` so that a stop knows the speed.
+    updated from the monitor's status. ``speed`` (None: the plant has no speed, the stop is zeros) sees
+    every estimate and every command given, so that a stop knows the speed.
     """
 
     safe: Controller
     stopper: BrakeToHold
-    speed_state: int | None = None
-    speed: SpeedTracker = field(default_factory=SpeedTracker)
+    speed: SpeedTracker | None = None
     nominal: Controller | None = None
     nominal_error: str = ""
     certificate_ok: bool = True
@@ -69,8 +68,8 @@ class Supervisor:
         """The command for ``state`` (n,) and ``extrinsic`` (k,) at ``time`` [s]."""
         if not (np.isfinite(state).all() and np.isfinite(extrinsic).all()):
             return self.stop(time, "non-finite state or extrinsic input")
-        if self.speed_state is not None:
-            self.speed.measured(time, float(state[self.speed_state]))
+        if self.speed is not None:
+            self.speed.measured(time, state, extrinsic)
         reason = ""
         if self.nominal is None:
             reason = f"nominal controller unavailable: {self.nominal_error}"
@@ -96,12 +95,13 @@ class Supervisor:
 
     def stop(self, time: float, reason: str) -> Decision:
         """The stop command at ``time`` [s]: brake to zero speed and hold (never reverse)."""
-        return self._count(Decision(self.stopper.command(self.speed.speed(time)), STOP, reason), time)
+        speed = self.speed.speed(time) if self.speed is not None else None
+        return self._count(Decision(self.stopper.command(speed), STOP, reason), time)
 
     def _count(self, decision: Decision, time: float) -> Decision:
         self.counts[decision.mode] += 1
-        if self.stopper.speed_index is not None:
-            self.speed.commanded(time, float(decision.command[self.stopper.speed_index]))
+        if self.speed is not None:
+            self.speed.commanded(time, decision.command)
         return decision
 
 

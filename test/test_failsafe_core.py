@@ -1,0 +1,156 @@
+"""The ROS-free pieces of the fail-safe behaviour: the stop, the call grid, degradation, the demo verdict."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cert_mppi_ros.control.stop import BrakeToHold, SpeedTracker
+from cert_mppi_ros.core.dynamics import rk4_step
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.nodes.gate import call_steps, calls_between, is_call_stamp, is_call_step, step_index
+from cert_mppi_ros.nodes.supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
+from cert_mppi_ros.plants import make_plant
+
+
+def test_brake_to_hold_brakes_to_zero_and_never_reverses():
+    stop = BrakeToHold(2, 1, brake_accel=-2.0, hold_time=0.1)
+    np.testing.assert_allclose(stop.command(10.0), [0.0, -2.0])
+    np.testing.assert_allclose(stop.command(0.1), [0.0, -1.0])  # deadbeat near zero: no overshoot
+    np.testing.assert_allclose(stop.command(0.0), [0.0, 0.0])
+    np.testing.assert_allclose(stop.command(-3.0), [0.0, 2.0])  # rolling backwards: back to zero
+    np.testing.assert_allclose(stop.command(None), [0.0, 0.0])  # unknown speed: do not accelerate
+    np.testing.assert_allclose(BrakeToHold(1, None).command(5.0), [0.0])  # Duffing: u = 0
+    with pytest.raises(ConfigError, match="brake_accel"):
+        BrakeToHold(2, 1, brake_accel=0.0)
+
+
+def test_stop_without_estimates_brakes_the_bicycle_to_rest_and_holds():
+    """The estimator dies at 10 m/s: the stop dead-reckons the speed from the commands it gives, brakes
+    the real plant (RK4, friction 0.3, wind) to rest and holds it there for 20 s: never below zero."""
+    plant = make_plant("bicycle")
+    stopper = BrakeToHold(2, 1, brake_accel=-2.0, hold_time=0.1)
+    tracker = SpeedTracker(plant, speed_index=3)
+    supervisor = Supervisor(safe=None, stopper=stopper, speed=tracker)  # type: ignore[arg-type]
+    state = np.array([0.0, 0.0, 0.0, 10.0])
+    xi = np.array([0.3, 3.0])
+    tracker.measured(0.0, state, xi)  # the last estimate (friction 0.3: braking is friction-limited)
+    dt, speeds = 0.02, []
+    command = np.zeros(2)
+    for k in range(1, 1500):
+        t = k * dt
+        if k % 3 == 0:  # the watchdog stops at about 16 Hz; the plant holds the command in between
+            command = supervisor.stop(t, "no estimate").command
+        state = rk4_step(plant, t, state[None], command[None], xi[None], dt)[0]
+        speeds.append(state[3])
+    speeds = np.array(speeds)
+    assert speeds.min() > -0.01, f"reversed to {speeds.min():.3f} m/s"
+    assert abs(speeds[int(8 / dt) :]).max() < 0.02, "not at rest 8 s after a 10 m/s stop"
+    assert supervisor.counts[STOP] > 400
+
+
+def test_speed_tracker_rolls_the_plant_model_forward_with_the_commands():
+    plant = make_plant("bicycle")
+    tracker = SpeedTracker(plant, speed_index=3)
+    assert tracker.speed(1.0) is None
+    xi = np.array([0.9, 0.0])
+    tracker.measured(1.0, np.array([0.0, 0.0, 0.0, 8.0]), xi)
+    assert tracker.speed(5.0) == 8.0  # no command of ours yet: nothing to roll forward with
+    tracker.commanded(1.0, np.array([0.0, -2.0]))
+    grip = 0.9 * 9.81
+    expected = (
+        8.0 + (grip * np.tanh(-2.0 / grip) - 0.02 * 6.4) * 1.5
+    )  # friction-limited braking, drag at ~6.4 m/s
+    assert tracker.speed(2.5) == pytest.approx(expected, abs=0.01)
+    tracker.measured(11.0, np.array([0.0, 0.0, 0.0, 4.0]), xi)  # a new estimate restarts from it
+    assert tracker.speed(11.0) == pytest.approx(4.0)
+
+
+def test_supervisor_records_every_command_for_the_stop():
+    class Fixed:
+        def reset(self):
+            pass
+
+        def command(self, time, state, extrinsic):
+            return np.array([0.1, -1.0])
+
+    tracker = SpeedTracker(make_plant("bicycle"), speed_index=3)
+    supervisor = Supervisor(safe=Fixed(), stopper=BrakeToHold(2, 1), speed=tracker, nominal=Fixed())
+    decision = supervisor.command(0.0, np.array([0.0, 0.0, 0.0, 6.0]), np.array([0.9, 0.0]))
+    assert decision.mode == NOMINAL
+    assert tracker.speed(2.0) == pytest.approx(4.0, abs=0.3)  # 6 m/s, then about -1 m/s^2 for 2 s
+    assert supervisor.stop(2.0, "stale").command[1] == pytest.approx(-2.0)
+    nan = supervisor.command(3.0, np.array([0.0, np.nan, 0.0, 6.0]), np.array([0.9, 0.0]))
+    assert nan.mode == STOP and np.isfinite(nan.command).all()
+
+
+@pytest.mark.parametrize("rate", [20.0, 10.0, 50.0, 7.0, 33.3, 12.5, 0.3])
+def test_the_o1_call_grid_matches_the_closed_loop_grid(rate):
+    dt = 0.02
+    grid = call_steps(600, dt, rate)
+    offline = set(np.unique(np.ceil(np.arange(0.0, 600 * dt, 1.0 / rate) * 50.0 - 1e-9)).astype(int).tolist())
+    assert grid == {k for k in offline if k < 600}
+    assert [k for k in range(600) if is_call_step(k, dt, rate)] == sorted(grid)
+    for first, last in ((0, 1), (0, 7), (3, 40), (17, 599)):
+        assert calls_between(first, last, dt, rate) == len([k for k in grid if first < k < last])
+
+
+def test_call_grid_is_constant_time_for_wall_clock_stamps():
+    stamp = 1_800_000_000_000_000_000 + 3_000_000  # 1.8e9 s, off the grid by 3 ms
+    k = step_index(stamp, 0.02)
+    assert k == 90_000_000_000
+    assert is_call_stamp(stamp, 0.02, 20.0) == is_call_step(k, 0.02, 20.0)
+    assert calls_between(0, k, 0.02, 20.0) == pytest.approx(0.4 * k, abs=2)
+    with pytest.raises(ConfigError, match="control_rate"):
+        is_call_step(3, 0.02, 100.0)
+
+
+def test_degradation_log_forgets_after_its_window_and_compute_stats_stay_bounded():
+    log = DegradationLog(window=5.0)
+    log.add("stale input", now=0.0)
+    log.add("skipped control steps", 3, now=1.0)
+    assert log.recent(2.0) == {"stale input": 1, "skipped control steps": 3}
+    assert log.recent(5.5) == {"skipped control steps": 3}
+    assert log.recent(7.0) == {}
+    stats = ComputeStats(keep=100)
+    for ms in range(1000):
+        stats.add(float(ms))
+    assert stats.count == 1000 and len(stats.recent) == 100 and stats.summary()["compute_ms_max"] == 999.0
+
+
+def test_demo_verdict_and_unknown_parameter_names():
+    from cert_mppi_ros.nodes.episode import EXIT_CODES, DemoConfig, degradation, verdict
+
+    clean = {
+        "complete": True,
+        "controller": {"steps_safe": "0", "steps_stop": "0"},
+        "monitor": {"level": "OK"},
+    }
+    assert degradation(clean) == [] and verdict(clean) == "ok"
+    safe = {**clean, "controller": {"steps_safe": "240", "steps_stop": "0"}}
+    assert verdict(safe) == "degraded" and EXIT_CODES["degraded"] == 3
+    assert "240 control steps in safe mode" in degradation(safe)
+    stale = {
+        **clean,
+        "controller": {"stale_drops": "20"},
+        "mode": "realtime",
+        "plant": {"deadline_misses": "2"},
+    }
+    assert degradation(stale) == ["20 estimates dropped as stale", "2 late plant ticks"]
+    assert verdict({**clean, "failure": "the episode did not finish"}) == "failed"
+    fault = {**safe, "faults": [{"fault": "estimator:KILL@2", "ok": False}]}
+    assert verdict(fault) == "failed"
+    with pytest.raises(ConfigError, match=r"'sampels'.*did you mean 'samples'"):
+        DemoConfig(overrides={"controller": {"sampels": 10}})
+
+
+def test_fault_specs_are_parsed_or_refused_with_the_text():
+    from cert_mppi_ros.nodes.faults import Fault, plant_mutes
+
+    fault = Fault.parse("estimator:kill@8")
+    assert (fault.node, fault.signal, fault.time) == ("estimator", "KILL", 8.0)
+    mute = Fault.parse("mute:/plant/extrinsic@2.5")
+    assert mute.mute == "/plant/extrinsic" and plant_mutes([fault, mute]) == ["/plant/extrinsic@2.5"]
+    for bad in ("estimator:KILL", "nobody:KILL@1", "estimator:HUP@1", "mute:/nope@1", "plant:STOP@-1"):
+        with pytest.raises(ConfigError, match="--fault"):
+            Fault.parse(bad)
