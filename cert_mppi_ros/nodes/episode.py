@@ -37,6 +37,7 @@ START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "pl
 NODE_OUTPUTS = (
     topics.ESTIMATE,
     topics.RESIDUAL,
+    topics.INNOVATION,
     topics.COMMAND,
     topics.OPTIMAL_PATH,
     topics.CERTIFICATE_STATUS,

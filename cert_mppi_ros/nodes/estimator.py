@@ -52,7 +52,6 @@ from .runtime import code_hash
 
 CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.nodes.conversions")
 
-INNOVATION = "/estimator/innovation"  # Vector3Stamped: x = NIS, y = gate (0: none), z = rejected in a row
 WARN_HOLD_NS = 1_000_000_000  # a gap or gate WARN is held this long (stamp time) after its last event
 
 DESCRIPTION = """State estimator: a Kalman filter on the certified Koopman model (lifted coordinates), fed with the
@@ -174,7 +173,7 @@ class EstimatorNode(Node):
         self.warn_until: int | None = None  # stamp [ns] until which a gap / gate WARN is held
         self.pub_estimate = self.create_publisher(Odometry, topics.ESTIMATE, qos.STREAM)
         self.pub_residual = self.create_publisher(Vector3Stamped, topics.RESIDUAL, qos.STREAM)
-        self.pub_innovation = self.create_publisher(Vector3Stamped, INNOVATION, qos.STREAM)
+        self.pub_innovation = self.create_publisher(Vector3Stamped, topics.INNOVATION, qos.STREAM)
         self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_measured, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.CONTROL_APPLIED, self.on_control, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)

@@ -311,6 +311,15 @@ def replay_bag(
             pubs[topics.REFERENCE_PATH].publish(path)
         for status in initial_status:
             pubs[topics.CERTIFICATE_STATUS].publish(status)
+        # the monitor's heartbeat: the controller treats a status not republished for certificate_timeout
+        # as a dead monitor, so the driver republishes the newest recorded status every 0.5 s (wall)
+        current = {"status": initial_status[-1] if initial_status else None}
+
+        def heartbeat() -> None:
+            if current["status"] is not None:
+                pubs[topics.CERTIFICATE_STATUS].publish(current["status"])
+
+        probe.node.create_timer(0.5, heartbeat)
         # wait until the controller has its reference (it builds its tracking controller then) and the
         # recorded certificate status, so the first step is answered as in the recorded run
         expect_ok = str(_level(initial_status[0]) in (0, 1)) if initial_status else "True"
@@ -338,6 +347,7 @@ def replay_bag(
         for n, step in enumerate(steps):
             for status in step.statuses_before:
                 pubs[topics.CERTIFICATE_STATUS].publish(status)
+                current["status"] = status
             pubs[topics.CLOCK].publish(Clock(clock=ns_to_stamp(step.stamp)))
             for topic in (topics.EXTRINSIC, topics.CONTROL_APPLIED, topics.ODOM_MEASURED):
                 pubs[topic].publish(step.inputs[topic])

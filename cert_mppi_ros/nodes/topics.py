@@ -10,6 +10,7 @@ CONTROL_APPLIED = "/plant/control_applied"
 REFERENCE_PATH = "/reference/path"
 ESTIMATE = "/estimator/odom"
 RESIDUAL = "/estimator/residual"
+INNOVATION = "/estimator/innovation"
 COMMAND = "/controller/command"
 OPTIMAL_PATH = "/controller/optimal_path"
 ROLLOUTS = "/controller/rollouts"
@@ -26,6 +27,7 @@ TYPES: dict[str, str] = {
     REFERENCE_PATH: "nav_msgs/msg/Path",
     ESTIMATE: "nav_msgs/msg/Odometry",
     RESIDUAL: "geometry_msgs/msg/Vector3Stamped",
+    INNOVATION: "geometry_msgs/msg/Vector3Stamped",
     COMMAND: "geometry_msgs/msg/Vector3Stamped",
     OPTIMAL_PATH: "nav_msgs/msg/Path",
     ROLLOUTS: "visualization_msgs/msg/MarkerArray",
@@ -45,6 +47,7 @@ RECORDED = (
     REFERENCE_PATH,
     ESTIMATE,
     RESIDUAL,
+    INNOVATION,
     COMMAND,
     OPTIMAL_PATH,
     CERTIFICATE_STATUS,
