@@ -650,8 +650,10 @@ def _scan_messages(file: Path, scan: _Scan) -> Iterator[tuple[int, Any]]:
                         scan.schemas.setdefault(record.id, record.name)
                     elif isinstance(record, Channel):
                         if record.id not in scan.channels:
-                            msgtype = scan.schemas.get(record.schema_id) or (
-                                summary.schemas.get(record.schema_id, "") if summary else ""
+                            msgtype = (
+                                scan.schemas.get(record.schema_id)
+                                or (summary.schemas.get(record.schema_id, "") if summary else "")
+                                or dict(fallback).get(record.topic, "")  # its schema was in a lost chunk
                             )
                             scan.channels[record.id] = (record.topic, msgtype, dict(record.metadata))
                     elif isinstance(record, Message):
@@ -670,6 +672,9 @@ def _scan_messages(file: Path, scan: _Scan) -> Iterator[tuple[int, Any]]:
                             else:
                                 scan.orphans += 1
                                 continue
+                        if not scan.channels[record.channel_id][1]:
+                            scan.orphans += 1  # a channel whose message type was lost
+                            continue
                         yield record.channel_id, record
                     elif isinstance(record, Footer):
                         scan.footer = bytes(buf[end : end + len(MAGIC)]) == MAGIC
@@ -798,8 +803,6 @@ def repair_bag(path: str | Path) -> BagInfo:
     original's info: what was skipped) and ``backup`` set. A file that is not MCAP raises
     :class:`BagError` and is left alone.
     """
-    from mcap.writer import CompressionType, Writer
-
     file = _mcap_file(path)
     bag_dir = file.parent
     scan = _Scan(file)
@@ -813,6 +816,35 @@ def repair_bag(path: str | Path) -> BagInfo:
         return before
     tmp = file.with_name(f".{file.name}.repairing")
     rows: list[tuple[str, str, str, int]] = []
+    try:
+        _write_repaired(tmp, scan, messages, counts, rows)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing half-written is left beside the bag
+        raise
+    damaged = before.skipped_chunks or before.damaged_records or before.orphan_messages
+    backup = _backup_path(file, ".damaged" if damaged else ".truncated")
+    try:
+        os.link(file, backup)  # keep the original under a new name; the bag's own name stays readable
+    except OSError:
+        shutil.copy2(file, backup)
+    tmp.replace(file)
+    _write_yaml_atomic(
+        bag_dir / METADATA,
+        _metadata_dict(file.name, rows, before.start_ns, before.end_ns, _custom_data(bag_dir)),
+    )
+    return replace(bag_info(bag_dir), repaired_from=before, backup=backup)
+
+
+def _write_repaired(
+    tmp: Path,
+    scan: _Scan,
+    messages: list[tuple[int, Any]],
+    counts: dict[int, int],
+    rows: list[tuple[str, str, str, int]],
+) -> None:
+    """Write ``messages`` as a complete MCAP file ``tmp`` (fsync'ed); appends the metadata rows."""
+    from mcap.writer import CompressionType, Writer
+
     with open(tmp, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library=f"{LIBRARY} (repaired)")
@@ -820,6 +852,8 @@ def repair_bag(path: str | Path) -> BagInfo:
         channel_ids: dict[int, int] = {}
         for old_id in sorted(scan.channels):
             topic, msgtype, meta = scan.channels[old_id]
+            if not msgtype:
+                continue  # its type was lost: its messages were counted as orphans
             msgtype = normalize_msgtype(msgtype)
             if msgtype not in schema_ids:
                 text, _ = message_definition(msgtype)
@@ -834,15 +868,3 @@ def repair_bag(path: str | Path) -> BagInfo:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    damaged = before.skipped_chunks or before.damaged_records or before.orphan_messages
-    backup = _backup_path(file, ".damaged" if damaged else ".truncated")
-    try:
-        os.link(file, backup)  # keep the original under a new name; the bag's own name stays readable
-    except OSError:
-        shutil.copy2(file, backup)
-    tmp.replace(file)
-    _write_yaml_atomic(
-        bag_dir / METADATA,
-        _metadata_dict(file.name, rows, before.start_ns, before.end_ns, _custom_data(bag_dir)),
-    )
-    return replace(bag_info(bag_dir), repaired_from=before, backup=backup)
