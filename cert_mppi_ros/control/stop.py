@@ -60,6 +60,16 @@ class SpeedTracker:
                 0.0,
             )
 
+    def observed_speed(self, time: float, speed: float, gain: float = 0.1) -> None:
+        """Blend a raw speed measurement [m/s] into the dead-reckoned state (``gain`` in (0, 1]: a
+        first-order filter against its noise); keeps the stop honest when the plant brakes differently
+        from the model or on its own."""
+        if self.state is None or self.time is None or not (math.isfinite(time) and math.isfinite(speed)):
+            return
+        state = self._roll(time).copy()
+        state[self.speed_index] += gain * (float(speed) - state[self.speed_index])
+        self.state, self.time, self.since = state, max(self.time, float(time)), 0.0
+
     def commanded(self, time: float, control: np.ndarray) -> None:
         control = np.asarray(control, dtype=float)
         if self.time is None or not (math.isfinite(time) and np.isfinite(control).all()):
@@ -88,7 +98,7 @@ class SpeedTracker:
         return x[0]
 
 
-@dataclass(frozen=True)
+@dataclass
 class BrakeToHold:
     """Stop command (m,) for a speed: steering 0, acceleration towards v = 0, never beyond it.
 
@@ -102,8 +112,9 @@ class BrakeToHold:
     speed_index: int | None = None
     brake_accel: float = -2.0
     hold_time: float = 0.1
-    stopped_speed: float = 0.01
+    stopped_speed: float = 0.03
     _zero: np.ndarray = field(init=False, repr=False, compare=False)
+    holding: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.brake_accel) and self.brake_accel < 0):
@@ -112,14 +123,19 @@ class BrakeToHold:
             raise ConfigError(f"hold_time={self.hold_time!r} must be a finite number > 0 s")
         if self.speed_index is not None and not 0 <= self.speed_index < self.control_dim:
             raise ConfigError(f"speed_index={self.speed_index!r} must be in [0, {self.control_dim})")
-        object.__setattr__(self, "_zero", np.zeros(int(self.control_dim)))
+        self._zero = np.zeros(int(self.control_dim))
+
+    def reset(self) -> None:
+        self.holding = False
 
     def command(self, speed: float | None) -> np.ndarray:
         """The command for the current ``speed`` [m/s] (None: unknown -> zero acceleration)."""
         out = self._zero.copy()
         if self.speed_index is None or speed is None or not math.isfinite(speed):
             return out
-        if abs(speed) > self.stopped_speed:
+        band = 3.0 * self.stopped_speed if self.holding else self.stopped_speed
+        self.holding = abs(speed) <= band
+        if not self.holding:
             limit = -self.brake_accel
             out[self.speed_index] = min(limit, max(-limit, -speed / self.hold_time))
         return out

@@ -1,7 +1,9 @@
 """``controller`` node: ICODE-MPPI on the state estimate, the reference path and xi.
 
 Inputs: ``/estimator/odom`` (nav_msgs/Odometry), ``/plant/extrinsic`` (xi, Vector3Stamped),
-``/reference/path`` (nav_msgs/Path, latched; bicycle), ``/certificate/status`` (DiagnosticStatus, latched).
+``/reference/path`` (nav_msgs/Path, latched; bicycle), ``/certificate/status`` (DiagnosticStatus, latched),
+and optionally ``/plant/odom_measured`` (the vehicle's raw odometry: its speed keeps the stop's
+dead-reckoned speed honest while the estimates are stale).
 An estimate and the xi of the same stamp form one step (:class:`~cert_mppi_ros.nodes.gate.StampSync`);
 at steps on the controller grid (20 Hz on the 50 Hz plant grid) the controller publishes the command
 stamped like the estimate on ``/controller/command`` (Vector3Stamped: bicycle x = steering angle delta
@@ -211,6 +213,8 @@ class ControllerNode(Node):
         )
         self.create_subscription(Odometry, topics.ESTIMATE, self.on_estimate, qos.STREAM)
         self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        if bicycle:  # the vehicle's own odometry: the stop's speed when the estimates are what went stale
+            self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_odometry, qos.STREAM)
         self.started = wallclock.monotonic()
         wall_timer(self, v["watchdog_period"], self.watchdog)
         wall_timer(self, v["diagnostics_period"], self.refresh)
@@ -312,6 +316,19 @@ class ControllerNode(Node):
             self.last_heading = float(state[2])
         self.last_seen[topics.ESTIMATE] = wallclock.monotonic()
         self.process(self.sync.add(topics.ESTIMATE, stamp, state))
+
+    def on_odometry(self, msg: Odometry) -> None:
+        """Raw vehicle odometry: blended into the stop's dead-reckoned speed while estimates are stale."""
+        tracker = self.supervisor.speed
+        seen = self.last_seen.get(topics.ESTIMATE)
+        if (
+            tracker is None
+            or self.epoch_ns is None
+            or (seen is not None and wallclock.monotonic() - seen < 0.1)
+        ):
+            return
+        speed = float(msg.twist.twist.linear.x)
+        tracker.observed_speed(self.seconds(stamp_to_ns(msg.header.stamp)), speed)
 
     def on_extrinsic(self, msg: Vector3Stamped) -> None:
         try:

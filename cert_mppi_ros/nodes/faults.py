@@ -11,7 +11,7 @@ must react, with what safe state and within how long; :func:`check_faults` measu
 |---|---|---|
 | estimator or plant dies/stalls; ``/plant/odom_measured``, ``/plant/control_applied`` or ``/plant/extrinsic`` muted | controller ``stop``: brake to zero speed and hold, never reverse | ``stale_timeout + watchdog_period`` (0.42 s) after the last complete input set |
 | certificate_monitor dies/stalls | controller ``safe`` (certificate unknown) | ``certificate_timeout + watchdog_period`` (3.02 s) after the last ``/certificate/status`` |
-| controller dies/stalls | plant brakes on its own to zero speed and holds | lockstep: ``lockstep_timeout`` (5 s wall); real time: ``command_timeout`` (0.25 s sim) |
+| controller dies/stalls | plant brakes on its own to zero speed and holds | lockstep: ``lockstep_timeout`` (5 s wall); real time: ``command_timeout`` (0.5 s sim) |
 | recorder dies | bag readable up to its last flush (at most ``flush_period`` = 0.5 s lost) | at once |
 | ``/clock`` muted | none needed: nodes run on message stamps; control continues | - |
 """
@@ -256,7 +256,7 @@ def _check(
         limit = (
             float(plant.get("lockstep_timeout", 5.0)) + 0.05
             if lockstep
-            else float(plant.get("command_timeout", 0.25)) + 0.02
+            else float(plant.get("command_timeout", 0.5)) + 0.02
         )
         statuses = _statuses(bag, "cert_mppi_ros/plant")
         last = _last_log_time(bag, topics.COMMAND)

@@ -113,7 +113,7 @@ SPECS = (
     ),
     ParamSpec(
         "command_timeout",
-        0.25,
+        0.5,
         "realtime: brake to a stop when the newest command is older than this [s sim]",
         low=0.0,
     ),

@@ -100,6 +100,8 @@ class Supervisor:
 
     def _count(self, decision: Decision, time: float) -> Decision:
         self.counts[decision.mode] += 1
+        if decision.mode != STOP:
+            self.stopper.reset()
         if self.speed is not None:
             self.speed.commanded(time, decision.command)
         return decision
