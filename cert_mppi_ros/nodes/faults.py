@@ -223,8 +223,9 @@ def _check(
         anchor = last_input if last_input is not None else stop_at
         reaction = (stop_at - anchor) * 1e-9
         ok = reaction <= stale + MARGIN
+        vehicle_alive = not (fault.signal and fault.node == "plant")
         speed_ok, speed_msg = _speed_check(
-            bag, plant, fault.node != "plant", sim_time, float(controller.get("brake_accel", -2.0))
+            bag, plant, vehicle_alive, sim_time, float(controller.get("brake_accel", -2.0))
         )
         return _result(
             fault,
