@@ -35,6 +35,11 @@ MUTABLE = (*STALE_INPUTS, topics.CLOCK, topics.ODOM_TRUE)
 NODES = ("plant", "estimator", "controller", "certificate_monitor", "recorder")
 # slack for delivery and the recorder's own receive latency on a loaded machine [s]
 MARGIN = 0.25
+# "never reverses": the true speed stays above -REVERSE_TOLERANCE [m/s] (the stop acts on a speed known
+# through 0.1 m/s measurement noise); "at rest": |v| <= AT_REST [m/s] at the end (a stop with no speed
+# feedback at all is open loop: actuation latency leaves a creep of a few cm/s, measured 0.07 m/s)
+REVERSE_TOLERANCE = 0.05
+AT_REST = 0.1
 
 
 @dataclass(frozen=True)
@@ -239,8 +244,10 @@ def _check(
             controller.get("watchdog_period", 0.02)
         )
         statuses = _statuses(bag, "cert_mppi_ros/controller")
-        last = _last_log_time(bag, topics.CERTIFICATE_STATUS)
         unsafe = _first_after(statuses, fault_ns or 0, lambda s: _values(s).get("certificate_ok") == "False")
+        last = (
+            _last_log_time(bag, topics.CERTIFICATE_STATUS, before_ns=unsafe) if unsafe is not None else None
+        )
         if unsafe is None or last is None:
             return _result(fault, False, None, limit + MARGIN, "the controller kept trusting the certificate")
         reaction = (unsafe - last) * 1e-9
@@ -260,10 +267,10 @@ def _check(
             else float(plant.get("command_timeout", 0.5)) + 0.02
         )
         statuses = _statuses(bag, "cert_mppi_ros/plant")
-        last = _last_log_time(bag, topics.COMMAND)
         braking = _first_after(
             statuses, fault_ns or 0, lambda s: s.message.startswith("braking to a stop on its own")
         )
+        last = _last_log_time(bag, topics.COMMAND, before_ns=braking) if braking is not None else None
         if braking is None or last is None:
             return _result(fault, False, None, limit + MARGIN, "the plant did not brake on its own")
         reaction = (braking - last) * 1e-9
@@ -292,21 +299,21 @@ def _first_mute_ns(bag: Path, fault: Fault) -> int | None:
 def _speed_check(
     bag: Path, plant: dict[str, Any], applies: bool, fault_time: float, brake: float
 ) -> tuple[bool, str]:
-    """The vehicle never reverses, and is at rest at the end when the episode left time to brake from
-    its speed at the fault (``v / |brake| + 1.5 s``)."""
+    """The vehicle never reverses (min speed >= -REVERSE_TOLERANCE), and is at rest (|v| <= AT_REST) at
+    the end when the episode left time to brake from its speed at the fault (``v / |brake| + 1.5 s``)."""
     if not applies or plant.get("benchmark", "bicycle") != "bicycle":
         return True, "no speed to check"
     times, speeds = _speeds(bag)
     if not len(speeds):
         return False, "no plant states recorded"
     minimum, final = float(speeds.min()), float(speeds[-1])
-    ok = minimum >= -0.05
+    ok = minimum >= -REVERSE_TOLERANCE
     text = f"speed min {minimum:.3f} m/s, final {final:.3f} m/s at t={times[-1]:.2f} s"
     if not ok:
         text += " (REVERSED)"
     at_fault = float(np.interp(fault_time, times, speeds))
     if times[-1] - fault_time >= abs(at_fault) / abs(brake) + 1.5:
-        held = abs(final) <= 0.05
+        held = abs(final) <= AT_REST
         ok = ok and held
         text += ", at rest" if held else " (NOT at rest)"
     return ok, text
