@@ -154,3 +154,36 @@ def test_fault_specs_are_parsed_or_refused_with_the_text():
     for bad in ("estimator:KILL", "nobody:KILL@1", "estimator:HUP@1", "mute:/nope@1", "plant:STOP@-1"):
         with pytest.raises(ConfigError, match="--fault"):
             Fault.parse(bad)
+
+
+def test_a_raising_callback_does_not_kill_the_node(monkeypatch):
+    """run_node catches what a callback raises (here MemoryError and ValueError, as a huge stamp or a bad
+    coordinate once raised), reports it, calls the node's hook, and keeps spinning."""
+    from rclpy.node import Node
+
+    from cert_mppi_ros.nodes.launch import domain_id_for
+    from cert_mppi_ros.nodes.runtime import run_node
+
+    seen: list[BaseException] = []
+
+    class Flaky(Node):
+        def __init__(self) -> None:
+            super().__init__("flaky")
+            self.calls = 0
+            self.done = False
+            self.create_timer(0.01, self.tick)
+
+        def tick(self) -> None:
+            self.calls += 1
+            if self.calls == 1:
+                raise MemoryError("asked for 410 GiB")
+            if self.calls == 2:
+                raise ValueError("coordinate 1e300")
+            self.done = self.calls >= 5
+
+        def on_callback_error(self, exc: BaseException) -> None:
+            seen.append(exc)
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain_id_for(offset=977)))
+    assert run_node(Flaky, "flaky", "a node whose callbacks raise", (), []) == 0
+    assert [type(e) for e in seen] == [MemoryError, ValueError]
