@@ -203,8 +203,14 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                 if name not in faulted and not proc.alive():
                     launch.check_alive()
 
+        seen = {"diags": 0, "finished": False}
+
         def episode_over() -> bool:
-            if _plant_finished(diags):
+            # scan only the diagnostics that arrived since the last call: the list grows all episode
+            if not seen["finished"]:
+                seen["finished"] = _plant_finished(diags[seen["diags"] :])
+                seen["diags"] = len(diags)
+            if seen["finished"]:
                 return True
             # the plant itself was faulted: nothing finishes the episode, settle 5 s after the fault
             return any(i["node"] == "plant" and wallclock.monotonic() > i["wall"] + 5.0 for i in injected)
