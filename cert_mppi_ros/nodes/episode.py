@@ -235,6 +235,7 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     summary["failure"] = failure
     if config.faults:
         summary["faults"] = check_faults(bag, config.faults, injected, params)
+        summary["injected"] = injected
     summary["degraded"] = degradation(summary)
     summary["verdict"] = verdict(summary)
     summary["ok"] = summary["verdict"] != "failed"

@@ -180,24 +180,30 @@ def _result(fault: Fault, ok: bool, reaction: float | None, limit: float | None,
 def _check(
     bag: Path, fault: Fault, record: dict | None, controller: dict[str, Any], plant: dict[str, Any]
 ) -> dict[str, Any]:
-    from ..data.bag import bag_info, read_bag
+    from ..data.bag import bag_info
 
     fault_ns = record["wall_ns"] if record else None
     sim_time = float(record["clock"]) if record else fault.time
     stale = float(controller.get("stale_timeout", 0.5)) + float(controller.get("watchdog_period", 0.02))
     if fault.node == "recorder":
+        # measured on the plant's clock: the simulated time of the kill minus that of the last plant
+        # step the bag holds (in real time 1:1 with the wall clock; it leaves out how late the driver
+        # itself saw the clock on a loaded machine, which is no loss of the recorder's)
         flush = float(params_flush(bag))
-        last = max((m.log_time for m in read_bag(bag)), default=None)
-        if last is None or fault_ns is None:
-            return _result(fault, False, None, flush, "the bag holds nothing readable")
-        lost = max(0.0, (fault_ns - last) * 1e-9)
+        times, _ = _speeds(bag) if plant.get("benchmark", "bicycle") == "bicycle" else (np.array([]), None)
+        if not len(times):
+            times = np.array([_stamp_seconds(m) for m in _messages(bag, topics.ODOM_TRUE)])
+        if not len(times):
+            return _result(fault, False, None, flush, "the bag holds no plant step")
+        lost = max(0.0, sim_time - float(times[-1]))
         complete = bag_info(bag).complete
         return _result(
             fault,
             lost <= flush + MARGIN,
             lost,
             flush + MARGIN,
-            f"bag readable up to {lost:.2f} s before the kill (complete={complete}; `recorder --repair` completes it)",
+            f"bag readable up to {lost:.2f} s (simulated) before the kill (complete={complete}; "
+            "`recorder --repair` completes it)",
         )
     if fault.mute == topics.CLOCK:
         statuses = _statuses(bag, "cert_mppi_ros/controller")
@@ -283,6 +289,16 @@ def _check(
             f"plant brakes on its own {reaction:.2f} s after the last command; {speed_msg}",
         )
     return _result(fault, False, None, None, "no documented safe state for this fault")
+
+
+def _messages(bag: Path, topic: str) -> list:
+    from ..data.bag import deserialize, read_bag
+
+    return [deserialize(m.data, m.msgtype) for m in read_bag(bag, [topic])]
+
+
+def _stamp_seconds(msg: Any) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
 def params_flush(bag: Path) -> float:
