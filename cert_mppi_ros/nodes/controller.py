@@ -177,6 +177,7 @@ class ControllerNode(Node):
         self.started = wallclock.monotonic()
         self.last_input: float | None = None  # wall time of the last complete input set
         self.last_seen: dict[str, float] = {}  # wall time of the last valid message per input topic
+        self.busy_until = 0.0  # wall time the last control step ended
         self.certificate_seen: float | None = None  # wall time of the last /certificate/status
         if self.benchmark == "duffing":
             self.set_scenario(None)
@@ -378,6 +379,7 @@ class ControllerNode(Node):
         self.publish_command(stamp, decision.command)
         if decision.mode == NOMINAL:
             self.publish_visuals(stamp)
+        self.busy_until = wallclock.monotonic()
         if decision.mode != self.mode or decision.reason != self.mode_reason:
             self.mode = decision.mode
             self.mode_reason = decision.reason
@@ -407,7 +409,9 @@ class ControllerNode(Node):
     def stale_reason(self, now: float) -> str | None:
         """Why the inputs are stale (None: a complete input set arrived within ``stale_timeout``)."""
         v = self.values
-        since = now - (self.last_input if self.last_input is not None else self.started)
+        # the time of its own compute is not input staleness: inputs queued during a long step are taken
+        # right after it, so the clock restarts at the end of the last control step
+        since = now - max(self.last_input if self.last_input is not None else self.started, self.busy_until)
         if not self.last_seen and now - self.started < v["startup_grace"]:
             return None  # nothing has arrived yet: start-up (any input ends the grace)
         if since <= v["stale_timeout"]:
@@ -418,7 +422,7 @@ class ControllerNode(Node):
             seen = self.last_seen.get(topic)
             if seen is None:
                 missing.append(f"no {topic} received yet")
-            elif now - seen > v["stale_timeout"]:
+            elif now - max(seen, self.busy_until) > v["stale_timeout"]:
                 missing.append(f"no {topic} for over {limit}")
         if not missing:
             missing.append(f"no complete input set (estimate and xi of one stamp) for over {limit}")
