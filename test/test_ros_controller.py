@@ -53,6 +53,7 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
         "controller",
         {
             "algorithm": "pure_pursuit",
+            "mode": "lockstep",
             "startup_grace": 1.5,
             "stale_timeout": 0.3,
             "max_age": 0.5,

@@ -71,7 +71,7 @@ def _send(probe, stamp_ns, state, xi=(0.9, 0.0), extrinsic=True):
     probe.publisher(topics.ESTIMATE).publish(odometry_from_state(np.asarray(state), stamp_ns, "bicycle"))
 
 
-PURE_PURSUIT = {"algorithm": "pure_pursuit", "startup_grace": 1.0, "stale_timeout": 0.4}
+PURE_PURSUIT = {"algorithm": "pure_pursuit", "startup_grace": 1.0, "stale_timeout": 0.4, "mode": "lockstep"}
 
 
 def test_wall_clock_stamps_and_far_waypoints_do_not_kill_the_controller(ros):

@@ -232,7 +232,8 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
             {"models": [str(koopman)], "info_models": [], "window": 5, "violations": 3, "use_sim_time": True},
         )
         launch.start(
-            "controller", {"algorithm": "pure_pursuit", "require_certificate": True, "use_sim_time": True}
+            "controller",
+            {"algorithm": "pure_pursuit", "require_certificate": True, "use_sim_time": True, "mode": "lockstep"},
         )
         path = double_lane_change(100.0)
         probe.publisher(topics.REFERENCE_PATH).publish(

@@ -89,13 +89,29 @@ class SpeedTracker:
         span = min(float(time) - self.time, self.horizon - self.since) if math.isfinite(time) else 0.0
         if span <= 0 or self.control is None:
             return self.state
-        steps = max(1, math.ceil(span / self.max_step))
-        h = span / steps
-        x = self.state[None]
-        u, xi = self.control[None], self.extrinsic[None]
-        for i in range(steps):
-            x = rk4_step(self.dynamics, self.time + i * h, x, u, xi, h)
-        return x[0]
+        return roll(self.dynamics, self.state, self.control, self.extrinsic, self.time, span, self.max_step)
+
+
+def roll(
+    dynamics: ContinuousDynamics,
+    state: np.ndarray,
+    control: np.ndarray,
+    extrinsic: np.ndarray,
+    time: float,
+    span: float,
+    max_step: float = 0.02,
+) -> np.ndarray:
+    """``state`` (n,) at ``time`` [s] rolled ``span`` seconds forward under the held ``control`` (m,) and
+    ``extrinsic`` (k,) (RK4 in steps of at most ``max_step``; ``span <= 0`` returns ``state``)."""
+    if not (math.isfinite(span) and span > 0):
+        return np.asarray(state, dtype=float)
+    steps = max(1, math.ceil(span / max_step))
+    h = span / steps
+    x = np.asarray(state, dtype=float)[None]
+    u, xi = np.asarray(control, dtype=float)[None], np.asarray(extrinsic, dtype=float)[None]
+    for i in range(steps):
+        x = rk4_step(dynamics, time + i * h, x, u, xi, h)
+    return x[0]
 
 
 @dataclass

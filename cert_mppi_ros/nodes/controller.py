@@ -28,14 +28,15 @@ import time as wallclock
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
-from geometry_msgs.msg import Vector3Stamped
+from geometry_msgs.msg import TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from visualization_msgs.msg import MarkerArray
 
 from ..control.baseline import DuffingPD, PurePursuit
-from ..control.stop import BrakeToHold, SpeedTracker
+from ..control.stop import BrakeToHold, SpeedTracker, roll
 from ..core.errors import CertMppiError, ConfigError
 from ..core.paths import ReferencePath
 from ..core.scenario import Schedule, TrackingScenario
@@ -50,6 +51,7 @@ from .conversions import (
     stamp_to_ns,
     state_from_odometry,
     status_level,
+    twist_from_command,
     unwrap_to,
     vector_from_array,
 )
@@ -58,6 +60,17 @@ from .gate import InputGate, StampSync, calls_between, is_call_step, reason_kind
 from .params import ParamSpec, declare
 from .runtime import code_hash, wall_timer
 from .supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
+
+# keys of the inputs (InputGate / StampSync topics; messages name the resolved topic, self.names)
+ODOM, XI, PLAN, CERTIFICATE, VEHICLE_ODOM, CMD = (
+    "odom",
+    "extrinsic",
+    "plan",
+    "certificate",
+    "vehicle_odom",
+    "cmd",
+)
+NOMINAL_XI = {"bicycle": [0.9, 0.0], "duffing": [0.0]}
 
 # the code a replay diff names (code_hash on /diagnostics)
 CODE = (
@@ -94,7 +107,14 @@ SPECS = (
         low=1,
         high=64,
     ),
-    ParamSpec("control_rate", 20.0, "control rate [Hz] on the plant grid", low=0.1),
+    ParamSpec(
+        "mode",
+        "timer",
+        "timer: a command every 1/control_rate s of the node's clock from the newest estimate; lockstep: "
+        "answer the estimates of the plant's call grid, synchronized with xi by stamp (demo, replay)",
+        choices=("timer", "lockstep"),
+    ),
+    ParamSpec("control_rate", 20.0, "control rate [Hz] (lockstep: on the plant grid)", low=0.1),
     ParamSpec("plant_rate", 50.0, "plant rate [Hz] (stamps are multiples of 1/plant_rate)", low=1.0),
     ParamSpec("reference_speed", 10.0, "bicycle: speed along the reference path [m/s]", low=0.1, high=40.0),
     ParamSpec("ref_amplitude", 1.0, "duffing: q_ref = A sin(omega t), A [m]", low=0.0),
@@ -129,6 +149,18 @@ SPECS = (
         low=0.0,
     ),
     ParamSpec("max_age", 1.0, "drop an estimate older than this relative to /clock [s]", low=0.0),
+    ParamSpec(
+        "extrinsic_default",
+        [],
+        "timer mode: xi while no extrinsic is published (bicycle mu, wind; duffing a_w); empty: nominal",
+        array_of="double",
+    ),
+    ParamSpec(
+        "extrinsic_timeout",
+        1.0,
+        "timer mode: an xi older than this is replaced by the default [s wall]",
+        low=0.01,
+    ),
     ParamSpec("frame_id", "odom", "frame_id the estimate and the path must carry"),
     ParamSpec("command_frame_id", "base_link", "frame_id of the published command"),
     ParamSpec("rollouts_shown", 16, "sampled rollouts published as markers (0: none)", low=0),
@@ -187,10 +219,20 @@ class ControllerNode(Node):
             # not ready. The reference path replaces this placeholder when /reference/path arrives.
             self.set_scenario(ReferencePath.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])))
             self.scenario = None
-        self.gate = InputGate(
-            frame_ids={topics.ESTIMATE: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
-        )
-        self.sync = StampSync([topics.ESTIMATE, topics.EXTRINSIC])
+        self.lockstep = v["mode"] == "lockstep"
+        self.gate = InputGate(frame_ids={ODOM: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"]))
+        self.sync = StampSync([ODOM, XI])
+        self.latest: tuple[int, np.ndarray] | None = None  # timer mode: (stamp, state) of the newest estimate
+        self.latest_xi: tuple[float, np.ndarray] | None = None  # timer mode: (wall time, xi)
+        self.default_xi = np.asarray(v["extrinsic_default"] or NOMINAL_XI[self.benchmark], dtype=float)
+        if self.default_xi.shape != (self.plant.extrinsic_dim,) or not np.isfinite(self.default_xi).all():
+            raise ConfigError(
+                f"parameter extrinsic_default={v['extrinsic_default']!r} must be "
+                f"{self.plant.extrinsic_dim} finite numbers ({', '.join(self.plant.extrinsic_names)})"
+            )
+        self.ages = ComputeStats(
+            keep=2000
+        )  # command age [ms]: clock at the command minus the estimate's stamp
         # MPPI's clock: seconds since the first estimate (bicycle: its models are time-invariant, and a
         # wall-clock stamp of ~1.8e9 s would lose precision in float32); Duffing's reference is timed
         self.epoch_ns: int | None = None if bicycle else 0
@@ -205,19 +247,41 @@ class ControllerNode(Node):
         self.mode = ""
         self.mode_reason = ""
 
-        self.pub_command = self.create_publisher(Vector3Stamped, topics.COMMAND, qos.STREAM)
-        self.pub_path = self.create_publisher(PathMsg, topics.OPTIMAL_PATH, qos.VISUAL)
-        self.pub_rollouts = self.create_publisher(MarkerArray, topics.ROLLOUTS, qos.VISUAL)
-        self.create_subscription(PathMsg, topics.REFERENCE_PATH, self.on_path, qos.LATCHED)
-        self.create_subscription(
-            DiagnosticStatus, topics.CERTIFICATE_STATUS, self.on_certificate, qos.LATCHED
-        )
-        self.create_subscription(Odometry, topics.ESTIMATE, self.on_estimate, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        overrides = QoSOverridingOptions.with_default_policies()
+        C = topics.CONTROLLER
+        self.pub_command = self.create_publisher(Vector3Stamped, C.CMD, qos.STREAM)
+        self.pub_cmd_vel = self.create_publisher(TwistStamped, C.CMD_VEL, qos.STREAM)
+        self.pub_path = self.create_publisher(PathMsg, C.OPTIMAL_PATH, qos.VISUAL)
+        self.pub_rollouts = self.create_publisher(MarkerArray, C.ROLLOUTS, qos.VISUAL)
+        subs = {
+            PLAN: self.create_subscription(
+                PathMsg, C.PLAN, self.on_path, qos.ANY_LATCHED, qos_overriding_options=overrides
+            ),
+            CERTIFICATE: self.create_subscription(
+                DiagnosticStatus, C.CERTIFICATE, self.on_certificate, qos.LATCHED
+            ),
+            ODOM: self.create_subscription(
+                Odometry, C.ODOM, self.on_estimate, qos.ANY_STREAM, qos_overriding_options=overrides
+            ),
+            XI: self.create_subscription(
+                Vector3Stamped,
+                C.EXTRINSIC,
+                self.on_extrinsic,
+                qos.ANY_STREAM,
+                qos_overriding_options=overrides,
+            ),
+        }
         if bicycle:  # the vehicle's own odometry: the stop's speed when the estimates are what went stale
-            self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_odometry, qos.STREAM)
+            subs[VEHICLE_ODOM] = self.create_subscription(
+                Odometry, C.VEHICLE_ODOM, self.on_odometry, qos.ANY_STREAM, qos_overriding_options=overrides
+            )
+        # the resolved names (after remapping and namespaces), for messages that name a topic
+        self.names = {key: sub.topic_name for key, sub in subs.items()}
+        self.names[CMD] = self.pub_command.topic_name
         self.started = wallclock.monotonic()
         wall_timer(self, v["watchdog_period"], self.watchdog)
+        if not self.lockstep:  # on the node's clock: wall time, or /clock with use_sim_time
+            self.create_timer(1.0 / v["control_rate"], self.tick)
         wall_timer(self, v["diagnostics_period"], self.refresh)
         self.report()
 
@@ -271,14 +335,13 @@ class ControllerNode(Node):
         if msg.header.frame_id != self.values["frame_id"]:
             self.diag.drop(
                 "frame_id",
-                f"{topics.REFERENCE_PATH}: frame_id {msg.header.frame_id!r}, "
-                f"expected {self.values['frame_id']!r}",
+                f"{self.names[PLAN]}: frame_id {msg.header.frame_id!r}, expected {self.values['frame_id']!r}",
             )
             return
         try:
             path = ReferencePath.from_waypoints(points_from_path(msg))
         except (CertMppiError, ValueError) as exc:
-            self.diag.drop("bad_path", f"{topics.REFERENCE_PATH}: {exc}")
+            self.diag.drop("bad_path", f"{self.names[PLAN]}: {exc}")
             return
         self.set_scenario(path)
         self.report()
@@ -298,8 +361,9 @@ class ControllerNode(Node):
 
     def on_estimate(self, msg: Odometry) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        reason = self.gate.check(topics.ESTIMATE, stamp, msg.header.frame_id, self.now_ns())
+        reason = self.gate.check(ODOM, stamp, msg.header.frame_id, self.now_ns())
         if reason is not None:
+            reason = reason.replace(ODOM, self.names[ODOM], 1)
             kind = reason_kind(reason)
             self.diag.drop(kind, reason)
             if kind == "stale":
@@ -308,20 +372,23 @@ class ControllerNode(Node):
         try:
             state = state_from_odometry(msg, self.benchmark)
         except CertMppiError as exc:
-            self.gate.reject(topics.ESTIMATE)
-            self.diag.drop("non_finite", f"{topics.ESTIMATE}: {exc}")
+            self.gate.reject(ODOM)
+            self.diag.drop("non_finite", f"{self.names[ODOM]}: {exc}")
             return
         if self.benchmark == "bicycle":
             if self.last_heading is not None:
                 state[2] = unwrap_to(state[2], self.last_heading)
             self.last_heading = float(state[2])
-        self.last_seen[topics.ESTIMATE] = wallclock.monotonic()
-        self.process(self.sync.add(topics.ESTIMATE, stamp, state))
+        self.last_seen[ODOM] = wallclock.monotonic()
+        if self.lockstep:
+            self.process(self.sync.add(ODOM, stamp, state))
+        else:
+            self.latest = (stamp, state)
 
     def on_odometry(self, msg: Odometry) -> None:
         """Raw vehicle odometry: blended into the stop's dead-reckoned speed while estimates are stale."""
         tracker = self.supervisor.speed
-        seen = self.last_seen.get(topics.ESTIMATE)
+        seen = self.last_seen.get(ODOM)
         if (
             tracker is None
             or self.epoch_ns is None
@@ -335,10 +402,13 @@ class ControllerNode(Node):
         try:
             xi = array_from_vector(msg, self.plant.extrinsic_dim)
         except CertMppiError as exc:
-            self.diag.drop("non_finite", f"{topics.EXTRINSIC}: {exc}")
+            self.diag.drop("non_finite", f"{self.names[XI]}: {exc}")
             return
-        self.last_seen[topics.EXTRINSIC] = wallclock.monotonic()
-        self.process(self.sync.add(topics.EXTRINSIC, stamp_to_ns(msg.header.stamp), xi))
+        self.last_seen[XI] = wallclock.monotonic()
+        if self.lockstep:
+            self.process(self.sync.add(XI, stamp_to_ns(msg.header.stamp), xi))
+        else:
+            self.latest_xi = (self.last_seen[XI], xi)
 
     # -- control ----------------------------------------------------------------------------------
     def process(self, ready: list) -> None:
@@ -355,7 +425,8 @@ class ControllerNode(Node):
                     if skipped:
                         self.skipped_steps += skipped
                         self.events.add("skipped control steps", skipped)
-                self.control(stamp, k, inputs[topics.ESTIMATE], inputs[topics.EXTRINSIC])
+                self.control(stamp, inputs[ODOM], inputs[XI])
+                self.last_answered = k
 
     def seconds(self, stamp_ns: int) -> float:
         """Controller time [s] of a stamp (relative to :attr:`epoch_ns`, set by the first estimate)."""
@@ -363,8 +434,35 @@ class ControllerNode(Node):
             self.epoch_ns = int(stamp_ns)
         return (int(stamp_ns) - self.epoch_ns) * 1e-9
 
-    def control(self, stamp: int, k: int, state: np.ndarray, xi: np.ndarray) -> None:
-        self.last_answered = k
+    def tick(self) -> None:
+        """Timer mode: one command from the newest estimate, rolled forward to now through the plant
+        model with the command held since (the delay it answers), and the newest xi (or the default)."""
+        if self.latest is None or self.scenario is None:
+            return  # nothing to answer, or no plan yet: the vehicle is not ours to command
+        stamp, state = self.latest
+        now = self.now_ns()
+        age = now - stamp
+        max_age = seconds_to_ns(self.values["max_age"])
+        if max_age > 0 and age > max_age:
+            return  # too old to answer; the watchdog stops after stale_timeout
+        xi = self.current_xi()
+        command = self.supervisor.speed.control if self.supervisor.speed is not None else None
+        if age > 0 and command is not None:
+            state = roll(self.plant, state, command, xi, self.seconds(stamp), age * 1e-9)
+        self.ages.add(age * 1e-6)
+        self.control(max(now, self.last_command_stamp + 1), state, xi)
+
+    def current_xi(self) -> np.ndarray:
+        """The newest xi if it came within extrinsic_timeout, else extrinsic_default (timer mode)."""
+        if self.latest_xi is not None:
+            seen, xi = self.latest_xi
+            if wallclock.monotonic() - seen <= self.values["extrinsic_timeout"]:
+                self.diag.update(extrinsic="measured")
+                return xi
+        self.diag.update(extrinsic=f"default {self.default_xi.tolist()} (no {self.names[XI]})")
+        return self.default_xi
+
+    def control(self, stamp: int, state: np.ndarray, xi: np.ndarray) -> None:
         time = self.seconds(stamp)
         if self.scenario is None:
             decision = self.supervisor.stop(time, "no reference path received yet")
@@ -376,7 +474,7 @@ class ControllerNode(Node):
             if elapsed > 1e3 / self.values["control_rate"]:
                 self.deadline_misses += 1
                 self.events.add("deadline misses")
-        self.publish_command(stamp, decision.command)
+        self.publish_command(stamp, decision.command, state, stopping=decision.mode == STOP)
         if decision.mode == NOMINAL:
             self.publish_visuals(stamp)
         self.busy_until = wallclock.monotonic()
@@ -385,9 +483,18 @@ class ControllerNode(Node):
             self.mode_reason = decision.reason
             self.report()
 
-    def publish_command(self, stamp: int, command: np.ndarray) -> None:
-        self.pub_command.publish(vector_from_array(command, stamp, self.values["command_frame_id"]))
+    def publish_command(
+        self, stamp: int, command: np.ndarray, state: np.ndarray | None = None, stopping: bool = False
+    ) -> None:
+        """``cmd`` (steering, acceleration) and, bicycle, ``cmd_vel`` (the speed to reach by the next
+        control step and the yaw rate v tan(delta) / L; a stop is a zero twist: target speed 0)."""
+        frame = self.values["command_frame_id"]
+        self.pub_command.publish(vector_from_array(command, stamp, frame))
         self.last_command_stamp = stamp
+        if self.benchmark == "bicycle":
+            speed = None if stopping or state is None else float(state[3])
+            period = 1.0 / self.values["control_rate"]
+            self.pub_cmd_vel.publish(twist_from_command(command, speed, period, self.plant, stamp, frame))
 
     def publish_visuals(self, stamp: int) -> None:
         self.visual_count += 1
@@ -418,12 +525,12 @@ class ControllerNode(Node):
             return None
         limit = f"{v['stale_timeout']:g} s"
         missing = []
-        for topic in (topics.ESTIMATE, topics.EXTRINSIC):
-            seen = self.last_seen.get(topic)
+        for key in (ODOM, XI) if self.lockstep else (ODOM,):  # timer mode: xi has a default
+            seen = self.last_seen.get(key)
             if seen is None:
-                missing.append(f"no {topic} received yet")
+                missing.append(f"no {self.names[key]} received yet")
             elif now - max(seen, self.busy_until) > v["stale_timeout"]:
-                missing.append(f"no {topic} for over {limit}")
+                missing.append(f"no {self.names[key]} for over {limit}")
         if not missing:
             missing.append(f"no complete input set (estimate and xi of one stamp) for over {limit}")
         return "; ".join(missing)
@@ -438,7 +545,7 @@ class ControllerNode(Node):
             if silent > v["certificate_timeout"]:
                 sup.certificate_ok = False
                 sup.certificate_reason = (
-                    f"no {topics.CERTIFICATE_STATUS} for {silent:.1f} s (monitor dead or unreachable)"
+                    f"no {self.names[CERTIFICATE]} for {silent:.1f} s (monitor dead or unreachable)"
                 )
                 self.report()
         reason = self.stale_reason(now)
@@ -448,7 +555,7 @@ class ControllerNode(Node):
         if stamp > self.last_command_stamp:
             time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
             decision = self.supervisor.stop(time, reason)
-            self.publish_command(stamp, decision.command)
+            self.publish_command(stamp, decision.command, stopping=True)
             if self.mode != STOP or self.mode_reason != reason:
                 self.mode, self.mode_reason = STOP, reason
                 self.report()
@@ -459,7 +566,7 @@ class ControllerNode(Node):
         stamp = max(self.now_ns(), self.last_command_stamp + 1)
         time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
         decision = self.supervisor.stop(time, f"callback raised {type(exc).__name__}")
-        self.publish_command(stamp, decision.command)
+        self.publish_command(stamp, decision.command, stopping=True)
         self.mode, self.mode_reason = STOP, decision.reason
         self.report()
 
@@ -470,6 +577,7 @@ class ControllerNode(Node):
             "deadline_misses": self.deadline_misses,
             "skipped_steps": self.skipped_steps,
             "stale_drops": self.gate.drops.get("stale", 0),
+            **{f"command_age_ms_{k.split('_')[-1]}": v for k, v in self.ages.summary().items()},
             **{f"steps_{k}": n for k, n in self.supervisor.counts.items()},
             **self.compute.summary(),
         }

@@ -24,6 +24,7 @@ message; Vector3Stamped is stamped (needed for lockstep and staleness checks) an
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -309,3 +310,22 @@ def _format_value(value: object) -> str:
     if isinstance(value, float | np.floating):
         return f"{float(value):.6g}"
     return str(value)
+
+
+def twist_from_command(
+    command: np.ndarray, speed: float | None, period: float, plant: Any, stamp_ns: int, frame_id: str
+) -> Any:
+    """geometry_msgs/TwistStamped for Nav2-style bases from a bicycle command (delta [rad], a [m/s^2]):
+    ``linear.x`` = the speed to reach after ``period`` s, ``max(0, v + a period)`` [m/s], ``angular.z`` =
+    that speed times tan(delta) / L [rad/s]. ``speed`` None (a stop, or unknown): a zero twist."""
+    from geometry_msgs.msg import TwistStamped
+
+    msg = TwistStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    if speed is not None and np.isfinite(speed):
+        delta, accel = float(command[0]), float(command[1])
+        target = max(0.0, float(speed) + accel * period)
+        msg.twist.linear.x = target
+        msg.twist.angular.z = target * float(np.tan(delta)) / float(plant.params.wheelbase)
+    return msg

@@ -133,6 +133,8 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
         # step here, compiled: ~30 ms); costs seconds of compilation at start-up
         params["controller"].setdefault("compile", True)
     params["controller"]["algorithm"] = config.algorithm
+    # lockstep: the controller answers the plant's call steps (deterministic); real time: its own timer
+    params["controller"].setdefault("mode", "lockstep" if config.mode == "lockstep" else "timer")
     for node, values in config.overrides.items():
         params[node].update(values)
     # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;

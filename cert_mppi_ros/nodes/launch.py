@@ -126,8 +126,12 @@ class Launch:
         params_files: list[str | Path] | None = None,
         name: str | None = None,
         args: list[str] | None = None,
+        wiring: bool = True,
+        remaps: dict[str, str] | None = None,
     ) -> NodeProcess:
-        """Start ``node`` (a key of :data:`NODE_MODULES`) with ``params`` overriding ``params_files``."""
+        """Start ``node`` (a key of :data:`NODE_MODULES`) with ``params`` overriding ``params_files``;
+        ``wiring`` remaps its relative topic names to this project's system (:data:`topics.WIRING`);
+        ``remaps`` ({name: topic}) take precedence over it (``-r name:=topic``)."""
         if node not in NODE_MODULES:
             raise ConfigError(f"node {node!r} is unknown; expected one of {tuple(NODE_MODULES)}")
         name = name or node
@@ -142,6 +146,12 @@ class Launch:
             command += ["--params-file", str(file)]
         if name != node:
             command += ["-r", f"__node:={name}"]
+        for source, target in (remaps or {}).items():  # first: rcl applies the first matching rule
+            command += ["-r", f"{source}:={target}"]
+        if wiring:
+            from .topics import remap_args
+
+            command += remap_args(node)
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")  # closed by NodeProcess.stop
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=self.env)

@@ -1,4 +1,10 @@
-"""QoS profiles of the topics (reliable everywhere: lockstep runs must not lose a message)."""
+"""QoS profiles of the topics (reliable everywhere: lockstep runs must not lose a message).
+
+Subscriptions to what a foreign vehicle publishes (:data:`ANY_STREAM`, :data:`ANY_LATCHED`) use Jazzy's
+BEST_AVAILABLE policies: they match reliable and best-effort (sensor-data) publishers, volatile and
+transient-local ones, taking the strongest each offers; nodes also accept ``qos_overrides`` parameters
+(``QoSOverridingOptions``) on them.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +16,22 @@ STREAM = QoSProfile(
     depth=200,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
+)
+
+# odometry, xi from any vehicle: reliable or best-effort publishers both match
+ANY_STREAM = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=200,
+    reliability=ReliabilityPolicy.BEST_AVAILABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+# a path from a transient-local (latched) or a volatile publisher
+ANY_LATCHED = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.BEST_AVAILABLE,
+    durability=DurabilityPolicy.BEST_AVAILABLE,
 )
 
 # reference path, certificate status: the last message is kept for late joiners ("latched")

@@ -261,7 +261,9 @@ def replay_bag(
     control_rate = float(params["controller"].get("control_rate", 20.0))
     est_params = dict(params["estimator"], use_sim_time=True)
     # the driver is the clock: no stop commands from the wall-clock watchdog while it waits for outputs
-    ctl_params = dict(params["controller"], use_sim_time=True, startup_grace=3600.0, stale_timeout=3600.0)
+    ctl_params = dict(
+        params["controller"], use_sim_time=True, startup_grace=3600.0, stale_timeout=3600.0, mode="lockstep"
+    )
     domain = domain_id or domain_id_for(offset=53)
     if log_dir is None:
         import tempfile

@@ -1,4 +1,10 @@
-"""Default topic names and their message types (the contract between the nodes; see ``docs/ros.md``)."""
+"""Topic names and their message types (the contract between the nodes; see ``docs/ros.md``).
+
+The estimator and the controller use relative names (:data:`CONTROLLER`, :data:`ESTIMATOR`), so that
+``-r __ns:=/car1`` moves them and ``-r odom:=/my/odom`` wires them to any vehicle. This project's own
+system (the demo, replay, the tests) wires them to the absolute names below with :data:`WIRING`, which
+:class:`~cert_mppi_ros.nodes.launch.Launch` applies as remappings.
+"""
 
 from __future__ import annotations
 
@@ -68,3 +74,43 @@ def message_class(msgtype: str) -> type:
         return getattr(importlib.import_module(f"{parts[0]}.msg"), parts[2])
     except (ImportError, AttributeError):
         raise ValueError(f"message type {msgtype!r} is not installed") from None
+
+
+# -- the contract: relative names of the estimator's and the controller's inputs and outputs ----------
+class CONTROLLER:
+    ODOM = "odom"  # nav_msgs/Odometry: the state estimate (or any odometry)
+    PLAN = "plan"  # nav_msgs/Path, transient-local or volatile
+    EXTRINSIC = "extrinsic"  # geometry_msgs/Vector3Stamped xi (optional: extrinsic_default)
+    VEHICLE_ODOM = "vehicle_odom"  # nav_msgs/Odometry, raw (optional: the stop's speed while odom is stale)
+    CERTIFICATE = "certificate/status"  # diagnostic_msgs/DiagnosticStatus (optional unless required)
+    CMD = "cmd"  # geometry_msgs/Vector3Stamped: x = steering angle [rad], y = acceleration [m/s^2]
+    CMD_VEL = "cmd_vel"  # geometry_msgs/TwistStamped: linear.x = speed [m/s], angular.z = yaw rate [rad/s]
+    OPTIMAL_PATH = "optimal_path"
+    ROLLOUTS = "rollouts"
+
+
+CMD_VEL = "/controller/cmd_vel"
+TYPES[CMD_VEL] = "geometry_msgs/msg/TwistStamped"
+
+# node -> {relative name: absolute topic of this project's own system}
+WIRING: dict[str, dict[str, str]] = {
+    "controller": {
+        CONTROLLER.ODOM: ESTIMATE,
+        CONTROLLER.PLAN: REFERENCE_PATH,
+        CONTROLLER.EXTRINSIC: EXTRINSIC,
+        CONTROLLER.VEHICLE_ODOM: ODOM_MEASURED,
+        CONTROLLER.CERTIFICATE: CERTIFICATE_STATUS,
+        CONTROLLER.CMD: COMMAND,
+        CONTROLLER.CMD_VEL: CMD_VEL,
+        CONTROLLER.OPTIMAL_PATH: OPTIMAL_PATH,
+        CONTROLLER.ROLLOUTS: ROLLOUTS,
+    },
+}
+
+
+def remap_args(node: str) -> list[str]:
+    """``-r name:=topic`` arguments that wire ``node`` into this project's own system."""
+    out: list[str] = []
+    for name, topic in WIRING.get(node, {}).items():
+        out += ["-r", f"{name}:={topic}"]
+    return out

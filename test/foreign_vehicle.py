@@ -1,0 +1,155 @@
+"""A vehicle this project did not build: a dynamic bicycle with tyre slip and a rate-limited steering servo.
+
+Our models (the kinematic bicycle, its Koopman and neural fits) were never trained on it. It runs as an
+rclpy node the way a foreign simulator would: stepped by a wall-clock timer at 50 Hz with its own jitter,
+odometry stamped with the wall clock and published best-effort (sensor-data QoS), the command taken from
+``cmd`` (geometry_msgs/Vector3Stamped, steering angle and acceleration) as the newest one arrives, no
+extrinsic topic, a volatile path republished every second.
+
+Dynamics (SI units), state ``[x, y, psi, vx, vy, r, delta, a]``::
+
+    alpha_f = delta - atan((vy + l_f r) / vx),  alpha_r = -atan((vy - l_r r) / vx)
+    F_f = D_f tanh(C_f alpha_f / D_f),  F_r = D_r tanh(C_r alpha_r / D_r)   (D = mu m g * axle share)
+    m (vy' + vx r) = F_f cos(delta) + F_r,   I_z r' = l_f F_f cos(delta) - l_r F_r
+    vx' = a + vy r - c_d vx,   a' = (a_cmd - a) / tau_a
+    delta' = clip((delta_cmd - delta) / tau_s, -rate_max, rate_max)   (the servo)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class SlipBicycle:
+    """The foreign plant's equations (no rclpy); ``step(command, dt)`` integrates with 2 ms substeps."""
+
+    mass: float = 1500.0
+    yaw_inertia: float = 2250.0
+    l_front: float = 1.2
+    l_rear: float = 1.3
+    stiffness_front: float = 80_000.0
+    stiffness_rear: float = 90_000.0
+    mu: float = 0.9
+    drag: float = 0.02
+    accel_lag: float = 0.15
+    servo_lag: float = 0.08
+    servo_rate: float = 0.8  # rad/s
+    steer_limit: float = 0.5
+    state: np.ndarray = field(default_factory=lambda: np.zeros(8))
+
+    def derivative(self, s: np.ndarray, command: np.ndarray) -> np.ndarray:
+        _, _, psi, vx, vy, r, delta, a = s
+        delta_cmd = float(np.clip(command[0], -self.steer_limit, self.steer_limit))
+        a_cmd = float(np.clip(command[1], -4.0, 3.0))
+        vx_safe = max(vx, 0.5)
+        alpha_f = delta - math.atan((vy + self.l_front * r) / vx_safe)
+        alpha_r = -math.atan((vy - self.l_rear * r) / vx_safe)
+        length = self.l_front + self.l_rear
+        load_f = self.mu * self.mass * 9.81 * self.l_rear / length
+        load_r = self.mu * self.mass * 9.81 * self.l_front / length
+        force_f = load_f * math.tanh(self.stiffness_front * alpha_f / load_f)
+        force_r = load_r * math.tanh(self.stiffness_rear * alpha_r / load_r)
+        lateral = 1.0 if vx > 0.5 else vx / 0.5  # tyre forces fade out at stand-still
+        dvy = (force_f * math.cos(delta) + force_r) / self.mass * lateral - vx * r
+        dr = (self.l_front * force_f * math.cos(delta) - self.l_rear * force_r) / self.yaw_inertia * lateral
+        ddelta = float(np.clip((delta_cmd - delta) / self.servo_lag, -self.servo_rate, self.servo_rate))
+        return np.array(
+            [
+                vx * math.cos(psi) - vy * math.sin(psi),
+                vx * math.sin(psi) + vy * math.cos(psi),
+                r,
+                a + vy * r - self.drag * vx,
+                dvy,
+                dr,
+                ddelta,
+                (a_cmd - a) / self.accel_lag,
+            ]
+        )
+
+    def step(self, command: np.ndarray, dt: float) -> None:
+        substeps = max(1, math.ceil(dt / 0.002))
+        h = dt / substeps
+        for _ in range(substeps):
+            k1 = self.derivative(self.state, command)
+            k2 = self.derivative(self.state + 0.5 * h * k1, command)
+            k3 = self.derivative(self.state + 0.5 * h * k2, command)
+            k4 = self.derivative(self.state + h * k3, command)
+            self.state = self.state + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+class ForeignVehicleNode:
+    """The slip bicycle as a ROS node on a Probe's rclpy node (spun by the test): wall-clock timer at
+    ``rate`` Hz with up to ``jitter`` s of random delay per tick, best-effort ``odom_topic``, ``cmd_topic``
+    in, the path on ``path_topic`` (volatile, every second). Records (wall time, state, command)."""
+
+    def __init__(
+        self,
+        node,
+        path_points: np.ndarray,
+        speed: float = 10.0,
+        rate: float = 50.0,
+        jitter: float = 0.004,
+        seed: int = 0,
+        odom_topic: str = "/vehicle/odom",
+        cmd_topic: str = "/vehicle/cmd",
+        path_topic: str = "/vehicle/plan",
+        noise: tuple[float, float, float, float] = (0.02, 0.02, 0.005, 0.02),
+    ) -> None:
+        from geometry_msgs.msg import Vector3Stamped
+        from nav_msgs.msg import Odometry
+        from nav_msgs.msg import Path as PathMsg
+        from rclpy.qos import qos_profile_sensor_data
+
+        from cert_mppi_ros.nodes import qos
+
+        self.node = node
+        self.plant = SlipBicycle()
+        heading = math.atan2(path_points[1, 1] - path_points[0, 1], path_points[1, 0] - path_points[0, 0])
+        self.plant.state[:4] = [path_points[0, 0], path_points[0, 1], heading, speed]
+        self.points = path_points
+        self.rng = np.random.default_rng(seed)
+        self.jitter = float(jitter)
+        self.noise = np.asarray(noise)
+        self.command = np.zeros(2)
+        self.command_stamps: list[int] = []
+        self.log: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.last_wall: float | None = None
+        self.running = False
+        self.pub_odom = node.create_publisher(Odometry, odom_topic, qos_profile_sensor_data)
+        self.pub_path = node.create_publisher(PathMsg, path_topic, qos.VISUAL)  # volatile
+        node.create_subscription(Vector3Stamped, cmd_topic, self.on_cmd, qos.STREAM)
+        self.timer = node.create_timer(1.0 / rate, self.tick)
+        node.create_timer(1.0, self.publish_path)
+
+    def on_cmd(self, msg) -> None:
+        values = np.array([msg.vector.x, msg.vector.y])
+        if np.isfinite(values).all():
+            self.command = values
+            self.command_stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+    def publish_path(self) -> None:
+        from cert_mppi_ros.nodes.conversions import path_from_points
+
+        self.pub_path.publish(path_from_points(self.points, time.time_ns(), "odom"))
+
+    def tick(self) -> None:
+        from cert_mppi_ros.nodes.conversions import odometry_from_state
+
+        time.sleep(self.rng.uniform(0.0, self.jitter))  # the simulator's own jitter
+        now = time.monotonic()
+        if self.running and self.last_wall is not None:
+            self.plant.step(self.command, now - self.last_wall)
+        self.last_wall = now
+        s = self.plant.state
+        measured = np.array([s[0], s[1], s[2], s[3]]) + self.noise * self.rng.standard_normal(4)
+        msg = odometry_from_state(measured, time.time_ns(), "bicycle", "odom", "base_link")
+        msg.twist.twist.linear.y = float(s[4])
+        msg.twist.twist.angular.z = float(s[5])
+        self.pub_odom.publish(msg)
+        if self.running:
+            self.log.append((now, s.copy(), self.command.copy()))
