@@ -9,6 +9,8 @@ controller:
     samples: 1500
     horizon: 2.0              # s
     seed: 0
+    # mode: timer             # timer (default): own clock; lockstep: the plant's grid (the demo sets it)
+    # extrinsic_default: [0.9, 0.0]  # timer mode, no extrinsic topic: mu, wind [m/s]
     control_rate: 20.0        # Hz
     plant_rate: 50.0          # Hz
     reference_speed: 10.0     # m/s
