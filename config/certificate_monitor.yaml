@@ -15,3 +15,4 @@ certificate_monitor:
     status_period: 1.0        # s wall: /diagnostics and /certificate/status republished this often
     watch_residual: true
     latch_error: true
+    autostart: true           # configure + activate at start-up; false: wait unconfigured for a lifecycle manager (<node>/change_state)

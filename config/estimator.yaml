@@ -12,3 +12,4 @@ estimator:
     max_gap: 0.05             # s: a larger gap re-initializes the filter at the measurement (WARN); 2 periods are bridged
     nis_gate: 100.0           # state-innovation NIS (chi-square, 4 dof) above this: measurement rejected, predict only (WARN); 0: no gate
     reinit_after: 25          # consecutive rejected measurements (0.5 s) after which the filter re-initializes at the measurement
+    autostart: true           # configure + activate at start-up; false: wait unconfigured for a lifecycle manager (<node>/change_state)

@@ -25,6 +25,18 @@ leave its bound (the controller then falls back to its safe mode); WARN if an in
 fails, or the estimator residual is missing (none ``residual_timeout`` wall seconds after start-up, or
 none for ``residual_timeout`` seconds of /clock time while the clock runs: a finished or paused episode
 is not a missing residual); OK otherwise.
+
+A managed (lifecycle) node (:mod:`cert_mppi_ros.nodes.managed`): ``configure`` loads every model and
+certificate and verifies them once; it fails (back to ``unconfigured``, a later configure retries) when
+there is no gating model or a gating model or certificate cannot be loaded (missing, corrupt, edited, of
+another model). A monitor that cannot check must not be silent: after a failed configure it still
+publishes its ERROR (naming the file) on ``/diagnostics`` and on the latched ``/certificate/status``, as
+an unmanaged monitor did, so a controller falls back to its safe mode.
+``activate`` starts watching the residual (a fresh window) and the re-verification timer and publishes
+``/certificate/status``; while inactive (and unconfigured, waiting for configure) residuals are ignored,
+nothing is published on ``/certificate/status`` (the controller's ``certificate_timeout`` then counts the
+certificate as unknown) and ``/diagnostics`` says "inactive". The node is subscribed in every state.
+With ``autostart`` (default true) the node configures and activates itself at start-up.
 """
 
 from __future__ import annotations
@@ -37,12 +49,14 @@ from pathlib import Path
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
-from rclpy.node import Node
+from rclpy.publisher import Publisher
 
 from ..core.errors import CertMppiError
 from . import qos, topics
-from .certificates import CheckResult, load_checks
+from .certificates import CheckResult, FailedLoad, load_checks
 from .conversions import array_from_vector, make_status, stamp_to_ns
+from .lifecycle import AUTOSTART
+from .managed import ManagedNode
 from .params import ParamSpec, declare
 from .runtime import wall_timer
 
@@ -97,6 +111,7 @@ SPECS = (
         "period of /diagnostics and of the /certificate/status republication [s wall]",
         low=0.05,
     ),
+    AUTOSTART,
 )
 
 
@@ -110,23 +125,30 @@ def default_models(benchmark: str) -> tuple[list[Path], list[Path]]:
     return gating, info
 
 
-class CertificateMonitorNode(Node):
-    """The certificate monitor as a ROS node (behaviour in the module docstring)."""
+class CertificateMonitorNode(ManagedNode):
+    """The certificate monitor as a managed ROS node (behaviour in the module docstring)."""
 
     def __init__(self) -> None:
         super().__init__("certificate_monitor")
         v = self.values = declare(self, SPECS)
-        gating, info = default_models(v["benchmark"])
-        gating = [Path(p) for p in v["models"]] or gating
-        info = [Path(p) for p in v["info_models"]] if v["info_models"] else info
-        # role: "gating" (ERROR on failure), "info" (WARN), "report" (listed on /diagnostics only: a
-        # Koopman certificate of a subject nothing runs online, e.g. the bicycle predictor's own)
-        self.checks = [(c, c.role or "gating") for p in gating for c in load_checks(p)]
-        self.checks += [(c, "info" if c.role != "report" else "report") for p in info for c in load_checks(p)]
+        self.checks: list = []
         self.results: list[tuple[CheckResult, str]] = []
-        self.bound = next(
-            (c.residual_bound for c, r in self.checks if r == "gating" and c.residual_bound is not None), None
+        self.bound = None
+        self.configure_error = ""  # why the last configure failed ("" if it did not)
+        self._reset_watch()
+        self.last_status: tuple[str, str] | None = None
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
+        self.pub_status = self.create_lifecycle_publisher(
+            DiagnosticStatus, topics.CERTIFICATE_STATUS, qos.LATCHED
         )
+        # subscribed in every state, as an unmanaged monitor was; residuals count only while active
+        self.create_subscription(Vector3Stamped, topics.RESIDUAL, self.on_residual, qos.STREAM)
+        self._reverify_timer = None  # made by activate()
+        wall_timer(self, v["status_period"], self.publish)  # in every state: /diagnostics says which
+
+    def _reset_watch(self) -> None:
+        """The online state (residual window, counters, errors): fresh at every configure."""
+        v = self.values
         self.recent: deque[float] = deque(maxlen=v["window"])
         self.flags: deque[int] = deque(maxlen=v["window"])  # z of the last `window` residual messages
         self.reset_stamps: deque[int] = deque()  # stamps of the re-initializations within reset_window
@@ -144,13 +166,44 @@ class CertificateMonitorNode(Node):
         self.residual_count = 0
         self.last_residual_stamp: int | None = None
         self.started = wallclock.monotonic()
-        self.last_status: tuple[str, str] | None = None
-        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
-        self.pub_status = self.create_publisher(DiagnosticStatus, topics.CERTIFICATE_STATUS, qos.LATCHED)
-        self.create_subscription(Vector3Stamped, topics.RESIDUAL, self.on_residual, qos.STREAM)
-        self.reverify()
-        wall_timer(self, v["reverify_period"], self.reverify)
-        wall_timer(self, v["status_period"], self.publish)
+
+    # -- lifecycle (cert_mppi_ros.nodes.managed) ----------------------------------------------------
+    def configure(self) -> None:
+        """Load every model's checks and verify them once; raise when a gating one cannot be loaded."""
+        v = self.values
+        gating, info = default_models(v["benchmark"])
+        gating = [Path(p) for p in v["models"]] or gating
+        info = [Path(p) for p in v["info_models"]] if v["info_models"] else info
+        # role: "gating" (ERROR on failure), "info" (WARN), "report" (listed on /diagnostics only: a
+        # Koopman certificate of a subject nothing runs online, e.g. the bicycle predictor's own)
+        self.checks = [(c, c.role or "gating") for p in gating for c in load_checks(p)]
+        self.checks += [(c, "info" if c.role != "report" else "report") for p in info for c in load_checks(p)]
+        self.results = [(check.verify(), role) for check, role in self.checks]
+        self.bound = next(
+            (c.residual_bound for c, r in self.checks if r == "gating" and c.residual_bound is not None), None
+        )
+        self._reset_watch()
+        unloadable = [c for c, role in self.checks if role == "gating" and isinstance(c, FailedLoad)]
+        self.configure_error = ""
+        if unloadable or not any(role == "gating" for _, role in self.checks):
+            self.configure_error = self.overall()[1]
+            raise CertMppiError(self.configure_error)
+
+    def activate(self) -> None:
+        self._reset_watch()  # the residual window starts afresh; its timeout counts from activation
+        self._reverify_timer = wall_timer(self, self.values["reverify_period"], self.reverify)
+
+    def deactivate(self) -> None:
+        if self._reverify_timer is not None:
+            self.destroy_timer(self._reverify_timer)
+            self._reverify_timer = None
+
+    def cleanup(self) -> None:
+        self.checks, self.results, self.bound = [], [], None
+        self._reset_watch()
+
+    def lifecycle_changed(self, state: str) -> None:
+        self.publish()  # at once: /certificate/status on activation, "inactive" on /diagnostics
 
     # -- certificates ---------------------------------------------------------------------------
     def reverify(self) -> None:
@@ -159,6 +212,8 @@ class CertificateMonitorNode(Node):
 
     # -- residual -------------------------------------------------------------------------------
     def on_residual(self, msg: Vector3Stamped) -> None:
+        if not self.is_active:
+            return
         try:
             residual, _, flag = array_from_vector(msg, 3)
             if flag not in (0.0, 1.0, 2.0):
@@ -310,7 +365,19 @@ class CertificateMonitorNode(Node):
         )
 
     def publish(self) -> None:
-        level, message, values = self.overall()
+        """/diagnostics, and /certificate/status when active (or, as ERROR, after a failed configure)."""
+        state = self.lifecycle_state
+        failed_configure = bool(self.configure_error) and state == "unconfigured"
+        if state == "active" or failed_configure:
+            level, message, values = self.overall()
+        else:
+            verdict = self.overall()[0] if self.results else "-"
+            level, values = "OK", {"certificates": len(self.results), "at_configure": verdict}
+            message = {
+                "unconfigured": "unconfigured: no certificate loaded, waiting for configure",
+                "inactive": "inactive: not watching the residual, /certificate/status not published",
+            }.get(state, f"{state}: not watching, /certificate/status not published")
+        values["lifecycle_state"] = state
         name = f"cert_mppi_ros/{self.get_name()}"
         status = make_status(name, level, message, values, "cert_mppi_ros")
         array = DiagnosticArray()
@@ -325,7 +392,11 @@ class CertificateMonitorNode(Node):
             for r, role in self.results
         ]
         self.pub_diag.publish(array)
-        self.pub_status.publish(status)  # latched: the newest values for late joiners
+        if failed_configure:
+            # a monitor that cannot check says ERROR, never nothing: past the disabled lifecycle publisher
+            Publisher.publish(self.pub_status, status)
+        else:
+            self.pub_status.publish(status)  # latched: the newest values for late joiners; only when active
         if self.last_status != (level, message):
             self.last_status = (level, message)
             self.get_logger().info(f"certificate status {level}: {message}")

@@ -22,6 +22,15 @@ step, 2 if the innovation gate rejected the measurement (then x and y are those 
 innovation), else 0) and ``/estimator/innovation`` (Vector3Stamped: x = the NIS of the state part of the
 innovation, y = the gate (0: none), z = consecutive rejected measurements). A missing or corrupt model file leaves the node up with ERROR on ``/diagnostics`` and no
 estimate (so the controller's inputs go stale and it stops).
+
+A managed (lifecycle) node (:mod:`cert_mppi_ros.nodes.managed`): ``configure`` loads the model and builds
+the filter (a missing or corrupt model, or timing parameters the model cannot run at, fail it: ERROR
+"no model: ..." on ``/diagnostics``, back to ``unconfigured``, a later configure retries); ``activate``
+enables the outputs with a fresh input state (the next measurement initializes the filter);
+``deactivate`` disables them. The node is subscribed in every state, as an unmanaged one was, but uses
+its inputs only while active (``ignored_while_inactive`` counts the others): nothing is published while
+not active and ``/diagnostics`` says so. ``cleanup`` drops the model. With ``autostart`` (default true)
+the node configures and activates itself at start-up.
 """
 
 from __future__ import annotations
@@ -32,7 +41,6 @@ from pathlib import Path
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.node import Node
 
 from ..core.errors import CertMppiError
 from . import qos, topics
@@ -47,6 +55,8 @@ from .conversions import (
 )
 from .diagnostics import DiagnosticsReporter
 from .gate import InputGate, StampSync, reason_kind
+from .lifecycle import AUTOSTART
+from .managed import ManagedNode
 from .params import ParamSpec, declare
 from .runtime import code_hash
 
@@ -103,6 +113,7 @@ SPECS = (
     ParamSpec("child_frame_id", "base_link", "child_frame_id of the published estimate"),
     ParamSpec("max_age", 1.0, "drop a measurement older than this relative to /clock [s]", low=0.0),
     ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
+    AUTOSTART,
 )
 
 
@@ -124,8 +135,8 @@ def certified_measurement(model_path: Path) -> str:
         return "lifted"
 
 
-class EstimatorNode(Node):
-    """The estimator as a ROS node (topics in the module docstring)."""
+class EstimatorNode(ManagedNode):
+    """The estimator as a managed ROS node (topics and transitions in the module docstring)."""
 
     def __init__(self) -> None:
         super().__init__("estimator")
@@ -136,29 +147,47 @@ class EstimatorNode(Node):
         self.diag.update(code_hash=code_hash(*CODE)[:16])
         self.model = None
         self.filter = None
+        self.online = None
         self.model_error = ""
         self.model_hash = ""
         self.measurement_kind = "lifted"
-        path = Path(v["model_path"]) if v["model_path"] else default_model_path(self.benchmark)
+        self.model_path = Path(v["model_path"]) if v["model_path"] else default_model_path(self.benchmark)
+        self.gate = self._make_gate()
+        self.sync = self._make_sync()
+        self.measurement_cov: np.ndarray | None = None
+        self.steps = 0
+        self.last_residual = float("nan")
+        self.warn_until: int | None = None  # stamp [ns] until which a gap / gate WARN is held
+        self.pub_estimate = self.create_lifecycle_publisher(Odometry, topics.ESTIMATE, qos.STREAM)
+        self.pub_residual = self.create_lifecycle_publisher(Vector3Stamped, topics.RESIDUAL, qos.STREAM)
+        self.pub_innovation = self.create_lifecycle_publisher(Vector3Stamped, topics.INNOVATION, qos.STREAM)
+        # subscribed in every state, as an unmanaged estimator was (the graph, e.g. the plant's wait_for,
+        # is unchanged); inputs are used only while active and counted as ignored otherwise
+        self.ignored_inactive = 0
+        self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_measured, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.CONTROL_APPLIED, self.on_control, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        # the first status comes with the first lifecycle state (lifecycle_changed)
+
+    # -- lifecycle (cert_mppi_ros.nodes.managed) ----------------------------------------------------
+    def configure(self) -> None:
+        """Load the model and build the filter; raise (after reporting ERROR) when that is impossible."""
+        path = self.model_path
+        self.model, self.filter, self.online, self.model_error = None, None, None, ""
+        self.measurement_cov = None
         try:
             from ..core.files import sha256_file
             from ..koopman.model import KoopmanModel
 
             self.model = KoopmanModel.load(path)
             self.model_hash = sha256_file(path)
-            self.measurement_kind = v["measurement"] or certified_measurement(path)
+            self.measurement_kind = self.values["measurement"] or certified_measurement(path)
             if self.model.benchmark not in (None, self.benchmark):
                 raise CertMppiError(f"{path} is a {self.model.benchmark} model, not {self.benchmark}")
             self.filter = self._make_filter(None)
         except (CertMppiError, OSError, ValueError) as exc:
             self.model_error = f"{type(exc).__name__}: {exc}"
             self.get_logger().error(f"no estimator model, publishing nothing: {self.model_error}")
-        self.model_path = path
-        self.gate = InputGate(
-            frame_ids={topics.ODOM_MEASURED: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
-        )
-        self.sync = StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
-        self.online = None
         if self.filter is not None:
             try:
                 self.online = self._make_online(self.filter)
@@ -167,17 +196,31 @@ class EstimatorNode(Node):
                 self.get_logger().error(
                     f"bad timing or gate parameters, publishing nothing: {self.model_error}"
                 )
-        self.measurement_cov: np.ndarray | None = None
-        self.steps = 0
-        self.last_residual = float("nan")
-        self.warn_until: int | None = None  # stamp [ns] until which a gap / gate WARN is held
-        self.pub_estimate = self.create_publisher(Odometry, topics.ESTIMATE, qos.STREAM)
-        self.pub_residual = self.create_publisher(Vector3Stamped, topics.RESIDUAL, qos.STREAM)
-        self.pub_innovation = self.create_publisher(Vector3Stamped, topics.INNOVATION, qos.STREAM)
-        self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_measured, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.CONTROL_APPLIED, self.on_control, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        if self.online is None:
+            self.model = None
+            self.report()
+            raise CertMppiError(f"no model: {self.model_error}")
+
+    def activate(self) -> None:
+        """A fresh input state: the next measurement initializes the filter."""
+        self.gate, self.sync = self._make_gate(), self._make_sync()
+        self.online.restart()
+        self.warn_until = None
+
+    def cleanup(self) -> None:
+        self.model, self.filter, self.online, self.measurement_cov = None, None, None, None
+
+    def lifecycle_changed(self, state: str) -> None:
         self.report()
+
+    def _make_gate(self) -> InputGate:
+        v = self.values
+        return InputGate(
+            frame_ids={topics.ODOM_MEASURED: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
+        )
+
+    def _make_sync(self) -> StampSync:
+        return StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
 
     def _make_filter(self, measurement_cov: np.ndarray | None) -> object:
         from ..koopman.estimator import LiftedKalmanFilter
@@ -203,7 +246,17 @@ class EstimatorNode(Node):
         )
 
     # -- inputs ----------------------------------------------------------------------------------
+    def _ignored(self) -> bool:
+        """True (and counted) when an input arrives while the node is not active."""
+        if self.is_active:
+            return False
+        self.ignored_inactive += 1
+        self.diag.update(ignored_while_inactive=self.ignored_inactive)
+        return True
+
     def on_measured(self, msg: Odometry) -> None:
+        if self._ignored():
+            return
         stamp = stamp_to_ns(msg.header.stamp)
         reason = self.gate.check(
             topics.ODOM_MEASURED, stamp, msg.header.frame_id, self.get_clock().now().nanoseconds
@@ -227,6 +280,8 @@ class EstimatorNode(Node):
         self._vector(topics.EXTRINSIC, msg, 2 if self.benchmark == "bicycle" else 1)
 
     def _vector(self, topic: str, msg: Vector3Stamped, dim: int) -> None:
+        if self._ignored():
+            return
         try:
             value = array_from_vector(msg, dim)
         except CertMppiError as exc:
@@ -239,7 +294,7 @@ class EstimatorNode(Node):
         if self.sync.discarded:
             self.diag.update(incomplete_steps=self.sync.discarded)
         for stamp, inputs in ready:
-            if self.filter is None:
+            if self.online is None:
                 continue
             y, cov = inputs[topics.ODOM_MEASURED]
             try:
@@ -321,9 +376,24 @@ class EstimatorNode(Node):
         self.get_logger().warning(message)
 
     def report(self) -> None:
-        if self.filter is None:
+        state = self.lifecycle_state
+        self.diag.update(lifecycle_state=state)
+        if self.model_error:
             self.diag.report("ERROR", f"no model: {self.model_error}", model=str(self.model_path))
-        else:
+        elif state == "unconfigured":
+            self.diag.report(
+                "OK", "unconfigured: no model loaded, waiting for configure", model=str(self.model_path)
+            )
+        elif state == "finalized":
+            self.diag.report("OK", "finalized: shut down")
+        elif self.online is not None and state == "inactive":
+            self.diag.report(
+                "OK",
+                "inactive: model loaded, inputs ignored, publishing nothing",
+                model=str(self.model_path.name),
+                model_hash=self.model_hash[:16],
+            )
+        elif self.online is not None:
             self.diag.report(
                 "OK",
                 "filtering",

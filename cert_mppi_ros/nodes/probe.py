@@ -70,6 +70,29 @@ class Probe:
         pub = self.publisher(topic)
         return self.spin_until(lambda: pub.get_subscription_count() >= count, timeout)
 
+    def change_state(self, node_name: str, transition: str, timeout: float = 30.0) -> bool:
+        """Ask a managed node for a lifecycle transition (:func:`cert_mppi_ros.nodes.lifecycle.change_state`)."""
+        from .lifecycle import change_state
+
+        return change_state(self, node_name, transition, timeout)
+
+    def lifecycle_state(self, node_name: str, timeout: float = 10.0) -> str:
+        """A managed node's current lifecycle state (:func:`cert_mppi_ros.nodes.lifecycle.get_state`)."""
+        from .lifecycle import get_state
+
+        return get_state(self, node_name, timeout)
+
+    def transition_events(self, node_name: str) -> list[tuple[float, Any]]:
+        """Collect ``(monotonic time, lifecycle_msgs/TransitionEvent)`` of ``/<node>/transition_event``."""
+        from lifecycle_msgs.msg import TransitionEvent
+
+        from .lifecycle import service_name
+
+        topic = service_name(node_name, "transition_event")
+        box = self.received.setdefault(topic, [])
+        self.node.create_subscription(TransitionEvent, topic, lambda m: box.append((time.monotonic(), m)), 10)
+        return box
+
     def close(self) -> None:
         self.executor.shutdown()
         self.node.destroy_node()

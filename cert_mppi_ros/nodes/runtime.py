@@ -12,6 +12,14 @@ here, counted, logged on ``/rosout`` and reported as ERROR on ``/diagnostics`` (
 ``<node>: runtime``), and the node's ``on_callback_error(exc)`` hook runs (the controller publishes its
 stop command there); the node spins on. The same status warns about parameters the node does not declare
 (a typo such as ``sampels`` is ignored by ROS) and about params files with no section for this node.
+
+Managed (lifecycle) nodes (:class:`~cert_mppi_ros.nodes.managed.ManagedNode`): right after construction
+the runtime calls ``start_lifecycle()`` (with the ``autostart`` parameter, default true: configure, then
+activate; ``autostart:=false``: the node waits in ``unconfigured`` for a lifecycle manager), and before
+``close()`` the ``shutdown`` transition (``finish_lifecycle()``). The ``<node>: runtime`` status carries
+the lifecycle state (``lifecycle_state``) and is republished at every transition: ERROR while the last
+transition failed (e.g. a configure that cannot load the model: the node stays up, ``unconfigured``, and
+a later configure retries), the state in the message when the node is not active.
 """
 
 from __future__ import annotations
@@ -69,7 +77,13 @@ def run_node(
     status = 0
     try:
         node = factory()
-        health = RuntimeHealth(node, specs, argv)
+        from .managed import ManagedNode
+
+        managed = isinstance(node, ManagedNode)
+        health = RuntimeHealth(node, specs, argv, announce=not managed)
+        if managed:  # the first status comes with the first lifecycle state
+            node.add_lifecycle_listener(health.publish)
+            node.start_lifecycle()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while stopping["signal"] is None and rclpy.ok():
@@ -88,6 +102,9 @@ def run_node(
         pass
     finally:
         if node is not None:
+            finish = getattr(node, "finish_lifecycle", None)
+            if finish is not None:
+                finish()  # the shutdown transition: hooks run (from active: deactivate first)
             close = getattr(node, "close", None)
             if close is not None:
                 try:
@@ -128,11 +145,14 @@ def _params_files(argv: Sequence[str]) -> list[str]:
 class RuntimeHealth:
     """The ``<node>: runtime`` status on ``/diagnostics``: callback errors and ignored parameters.
 
-    Republished every second (volatile topic: late subscribers see it too); ERROR for a callback error in
-    the last 10 s, WARN while unknown parameters are set, else OK.
+    Republished every second (volatile topic: late subscribers see it too) and, with ``announce``, at
+    once; ERROR for a callback error in the last 10 s or a failed lifecycle transition, WARN while
+    unknown parameters are set, else OK.
     """
 
-    def __init__(self, node: Any, specs: Sequence[ParamSpec], argv: Sequence[str]) -> None:
+    def __init__(
+        self, node: Any, specs: Sequence[ParamSpec], argv: Sequence[str], announce: bool = True
+    ) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
 
         from . import qos, topics
@@ -148,7 +168,8 @@ class RuntimeHealth:
         self.publisher = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
         self._array = DiagnosticArray
         wall_timer(node, 1.0, self.publish)
-        self.publish()
+        if announce:
+            self.publish()
 
     def callback_failed(self, exc: BaseException) -> None:
         """Count and report ``exc`` raised by a callback; run the node's ``on_callback_error`` hook."""
@@ -172,8 +193,16 @@ class RuntimeHealth:
         values: dict[str, object] = {"callback_errors": self.errors}
         if self.last_error:
             values["last_error"] = self.last_error
+        state = getattr(self.node, "lifecycle_state", None)  # managed nodes only
+        failed = getattr(self.node, "lifecycle_error", "") if state is not None else ""
+        if state is not None:
+            values["lifecycle_state"] = state
+        if failed:
+            values["lifecycle_error"] = failed
         if wallclock.monotonic() - self.last_error_wall < 10.0:
             level, message = "ERROR", f"callback raised {self.last_error} ({self.errors} in all)"
+        elif failed:
+            level, message = "ERROR", f"{state}: {failed}"
         elif self.warnings:
             level, message = "WARN", "; ".join(self.warnings)
         else:
@@ -181,6 +210,8 @@ class RuntimeHealth:
                 "OK",
                 "running" if not self.errors else f"{self.errors} callback errors (none recent)",
             )
+        if state is not None and state != "active" and not failed:
+            message = f"{state} (lifecycle)" + ("" if message == "running" else f"; {message}")
         if self.warnings:
             values["ignored"] = "; ".join(self.warnings)
         array = self._array()

@@ -1,0 +1,354 @@
+"""Managed (lifecycle) estimator and certificate monitor as live processes (issue 13, item 4).
+
+With ``autostart: false`` a node waits in ``unconfigured`` and publishes nothing but ``/diagnostics``;
+configure and activate through the lifecycle_msgs services (``cert_mppi_ros.nodes.lifecycle``) make it
+work, deactivate stops its outputs, the transition events are published; a configure that cannot load
+the model fails, leaves the node up with ERROR and can be retried; the default (autostart) is as before.
+"""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cert_mppi_ros
+from cert_mppi_ros.nodes import topics
+from cert_mppi_ros.nodes.conversions import (
+    odometry_from_state,
+    status_level,
+    status_values,
+    vector_from_array,
+)
+from cert_mppi_ros.nodes.launch import Launch, domain_id_for
+from cert_mppi_ros.nodes.lifecycle import LifecycleError, bring_up, change_state, get_state
+from cert_mppi_ros.nodes.probe import Probe
+
+pytestmark = pytest.mark.ros
+_offsets = itertools.count(351)
+DT_NS = 20_000_000  # 50 Hz
+STATE = np.array([0.0, 0.0, 0.0, 10.0])
+MODELS = Path(cert_mppi_ros.__file__).resolve().parent / "models"
+INPUTS = (topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC)
+
+
+def _quiet_probe() -> Probe:
+    """A probe on a domain where no other node runs (other test runs share this machine; these tests
+    address nodes by name, so a stranger's ``estimator`` on the same domain would answer)."""
+    for _ in range(20):
+        probe = Probe(domain_id_for(offset=next(_offsets) * 7))
+        probe.spin(1.0)  # discovery
+        if set(probe.node.get_node_names()) <= {probe.node.get_name()}:
+            return probe
+        probe.close()
+    pytest.skip("no quiet ROS domain")
+
+
+@pytest.fixture
+def ros(tmp_path):
+    with _quiet_probe() as probe, Launch(probe.context.get_domain_id(), tmp_path / "logs") as launch:
+        yield launch, probe
+
+
+def _install_shipped_koopman(directory: Path) -> Path:
+    """The shipped bicycle Koopman model and its certificates, copied into ``directory``."""
+    for file in MODELS.glob("koopman_bicycle.*"):
+        shutil.copy(file, directory)
+    return directory / "koopman_bicycle.npz"
+
+
+def _last(diags: list, name: str):
+    found = [s for _, a in diags for s in a.status if s.name == name]
+    return found[-1] if found else None
+
+
+def _says(diags: list, name: str, level: str, *words: str):
+    """A condition: the newest status ``name`` has ``level`` and every word in its message."""
+
+    def condition() -> bool:
+        status = _last(diags, name)
+        return (
+            status is not None and status_level(status) == level and all(w in status.message for w in words)
+        )
+
+    return condition
+
+
+def _goals(events: list) -> list[str]:
+    return [m.goal_state.label for _, m in events]
+
+
+def _in_order(seen: list[str], wanted: list[str]) -> bool:
+    it = iter(seen)
+    return all(any(label == w for label in it) for w in wanted)
+
+
+def _feed(probe: Probe, steps: range) -> None:
+    for k in steps:
+        stamp = k * DT_NS
+        probe.publisher(topics.EXTRINSIC).publish(vector_from_array([0.9, 0.0], stamp, "extrinsic"))
+        probe.publisher(topics.CONTROL_APPLIED).publish(vector_from_array([0.0, 0.0], stamp, "base_link"))
+        probe.publisher(topics.ODOM_MEASURED).publish(
+            odometry_from_state(STATE + [0.2 * k, 0.0, 0.0, 0.0], stamp, "bicycle")
+        )
+        probe.spin(0.01)
+
+
+def test_estimator_waits_unconfigured_and_follows_configure_activate_deactivate(ros):
+    launch, probe = ros
+    estimates = probe.subscribe(topics.ESTIMATE)
+    residuals = probe.subscribe(topics.RESIDUAL)
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    events = probe.transition_events("estimator")
+    launch.start("estimator", {"use_sim_time": True, "autostart": False, "diagnostics_period": 0.2})
+    assert get_state(probe, "estimator", 60) == "unconfigured"
+    assert probe.spin_until(
+        _says(diags, "cert_mppi_ros/estimator", "OK", "unconfigured"), 10, launch.check_alive
+    )
+    assert probe.spin_until(_says(diags, "estimator: runtime", "OK", "unconfigured (lifecycle)"), 10)
+    assert status_values(_last(diags, "estimator: runtime"))["lifecycle_state"] == "unconfigured"
+
+    # unconfigured, then inactive: subscribed (the graph is as before), inputs ignored, nothing published
+    for topic in INPUTS:
+        assert probe.wait_for_subscribers(topic, 1, 10), topic
+    for transition, state in ((None, "unconfigured"), ("configure", "inactive")):
+        if transition is not None:
+            assert change_state(probe, "estimator", transition, 60)
+        assert get_state(probe, "estimator") == state
+        _feed(probe, range(0, 10))
+        probe.spin(0.5)
+        assert not estimates and not residuals, f"published while {state}"
+    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "inactive"), 10)
+    assert int(status_values(_last(diags, "cert_mppi_ros/estimator")).get("ignored_while_inactive", 0)) > 0
+
+    assert change_state(probe, "estimator", "activate")
+    assert get_state(probe, "estimator") == "active"
+    _feed(probe, range(10, 20))
+    assert probe.spin_until(lambda: len(estimates) >= 10, 10, launch.check_alive), len(estimates)
+    assert len(residuals) >= 10
+    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "filtering"), 10)
+
+    assert change_state(probe, "estimator", "deactivate")
+    count = len(estimates)
+    _feed(probe, range(20, 30))
+    probe.spin(1.0)
+    assert len(estimates) == count, "estimates after deactivate"
+    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "inactive"), 10)
+
+    # a transition that is not available from the current state is refused, by label or by id (as
+    # ros2 lifecycle and Nav2's manager send it); the node lives on, without a callback error
+    assert not change_state(probe, "estimator", "deactivate")
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    from cert_mppi_ros.nodes.lifecycle import call_service
+
+    request = ChangeState.Request()
+    request.transition.id = Transition.TRANSITION_DEACTIVATE
+    assert not call_service(probe, ChangeState, "/estimator/change_state", request, 10).success
+    assert get_state(probe, "estimator") == "inactive"
+    probe.spin(1.2)  # a runtime status period
+    assert int(status_values(_last(diags, "estimator: runtime"))["callback_errors"]) == 0
+    launch.check_alive()
+
+    # re-activated: a fresh input state, the first measurement initializes the filter (z = 1)
+    assert change_state(probe, "estimator", "activate")
+    residuals.clear()
+    _feed(probe, range(30, 40))
+    assert probe.spin_until(lambda: len(residuals) >= 10, 10, launch.check_alive)
+    assert residuals[0][1].vector.z == 1.0 and all(m.vector.z == 0.0 for _, m in residuals[1:])
+
+    assert probe.spin_until(lambda: _goals(events).count("active") >= 2, 5)
+    wanted = ["configuring", "inactive", "activating", "active", "deactivating", "inactive", "activating"]
+    assert _in_order(_goals(events), wanted + ["active"]), _goals(events)
+
+
+def test_a_failed_configure_leaves_the_estimator_up_with_error_and_can_be_retried(ros, tmp_path):
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    models = tmp_path / "models"
+    models.mkdir()
+    path = models / "koopman_bicycle.npz"  # not there yet
+    launch.start(
+        "estimator",
+        {"model_path": str(path), "use_sim_time": True, "autostart": False, "diagnostics_period": 0.2},
+    )
+    assert get_state(probe, "estimator", 60) == "unconfigured"
+    assert not change_state(probe, "estimator", "configure", 60)
+    assert get_state(probe, "estimator") == "unconfigured"
+    name = "cert_mppi_ros/estimator"
+    assert probe.spin_until(
+        _says(diags, name, "ERROR", "no model", "koopman_bicycle.npz"), 10, launch.check_alive
+    )
+    assert probe.spin_until(_says(diags, "estimator: runtime", "ERROR", "configure failed"), 10)
+    probe.spin(1.5)  # still up, still saying why, with the periodic status
+    launch.check_alive()
+    assert status_level(_last(diags, name)) == "ERROR"
+    with pytest.raises(LifecycleError, match="configure of estimator failed"):
+        bring_up(probe, ["estimator"], 30)
+
+    _install_shipped_koopman(models)  # the file is there now: a retry succeeds
+    assert change_state(probe, "estimator", "configure", 60)
+    assert get_state(probe, "estimator") == "inactive"
+    assert probe.spin_until(_says(diags, name, "OK", "inactive"), 10, launch.check_alive)
+    assert probe.spin_until(lambda: status_level(_last(diags, "estimator: runtime")) == "OK", 5)
+    assert change_state(probe, "estimator", "cleanup")
+    assert get_state(probe, "estimator") == "unconfigured"
+
+
+def test_monitor_publishes_its_status_only_while_active_and_a_failed_configure_is_an_error(ros, tmp_path):
+    launch, probe = ros
+    status = probe.subscribe(topics.CERTIFICATE_STATUS)
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    events = probe.transition_events("certificate_monitor")
+    common = {"use_sim_time": True, "autostart": False, "status_period": 0.2, "info_models": []}
+    launch.start("certificate_monitor", common)
+    missing = tmp_path / "models" / "koopman_bicycle.npz"
+    missing.parent.mkdir()
+    launch.start("certificate_monitor", dict(common, models=[str(missing)]), name="monitor_bad")
+
+    def of(name: str) -> list:
+        return [m for _, m in status if m.name == f"cert_mppi_ros/{name}"]
+
+    for node in ("certificate_monitor", "monitor_bad"):
+        assert get_state(probe, node, 60) == "unconfigured"
+    assert probe.spin_until(
+        _says(diags, "cert_mppi_ros/certificate_monitor", "OK", "unconfigured"), 10, launch.check_alive
+    )
+    assert change_state(probe, "certificate_monitor", "configure", 60)
+    assert probe.spin_until(_says(diags, "cert_mppi_ros/certificate_monitor", "OK", "inactive"), 10)
+    probe.spin(1.0)  # five status periods
+    assert not of("certificate_monitor") and not of("monitor_bad"), "a status before activation"
+
+    assert change_state(probe, "certificate_monitor", "activate")
+    assert probe.spin_until(lambda: len(of("certificate_monitor")) >= 3, 10, launch.check_alive)
+    first = of("certificate_monitor")[0]
+    assert status_level(first) in ("OK", "WARN") and "gamma" in status_values(first), first.message
+
+    assert change_state(probe, "certificate_monitor", "deactivate")
+    assert probe.spin_until(_says(diags, "cert_mppi_ros/certificate_monitor", "OK", "inactive"), 10)
+    count = len(of("certificate_monitor"))
+    probe.spin(1.5)
+    assert len(of("certificate_monitor")) == count, "status published while inactive"
+    wanted = ["configuring", "inactive", "activating", "active", "deactivating", "inactive"]
+    assert probe.spin_until(lambda: _in_order(_goals(events), wanted), 5), _goals(events)
+
+    # a gating model that cannot be loaded fails the configure: up, unconfigured, ERROR naming the file on
+    # /diagnostics and (fail-safe: a monitor that cannot check says so) on /certificate/status
+    assert not change_state(probe, "monitor_bad", "configure", 60)
+    assert get_state(probe, "monitor_bad") == "unconfigured"
+    assert probe.spin_until(
+        _says(diags, "cert_mppi_ros/monitor_bad", "ERROR", "koopman_bicycle.npz"), 10, launch.check_alive
+    )
+    assert probe.spin_until(lambda: bool(of("monitor_bad")), 10)
+    assert (
+        status_level(of("monitor_bad")[-1]) == "ERROR" and "does not exist" in of("monitor_bad")[-1].message
+    )
+    assert probe.spin_until(_says(diags, "monitor_bad: runtime", "ERROR", "configure failed"), 10)
+    launch.check_alive()
+
+    _install_shipped_koopman(missing.parent)  # retried with the file in place: configured
+    assert change_state(probe, "monitor_bad", "configure", 60)
+    assert probe.spin_until(
+        _says(diags, "cert_mppi_ros/monitor_bad", "OK", "inactive"), 10, launch.check_alive
+    )
+    assert probe.spin_until(lambda: status_level(_last(diags, "monitor_bad: runtime")) == "OK", 5)
+
+
+def test_autostart_by_default_and_shutdown_on_sigint(ros):
+    launch, probe = ros
+    estimates = probe.subscribe(topics.ESTIMATE)
+    status = probe.subscribe(topics.CERTIFICATE_STATUS)
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    launch.start("estimator", {"use_sim_time": True, "diagnostics_period": 0.2})
+    launch.start("certificate_monitor", {"use_sim_time": True, "status_period": 0.2, "info_models": []})
+    for node in ("estimator", "certificate_monitor"):
+        assert get_state(probe, node, 60) == "active"
+    assert probe.spin_until(lambda: bool(status), 20, launch.check_alive), "no /certificate/status"
+    assert status_level(status[-1][1]) in ("OK", "WARN"), status[-1][1].message
+    for topic in INPUTS:
+        assert probe.wait_for_subscribers(topic, 1, 10), topic
+    _feed(probe, range(0, 5))
+    assert probe.spin_until(lambda: len(estimates) >= 5, 10, launch.check_alive)
+    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "filtering"), 10)
+    assert probe.spin_until(_says(diags, "estimator: runtime", "OK", "running"), 10)
+    assert status_values(_last(diags, "estimator: runtime"))["lifecycle_state"] == "active"
+
+    for node in ("estimator", "certificate_monitor"):
+        proc = launch.nodes[node]
+        proc.signal(signal.SIGINT)
+        assert proc.process.wait(20) == 0
+        assert "lifecycle: finalized" in proc.log(), proc.log()[-2000:]
+
+
+def test_hooks_that_raise_fail_the_transition_and_never_kill_the_node():
+    """In-process: the guarded hooks of ``ManagedNode`` (no DDS traffic needed)."""
+    import rclpy
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from std_msgs.msg import String
+
+    from cert_mppi_ros.core.errors import CertMppiError
+    from cert_mppi_ros.nodes.managed import ManagedNode
+
+    failing: set[str] = {"configure"}
+    calls: list[tuple[str, bool]] = []  # (hook, lifecycle publisher enabled during it)
+
+    class Node(ManagedNode):
+        def _hook(self, name: str) -> None:
+            calls.append((name, self.pub.is_activated))
+            if name in failing:
+                raise CertMppiError(f"{name} cannot")
+
+        def configure(self) -> None:
+            self._hook("configure")
+
+        def activate(self) -> None:
+            self._hook("activate")
+
+        def deactivate(self) -> None:
+            self._hook("deactivate")
+
+        def shutdown(self) -> None:
+            self._hook("shutdown")
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id_for(offset=next(_offsets) * 7))
+    node = Node("managed_hooks", context=context)
+    node.pub = node.create_lifecycle_publisher(String, "/managed_hooks/out", 10)
+    success, failure = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
+    try:
+        assert node.trigger_configure() == failure
+        assert node.lifecycle_state == "unconfigured" and "configure cannot" in node.lifecycle_error
+        failing.clear()
+        assert node.trigger_configure() == success  # a retry
+        assert node.lifecycle_state == "inactive" and node.lifecycle_error == ""
+
+        failing.add("activate")
+        calls.clear()
+        assert node.trigger_activate() == failure
+        assert node.lifecycle_state == "inactive" and not node.pub.is_activated
+        assert [c[0] for c in calls] == ["activate", "deactivate"]  # the half-done activation is undone
+        failing.clear()
+        assert node.trigger_activate() == success and node.pub.is_activated and node.is_active
+
+        failing.add("deactivate")  # a deactivation completes all the same, and says why
+        calls.clear()
+        assert node.trigger_deactivate() == success
+        assert calls == [("deactivate", True)]  # publishers still enabled in the hook (a stop command)
+        assert node.lifecycle_state == "inactive" and not node.pub.is_activated
+        assert "deactivate cannot" in node.lifecycle_error
+        failing.clear()
+
+        assert node.trigger_activate() == success and node.lifecycle_error == ""
+        calls.clear()
+        node.finish_lifecycle()  # shutdown from active: deactivate first
+        assert [c[0] for c in calls] == ["deactivate", "shutdown"] and calls[0][1]
+        assert node.lifecycle_state == "finalized" and not node.pub.is_activated
+        node.finish_lifecycle()  # again: nothing to do
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
