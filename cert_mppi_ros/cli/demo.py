@@ -40,7 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--bags", default="bags", help="directory for the bag (default bags/)")
     parser.add_argument("--name", default="", help="bag name (default demo_<benchmark>_<UTC time>)")
     parser.add_argument("--timeout", type=float, default=170.0, help="give up after this many seconds")
-    parser.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (default: from the pid)")
+    parser.add_argument(
+        "--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (default: one reserved by domain_coordinator)"
+    )
     parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     parser.add_argument(
         "--fault",
@@ -84,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         domain_id=args.domain_id or None,
         plot=not args.no_plot,
         faults=tuple(Fault.parse(text) for text in args.fault),
+        announce=True,
     )
     summary = run_demo(config)
     print(summary["text"])

@@ -16,8 +16,10 @@ incomplete bag), ``failed`` (exit 1: the episode did not finish, a node died, or
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time as wallclock
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,6 +61,7 @@ class DemoConfig:
     domain_id: int | None = None
     plot: bool = True
     faults: tuple[Fault, ...] = ()
+    announce: bool = False  # print the ROS_DOMAIN_ID at the start (the CLI does)
 
     def __post_init__(self) -> None:
         if self.benchmark not in ("bicycle", "duffing"):
@@ -157,8 +160,6 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
 
 def run_demo(config: DemoConfig) -> dict[str, Any]:
     """Run the episode; return the summary (``text`` is what the demo prints, ``ok`` its verdict)."""
-    from .probe import Probe
-
     start = wallclock.monotonic()
     bag = Path(config.bag)
     if bag.exists():
@@ -168,7 +169,35 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     params_file = bag.parent / f"{bag.name}.params.yaml"
     params_file.write_text(yaml.safe_dump({n: {"ros__parameters": p} for n, p in params.items()}), "utf8")
     params["recorder"]["params_file"] = str(params_file)
-    domain = config.domain_id or domain_id_for()
+    with reserved_domain(config.domain_id) as domain:
+        if config.announce:
+            print(
+                f"demo: ROS_DOMAIN_ID={domain} (attach with: ROS_DOMAIN_ID={domain} cert-mppi echo "
+                f"{topics.CERTIFICATE_STATUS}, or Foxglove / ros2 topic echo on that domain)",
+                flush=True,
+            )
+        return _run(config, start, bag, params, domain)
+
+
+@contextlib.contextmanager
+def reserved_domain(given: int | None) -> Iterator[int]:
+    """``given``, else a ROS_DOMAIN_ID reserved for the run by domain_coordinator (ros-jazzy-domain-
+    coordinator: a port per domain, so parallel runs and test processes never share one)."""
+    if given:
+        yield int(given)
+        return
+    try:
+        import domain_coordinator
+    except ImportError:  # a full ROS install without the package: the pid-derived domain
+        yield domain_id_for()
+        return
+    with domain_coordinator.domain_id() as domain:
+        yield int(domain)
+
+
+def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int) -> dict[str, Any]:
+    from .probe import Probe
+
     logs = bag.parent / f"{bag.name}.logs"
     finished = False
     failure = ""
