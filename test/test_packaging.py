@@ -6,11 +6,15 @@ ros2cli has no wheels, so this test performs that resolution itself with ament_i
 """
 
 import ast
+import importlib
+import importlib.util
 import os
+import runpy
 import shutil
 import subprocess
 import sys
 import sysconfig
+import types
 from pathlib import Path
 from xml.etree import ElementTree
 
@@ -18,6 +22,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "cert_mppi_ros"
+LAUNCH_FILE = ROOT / "launch" / "cert_mppi_ros.launch.py"
+LAUNCHED = ("plant", "estimator", "controller", "certificate_monitor", "recorder")
 
 
 def console_scripts() -> list[str]:
@@ -100,6 +106,7 @@ def test_every_executable_resolves_like_ros2_run_and_prints_help(colcon_install)
     assert (prefix / "share" / PACKAGE / "package.xml").is_file()
     for yaml in (ROOT / "config").glob("*.yaml"):
         assert (prefix / "share" / PACKAGE / "config" / yaml.name).is_file(), yaml.name
+    assert (prefix / "share" / PACKAGE / "launch" / LAUNCH_FILE.name).is_file()  # for ros2 launch
     names = console_scripts()
     assert "cert-mppi" in names
     for name in names:
@@ -116,3 +123,107 @@ def test_every_executable_is_on_path_in_the_venv():
         assert (bindir / name).is_file(), f"{name} is not in {bindir}; run scripts/setup.sh"
     out = subprocess.run([str(bindir / "cert-mppi"), "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "simulate" in out.stdout and "dataset" in out.stdout
+
+
+def test_setup_installs_the_launch_file_to_share(monkeypatch):
+    import setuptools
+
+    captured: dict = {}
+    monkeypatch.setattr(setuptools, "setup", lambda **kwargs: captured.update(kwargs))
+    monkeypatch.chdir(ROOT)  # colcon and pip run setup.py from the package directory
+    runpy.run_path(str(ROOT / "setup.py"))
+    data_files = dict(captured["data_files"])
+    assert data_files[f"share/{PACKAGE}/launch"] == ["launch/cert_mppi_ros.launch.py"]
+    assert sorted(data_files[f"share/{PACKAGE}/config"]) == sorted(
+        f"config/{f.name}" for f in (ROOT / "config").glob("*.yaml")
+    )
+
+
+def _load_launch_file() -> types.ModuleType:
+    spec = importlib.util.spec_from_file_location("cert_mppi_ros_launch", LAUNCH_FILE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_launch_description_builds_with_launch_ros():
+    pytest.importorskip("launch_ros")  # no wheels: runs on a full ROS install only
+    from launch.actions import DeclareLaunchArgument
+    from launch_ros.actions import Node
+
+    description = _load_launch_file().generate_launch_description()
+    nodes = [e for e in description.entities if isinstance(e, Node)]
+    assert [n.node_executable for n in nodes] == list(LAUNCHED)
+    assert {n.node_package for n in nodes} == {PACKAGE}
+    names = {a.name for a in description.entities if isinstance(a, DeclareLaunchArgument)}
+    assert {"benchmark", "use_sim_time", "with_plant", "record", "bag", "config_dir"} <= names
+
+
+class _Call:
+    """A stand-in for a launch class: remembers how it was constructed."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.args, self.kwargs = args, kwargs
+
+    def __eq__(self, other: object) -> bool:
+        return type(self) is type(other) and (self.args, self.kwargs) == (other.args, other.kwargs)
+
+    __hash__ = None
+
+
+def test_launch_description_wires_every_node_to_its_config_and_arguments(monkeypatch):
+    """Without launch_ros: build the description against stand-ins and check what it asks launch for."""
+    names = {
+        "launch": ["LaunchDescription"],
+        "launch.actions": ["DeclareLaunchArgument"],
+        "launch.conditions": ["IfCondition"],
+        "launch.substitutions": ["LaunchConfiguration", "PathJoinSubstitution"],
+        "launch_ros.actions": ["Node"],
+        "launch_ros.parameter_descriptions": ["ParameterValue"],
+        "launch_ros.substitutions": ["FindPackageShare"],
+    }
+    made = {}
+    for module_name, classes in names.items():
+        module = types.ModuleType(module_name)
+        for cls in classes:
+            made[cls] = type(cls, (_Call,), {})
+            setattr(module, cls, made[cls])
+        monkeypatch.setitem(sys.modules, module_name, module)
+    for parent in ("launch", "launch_ros"):
+        if parent not in sys.modules:
+            monkeypatch.setitem(sys.modules, parent, types.ModuleType(parent))
+    from cert_mppi_ros.nodes import topics
+    from cert_mppi_ros.nodes.launch import NODE_MODULES
+
+    arg = made["LaunchConfiguration"]
+    (entities,) = _load_launch_file().generate_launch_description().args
+    declared = {e.args[0]: e.kwargs for e in entities if isinstance(e, made["DeclareLaunchArgument"])}
+    plant_specs = {s.name: s for s in importlib.import_module(NODE_MODULES["plant"]).SPECS}
+    assert declared["benchmark"]["choices"] == list(plant_specs["benchmark"].choices)
+    assert declared["use_sim_time"]["default_value"] == "true"
+    assert declared["config_dir"]["default_value"] == made["PathJoinSubstitution"](
+        [made["FindPackageShare"](PACKAGE), "config"]
+    )
+    nodes = [e for e in entities if isinstance(e, made["Node"])]
+    assert [n.kwargs["executable"] for n in nodes] == list(LAUNCHED)
+    assert set(LAUNCHED) <= set(console_scripts())
+    for node in nodes:
+        name = node.kwargs["executable"]
+        assert node.kwargs["package"] == PACKAGE and node.kwargs["name"] == name
+        config, overrides = node.kwargs["parameters"]
+        assert config == made["PathJoinSubstitution"]([arg("config_dir"), f"{name}.yaml"])
+        assert (ROOT / "config" / f"{name}.yaml").is_file(), name
+        declared_params = {s.name for s in importlib.import_module(NODE_MODULES[name]).SPECS}
+        assert set(overrides) <= declared_params | {"use_sim_time"}, (name, sorted(overrides))
+        sim_time = overrides.get("use_sim_time")
+        if name in ("estimator", "controller", "certificate_monitor"):
+            assert sim_time == made["ParameterValue"](arg("use_sim_time"), value_type=bool), name
+        else:
+            assert sim_time is None, f"{name} must not wait for /clock (the plant publishes it)"
+        if name != "recorder":
+            assert overrides["benchmark"] == made["ParameterValue"](arg("benchmark"), value_type=str)
+        assert node.kwargs["remappings"] == list(getattr(topics, "WIRING", {}).get(name, {}).items())
+    conditions = {n.kwargs["executable"]: n.kwargs["condition"] for n in nodes}
+    assert conditions["plant"] == made["IfCondition"](arg("with_plant"))
+    assert conditions["recorder"] == made["IfCondition"](arg("record"))
+    assert conditions["controller"] is None

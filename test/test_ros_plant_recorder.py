@@ -83,6 +83,9 @@ def test_lockstep_plant_matches_offline_closed_loop_and_records_a_bag(ros, tmp_p
     states[:, 2] = np.unwrap(states[:, 2])
     np.testing.assert_allclose(states, offline.states, atol=1e-9)
 
+    assert probe.spin_until(lambda: probe.node.count_subscribers("/rosout") >= 1, 10, launch.check_alive)
+    probe.node.get_logger().info("while recording")  # /rosout is recorded by default
+    probe.spin(0.5)
     assert launch.stop("recorder") == 0  # SIGINT finalizes the bag
     info = bag_info(bag_dir)
     assert info.complete
@@ -97,6 +100,24 @@ def test_lockstep_plant_matches_offline_closed_loop_and_records_a_bag(ros, tmp_p
     assert applied[0].vector.x == 0.0 and applied[-1].vector.x == pytest.approx(COMMAND[0])
     measured = [deserialize(m.data, m.msgtype) for m in read_bag(bag_dir, [topics.ODOM_MEASURED])]
     assert measured[10].pose.covariance[0] == pytest.approx(0.1**2)  # koopman.training's default R
+    # recorded by default besides the demo's topics: the plant's clock and every node's log
+    clock = [deserialize(m.data, m.msgtype).clock for m in read_bag(bag_dir, [topics.CLOCK])]
+    assert clock and clock[-1].sec == 2 and clock[-1].nanosec == 0, clock[-1:]
+    logs = [deserialize(m.data, m.msgtype) for m in read_bag(bag_dir, ["/rosout"])]
+    assert [log.msg for log in logs if log.name == probe.node.get_name()] == ["while recording"]
+    # what the plant's publishers offered, as the graph reports it (rosbag2's layout)
+    import yaml
+
+    meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    offered = {
+        t["topic_metadata"]["name"]: [
+            (p["reliability"], p["durability"]) for p in t["topic_metadata"]["offered_qos_profiles"]
+        ]
+        for t in meta["topics_with_message_count"]
+    }
+    assert offered[topics.ODOM_TRUE] == [("reliable", "volatile")]
+    assert offered[topics.REFERENCE_PATH] == [("reliable", "transient_local")]
+    assert ("reliable", "transient_local") in offered["/rosout"]  # rcl's /rosout publishers
 
 
 def test_recorder_sigterm_finalizes_and_sigkill_leaves_a_readable_bag(ros, tmp_path):

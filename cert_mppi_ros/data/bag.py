@@ -15,16 +15,21 @@ is another matter: flushes are not fsync'ed unless ``fsync=True``) the file hold
 rewrites it as a complete bag (summary, footer and metadata) that every reader opens.
 
 Message definitions (the schema text) and the pure-Python CDR codec come from ``rosbags``' Jazzy
-type store, so the readers here need neither rclpy nor a ROS installation.
+type store, so the readers here need neither rclpy nor a ROS installation. A type outside the store is
+looked up in the installed interface packages (``<share>/<pkg>/msg/<Type>.msg``, dependencies included:
+:func:`find_message_definition`) and registered with the codec; reading a bag registers the schemas it
+carries, so its messages decode on a machine without the package.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import os
+import re
 import shutil
 import time as wallclock
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cache
 from pathlib import Path
@@ -44,6 +49,7 @@ MAGIC = b"\x89MCAP0\r\n"
 LIBRARY = "cert_mppi_ros.data.bag"
 MAX_CHUNK_BYTES = 1 << 31  # a chunk claiming more uncompressed bytes than this is treated as damaged
 _FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary start, summary offset start, crc
+_STORE_TYPES: frozenset[str] | None = None  # the types rosbags' Jazzy store ships (set by typestore())
 
 
 class BagError(CertMppiError, ValueError):
@@ -120,7 +126,10 @@ def typestore() -> Any:
     """The ``rosbags`` type store of ROS 2 Jazzy (message definitions, CDR (de)serialization)."""
     from rosbags.typesys import Stores, get_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    global _STORE_TYPES
+    store = get_typestore(Stores.ROS2_JAZZY)
+    _STORE_TYPES = frozenset(store.types)
+    return store
 
 
 def normalize_msgtype(msgtype: str) -> str:
@@ -133,15 +142,187 @@ def normalize_msgtype(msgtype: str) -> str:
     return "/".join(parts)
 
 
-@cache
+class MessageDefinition(NamedTuple):
+    """A message type's complete ``ros2msg`` definition (the MCAP schema) and where it came from."""
+
+    msgtype: str  # pkg/msg/Type
+    text: str  # the type's definition, then each dependency after a '=' * 80 / 'MSG: pkg/Type' delimiter
+    type_hash: str  # RIHS01_<sha256>, as ``ros2 topic info -v`` shows it
+    source: str  # STORE_SOURCE, or the .msg file it was read from
+
+
+STORE_SOURCE = "rosbags Jazzy type store"
+_DELIMITER = "=" * 80
+_DEFINITIONS: dict[str, MessageDefinition] = {}
+
+
 def message_definition(msgtype: str) -> tuple[str, str]:
     """(ros2msg definition text with its dependencies, RIHS01 type hash) of ``msgtype``."""
+    found = find_message_definition(msgtype)
+    return found.text, found.type_hash
+
+
+def find_message_definition(
+    msgtype: str, search_roots: Sequence[str | Path] | None = None
+) -> MessageDefinition:
+    """The definition of ``msgtype``: from the Jazzy type store, else from the installed ``.msg`` files.
+
+    A type outside the store is read from ``<share>/<pkg>/msg/<Type>.msg`` with every dependency, as
+    ``ros2 bag record`` writes it (the type's file, then each dependency's file after a delimiter,
+    depth first, sorted), the share directories being those of :func:`interface_share_dirs`, or the
+    ``search_roots`` given (each holding ``<pkg>/msg/<Type>.msg``); a dependency without a file that the
+    store knows is taken from the store. The types found are registered with the codec, so
+    :func:`deserialize` decodes them. Raises :class:`BagError` naming the type (and the dependency) whose
+    definition was not found, and where it was looked for.
+    """
+    msgtype = normalize_msgtype(msgtype)
+    if search_roots is None and msgtype in _DEFINITIONS:
+        return _DEFINITIONS[msgtype]
+    store = typestore()
+    if msgtype in _store_types():
+        text, _ = store.generate_msgdef(msgtype, ros_version=2)
+        found = MessageDefinition(msgtype, text, store.hash_rihs01(msgtype), STORE_SOURCE)
+        _DEFINITIONS[msgtype] = found
+        return found
+    roots = None if search_roots is None else [Path(r) for r in search_roots]
+    sections: list[tuple[str, str]] = []  # (pkg/msg/Type, its .msg text), root type first
+    root_file = ""
+    seen: set[str] = set()
+
+    def visit(name: str, needed_by: str) -> None:
+        nonlocal root_file
+        seen.add(name)
+        file = _msg_file(name, roots)
+        if file is not None:
+            text = file.read_text("utf8")
+            root_file = root_file or str(file)
+        elif name in _store_types():  # a dependency without a file that the store knows
+            text = store.generate_msgdef(name, ros_version=2)[0].split(f"\n{_DELIMITER}\n")[0]
+        else:
+            where = _searched(name, roots)
+            if name == msgtype:
+                raise BagError(
+                    f"message type {msgtype!r} is not in the ROS 2 Jazzy type store and its definition "
+                    f"was not found ({where})"
+                )
+            raise BagError(
+                f"message type {msgtype!r}: the definition of {name!r} (a field type of {needed_by}) "
+                f"was not found ({where})"
+            )
+        try:
+            fields = _parse_msg(text, name)[name][1]
+        except Exception as exc:  # rosbags' parser raises its own errors on a malformed file
+            raise BagError(
+                f"message type {msgtype!r}: the definition of {name!r} ({file or STORE_SOURCE}) "
+                f"does not parse: {exc}"
+            ) from None
+        sections.append((name, text))
+        for dep in sorted(_field_types(fields)):
+            if dep not in seen:
+                visit(dep, name)
+
+    visit(msgtype, msgtype)
+    text = sections[0][1].rstrip("\n") + "\n"
+    for name, body in sections[1:]:
+        text += f"{_DELIMITER}\nMSG: {_short_name(name)}\n{body.rstrip(chr(10))}\n"
+    found = MessageDefinition(msgtype, text, register_definition(msgtype, text), root_file)
+    if search_roots is None:
+        _DEFINITIONS[msgtype] = found
+    return found
+
+
+def register_definition(msgtype: str, text: str) -> str:
+    """Make ``msgtype`` and its dependencies known to the codec from a ``ros2msg`` definition (such as a
+    bag's schema); types already known are kept. Returns the RIHS01 hash. Raises :class:`BagError`."""
     msgtype = normalize_msgtype(msgtype)
     store = typestore()
-    if msgtype not in store.types:
-        raise BagError(f"message type {msgtype!r} is not in the ROS 2 Jazzy type store")
-    text, _ = store.generate_msgdef(msgtype, ros_version=2)
-    return text, store.hash_rihs01(msgtype)
+    try:
+        types = _parse_msg(text, msgtype)
+        store.register({name: t for name, t in types.items() if name not in store.types})
+        return store.hash_rihs01(msgtype)
+    except Exception as exc:
+        raise BagError(f"message type {msgtype!r}: its definition does not parse or resolve: {exc}") from None
+
+
+def interface_share_dirs(package: str) -> list[Path]:
+    """Share directories that may hold ``package``'s interface files, in search order: the ament index
+    (``AMENT_PREFIX_PATH``, as on a sourced ROS install or colcon workspace), then the install prefix of
+    its Python package (``PREFIX/lib/pythonX.Y/site-packages/<pkg>`` -> ``PREFIX/share/<pkg>``, as a venv
+    with the ROS wheels or an unsourced ``/opt/ros/jazzy`` lays them out)."""
+    found: list[Path] = []
+    if os.environ.get("AMENT_PREFIX_PATH"):
+        try:
+            from ament_index_python.packages import get_package_share_directory
+
+            found.append(Path(get_package_share_directory(package)))
+        except Exception:  # not installed there, or ament_index_python missing
+            pass
+    try:
+        spec = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        spec = None
+    for location in (spec.submodule_search_locations or []) if spec else []:
+        for prefix in list(Path(location).resolve().parents)[:5]:
+            share = prefix / "share" / package
+            if share.is_dir():
+                found.append(share)
+                break
+    return list(dict.fromkeys(found))
+
+
+def _store_types() -> frozenset[str]:
+    """The types the Jazzy store ships (not those registered since from .msg files or bags)."""
+    typestore()
+    assert _STORE_TYPES is not None
+    return _STORE_TYPES
+
+
+def _parse_msg(text: str, msgtype: str) -> dict[str, Any]:
+    from rosbags.typesys import get_types_from_msg
+
+    return get_types_from_msg(text, msgtype)
+
+
+def _field_types(fields: list) -> set[str]:
+    """The message types (``pkg/msg/Type``) that ``fields`` (rosbags field definitions) refer to."""
+    from rosbags.typesys.base import Nodetype
+
+    found: set[str] = set()
+    for _, (kind, detail) in fields:
+        if kind == Nodetype.NAME:
+            found.add(detail)
+        elif kind in (Nodetype.ARRAY, Nodetype.SEQUENCE) and detail[0][0] == Nodetype.NAME:
+            found.add(detail[0][1])
+    return found
+
+
+def _short_name(msgtype: str) -> str:
+    pkg, _, name = msgtype.split("/")
+    return f"{pkg}/{name}"
+
+
+def _msg_file(msgtype: str, roots: list[Path] | None) -> Path | None:
+    pkg, kind, name = msgtype.split("/")
+    if kind != "msg" or not re.fullmatch(r"[A-Za-z0-9_]+", pkg + name):
+        return None
+    shares = [r / pkg for r in roots] if roots is not None else interface_share_dirs(pkg)
+    return next((s / "msg" / f"{name}.msg" for s in shares if (s / "msg" / f"{name}.msg").is_file()), None)
+
+
+def _searched(msgtype: str, roots: list[Path] | None) -> str:
+    pkg, _, name = msgtype.split("/")
+    shares = [r / pkg for r in roots] if roots is not None else interface_share_dirs(pkg)
+    if shares:
+        return f"no msg/{name}.msg in {', '.join(str(s) for s in shares)}"
+    try:
+        spec = importlib.util.find_spec(pkg)
+    except (ImportError, ValueError):
+        spec = None
+    where = ", ".join(spec.submodule_search_locations or []) if spec else "not importable"
+    return (
+        f"no share directory of package {pkg!r}: AMENT_PREFIX_PATH is "
+        f"{os.environ.get('AMENT_PREFIX_PATH') or 'unset'} and none is above its Python package ({where})"
+    )
 
 
 def deserialize(data: bytes, msgtype: str) -> Any:
@@ -157,20 +338,84 @@ def serialize(message: Any, msgtype: str) -> bytes:
     return bytes(typestore().serialize_cdr(message, normalize_msgtype(msgtype)))
 
 
-def _qos_yaml(reliable: bool = True, transient_local: bool = False, depth: int = 10) -> str:
-    """``offered_qos_profiles`` as rosbag2 (metadata version 9) serializes them."""
-    profile = {
-        "history": "keep_last",
+QOS_KEYS = (
+    "history",
+    "depth",
+    "reliability",
+    "durability",
+    "deadline",
+    "lifespan",
+    "liveliness",
+    "liveliness_lease_duration",
+    "avoid_ros_namespace_conventions",
+)
+
+
+def qos_profile(
+    *,
+    history: str = "keep_last",
+    depth: int = 10,
+    reliability: str = "reliable",
+    durability: str = "volatile",
+    deadline_ns: int = 0,
+    lifespan_ns: int = 0,
+    liveliness: str = "automatic",
+    liveliness_lease_duration_ns: int = 0,
+    avoid_ros_namespace_conventions: bool = False,
+) -> dict[str, Any]:
+    """One QoS profile in rosbag2's metadata layout (version 9): policies as rmw's strings
+    (``keep_last``, ``best_effort``, ``transient_local``, ``unknown``, ...), durations as ``{sec, nsec}``
+    (``RMW_DURATION_INFINITE`` is ``{sec: 9223372036, nsec: 854775807}``), in rosbag2's key order."""
+    for name, value in (
+        ("history", history),
+        ("reliability", reliability),
+        ("durability", durability),
+        ("liveliness", liveliness),
+    ):
+        if not isinstance(value, str) or not value:
+            raise BagError(f"QoS {name}={value!r}: expected an rmw policy name such as 'reliable'")
+    return {
+        "history": history,
         "depth": int(depth),
-        "reliability": "reliable" if reliable else "best_effort",
-        "durability": "transient_local" if transient_local else "volatile",
-        "deadline": {"sec": 0, "nsec": 0},
-        "lifespan": {"sec": 0, "nsec": 0},
-        "liveliness": "automatic",
-        "liveliness_lease_duration": {"sec": 0, "nsec": 0},
-        "avoid_ros_namespace_conventions": False,
+        "reliability": reliability,
+        "durability": durability,
+        "deadline": _rmw_time(deadline_ns),
+        "lifespan": _rmw_time(lifespan_ns),
+        "liveliness": liveliness,
+        "liveliness_lease_duration": _rmw_time(liveliness_lease_duration_ns),
+        "avoid_ros_namespace_conventions": bool(avoid_ros_namespace_conventions),
     }
-    return yaml.safe_dump([profile], default_flow_style=False).strip()
+
+
+def _rmw_time(ns: int) -> dict[str, int]:
+    ns = int(ns)
+    if ns < 0:
+        raise BagError(f"QoS duration {ns} ns must be >= 0")
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def qos_yaml(profiles: Sequence[Mapping[str, Any]]) -> str:
+    """``offered_qos_profiles`` as rosbag2 stores it in an MCAP channel's metadata (a YAML list)."""
+    rows = []
+    for i, p in enumerate(profiles):
+        missing = [k for k in QOS_KEYS if k not in p]
+        if missing:
+            raise BagError(f"offered_qos_profiles[{i}] lacks {missing}: build it with qos_profile()")
+        rows.append({k: p[k] for k in QOS_KEYS})
+    return yaml.safe_dump(rows, default_flow_style=False, sort_keys=False).strip() if rows else "[]"
+
+
+def _qos_yaml(reliable: bool = True, transient_local: bool = False, depth: int = 10) -> str:
+    """The QoS of a publisher of ours, when the offered one is not known (writer callers, repairs)."""
+    return qos_yaml(
+        [
+            qos_profile(
+                depth=depth,
+                reliability="reliable" if reliable else "best_effort",
+                durability="transient_local" if transient_local else "volatile",
+            )
+        ]
+    )
 
 
 class BagWriter:
@@ -240,23 +485,48 @@ class BagWriter:
         reliable: bool = True,
         transient_local: bool = False,
         depth: int = 10,
+        offered_qos: Sequence[Mapping[str, Any]] | None = None,
+        definition: MessageDefinition | None = None,
     ) -> None:
-        """Register ``topic`` of type ``msgtype`` (``pkg/msg/Type``); QoS as the publisher offered it."""
+        """Register ``topic`` of type ``msgtype`` (``pkg/msg/Type``).
+
+        ``offered_qos``: the publishers' QoS profiles (:func:`qos_profile` dicts, one per publisher, as
+        ``ros2 bag record`` stores them); without it, one profile from ``reliable`` /
+        ``transient_local`` / ``depth``. ``definition``: the schema (default: :func:`find_message_definition`).
+        """
         self._check_open()
         msgtype = normalize_msgtype(msgtype)
         if topic in self._channels:
             if self._channels[topic][1] != msgtype:
                 raise BagError(f"topic {topic!r} was added as {self._channels[topic][1]}, not {msgtype}")
             return
+        if definition is None:
+            definition = find_message_definition(msgtype)
+        elif definition.msgtype != msgtype:
+            raise BagError(f"topic {topic!r}: definition of {definition.msgtype} given for {msgtype}")
         if msgtype not in self._schemas:
-            text, _ = message_definition(msgtype)
-            self._schemas[msgtype] = self._writer.register_schema(msgtype, SCHEMA_ENCODING, text.encode())
-        qos = _qos_yaml(reliable, transient_local, depth)
+            self._schemas[msgtype] = self._writer.register_schema(
+                msgtype, SCHEMA_ENCODING, definition.text.encode()
+            )
+        qos = _qos_yaml(reliable, transient_local, depth) if offered_qos is None else qos_yaml(offered_qos)
         channel = self._writer.register_channel(
-            topic, MESSAGE_ENCODING, self._schemas[msgtype], {"offered_qos_profiles": qos}
+            topic,
+            MESSAGE_ENCODING,
+            self._schemas[msgtype],
+            {"offered_qos_profiles": qos, "topic_type_hash": definition.type_hash},
         )
         self._channels[topic] = (channel, msgtype, qos)
         self._counts[topic] = 0
+
+    def set_offered_qos(self, topic: str, offered_qos: Sequence[Mapping[str, Any]]) -> None:
+        """Replace ``topic``'s offered QoS profiles in ``metadata.yaml`` (from the next flush on), e.g. when
+        a publisher joins late. The MCAP channel keeps the profiles it was added with (MCAP channels are
+        immutable); ``metadata.yaml`` and the final ``rosbag2`` metadata record carry the new list."""
+        self._check_open()
+        if topic not in self._channels:
+            raise BagError(f"topic {topic!r} was not added to bag {str(self.path)!r}")
+        channel, msgtype, _ = self._channels[topic]
+        self._channels[topic] = (channel, msgtype, qos_yaml(offered_qos))
 
     def write(self, topic: str, data: bytes, log_time: int, publish_time: int | None = None) -> None:
         """Append one CDR-serialized message; ``log_time`` [ns] is when it was received."""
@@ -360,7 +630,7 @@ def _metadata_dict(
                         "type": msgtype,
                         "serialization_format": MESSAGE_ENCODING,
                         "offered_qos_profiles": yaml.safe_load(qos) if qos else [],
-                        "type_description_hash": message_definition(msgtype)[1],
+                        "type_description_hash": _type_hash(msgtype),
                     },
                     "message_count": n,
                 }
@@ -380,6 +650,15 @@ def _metadata_dict(
             "ros_distro": "jazzy",
         }
     }
+
+
+def _type_hash(msgtype: str) -> str:
+    """RIHS01 hash of a type the codec knows ('' if it does not: its definition was lost)."""
+    store = typestore()
+    try:
+        return store.hash_rihs01(msgtype) if msgtype in store.types else ""
+    except Exception:
+        return ""
 
 
 def _write_yaml_atomic(file: Path, data: dict) -> None:
@@ -432,6 +711,7 @@ class _Scan:
     size: int = 0
     library: str = ""
     schemas: dict[int, str] = field(default_factory=dict)
+    schema_texts: dict[str, str] = field(default_factory=dict)  # type -> its ros2msg schema in the file
     channels: dict[int, tuple[str, str, dict[str, str]]] = field(default_factory=dict)  # topic, type, meta
     footer: bool = False  # the footer and the closing magic were reached
     chunks: int = 0  # chunks read
@@ -446,6 +726,7 @@ class _Summary(NamedTuple):
     chunk_offsets: list[int]
     schemas: dict[int, str]
     channels: dict[int, Any]
+    schema_texts: dict[str, str]
 
 
 def _u64(buf: Any, at: int) -> int:
@@ -500,7 +781,7 @@ def _summary(buf: Any, size: int) -> _Summary | None:
     start = _u64(buf, at + 9)
     if not len(MAGIC) <= start <= at:
         return None
-    found = _Summary([], {}, {})
+    found = _Summary([], {}, {}, {})
     pos = start
     try:
         while pos + 9 <= at:
@@ -512,6 +793,7 @@ def _summary(buf: Any, size: int) -> _Summary | None:
                 found.chunk_offsets.append(record.chunk_start_offset)
             elif isinstance(record, Schema):
                 found.schemas[record.id] = record.name
+                found.schema_texts.setdefault(record.name, _schema_text(record))
             elif isinstance(record, Channel):
                 found.channels[record.id] = record
             pos = end
@@ -586,6 +868,8 @@ def _scan_messages(file: Path, scan: _Scan) -> Iterator[tuple[int, Any]]:
                 )
             summary = _summary(buf, size)
             known = summary.chunk_offsets if summary else []
+            for name, text in (summary.schema_texts if summary else {}).items():
+                scan.schema_texts.setdefault(name, text)
             fallback = _metadata_topics(file)
             pos = len(MAGIC)
             lost: list[int] | None = None  # message-index counts after the chunk just skipped
@@ -648,6 +932,7 @@ def _scan_messages(file: Path, scan: _Scan) -> Iterator[tuple[int, Any]]:
                         scan.library = record.library
                     elif isinstance(record, Schema):
                         scan.schemas.setdefault(record.id, record.name)
+                        scan.schema_texts.setdefault(record.name, _schema_text(record))
                     elif isinstance(record, Channel):
                         if record.id not in scan.channels:
                             msgtype = (
@@ -725,9 +1010,13 @@ def read_bag(
     file = _mcap_file(path)
     wanted = None if topics is None else set(topics)
     scan = _Scan(file)
+    known: set[str] = set()
     for channel_id, record in _scan_messages(file, scan):
         topic, msgtype, _ = scan.channels[channel_id]
         if wanted is None or topic in wanted:
+            if msgtype not in known:
+                known.add(msgtype)
+                _register_schema(scan, msgtype)
             yield BagMessage(topic, msgtype, record.log_time, record.publish_time, bytes(record.data))
     if not allow_truncated:
         problems = _scan_problems(scan)
@@ -736,6 +1025,21 @@ def read_bag(
                 f"{file}: truncated or damaged MCAP ({problems}); "
                 "read it with allow_truncated=True or repair it with repair_bag()"
             )
+
+
+def _schema_text(record: Any) -> str:
+    return bytes(record.data).decode("utf8", errors="replace") if record.encoding == SCHEMA_ENCODING else ""
+
+
+def _register_schema(scan: _Scan, msgtype: str) -> None:
+    """Let :func:`deserialize` decode ``msgtype`` from the schema the bag carries (types outside the
+    store); a schema that does not parse is left out (decoding then names the type)."""
+    text = scan.schema_texts.get(msgtype, "")
+    if text and msgtype not in typestore().types:
+        try:
+            register_definition(msgtype, text)
+        except BagError:
+            pass
 
 
 def _scan_problems(scan: _Scan) -> str:
@@ -856,11 +1160,15 @@ def _write_repaired(
                 continue  # its type was lost: its messages were counted as orphans
             msgtype = normalize_msgtype(msgtype)
             if msgtype not in schema_ids:
-                text, _ = message_definition(msgtype)
+                text = scan.schema_texts.get(msgtype) or message_definition(msgtype)[0]
+                _register_schema(scan, msgtype)  # its hash for metadata.yaml
                 schema_ids[msgtype] = writer.register_schema(msgtype, SCHEMA_ENCODING, text.encode())
             qos = meta.get("offered_qos_profiles") or _qos_yaml()
+            channel_meta = {"offered_qos_profiles": qos}
+            if meta.get("topic_type_hash"):
+                channel_meta["topic_type_hash"] = meta["topic_type_hash"]
             channel_ids[old_id] = writer.register_channel(
-                topic, MESSAGE_ENCODING, schema_ids[msgtype], {"offered_qos_profiles": qos}
+                topic, MESSAGE_ENCODING, schema_ids[msgtype], channel_meta
             )
             rows.append((topic, msgtype, qos, counts.get(old_id, 0)))
         for channel_id, m in messages:
