@@ -41,7 +41,13 @@ import pytest
 
 from cert_mppi_ros.core.paths import double_lane_change
 from cert_mppi_ros.nodes import qos, topics
-from cert_mppi_ros.nodes.conversions import path_from_points, stamp_to_ns, status_values
+from cert_mppi_ros.nodes.conversions import (
+    odometry_from_state,
+    path_from_points,
+    stamp_to_ns,
+    status_values,
+    vector_from_array,
+)
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
 
@@ -773,6 +779,19 @@ def _burst(run: FuzzRun, probe: Probe, fz: Fuzzer, log: Any) -> None:
     log(f"{topic} burst {BURST}")
 
 
+def _fast(run: FuzzRun, probe: Probe, fz: Fuzzer, log: Any) -> None:
+    """A well-formed estimate (and xi) where the vehicle is, a few steps ahead of the plant, at an absurd
+    but finite speed: the newest estimate the controller has until a genuine one passes its stamp."""
+    stamp_ns = fz.now + 3 * DT
+    where = run.true_states[-1][1].pose.pose.position if run.true_states else None
+    x, y = (where.x, where.y) if where is not None else (0.0, 0.0)
+    speed = fz.pick((1e300, 1e20, 1e6))
+    msg = odometry_from_state(np.array([x, y, 0.0, speed]), stamp_ns, "bicycle", child_frame_id=FUZZ_CHILD)
+    _publish(run, probe, topics.ESTIMATE, msg, "speed_absurd")
+    _publish(run, probe, topics.EXTRINSIC, vector_from_array([0.9, 0.0], stamp_ns, "extrinsic"), "valid")
+    log(f"{topics.ESTIMATE} speed_absurd {speed:g} at {stamp_ns / NS:.3f} s")
+
+
 def _huge(run: FuzzRun, probe: Probe, fz: Fuzzer, first: bool, log: Any) -> None:
     """10^5 poses: valid and long (50 km); then the same at 1e8 m, and with a NaN."""
     if first:
@@ -796,6 +815,7 @@ def _fuzz(run: FuzzRun, probe: Probe, launch: Launch, fz: Fuzzer, seconds: float
     end = start + seconds
     bursts = [start + f * seconds for f in ((0.3,) if fz.future else (0.1, 0.3, 0.5, 0.7))]
     huge_at = [] if fz.future else [start + 0.2 * seconds, start + 0.35 * seconds]
+    fast_at = [] if fz.future else [start + f * seconds for f in (0.15, 0.45, 0.6, 0.75, 0.9)]
     names = list(WEIGHTS)
     p = np.array([WEIGHTS[n] for n in names])
     p /= p.sum()
@@ -818,6 +838,9 @@ def _fuzz(run: FuzzRun, probe: Probe, launch: Launch, fz: Fuzzer, seconds: float
         elif bursts and now >= bursts[0]:
             bursts.pop(0)
             _burst(run, probe, fz, log)
+        elif fast_at and now >= fast_at[0]:
+            fast_at.pop(0)
+            _fast(run, probe, fz, log)
         else:
             _act(run, probe, fz, names[int(fz.rng.choice(len(names), p=p))], log)
         if turn % 4 == 0:
@@ -833,6 +856,8 @@ def _fuzz(run: FuzzRun, probe: Probe, launch: Launch, fz: Fuzzer, seconds: float
         huge_at.pop(0)
     for _ in bursts:
         _burst(run, probe, fz, log)
+    for _ in fast_at:
+        _fast(run, probe, fz, log)
     while fz.count["path"] < len(PATH_KINDS):
         _act(run, probe, fz, "path", log)
     while fz.count["garbage"] < len(INPUTS):
@@ -958,6 +983,7 @@ def test_the_fuzz_reached_every_input_topic(fuzz):
             f"only {fuzz.sent[topic]} messages on {topic}: {dict(fuzz.sent)}"
         )
         assert fuzz.kinds[(topic, "garbage")] > 0, f"no undecodable bytes on {topic}"
+    assert fuzz.kinds[(topics.ESTIMATE, "speed_absurd")] == 5
     for kind in (*PATH_KINDS, "huge_1e5_valid", "huge_1e5_at_1e8_m", "huge_1e5_nan"):
         assert fuzz.kinds[(topics.REFERENCE_PATH, kind)] > 0, f"no {kind} path: {dict(fuzz.kinds)}"
     assert sum(n for (_, kind), n in fuzz.kinds.items() if kind == "burst") == 5 * BURST
@@ -1018,7 +1044,8 @@ def test_no_non_finite_command_and_the_plant_state_stays_finite(fuzz):
 
 def test_cmd_vel_is_finite_and_physical(fuzz):
     """The controller's TwistStamped for Nav2-style bases: finite, and a speed a car can have (the bicycle's
-    reference speed is at most 40 m/s; 100 m/s leaves room), whatever estimate it answered."""
+    reference speed is at most 40 m/s; 100 m/s leaves room), whatever estimate it answered (the fuzzer
+    sends five well-formed estimates at 1e6 to 1e300 m/s, besides the random ones)."""
     assert fuzz.cmd_vel, "no cmd_vel seen"
     bad = [
         (m.header.stamp.sec, m.header.stamp.nanosec, m.twist.linear.x, m.twist.angular.z)
