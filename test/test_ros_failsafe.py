@@ -174,10 +174,10 @@ def test_input_burst_is_counted_as_skipped_steps_and_degrades(ros):
     launch, probe = ros
     diags = probe.subscribe(topics.DIAGNOSTICS)
     commands = probe.subscribe(topics.COMMAND)
-    launch.start("controller", {**PURE_PURSUIT, "use_sim_time": False, "stale_timeout": 5.0})
+    launch.start("controller", {**PURE_PURSUIT, "use_sim_time": False, "stale_timeout": 5.0, "max_age": 0.0})
     _publish_path(probe)
     _wait_inputs(probe)
-    start = time.time_ns() - 2 * 10**9
+    start = time.time_ns() - 25 * 10**9  # 20 s of recorded inputs, all in the past (none "future")
     for k in range(1000):  # 20 s of inputs in a burst, far more than the queue holds
         _send(probe, start + k * STEP, [0.01 * k, 0.0, 0.0, 10.0])
     assert probe.spin_until(

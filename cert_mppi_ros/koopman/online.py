@@ -16,7 +16,8 @@ iterated in proportion to a stamp). :func:`model_steps` maps the gap to a number
   taken at ``t_prev + n dt``; the timing error ``|gap - n dt|`` (at most ``period_tolerance * dt``, the
   stamp jitter) is not modelled.
 * ``gap < dt / 2`` (n = 0): a second measurement within half a period is dropped (``early``).
-* ``gap > max_gap`` or outside the tolerance: the filter re-initializes at the measurement (``gap``).
+* ``gap > max_gap`` or outside the tolerance, or more than a second back (the clock restarted, or the
+  previous stamp was garbage): the filter re-initializes at the measurement (``gap``).
 
 **Innovation gate.** Each update computes the normalized innovation squared of the state part of the
 innovation, ``NIS = nu_x^T S_x^-1 nu_x`` (:meth:`LiftedKalmanFilter.innovation_cov`, chi-square with n
@@ -47,7 +48,7 @@ def model_steps(gap_ns: int, dt_ns: int, tolerance_ns: int, max_gap_ns: int) -> 
     gap_ns, dt_ns = int(gap_ns), int(dt_ns)
     if gap_ns == dt_ns:
         return 1
-    if gap_ns > int(max_gap_ns):
+    if gap_ns > int(max_gap_ns) or gap_ns < -1_000_000_000:  # far back: a new epoch (clock restarted)
         return -1
     n = (gap_ns + dt_ns // 2) // dt_ns
     if n < 1:

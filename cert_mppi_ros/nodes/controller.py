@@ -37,12 +37,13 @@ from visualization_msgs.msg import MarkerArray
 
 from ..control.baseline import DuffingPD, PurePursuit
 from ..control.stop import BrakeToHold, SpeedTracker, roll
-from ..core.errors import CertMppiError, ConfigError
+from ..core.errors import CertMppiError, ConfigError, NonFiniteError
 from ..core.paths import ReferencePath
 from ..core.scenario import Schedule, TrackingScenario
 from ..plants import make_plant
 from . import qos, topics
 from .conversions import (
+    MAX_SPEED,
     array_from_vector,
     path_from_states,
     points_from_path,
@@ -60,6 +61,8 @@ from .gate import InputGate, StampSync, calls_between, is_call_step, reason_kind
 from .params import ParamSpec, declare
 from .runtime import code_hash, wall_timer
 from .supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
+
+MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
 
 # keys of the inputs (InputGate / StampSync topics; messages name the resolved topic, self.names)
 ODOM, XI, PLAN, CERTIFICATE, VEHICLE_ODOM, CMD = (
@@ -150,6 +153,9 @@ SPECS = (
     ),
     ParamSpec("max_age", 1.0, "drop an estimate older than this relative to /clock [s]", low=0.0),
     ParamSpec(
+        "max_future", 1.0, "drop an estimate stamped more than this ahead of the clock [s] (0: off)", low=0.0
+    ),
+    ParamSpec(
         "extrinsic_default",
         [],
         "timer mode: xi while no extrinsic is published (bicycle mu, wind; duffing a_w); empty: nominal",
@@ -210,6 +216,7 @@ class ControllerNode(Node):
         self.last_input: float | None = None  # wall time of the last complete input set
         self.last_seen: dict[str, float] = {}  # wall time of the last valid message per input topic
         self.busy_until = 0.0  # wall time the last control step ended
+        self.first_input: float | None = None  # wall time the first valid input of any kind arrived
         self.certificate_seen: float | None = None  # wall time of the last /certificate/status
         if self.benchmark == "duffing":
             self.set_scenario(None)
@@ -220,7 +227,11 @@ class ControllerNode(Node):
             self.set_scenario(ReferencePath.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])))
             self.scenario = None
         self.lockstep = v["mode"] == "lockstep"
-        self.gate = InputGate(frame_ids={ODOM: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"]))
+        self.gate = InputGate(
+            frame_ids={ODOM: v["frame_id"]},
+            max_age_ns=seconds_to_ns(v["max_age"]),
+            max_future_ns=seconds_to_ns(v["max_future"]),
+        )
         self.sync = StampSync([ODOM, XI])
         self.latest: tuple[int, np.ndarray] | None = None  # timer mode: (stamp, state) of the newest estimate
         self.latest_xi: tuple[float, np.ndarray] | None = None  # timer mode: (wall time, xi)
@@ -248,6 +259,9 @@ class ControllerNode(Node):
         self.mode_reason = ""
 
         overrides = QoSOverridingOptions.with_default_policies()
+        # lockstep must not lose a message (reliable, deep); a vehicle's streams are sensor data: a
+        # best-effort reader matches reliable and best-effort publishers alike, whenever they appear
+        stream = qos.STREAM if self.lockstep else qos.SENSOR
         C = topics.CONTROLLER
         self.pub_command = self.create_publisher(Vector3Stamped, C.CMD, qos.STREAM)
         self.pub_cmd_vel = self.create_publisher(TwistStamped, C.CMD_VEL, qos.STREAM)
@@ -261,19 +275,19 @@ class ControllerNode(Node):
                 DiagnosticStatus, C.CERTIFICATE, self.on_certificate, qos.LATCHED
             ),
             ODOM: self.create_subscription(
-                Odometry, C.ODOM, self.on_estimate, qos.ANY_STREAM, qos_overriding_options=overrides
+                Odometry, C.ODOM, self.on_estimate, stream, qos_overriding_options=overrides
             ),
             XI: self.create_subscription(
                 Vector3Stamped,
                 C.EXTRINSIC,
                 self.on_extrinsic,
-                qos.ANY_STREAM,
+                stream,
                 qos_overriding_options=overrides,
             ),
         }
         if bicycle:  # the vehicle's own odometry: the stop's speed when the estimates are what went stale
             subs[VEHICLE_ODOM] = self.create_subscription(
-                Odometry, C.VEHICLE_ODOM, self.on_odometry, qos.ANY_STREAM, qos_overriding_options=overrides
+                Odometry, C.VEHICLE_ODOM, self.on_odometry, stream, qos_overriding_options=overrides
             )
         # the resolved names (after remapping and namespaces), for messages that name a topic
         self.names = {key: sub.topic_name for key, sub in subs.items()}
@@ -350,14 +364,23 @@ class ControllerNode(Node):
         self.certificate_seen = wallclock.monotonic()
         level = status_level(msg)
         ok = level in ("OK", "WARN")
-        reason = "" if ok else f"{level}: {msg.message}"
+        reason = "" if ok else f"{level}: {msg.message[:200]}"
         if (ok, reason) != (self.supervisor.certificate_ok, self.supervisor.certificate_reason):
             self.supervisor.certificate_ok, self.supervisor.certificate_reason = ok, reason
             self.report()
 
     # -- inputs ---------------------------------------------------------------------------------
     def now_ns(self) -> int:
-        return self.get_clock().now().nanoseconds
+        """The node's clock [ns], at most what a stamp can hold (a garbage /clock must not make the
+        outputs unpublishable)."""
+        return min(self.get_clock().now().nanoseconds, MAX_STAMP_NS)
+
+    def command_stamp(self, now: int) -> int:
+        """The stamp of the next command: ``now``, strictly after the last one; a clock that went back by
+        more than a second (a new epoch) starts the sequence over."""
+        if now < self.last_command_stamp - 1_000_000_000:
+            self.last_command_stamp = -1
+        return min(max(now, self.last_command_stamp + 1), MAX_STAMP_NS)
 
     def on_estimate(self, msg: Odometry) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
@@ -371,19 +394,23 @@ class ControllerNode(Node):
             return
         try:
             state = state_from_odometry(msg, self.benchmark)
+            check_envelope(state, self.benchmark)
         except CertMppiError as exc:
             self.gate.reject(ODOM)
-            self.diag.drop("non_finite", f"{self.names[ODOM]}: {exc}")
+            kind = "implausible" if "envelope" in str(exc) else "non_finite"
+            self.diag.drop(kind, f"{self.names[ODOM]}: {exc}")
             return
         if self.benchmark == "bicycle":
             if self.last_heading is not None:
                 state[2] = unwrap_to(state[2], self.last_heading)
             self.last_heading = float(state[2])
         self.last_seen[ODOM] = wallclock.monotonic()
+        self.first_input = self.first_input or self.last_seen[ODOM]
         if self.lockstep:
             self.process(self.sync.add(ODOM, stamp, state))
-        else:
+        else:  # timer mode: an estimate is a complete input set (xi has its default)
             self.latest = (stamp, state)
+            self.last_input = self.last_seen[ODOM]
 
     def on_odometry(self, msg: Odometry) -> None:
         """Raw vehicle odometry: blended into the stop's dead-reckoned speed while estimates are stale."""
@@ -405,6 +432,7 @@ class ControllerNode(Node):
             self.diag.drop("non_finite", f"{self.names[XI]}: {exc}")
             return
         self.last_seen[XI] = wallclock.monotonic()
+        self.first_input = self.first_input or self.last_seen[XI]
         if self.lockstep:
             self.process(self.sync.add(XI, stamp_to_ns(msg.header.stamp), xi))
         else:
@@ -443,14 +471,15 @@ class ControllerNode(Node):
         now = self.now_ns()
         age = now - stamp
         max_age = seconds_to_ns(self.values["max_age"])
-        if max_age > 0 and age > max_age:
-            return  # too old to answer; the watchdog stops after stale_timeout
+        received = wallclock.monotonic() - self.last_seen.get(ODOM, -1e18)
+        if (max_age > 0 and age > max_age) or received > self.values["stale_timeout"]:
+            return  # too old to answer (by stamp or by arrival); the watchdog stops
         xi = self.current_xi()
         command = self.supervisor.speed.control if self.supervisor.speed is not None else None
         if age > 0 and command is not None:
             state = roll(self.plant, state, command, xi, self.seconds(stamp), age * 1e-9)
         self.ages.add(age * 1e-6)
-        self.control(max(now, self.last_command_stamp + 1), state, xi)
+        self.control(self.command_stamp(now), state, xi)
 
     def current_xi(self) -> np.ndarray:
         """The newest xi if it came within extrinsic_timeout, else extrinsic_default (timer mode)."""
@@ -518,7 +547,12 @@ class ControllerNode(Node):
         v = self.values
         # the time of its own compute is not input staleness: inputs queued during a long step are taken
         # right after it, so the clock restarts at the end of the last control step
-        since = now - max(self.last_input if self.last_input is not None else self.started, self.busy_until)
+        if self.last_input is not None:
+            reference = self.last_input
+        else:  # nothing complete yet: count from the first input (it ended the start-up grace)
+            reference = self.first_input if self.first_input is not None else self.started
+        # (lockstep only: in timer mode a control step is no evidence that inputs still arrive)
+        since = now - (max(reference, self.busy_until) if self.lockstep else reference)
         if not self.last_seen and now - self.started < v["startup_grace"]:
             return None  # nothing has arrived yet: start-up (any input ends the grace)
         if since <= v["stale_timeout"]:
@@ -529,7 +563,7 @@ class ControllerNode(Node):
             seen = self.last_seen.get(key)
             if seen is None:
                 missing.append(f"no {self.names[key]} received yet")
-            elif now - max(seen, self.busy_until) > v["stale_timeout"]:
+            elif now - (max(seen, self.busy_until) if self.lockstep else seen) > v["stale_timeout"]:
                 missing.append(f"no {self.names[key]} for over {limit}")
         if not missing:
             missing.append(f"no complete input set (estimate and xi of one stamp) for over {limit}")
@@ -552,6 +586,8 @@ class ControllerNode(Node):
         if reason is None:
             return
         stamp = self.now_ns()
+        if stamp < self.last_command_stamp - 1_000_000_000:
+            self.last_command_stamp = -1  # the clock went back (a new epoch): stamps start over
         if stamp > self.last_command_stamp:
             time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
             decision = self.supervisor.stop(time, reason)
@@ -563,7 +599,7 @@ class ControllerNode(Node):
     def on_callback_error(self, exc: BaseException) -> None:
         """A callback raised (caught by the runtime): command a stop now, count it as degradation."""
         self.events.add("callback errors")
-        stamp = max(self.now_ns(), self.last_command_stamp + 1)
+        stamp = self.command_stamp(self.now_ns())
         time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
         decision = self.supervisor.stop(time, f"callback raised {type(exc).__name__}")
         self.publish_command(stamp, decision.command, stopping=True)
@@ -635,6 +671,17 @@ class ControllerNode(Node):
             certificate_ok=sup.certificate_ok,
             **extra,
             **self.stats(),
+        )
+
+
+def check_envelope(state: np.ndarray, benchmark: str) -> None:
+    """Refuse a state no vehicle can be in (a finite but absurd estimate would otherwise drive MPPI and
+    ``cmd_vel``): bicycle |p_x|, |p_y| <= 1e6 m (the path limit) and |v| <= MAX_SPEED."""
+    if benchmark != "bicycle":
+        return
+    if abs(state[0]) > 1e6 or abs(state[1]) > 1e6 or abs(state[3]) > MAX_SPEED:
+        raise NonFiniteError(
+            f"state {np.round(state, 3).tolist()} is outside the envelope |p| <= 1e6 m, |v| <= {MAX_SPEED:g} m/s"
         )
 
 

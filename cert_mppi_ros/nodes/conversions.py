@@ -59,8 +59,8 @@ def stamp_to_ns(stamp: Time) -> int:
 def ns_to_stamp(ns: int) -> Time:
     """Integer nanoseconds (>= 0) -> ``builtin_interfaces/Time``."""
     ns = int(ns)
-    if ns < 0:
-        raise ConfigError(f"stamp {ns} ns must be >= 0")
+    if not 0 <= ns < 2**31 * 1_000_000_000:
+        raise ConfigError(f"stamp {ns} ns must be in [0, 2^31 s) (builtin_interfaces/Time.sec is int32)")
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
@@ -312,6 +312,9 @@ def _format_value(value: object) -> str:
     return str(value)
 
 
+MAX_SPEED = 40.0  # [m/s] the fastest speed any node believes or commands (the plants' parameter bound)
+
+
 def twist_from_command(
     command: np.ndarray, speed: float | None, period: float, plant: Any, stamp_ns: int, frame_id: str
 ) -> Any:
@@ -325,7 +328,7 @@ def twist_from_command(
     msg.header.frame_id = frame_id
     if speed is not None and np.isfinite(speed):
         delta, accel = float(command[0]), float(command[1])
-        target = max(0.0, float(speed) + accel * period)
+        target = min(MAX_SPEED, max(0.0, float(speed) + accel * period))
         msg.twist.linear.x = target
         msg.twist.angular.z = target * float(np.tan(delta)) / float(plant.params.wheelbase)
     return msg

@@ -49,6 +49,7 @@ class DiagnosticsReporter:
     def drop(self, kind: str, reason: str) -> None:
         """Count a refused input of ``kind`` and publish the reason (at most 10 times a second)."""
         self.drops[kind] += 1
+        reason = reason if len(reason) <= 240 else reason[:240] + "..."  # a 64 KB frame_id floods nothing
         self.last_drop = reason
         self.node.get_logger().warning(f"dropped input: {reason}", throttle_duration_sec=1.0)
         now = wallclock.monotonic()

@@ -112,6 +112,12 @@ SPECS = (
     ParamSpec("frame_id", "odom", "frame_id the measured odometry must carry"),
     ParamSpec("child_frame_id", "base_link", "child_frame_id of the published estimate"),
     ParamSpec("max_age", 1.0, "drop a measurement older than this relative to /clock [s]", low=0.0),
+    ParamSpec(
+        "max_future",
+        1.0,
+        "drop a measurement stamped more than this ahead of the clock [s] (0: off)",
+        low=0.0,
+    ),
     ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
     AUTOSTART,
 )
@@ -216,7 +222,9 @@ class EstimatorNode(ManagedNode):
     def _make_gate(self) -> InputGate:
         v = self.values
         return InputGate(
-            frame_ids={topics.ODOM_MEASURED: v["frame_id"]}, max_age_ns=seconds_to_ns(v["max_age"])
+            frame_ids={topics.ODOM_MEASURED: v["frame_id"]},
+            max_age_ns=seconds_to_ns(v["max_age"]),
+            max_future_ns=seconds_to_ns(v["max_future"]),
         )
 
     def _make_sync(self) -> StampSync:

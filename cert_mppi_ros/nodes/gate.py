@@ -24,12 +24,17 @@ class InputGate:
 
     ``frame_ids`` maps topic -> the frame its messages must carry (missing: any frame). A stamp older than
     ``max_age_ns`` relative to the node's clock is stale (``max_age_ns <= 0`` disables the check; so does a
-    clock at 0, i.e. no ``/clock`` yet); a stamp not later than the last accepted one of the same topic is
-    out of order. ``drops`` counts the reasons.
+    clock at 0, i.e. no ``/clock`` yet); one more than ``max_future_ns`` ahead of the clock is refused as
+    future (a wrong epoch, or garbage: accepted, it would make every later genuine message "out of
+    order"); a stamp not later than the last accepted one of the same topic is out of order. When the
+    clock jumps back by more than a second (a simulator restarted) the last accepted stamps are forgotten.
+    ``drops`` counts the reasons.
     """
 
     frame_ids: dict[str, str] = field(default_factory=dict)
     max_age_ns: int = 0
+    max_future_ns: int = 0
+    last_now: int = 0
     last_stamp: dict[str, int] = field(default_factory=dict)
     drops: Counter = field(default_factory=Counter)
     _before: dict[str, int | None] = field(default_factory=dict, repr=False)
@@ -38,7 +43,18 @@ class InputGate:
         """None to accept (and remember the stamp), else the reason the message is dropped."""
         want = self.frame_ids.get(topic)
         reason = None
-        if want is not None and frame_id != want:
+        if now_ns > 0 and self.last_now > 0 and now_ns < self.last_now - 1_000_000_000:
+            self.last_stamp.clear()  # the clock went back: a new epoch
+            self.drops["clock_jumps"] += 1
+        self.last_now = max(now_ns, 0) if now_ns > 0 else self.last_now
+        if stamp_ns < 0:
+            reason = f"{topic}: stamp {stamp_ns / 1e9:.3f} s is negative"
+        elif self.max_future_ns > 0 and now_ns > 0 and stamp_ns - now_ns > self.max_future_ns:
+            reason = (
+                f"{topic}: stamp {stamp_ns / 1e9:.3f} s is {(stamp_ns - now_ns) / 1e9:.3f} s ahead of the clock "
+                f"> max future {self.max_future_ns / 1e9:.3f} s (another epoch? use_sim_time?)"
+            )
+        elif want is not None and frame_id != want:
             reason = f"{topic}: frame_id {frame_id!r}, expected {want!r}"
         elif topic in self.last_stamp and stamp_ns <= self.last_stamp[topic]:
             reason = (
@@ -70,7 +86,11 @@ class InputGate:
 
 
 def reason_kind(reason: str) -> str:
-    """The short kind of an :class:`InputGate` reason: frame_id, out_of_order, stale or other."""
+    """The short kind of an :class:`InputGate` reason: frame_id, out_of_order, stale, future or other."""
+    if "ahead of the clock" in reason:
+        return "future"
+    if "is negative" in reason:
+        return "negative_stamp"
     for kind in ("frame_id", "out of order", "stale"):
         if kind in reason:
             return kind.replace(" ", "_")

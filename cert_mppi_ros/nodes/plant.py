@@ -370,6 +370,12 @@ class PlantNode(Node):
             self.diag.drop("non_finite", f"{topics.COMMAND}: {exc}")
             return
         now = seconds_to_ns(self.sim.time)
+        if stamp - now > 1_000_000_000:  # more than a second ahead of the plant: another epoch, or garbage
+            self.diag.drop(
+                "future",
+                f"{topics.COMMAND}: stamp {stamp / 1e9:.3f} s is ahead of the plant ({now / 1e9:.3f} s)",
+            )
+            return
         if self.lockstep:
             if stamp < now or stamp <= self.used_stamp:
                 self.diag.drop(
@@ -387,6 +393,9 @@ class PlantNode(Node):
                 )
                 return
             self.latest = (stamp, command)
+            self.latest_wall = wallclock.monotonic()
+
+    latest_wall = -1e18  # wall time the newest command arrived (real time)
 
     def done_stepping(self) -> bool:
         return self.sim.k >= self.sim.steps
@@ -441,7 +450,8 @@ class PlantNode(Node):
         if interval > 1.5 * sim.dt:
             self.deadline_misses += 1
         stamp, command = self.latest if self.latest is not None else (0, self.held)
-        age = sim.time - stamp / 1e9
+        # by the stamp (simulated seconds) and by arrival (wall seconds): neither can keep an old command
+        age = max(sim.time - stamp / 1e9, now - self.latest_wall if self.latest is not None else 0.0)
         if age > self.values["command_timeout"]:
             self.start_own_stop(
                 f"newest command is older than command_timeout {self.values['command_timeout']:g} s"

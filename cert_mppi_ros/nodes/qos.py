@@ -1,9 +1,9 @@
 """QoS profiles of the topics (reliable everywhere: lockstep runs must not lose a message).
 
-Subscriptions to what a foreign vehicle publishes (:data:`ANY_STREAM`, :data:`ANY_LATCHED`) use Jazzy's
-BEST_AVAILABLE policies: they match reliable and best-effort (sensor-data) publishers, volatile and
-transient-local ones, taking the strongest each offers; nodes also accept ``qos_overrides`` parameters
-(``QoSOverridingOptions``) on them.
+Subscriptions to what a foreign vehicle publishes: streams (odometry, xi) as sensor data
+(:data:`SENSOR`, best effort: it matches reliable and best-effort publishers), the path with Jazzy's
+BEST_AVAILABLE policies (:data:`ANY_LATCHED`: transient local when the publisher is, so a latched path
+arrives; volatile otherwise). Nodes also accept ``qos_overrides`` parameters (``QoSOverridingOptions``).
 """
 
 from __future__ import annotations
@@ -18,11 +18,13 @@ STREAM = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
-# odometry, xi from any vehicle: reliable or best-effort publishers both match
-ANY_STREAM = QoSProfile(
+# odometry, xi from any vehicle (timer mode): a best-effort reader matches reliable and best-effort
+# (sensor-data) publishers alike, also those that appear after it (BEST_AVAILABLE decides once, at
+# creation, and would take "reliable" before any publisher exists)
+SENSOR = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=200,
-    reliability=ReliabilityPolicy.BEST_AVAILABLE,
+    depth=10,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
 )
 

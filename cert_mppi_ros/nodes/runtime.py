@@ -159,6 +159,7 @@ class RuntimeHealth:
 
         self.node = node
         self.errors = 0
+        self.dropped_clock = 0
         self.last_error = ""
         self.last_error_wall = -1e9
         self.warnings = unknown_parameters(node, specs)
@@ -172,7 +173,18 @@ class RuntimeHealth:
             self.publish()
 
     def callback_failed(self, exc: BaseException) -> None:
-        """Count and report ``exc`` raised by a callback; run the node's ``on_callback_error`` hook."""
+        """Count and report ``exc`` raised by a callback; run the node's ``on_callback_error`` hook.
+
+        An exception inside rclpy's own time source (a malformed ``/clock``, e.g. a negative time) is a
+        dropped input, not a fault of the node: counted as ``dropped_clock``, no hook."""
+        frames = traceback.extract_tb(exc.__traceback__) if exc.__traceback__ else []
+        if any(f.filename.replace("\\", "/").endswith("rclpy/time_source.py") for f in frames[-3:]):
+            self.dropped_clock += 1
+            self.node.get_logger().warning(
+                f"dropped a malformed /clock message: {exc} ({self.dropped_clock} so far)",
+                throttle_duration_sec=1.0,
+            )
+            return
         self.errors += 1
         self.last_error = f"{type(exc).__name__}: {str(exc)[:300]}"
         self.last_error_wall = wallclock.monotonic()
@@ -191,6 +203,8 @@ class RuntimeHealth:
         from .conversions import make_status
 
         values: dict[str, object] = {"callback_errors": self.errors}
+        if self.dropped_clock:
+            values["dropped_clock"] = self.dropped_clock
         if self.last_error:
             values["last_error"] = self.last_error
         state = getattr(self.node, "lifecycle_state", None)  # managed nodes only
