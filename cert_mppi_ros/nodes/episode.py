@@ -41,6 +41,7 @@ NODE_OUTPUTS = (
     topics.RESIDUAL,
     topics.INNOVATION,
     topics.COMMAND,
+    topics.CMD_VEL,
     topics.OPTIMAL_PATH,
     topics.CERTIFICATE_STATUS,
 )
@@ -141,13 +142,13 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     for node, values in config.overrides.items():
         params[node].update(values)
     # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;
-    # /clock: the three use_sim_time nodes), plus start_delay for the remaining edges to be discovered
+    # /clock: the three use_sim_time nodes and the recorder), plus start_delay for the remaining edges to be discovered
     params["plant"]["wait_for"] = [
         f"{topics.ODOM_MEASURED}:2",
         f"{topics.EXTRINSIC}:3",
         f"{topics.CONTROL_APPLIED}:2",
         f"{topics.ODOM_TRUE}:1",
-        f"{topics.CLOCK}:3",
+        f"{topics.CLOCK}:4",
         f"{topics.REFERENCE_PATH}:2",  # controller and recorder: the path before the first estimate
     ]
     params["plant"].setdefault("start_delay", 1.5)

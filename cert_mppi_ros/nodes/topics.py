@@ -18,6 +18,7 @@ ESTIMATE = "/estimator/odom"
 RESIDUAL = "/estimator/residual"
 INNOVATION = "/estimator/innovation"
 COMMAND = "/controller/command"
+CMD_VEL = "/controller/cmd_vel"
 OPTIMAL_PATH = "/controller/optimal_path"
 ROLLOUTS = "/controller/rollouts"
 CERTIFICATE_STATUS = "/certificate/status"
@@ -35,6 +36,7 @@ TYPES: dict[str, str] = {
     RESIDUAL: "geometry_msgs/msg/Vector3Stamped",
     INNOVATION: "geometry_msgs/msg/Vector3Stamped",
     COMMAND: "geometry_msgs/msg/Vector3Stamped",
+    CMD_VEL: "geometry_msgs/msg/TwistStamped",
     OPTIMAL_PATH: "nav_msgs/msg/Path",
     ROLLOUTS: "visualization_msgs/msg/MarkerArray",
     CERTIFICATE_STATUS: "diagnostic_msgs/msg/DiagnosticStatus",
@@ -55,6 +57,7 @@ RECORDED = (
     RESIDUAL,
     INNOVATION,
     COMMAND,
+    CMD_VEL,
     OPTIMAL_PATH,
     CERTIFICATE_STATUS,
     DIAGNOSTICS,
@@ -89,8 +92,6 @@ class CONTROLLER:
     ROLLOUTS = "rollouts"
 
 
-CMD_VEL = "/controller/cmd_vel"
-TYPES[CMD_VEL] = "geometry_msgs/msg/TwistStamped"
 
 # node -> {relative name: absolute topic of this project's own system}
 WIRING: dict[str, dict[str, str]] = {
