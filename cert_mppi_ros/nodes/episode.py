@@ -300,6 +300,8 @@ def degradation(summary: dict[str, Any]) -> list[str]:
         out.append("the bag is incomplete")
     c = summary.get("controller", {})
     realtime = summary.get("mode") == "realtime" or "plant" in summary
+    c = dict(c)
+    c["steps_stop"] = int(float(c.get("steps_stop", 0) or 0)) - int(c.get("stops_after_finish", 0) or 0)
     for key, what in (
         ("steps_safe", "control steps in safe mode"),
         ("steps_stop", "stop commands"),
@@ -445,7 +447,10 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
         None,
     )
     during = [(t, a) for t, a in timed if finish is None or t <= finish + 200_000_000]
-    controller = _last_values(_statuses(during, "controller"))
+    controller = _last_values(_statuses([(0, a) for a in diags], "controller"))
+    at_finish = _last_values(_statuses(during, "controller"))
+    # stop commands after the plant finished (its inputs went stale) belong to no step of the episode
+    after = int(controller.get("steps_stop", 0)) - int(at_finish.get("steps_stop", 0))
     plant_diag = _last_values(_statuses([(0, a) for a in diags], "plant"))
     out["controller"] = {
         k: controller[k]
@@ -466,6 +471,7 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
         )
         if k in controller
     }
+    out["controller"]["stops_after_finish"] = after
     out["mode"] = params.get("plant", {}).get("mode", "lockstep")
     if "deadline_misses" in plant_diag:
         keys = ("deadline_misses", "ticks", "max_interval_ms", "realtime_factor")
