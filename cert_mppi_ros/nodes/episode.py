@@ -137,8 +137,11 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
         # step here, compiled: ~30 ms); costs seconds of compilation at start-up
         params["controller"].setdefault("compile", True)
     params["controller"]["algorithm"] = config.algorithm
-    # lockstep: the controller answers the plant's call steps (deterministic); real time: its own timer
-    params["controller"].setdefault("mode", "lockstep" if config.mode == "lockstep" else "timer")
+    # the controller answers the plant's call steps (lockstep: deterministic; real time: as soon as the
+    # estimate of a call step is there). Its timer mode (--set controller.mode=timer) measured 0.318 m
+    # lateral RMSE against 0.184 m in the 12 s real-time demo: on /clock its ticks quantize to the 50 Hz
+    # plant steps and come one estimate later (docs/ros.md)
+    params["controller"].setdefault("mode", "lockstep")
     for node, values in config.overrides.items():
         params[node].update(values)
     # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;
