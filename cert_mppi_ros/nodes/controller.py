@@ -623,10 +623,10 @@ class ControllerNode(Node):
         return out
 
     def refresh(self) -> None:
-        """Periodic: counters, and the level when degradation starts or ends."""
+        """Periodic: counters, and the status when degradation starts, changes or ends."""
         self.diag.update(**self.stats())
-        level, _ = self.level()
-        if level != self.diag.level:
+        level, parts = self.level()
+        if level != self.diag.level or "; ".join(parts) != self.diag.message:
             self.report()
 
     def level(self) -> tuple[str, list[str]]:
