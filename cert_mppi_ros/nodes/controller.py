@@ -241,9 +241,8 @@ class ControllerNode(Node):
                 f"parameter extrinsic_default={v['extrinsic_default']!r} must be "
                 f"{self.plant.extrinsic_dim} finite numbers ({', '.join(self.plant.extrinsic_names)})"
             )
-        self.ages = ComputeStats(
-            keep=2000
-        )  # command age [ms]: clock at the command minus the estimate's stamp
+        # command age [ms]: the clock at the command minus the stamp of the estimate it answers
+        self.ages = ComputeStats(keep=2000)
         # MPPI's clock: seconds since the first estimate (bicycle: its models are time-invariant, and a
         # wall-clock stamp of ~1.8e9 s would lose precision in float32); Duffing's reference is timed
         self.epoch_ns: int | None = None if bicycle else 0
