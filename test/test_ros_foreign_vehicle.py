@@ -27,19 +27,36 @@ SPEED = 10.0
 REMAPS = {"odom": "/vehicle/odom", "plan": "/vehicle/plan", "cmd": "/vehicle/cmd"}
 
 
-def drive(tmp_path, algorithm: str, seconds: float, params: dict | None = None) -> dict:
-    """Drive the double lane change on the foreign vehicle; return rate, ages, modes and tracking."""
+def drive(
+    tmp_path, algorithm: str, seconds: float, params: dict | None = None, estimator: bool = False
+) -> dict:
+    """Drive the double lane change on the foreign vehicle; return rate, ages, modes and tracking. With
+    ``estimator`` the controller follows the estimator's filtered odometry (inputs: held) instead of the
+    raw one."""
     domain = domain_id_for(offset=next(_offsets) * 7)
     path = double_lane_change(SPEED * max(seconds, 12.0) + 40.0)
     points = np.stack([path.x, path.y], -1)
     with Launch(domain, tmp_path / f"logs_{algorithm}") as launch, Probe(domain) as probe:
         diags = probe.subscribe(topics.DIAGNOSTICS)
         vehicle = ForeignVehicleNode(probe.node, points, speed=SPEED, seed=3)
+        remaps = dict(REMAPS)
+        if estimator:
+            launch.start(
+                "estimator",
+                {"inputs": "held"},
+                wiring=False,
+                remaps={
+                    "odom": "/vehicle/odom",
+                    "cmd": "/vehicle/cmd",
+                    "odometry/filtered": "/vehicle/filtered",
+                },
+            )
+            remaps.update(odom="/vehicle/filtered", vehicle_odom="/vehicle/odom")
         launch.start(
             "controller",
             {"algorithm": algorithm, "reference_speed": SPEED, "startup_grace": 600.0, **(params or {})},
             wiring=False,
-            remaps=REMAPS,
+            remaps=remaps,
         )
 
         def status():
@@ -92,6 +109,17 @@ def test_the_controller_drives_a_foreign_vehicle_on_the_wall_clock(tmp_path):
     assert result["steps_stop"] == 0 and result["steps_safe"] == 0, result
     assert result["age_ms_median"] < 50.0, result  # the command answers an estimate of the last period
     assert result["lateral_rmse_m"] < 0.2, result
+
+
+def test_estimator_and_controller_with_remaps_only_on_the_foreign_vehicle(tmp_path):
+    """The estimator (inputs: held: the vehicle's odometry, the command as sent, no xi) filters the
+    foreign vehicle's wall-clock, jittered, best-effort odometry for the controller."""
+    seconds = float(os.environ.get("FOREIGN_VEHICLE_SECONDS", "12"))
+    result = drive(tmp_path, "pure_pursuit", seconds, estimator=True)
+    print(f"\nforeign vehicle, estimator + pure pursuit: {result}")
+    assert result["rate_hz"] >= 19.0, result
+    assert result["steps_stop"] == 0 and result["steps_safe"] == 0, result
+    assert result["lateral_rmse_m"] < 0.5, result
 
 
 @pytest.mark.skipif(not os.environ.get("FOREIGN_VEHICLE_MPPI"), reason="measurement: FOREIGN_VEHICLE_MPPI=1")

@@ -36,6 +36,7 @@ the node configures and activates itself at start-up.
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,18 @@ SPECS = (
     ParamSpec("child_frame_id", "base_link", "child_frame_id of the published estimate"),
     ParamSpec("max_age", 1.0, "drop a measurement older than this relative to /clock [s]", low=0.0),
     ParamSpec(
+        "inputs",
+        "stamped",
+        "stamped: odom, control_applied and extrinsic synchronized by stamp (this project's plant); held: "
+        "each odom is a step, with the newest cmd held since and the newest extrinsic or extrinsic_default "
+        "(any vehicle)",
+        choices=("stamped", "held"),
+    ),
+    ParamSpec(
+        "extrinsic_default", [], "held inputs: xi while none is published; empty: nominal", array_of="double"
+    ),
+    ParamSpec("extrinsic_timeout", 1.0, "held inputs: an xi older than this is replaced [s wall]", low=0.01),
+    ParamSpec(
         "max_future",
         1.0,
         "drop a measurement stamped more than this ahead of the clock [s] (0: off)",
@@ -164,15 +177,38 @@ class EstimatorNode(ManagedNode):
         self.steps = 0
         self.last_residual = float("nan")
         self.warn_until: int | None = None  # stamp [ns] until which a gap / gate WARN is held
-        self.pub_estimate = self.create_lifecycle_publisher(Odometry, topics.ESTIMATE, qos.STREAM)
-        self.pub_residual = self.create_lifecycle_publisher(Vector3Stamped, topics.RESIDUAL, qos.STREAM)
-        self.pub_innovation = self.create_lifecycle_publisher(Vector3Stamped, topics.INNOVATION, qos.STREAM)
+        E = topics.ESTIMATOR
+        self.pub_estimate = self.create_lifecycle_publisher(Odometry, E.FILTERED, qos.STREAM)
+        self.pub_residual = self.create_lifecycle_publisher(Vector3Stamped, E.RESIDUAL, qos.STREAM)
+        self.pub_innovation = self.create_lifecycle_publisher(Vector3Stamped, E.INNOVATION, qos.STREAM)
         # subscribed in every state, as an unmanaged estimator was (the graph, e.g. the plant's wait_for,
         # is unchanged); inputs are used only while active and counted as ignored otherwise
         self.ignored_inactive = 0
-        self.create_subscription(Odometry, topics.ODOM_MEASURED, self.on_measured, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.CONTROL_APPLIED, self.on_control, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        self.held = v["inputs"] == "held"
+        dim_u, dim_xi = (2, 2) if self.benchmark == "bicycle" else (1, 1)
+        self.held_control = np.zeros(dim_u)  # held mode: the newest command (zeros before any)
+        self.held_xi: tuple[float, np.ndarray] | None = None  # held mode: (wall time, xi)
+        self.default_xi = np.asarray(v["extrinsic_default"] or ([0.9, 0.0] if dim_xi == 2 else [0.0]), float)
+        if self.default_xi.shape != (dim_xi,) or not np.isfinite(self.default_xi).all():
+            raise CertMppiError(
+                f"parameter extrinsic_default={v['extrinsic_default']!r} must be {dim_xi} finite numbers"
+            )
+        # stamped (this project's lockstep world): reliable, synchronized by stamp; held (any vehicle):
+        # odometry as sensor data (best effort matches any publisher), the command held until the next
+        stream = qos.SENSOR if self.held else qos.STREAM
+        subs = {
+            topics.ODOM_MEASURED: self.create_subscription(Odometry, E.ODOM, self.on_measured, stream),
+            topics.EXTRINSIC: self.create_subscription(
+                Vector3Stamped, E.EXTRINSIC, self.on_extrinsic, stream
+            ),
+        }
+        if self.held:
+            subs[topics.COMMAND] = self.create_subscription(Vector3Stamped, E.CMD, self.on_cmd, qos.STREAM)
+        else:
+            subs[topics.CONTROL_APPLIED] = self.create_subscription(
+                Vector3Stamped, E.CONTROL, self.on_control, qos.STREAM
+            )
+        self.names = {key: sub.topic_name for key, sub in subs.items()}  # resolved, for messages
         # the first status comes with the first lifecycle state (lifecycle_changed)
 
     # -- lifecycle (cert_mppi_ros.nodes.managed) ----------------------------------------------------
@@ -228,6 +264,8 @@ class EstimatorNode(ManagedNode):
         )
 
     def _make_sync(self) -> StampSync:
+        if self.values["inputs"] == "held":  # one measurement is one step
+            return StampSync([topics.ODOM_MEASURED])
         return StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
 
     def _make_filter(self, measurement_cov: np.ndarray | None) -> object:
@@ -270,21 +308,36 @@ class EstimatorNode(ManagedNode):
             topics.ODOM_MEASURED, stamp, msg.header.frame_id, self.get_clock().now().nanoseconds
         )
         if reason is not None:
-            self.diag.drop(reason_kind(reason), reason)
+            self.diag.drop(
+                reason_kind(reason), reason.replace(topics.ODOM_MEASURED, self.names[topics.ODOM_MEASURED], 1)
+            )
             return
         try:
             y = state_from_odometry(msg, self.benchmark)
             cov = covariance_from_odometry(msg, self.benchmark)
         except CertMppiError as exc:
             self.gate.reject(topics.ODOM_MEASURED)
-            self.diag.drop("non_finite", f"{topics.ODOM_MEASURED}: {exc}")
+            self.diag.drop("non_finite", f"{self.names[topics.ODOM_MEASURED]}: {exc}")
             return
         self.process(self.sync.add(topics.ODOM_MEASURED, stamp, (y, cov)))
+
+    def on_cmd(self, msg: Vector3Stamped) -> None:
+        """Held mode: the command as sent; the vehicle holds it until the next one."""
+        try:
+            self.held_control = array_from_vector(msg, self.held_control.size)
+        except CertMppiError as exc:
+            self.diag.drop("non_finite", f"{self.names[topics.COMMAND]}: {exc}")
 
     def on_control(self, msg: Vector3Stamped) -> None:
         self._vector(topics.CONTROL_APPLIED, msg, 2 if self.benchmark == "bicycle" else 1)
 
     def on_extrinsic(self, msg: Vector3Stamped) -> None:
+        if self.held:
+            try:
+                self.held_xi = (time.monotonic(), array_from_vector(msg, self.default_xi.size))
+            except CertMppiError as exc:
+                self.diag.drop("non_finite", f"{self.names[topics.EXTRINSIC]}: {exc}")
+            return
         self._vector(topics.EXTRINSIC, msg, 2 if self.benchmark == "bicycle" else 1)
 
     def _vector(self, topic: str, msg: Vector3Stamped, dim: int) -> None:
@@ -305,11 +358,24 @@ class EstimatorNode(ManagedNode):
             if self.online is None:
                 continue
             y, cov = inputs[topics.ODOM_MEASURED]
+            if self.held:
+                control, xi = self.held_control.copy(), self.current_xi()
+            else:
+                control, xi = inputs[topics.CONTROL_APPLIED], inputs[topics.EXTRINSIC]
             try:
-                self.step(stamp, y, cov, inputs[topics.CONTROL_APPLIED], inputs[topics.EXTRINSIC])
+                self.step(stamp, y, cov, control, xi)
             except CertMppiError as exc:  # e.g. a covariance that is not positive definite
                 self.online.restart()
                 self.diag.drop("rejected", f"step t={stamp * 1e-9:.3f} s: {exc}")
+
+    def current_xi(self) -> np.ndarray:
+        """Held mode: the newest xi if it came within extrinsic_timeout, else extrinsic_default."""
+        if (
+            self.held_xi is not None
+            and time.monotonic() - self.held_xi[0] <= self.values["extrinsic_timeout"]
+        ):
+            return self.held_xi[1]
+        return self.default_xi
 
     def step(self, stamp: int, y: np.ndarray, cov: np.ndarray, control: np.ndarray, xi: np.ndarray) -> None:
         if self.values["use_message_covariance"] and np.any(np.diag(cov) > 0):
@@ -321,7 +387,8 @@ class EstimatorNode(ManagedNode):
         t = f"t={stamp * 1e-9:.3f} s"
         if result.kind == "early":
             self.diag.drop(
-                "early", f"{topics.ODOM_MEASURED}: {t} only {result.gap_ns * 1e-6:.3f} ms after the previous"
+                "early",
+                f"{self.names[topics.ODOM_MEASURED]}: {t} only {result.gap_ns * 1e-6:.3f} ms after the previous",
             )
             return
         estimate, reset = result.estimate, result.reset

@@ -92,9 +92,27 @@ class CONTROLLER:
     ROLLOUTS = "rollouts"
 
 
+class ESTIMATOR:
+    ODOM = "odom"  # nav_msgs/Odometry: the measured state
+    CONTROL = "control_applied"  # Vector3Stamped u over [t_k-1, t_k), stamped t_k (inputs: stamped)
+    CMD = "cmd"  # Vector3Stamped: the command as sent, held until the next (inputs: held)
+    EXTRINSIC = "extrinsic"  # Vector3Stamped xi (optional with inputs: held)
+    FILTERED = "odometry/filtered"  # nav_msgs/Odometry: the estimate
+    RESIDUAL = "residual"
+    INNOVATION = "innovation"
+
 
 # node -> {relative name: absolute topic of this project's own system}
 WIRING: dict[str, dict[str, str]] = {
+    "estimator": {
+        ESTIMATOR.ODOM: ODOM_MEASURED,
+        ESTIMATOR.CONTROL: CONTROL_APPLIED,
+        ESTIMATOR.CMD: COMMAND,
+        ESTIMATOR.EXTRINSIC: EXTRINSIC,
+        ESTIMATOR.FILTERED: ESTIMATE,
+        ESTIMATOR.RESIDUAL: RESIDUAL,
+        ESTIMATOR.INNOVATION: INNOVATION,
+    },
     "controller": {
         CONTROLLER.ODOM: ESTIMATE,
         CONTROLLER.PLAN: REFERENCE_PATH,
