@@ -36,12 +36,10 @@ from torch import nn
 
 from ..core.dynamics import Array
 from ..core.errors import ArtifactError, ConfigError, ShapeError
-from ..plants import Plant, make_plant
+from ..plants import NOMINAL_EXTRINSIC, Plant, make_plant  # NOMINAL_EXTRINSIC re-exported by neural
 from .features import Frame, make_frame
 from .io import default_model_path, read_artifact, write_artifact
 from .rollout import ContinuousRolloutMixin
-
-NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {"bicycle": (0.9, 0.0), "duffing": (0.0,)}
 
 # Output scale of the residual (units of the frame's output): the network works in O(1) numbers.
 OUTPUT_SCALE: dict[str, tuple[float, ...]] = {"bicycle": (0.5, 0.5, 5.0, 5.0), "duffing": (0.5, 1.0)}

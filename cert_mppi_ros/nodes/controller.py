@@ -40,7 +40,7 @@ from ..control.stop import BrakeToHold, SpeedTracker, roll
 from ..core.errors import CertMppiError, ConfigError, NonFiniteError
 from ..core.paths import ReferencePath
 from ..core.scenario import Schedule, TrackingScenario
-from ..plants import make_plant
+from ..plants import NOMINAL_EXTRINSIC, make_plant
 from . import qos, topics
 from .conversions import (
     MAX_SPEED,
@@ -73,7 +73,6 @@ ODOM, XI, PLAN, CERTIFICATE, VEHICLE_ODOM, CMD = (
     "vehicle_odom",
     "cmd",
 )
-NOMINAL_XI = {"bicycle": [0.9, 0.0], "duffing": [0.0]}
 
 # the code a replay diff names (code_hash on /diagnostics)
 CODE = (
@@ -235,7 +234,7 @@ class ControllerNode(Node):
         self.sync = StampSync([ODOM, XI])
         self.latest: tuple[int, np.ndarray] | None = None  # timer mode: (stamp, state) of the newest estimate
         self.latest_xi: tuple[float, np.ndarray] | None = None  # timer mode: (wall time, xi)
-        self.default_xi = np.asarray(v["extrinsic_default"] or NOMINAL_XI[self.benchmark], dtype=float)
+        self.default_xi = np.asarray(v["extrinsic_default"] or NOMINAL_EXTRINSIC[self.benchmark], dtype=float)
         if self.default_xi.shape != (self.plant.extrinsic_dim,) or not np.isfinite(self.default_xi).all():
             raise ConfigError(
                 f"parameter extrinsic_default={v['extrinsic_default']!r} must be "

@@ -44,6 +44,7 @@ from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
 
 from ..core.errors import CertMppiError
+from ..plants import NOMINAL_EXTRINSIC
 from . import qos, topics
 from .conversions import (
     array_from_vector,
@@ -188,7 +189,7 @@ class EstimatorNode(ManagedNode):
         dim_u, dim_xi = (2, 2) if self.benchmark == "bicycle" else (1, 1)
         self.held_control = np.zeros(dim_u)  # held mode: the newest command (zeros before any)
         self.held_xi: tuple[float, np.ndarray] | None = None  # held mode: (wall time, xi)
-        self.default_xi = np.asarray(v["extrinsic_default"] or ([0.9, 0.0] if dim_xi == 2 else [0.0]), float)
+        self.default_xi = np.asarray(v["extrinsic_default"] or NOMINAL_EXTRINSIC[self.benchmark], float)
         if self.default_xi.shape != (dim_xi,) or not np.isfinite(self.default_xi).all():
             raise CertMppiError(
                 f"parameter extrinsic_default={v['extrinsic_default']!r} must be {dim_xi} finite numbers"

@@ -8,6 +8,10 @@ from .duffing import Duffing, DuffingParams
 
 BENCHMARKS = ("bicycle", "duffing")
 
+# the nominal extrinsic input xi of each benchmark: bicycle a dry, calm road (mu, wind [m/s]); Duffing no
+# forcing (a_w). The residual models' nominal plant, and the nodes' xi when none is published.
+NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {"bicycle": (0.9, 0.0), "duffing": (0.0,)}
+
 Plant = KinematicBicycle | Duffing
 
 
@@ -22,6 +26,7 @@ def make_plant(benchmark: str) -> Plant:
 
 __all__ = [
     "BENCHMARKS",
+    "NOMINAL_EXTRINSIC",
     "BicycleParams",
     "Duffing",
     "DuffingParams",
