@@ -4,7 +4,7 @@ Our models (the kinematic bicycle, its Koopman and neural fits) were never train
 rclpy node the way a foreign simulator would: stepped by a wall-clock timer at 50 Hz with its own jitter,
 odometry stamped with the wall clock and published best-effort (sensor-data QoS), the command taken from
 ``cmd`` (geometry_msgs/Vector3Stamped, steering angle and acceleration) as the newest one arrives, no
-extrinsic topic, a volatile path republished every second.
+extrinsic topic, a volatile path republished every second until it drives.
 
 Dynamics (SI units), state ``[x, y, psi, vx, vy, r, delta, a]``::
 
@@ -120,6 +120,7 @@ class ForeignVehicleNode:
         self.log: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.last_wall: float | None = None
         self.running = False
+        self.path_msg = None
         self.pub_odom = node.create_publisher(Odometry, odom_topic, qos_profile_sensor_data)
         self.pub_path = node.create_publisher(PathMsg, path_topic, qos.VISUAL)  # volatile
         node.create_subscription(Vector3Stamped, cmd_topic, self.on_cmd, qos.STREAM)
@@ -133,9 +134,14 @@ class ForeignVehicleNode:
             self.command_stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
     def publish_path(self) -> None:
-        from cert_mppi_ros.nodes.conversions import path_from_points
+        from cert_mppi_ros.nodes.conversions import ns_to_stamp, path_from_points
 
-        self.pub_path.publish(path_from_points(self.points, time.time_ns(), "odom"))
+        if self.running and self.path_msg is not None:
+            return  # driving: the path was delivered; publishing a long one (seconds) would stall the sim
+        if self.path_msg is None:  # built once: a long path takes a while, and would stall the vehicle
+            self.path_msg = path_from_points(self.points, time.time_ns(), "odom")
+        self.path_msg.header.stamp = ns_to_stamp(time.time_ns())
+        self.pub_path.publish(self.path_msg)
 
     def tick(self) -> None:
         from cert_mppi_ros.nodes.conversions import odometry_from_state
