@@ -153,7 +153,9 @@ class ForeignVehicleNode:
         self.last_wall = now
         s = self.plant.state
         measured = np.array([s[0], s[1], s[2], s[3]]) + self.noise * self.rng.standard_normal(4)
-        msg = odometry_from_state(measured, time.time_ns(), "bicycle", "odom", "base_link")
+        msg = odometry_from_state(  # with the covariance of its noise, as a vehicle's odometry carries
+            measured, time.time_ns(), "bicycle", "odom", "base_link", covariance=np.diag(self.noise**2)
+        )
         msg.twist.twist.linear.y = float(s[4])
         msg.twist.twist.angular.z = float(s[5])
         self.pub_odom.publish(msg)

@@ -141,14 +141,42 @@ def test_warm_start_shifts_by_elapsed_steps() -> None:
     controller = _bicycle()
     controller.nominal = torch.arange(controller.steps * 2, dtype=controller.dtype).reshape(-1, 2)
     old = controller.nominal.clone()
-    controller.last_time = 1.0
+    controller.last_time = controller.nominal_time = 1.0
     controller._shift(1.06)  # three 20 ms steps
     torch.testing.assert_close(controller.nominal[:-3], old[3:])
     torch.testing.assert_close(controller.nominal[-3:], old[-1].expand(3, 2))
-    controller._shift(0.5)  # time going backwards: no shift
-    controller.last_time = 0.0
+    assert controller.nominal_time == pytest.approx(1.06)
+    shifted = controller.nominal.clone()
+    controller._shift(1.05)  # time going backwards by less than a step: no shift, the grid is kept
+    torch.testing.assert_close(controller.nominal, shifted)
+    assert controller.nominal_time == pytest.approx(1.06)
+    controller._shift(0.5)  # a clock that went back: no shift, the grid restarts there
+    assert controller.nominal_time == 0.5
     controller._shift(100.0)  # longer than the horizon: all the last element
     torch.testing.assert_close(controller.nominal, old[-1].expand_as(old))
+    assert controller.nominal_time == 100.0
+
+
+def test_warm_start_of_calls_between_grid_points_does_not_drift() -> None:
+    """20 Hz calls on a 50 Hz rollout grid (2.5 steps apart) with +-4 ms timer jitter: the warm start
+    is shifted by 2 or 3 steps as the time actually elapsed says. Rounding each interval on its own would
+    drift (round(2.5) = 2 every time: 10 ms behind per call); the sequence's own start time stays within
+    half a step of the call instead."""
+    controller = _bicycle()
+    controller.nominal = torch.arange(controller.steps * 2, dtype=controller.dtype).reshape(-1, 2)
+    rng = np.random.default_rng(0)
+    controller.last_time = None
+    shifted = 0
+    for k in range(400):
+        time = 10.0 + 0.05 * k + rng.uniform(-0.004, 0.004)
+        before = controller.nominal_time
+        controller._shift(time)
+        if before is not None:
+            shifted += round((controller.nominal_time - before) / controller.config.dt)
+        controller.last_time = time
+        assert abs(controller.nominal_time - time) <= 0.5 * controller.config.dt + 1e-9
+    assert shifted == round((controller.nominal_time - 10.0) / controller.config.dt)
+    assert abs(shifted - 399 * 2.5) <= 1
 
 
 def test_fixed_seed_gives_identical_commands() -> None:

@@ -1,6 +1,6 @@
 """The controller on a vehicle we did not build (issue 13's acceptance): a dynamic bicycle with tyre slip
 and a steering servo (test/foreign_vehicle.py), wall-clock stamps with jitter, best-effort odometry, a
-volatile path, no extrinsic topic; the controller started as a plain executable with remaps only.
+volatile path, no extrinsic topic; the nodes started as plain executables with remaps and parameters only.
 
 ``FOREIGN_VEHICLE_SECONDS=300`` runs the long version (5 minutes of laps, one controller process).
 """
@@ -28,7 +28,11 @@ REMAPS = {"odom": "/vehicle/odom", "plan": "/vehicle/plan", "cmd": "/vehicle/cmd
 
 
 def drive(
-    tmp_path, algorithm: str, seconds: float, params: dict | None = None, estimator: bool = False
+    tmp_path,
+    algorithm: str,
+    seconds: float,
+    params: dict | None = None,
+    estimator: dict | None = None,
 ) -> dict:
     """Drive the double lane change on the foreign vehicle; return rate, ages, modes and tracking. With
     ``estimator`` the controller follows the estimator's filtered odometry (inputs: held) instead of the
@@ -40,10 +44,10 @@ def drive(
         diags = probe.subscribe(topics.DIAGNOSTICS)
         vehicle = ForeignVehicleNode(probe.node, points, speed=SPEED, seed=3)
         remaps = dict(REMAPS)
-        if estimator:
+        if estimator is not None:
             launch.start(
                 "estimator",
-                {"inputs": "held"},
+                {"inputs": "held", **estimator},
                 wiring=False,
                 remaps={
                     "odom": "/vehicle/odom",
@@ -59,8 +63,8 @@ def drive(
             remaps=remaps,
         )
 
-        def status():
-            found = [s for _, a in diags for s in a.status if s.name == "cert_mppi_ros/controller"]
+        def status(node: str = "controller"):
+            found = [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{node}"]
             return found[-1] if found else None
 
         ready = lambda: status() is not None and status_values(status()).get("reference") == "True"  # noqa: E731
@@ -82,6 +86,7 @@ def drive(
             if s.name == "cert_mppi_ros/controller" and status_values(s).get("mode") == "stop"
         ]
         values = status_values(status())
+        filtered = status_values(status("estimator")) if estimator is not None else {}
         assert launch.nodes["controller"].alive()
     states = np.array([s for _, s, _ in vehicle.log])
     _, lateral = ReferencePath.from_waypoints(points).project(states[:, :2])
@@ -94,6 +99,7 @@ def drive(
         "lateral_max_m": float(np.abs(lateral).max()),
         "compute_ms_median": float(values.get("compute_ms_median", "nan")),
         "message": status().message,
+        "estimator_nis_median": float(filtered.get("nis_median", "nan")),
         "stop_reasons": sorted(set(stops))[:3],
     }
 
@@ -111,23 +117,31 @@ def test_the_controller_drives_a_foreign_vehicle_on_the_wall_clock(tmp_path):
     assert result["lateral_rmse_m"] < 0.2, result
 
 
-def test_estimator_and_controller_with_remaps_only_on_the_foreign_vehicle(tmp_path):
-    """The estimator (inputs: held: the vehicle's odometry, the command as sent, no xi) filters the
-    foreign vehicle's wall-clock, jittered, best-effort odometry for the controller."""
-    seconds = float(os.environ.get("FOREIGN_VEHICLE_SECONDS", "12"))
-    result = drive(tmp_path, "pure_pursuit", seconds, estimator=True)
-    print(f"\nforeign vehicle, estimator + pure pursuit: {result}")
-    assert result["rate_hz"] >= 19.0, result
-    assert result["steps_stop"] == 0 and result["steps_safe"] == 0, result
-    assert result["lateral_rmse_m"] < 0.5, result
+# The estimator on a vehicle its model was not identified on: R from the odometry's covariance (the
+# vehicle says how noisy it is) and Q = 10 x the model's training residual: of 1, 3, 10, 30 the scale
+# whose median NIS (offline, on a logged run) came closest to chi-square's 3.36 for n = 4 (10.9, 6.0, 3.7,
+# 2.4). With Q x 1 the estimate lags the heading by up to 0.08 rad in the lane changes and MPPI oscillates. docs/ros.md, "A foreign vehicle".
+FOREIGN_FILTER = {"use_message_covariance": True, "process_noise_scale": 10.0}
+# MPPI plans from the state its command meets: actuation_delay = the servo's time constant (the vehicle's
+# spec, SlipBicycle.servo_lag), so the rollouts' instant steering does not chase a lagging yaw response.
+# Pure pursuit runs without it (it has its own look-ahead; with it, it tracks worse: 0.09 vs 0.065 m offline).
+FOREIGN_MPPI = {"compile": True, "actuation_delay": 0.08}
 
 
-@pytest.mark.skipif(not os.environ.get("FOREIGN_VEHICLE_MPPI"), reason="measurement: FOREIGN_VEHICLE_MPPI=1")
-def test_icode_mppi_on_the_foreign_vehicle(tmp_path):
-    """ICODE-MPPI (compiled) on the same vehicle: the measurement behind docs/ros.md. Its models know
-    neither the tyre slip nor the actuator lags, and it does NOT yet track as well as pure pursuit there
-    (the open acceptance item of issue 13), so this asserts only the timing contract."""
+def test_icode_mppi_with_the_estimator_on_the_foreign_vehicle_tracks_like_pure_pursuit(tmp_path):
+    """Issue 13's acceptance: estimator (inputs: held) + controller, plain executables with remaps and
+    parameters only, on the foreign vehicle. ICODE-MPPI (compiled; rollouts at the command period, the
+    vehicle holds each command that long) against the pure-pursuit baseline on the same plant and the same
+    filter: commands at >= 19 Hz, never stop or safe mode, and MPPI's lateral RMSE not worse than pure
+    pursuit's beyond the run-to-run spread (+-10 %, measured)."""
     seconds = float(os.environ.get("FOREIGN_VEHICLE_SECONDS", "12"))
-    result = drive(tmp_path, "mppi", seconds, {"compile": True})
-    print(f"\nforeign vehicle, ICODE-MPPI: {result}")
-    assert result["steps_stop"] == 0 and result["steps_safe"] == 0, result
+    baseline = drive(tmp_path / "pp", "pure_pursuit", seconds, estimator=FOREIGN_FILTER)
+    print(f"\nforeign vehicle, estimator + pure pursuit: {baseline}")
+    mppi = drive(tmp_path / "mppi", "mppi", seconds, FOREIGN_MPPI, estimator=FOREIGN_FILTER)
+    print(f"foreign vehicle, estimator + ICODE-MPPI: {mppi}")
+    for result in (baseline, mppi):
+        assert result["rate_hz"] >= 19.0, result
+        assert result["steps_stop"] == 0 and result["steps_safe"] == 0, result
+        assert 2.0 <= result["estimator_nis_median"] <= 6.0, result  # the filter is consistent here
+    assert mppi["lateral_rmse_m"] <= 1.1 * baseline["lateral_rmse_m"], (mppi, baseline)
+    assert mppi["lateral_rmse_m"] < 0.2, mppi

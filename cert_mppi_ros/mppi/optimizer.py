@@ -243,6 +243,7 @@ class MppiController:
         self.nominal = torch.as_tensor(initial, dtype=self.dtype).repeat(self.steps, 1)
         self.previous_command = initial.copy()
         self.last_time: float | None = None
+        self.nominal_time: float | None = None  # the time [s] nominal[0] starts at
         self.last_result: MppiResult | None = None
         self.last_state: np.ndarray | None = None
         self.last_extrinsic: np.ndarray | None = None
@@ -285,12 +286,23 @@ class MppiController:
         return np.clip(command, self._low.numpy(), self._high.numpy())
 
     def _shift(self, time: float) -> None:
-        if self.last_time is None:
+        """Drop the steps of the warm start that lie before ``time``. The sequence keeps its own start
+        time (:attr:`nominal_time`, a whole number of ``dt`` after the first call's), so calls that are not
+        a whole number of steps apart (20 Hz calls on a 50 Hz rollout grid, a jittery timer) shift by 2 or
+        3 steps as the time actually elapsed says, with no drift from rounding each interval."""
+        if self.last_time is None or self.nominal_time is None:
+            self.nominal_time = time
             return
-        shift = int(round((time - self.last_time) / self.config.dt))
+        shift = int(round((time - self.nominal_time) / self.config.dt))
         if shift <= 0:
+            if shift < -1:  # the clock went back: start the grid over at this call
+                self.nominal_time = time
             return
-        shift = min(shift, self.steps)
+        if shift >= self.steps:
+            self.nominal_time = time
+            shift = self.steps
+        else:
+            self.nominal_time += shift * self.config.dt
         tail = self.nominal[-1].clone()
         if shift < self.steps:
             self.nominal[:-shift] = self.nominal[shift:].clone()

@@ -98,7 +98,15 @@ SPECS = (
     ParamSpec("predictor", "residual", "MPPI rollout model (see cert_mppi_ros.mppi)"),
     ParamSpec("model_path", "", "model file for the predictor; empty: the shipped default"),
     ParamSpec("samples", 1500, "MPPI rollouts per step M", low=1),
-    ParamSpec("horizon", 2.0, "MPPI horizon T [s]", low=0.02, high=10.0),
+    ParamSpec("horizon", 2.0, "MPPI horizon T [s] (rounded to whole rollout steps)", low=0.02, high=10.0),
+    ParamSpec(
+        "rollout_dt",
+        0.0,
+        "MPPI rollout step [s]; 0: the command period 1/control_rate in timer mode (the vehicle holds each "
+        "command that long), the plant step in lockstep; a discrete-time predictor keeps its own step",
+        low=0.0,
+        high=1.0,
+    ),
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
     ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0, high=64),
     ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
@@ -115,6 +123,14 @@ SPECS = (
         "timer: a command every 1/control_rate s of the node's clock from the newest estimate; lockstep: "
         "answer the estimates of the plant's call grid, synchronized with xi by stamp (demo, replay)",
         choices=("timer", "lockstep"),
+    ),
+    ParamSpec(
+        "actuation_delay",
+        0.0,
+        "the vehicle's actuation lag [s] (e.g. its steering servo's time constant): the nominal controller "
+        "plans from the state rolled this far ahead under the held command, the state its command meets",
+        low=0.0,
+        high=1.0,
     ),
     ParamSpec("control_rate", 20.0, "control rate [Hz] (lockstep: on the plant grid)", low=0.1),
     ParamSpec("plant_rate", 50.0, "plant rate [Hz] (stamps are multiples of 1/plant_rate)", low=1.0),
@@ -451,7 +467,7 @@ class ControllerNode(Node):
                     if skipped:
                         self.skipped_steps += skipped
                         self.events.add("skipped control steps", skipped)
-                self.control(stamp, inputs[ODOM], inputs[XI])
+                self.control(stamp, self.ahead(stamp, inputs[ODOM], inputs[XI], 0.0), inputs[XI])
                 self.last_answered = k
 
     def seconds(self, stamp_ns: int) -> float:
@@ -473,11 +489,18 @@ class ControllerNode(Node):
         if (max_age > 0 and age > max_age) or received > self.values["stale_timeout"]:
             return  # too old to answer (by stamp or by arrival); the watchdog stops
         xi = self.current_xi()
-        command = self.supervisor.speed.control if self.supervisor.speed is not None else None
-        if age > 0 and command is not None:
-            state = roll(self.plant, state, command, xi, self.seconds(stamp), age * 1e-9)
         self.ages.add(age * 1e-6)
-        self.control(self.command_stamp(now), state, xi)
+        self.control(self.command_stamp(now), self.ahead(stamp, state, xi, age * 1e-9), xi)
+
+    def ahead(self, stamp: int, state: np.ndarray, xi: np.ndarray, age: float) -> np.ndarray:
+        """The estimate of ``stamp`` rolled through the plant model, under the command held since, to
+        the time the next command takes effect: ``age`` [s] (now minus the stamp) plus
+        ``actuation_delay``."""
+        command = self.supervisor.speed.control if self.supervisor.speed is not None else None
+        span = max(age, 0.0) + self.values["actuation_delay"]
+        if span <= 0 or command is None:
+            return state
+        return roll(self.plant, state, command, xi, self.seconds(stamp), span)
 
     def current_xi(self) -> np.ndarray:
         """The newest xi if it came within extrinsic_timeout, else extrinsic_default (timer mode)."""

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,7 @@ from .runtime import code_hash
 
 CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.nodes.conversions")
 
+NIS_WINDOW = 250  # steps of the reported NIS median (5 s at 50 Hz)
 WARN_HOLD_NS = 1_000_000_000  # a gap or gate WARN is held this long (stamp time) after its last event
 
 DESCRIPTION = """State estimator: a Kalman filter on the certified Koopman model (lifted coordinates), fed with the
@@ -87,6 +89,14 @@ SPECS = (
         "use_message_covariance",
         False,
         "R from the measured odometry's covariance instead of the model's R (the certified filter uses the model's)",
+    ),
+    ParamSpec(
+        "process_noise_scale",
+        1.0,
+        "Q = this x the model's training residual covariance; > 1 on a vehicle the model was not identified "
+        "on (trust the measurements more; the certified filter uses 1)",
+        low=1e-3,
+        high=1e6,
     ),
     ParamSpec("plant_rate", 50.0, "measurement rate [Hz]; 1/plant_rate must be the model's dt", low=1.0),
     ParamSpec(
@@ -177,6 +187,7 @@ class EstimatorNode(ManagedNode):
         self.measurement_cov: np.ndarray | None = None
         self.steps = 0
         self.last_residual = float("nan")
+        self.recent_nis: deque[float] = deque(maxlen=NIS_WINDOW)
         self.warn_until: int | None = None  # stamp [ns] until which a gap / gate WARN is held
         E = topics.ESTIMATOR
         self.pub_estimate = self.create_lifecycle_publisher(Odometry, E.FILTERED, qos.STREAM)
@@ -274,6 +285,7 @@ class EstimatorNode(ManagedNode):
 
         return LiftedKalmanFilter(
             self.model,
+            process_cov=self.model.Q * self.values["process_noise_scale"],
             measurement_cov=measurement_cov,
             steady_state=self.values["steady_state"],
             measurement=self.measurement_kind,
@@ -382,8 +394,11 @@ class EstimatorNode(ManagedNode):
         if self.values["use_message_covariance"] and np.any(np.diag(cov) > 0):
             if self.measurement_cov is None or not np.array_equal(cov, self.measurement_cov):
                 self.filter = self._make_filter(cov)
+                first = self.measurement_cov is None
                 self.measurement_cov = cov.copy()
                 self.online.restart(self.filter)
+                if first:
+                    self.report()
         result = self.online.step(stamp, y, control, xi)
         t = f"t={stamp * 1e-9:.3f} s"
         if result.kind == "early":
@@ -422,6 +437,8 @@ class EstimatorNode(ManagedNode):
         flag = 1.0 if reset else 2.0 if result.kind == "rejected" else 0.0
         self.pub_residual.publish(vector_from_array([residual, innovation, flag], stamp, "estimator"))
         nis = 0.0 if result.kind in ("init", "gap") else result.nis
+        if result.kind in ("update", "rejected") and np.isfinite(nis):
+            self.recent_nis.append(float(nis))
         self.pub_innovation.publish(
             vector_from_array([nis, gate, float(self.online.rejected_in_a_row)], stamp, "estimator")
         )
@@ -441,6 +458,10 @@ class EstimatorNode(ManagedNode):
             rejected_in_a_row=self.online.rejected_in_a_row,
             multi_step_updates=self.online.multi_steps,
             nis=nis,
+            # a consistent filter's NIS is chi-square with n dof: median ~ n - 2/3 (n = 4: 3.36); well
+            # above says Q (process_noise_scale) or R is too small for this vehicle
+            nis_median=float(np.median(self.recent_nis)) if self.recent_nis else float("nan"),
+            nis_dof=len(estimate.innovation),
             nis_gate=gate,
             residual=residual,
             time=f"{stamp * 1e-9:.2f}",
@@ -450,6 +471,16 @@ class EstimatorNode(ManagedNode):
         self.warn_until = stamp + WARN_HOLD_NS
         self.diag.report("WARN", message)
         self.get_logger().warning(message)
+
+    def certified_gain(self) -> bool:
+        """Whether the filter runs on the model's Q and R (the filter its estimator certificate is about)."""
+        return self.values["process_noise_scale"] == 1.0 and self.measurement_cov is None
+
+    def noise_label(self) -> str:
+        scale = self.values["process_noise_scale"]
+        q = "Q model" if scale == 1.0 else f"Q model x {scale:g}"
+        r = "R model" if self.measurement_cov is None else "R from the messages"
+        return f"{q}, {r}"
 
     def report(self) -> None:
         state = self.lifecycle_state
@@ -472,9 +503,12 @@ class EstimatorNode(ManagedNode):
         elif self.online is not None:
             self.diag.report(
                 "OK",
-                "filtering",
+                "filtering"
+                if self.certified_gain()
+                else "filtering (not the certified gain: " + self.noise_label() + ")",
                 model=str(self.model_path.name),
                 measurement=self.measurement_kind,
+                noise=self.noise_label(),
                 model_hash=self.model_hash[:16],
                 lifted_dim=self.model.lifted_dim,
             )

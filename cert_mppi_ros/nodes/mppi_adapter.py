@@ -56,6 +56,27 @@ def load_predictor_model(predictor: str, benchmark: str, model_path: str) -> tup
     return model, integrator, str(model.metadata.get("weights", {}).get("sha256", ""))
 
 
+def rollout_step(values: dict, integrator: str) -> float:
+    """The MPPI rollout step [s] for the node's parameters: ``rollout_dt`` if set; else, in timer mode,
+    the command period ``1 / control_rate`` (the vehicle holds a command until the next one, so a rollout
+    that changes its control every plant step plans moves the vehicle never makes); else the plant step.
+    A discrete-time predictor (``integrator='discrete'``) is always stepped at the plant step it was
+    identified at."""
+    plant_step = 1.0 / float(values["plant_rate"])
+    if integrator == "discrete":
+        if values["rollout_dt"] > 0 and abs(values["rollout_dt"] - plant_step) > 1e-9:
+            raise ConfigError(
+                f"parameter rollout_dt={values['rollout_dt']!r} s: the discrete-time predictor "
+                f"{values['predictor']!r} steps at the plant step {plant_step:g} s only"
+            )
+        return plant_step
+    if values["rollout_dt"] > 0:
+        return float(values["rollout_dt"])
+    if values["mode"] == "timer":
+        return 1.0 / float(values["control_rate"])
+    return plant_step
+
+
 class NodeMppi:
     """ICODE-MPPI tracking ``scenario`` for the controller node (a ``Controller``).
 
@@ -70,9 +91,11 @@ class NodeMppi:
         model, integrator, self.model_hash = load_predictor_model(
             values["predictor"], benchmark, values["model_path"]
         )
+        dt = rollout_step(values, integrator)
         overrides: dict[str, Any] = dict(
             samples=int(values["samples"]),
-            horizon=float(values["horizon"]),
+            dt=dt,
+            horizon=max(1, round(float(values["horizon"]) / dt)) * dt,
             seed=int(values["seed"]),
             keep_samples=min(int(values["rollouts_shown"]), int(values["samples"])),
             threads=int(values["threads"]) if values["threads"] > 0 else None,
