@@ -14,6 +14,7 @@ from cert_mppi_ros.data import bag
 from cert_mppi_ros.data.bag import bag_info, deserialize, read_bag
 from cert_mppi_ros.nodes import topics
 from cert_mppi_ros.nodes.conversions import status_level, status_values
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
 from cert_mppi_ros.nodes.recorder import DEFAULT_TOPICS, ROSOUT
@@ -37,7 +38,7 @@ def _profile(reliable: bool, latched: bool, depth: int):
 
 
 def _recorder_statuses(diags):
-    return [s for _, a in diags for s in a.status if s.name == "cert_mppi_ros/recorder"]
+    return [s for _, a in diags for s in a.status if is_node_status(s.name, "recorder")]
 
 
 def _metadata_topics(bag_dir):

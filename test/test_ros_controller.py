@@ -18,6 +18,7 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
 
@@ -34,7 +35,7 @@ def ros(tmp_path):
 
 
 def _controller_status(diags):
-    return [s for _, a in diags for s in a.status if s.name == "cert_mppi_ros/controller"]
+    return [s for _, a in diags for s in a.status if is_node_status(s.name, "controller")]
 
 
 def _send_step(probe, k, state, frame="odom"):
@@ -113,7 +114,7 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
 
     # the monitor reports ERROR -> safe mode (pure pursuit at reduced speed)
     probe.publisher(topics.CERTIFICATE_STATUS).publish(
-        make_status("cert_mppi_ros/certificate_monitor", "ERROR", "certificate koopman_bicycle failed")
+        make_status("certificate_monitor: certificate", "ERROR", "certificate koopman_bicycle failed")
     )
     assert probe.spin_until(
         lambda: any(status_values(s).get("certificate_ok") == "False" for s in _controller_status(diags)),

@@ -22,6 +22,7 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
 
@@ -56,7 +57,7 @@ def ros(tmp_path):
 
 
 def _statuses(diags, name):
-    return [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{name}"]
+    return [s for _, a in diags for s in a.status if is_node_status(s.name, name)]
 
 
 def _ready(probe, launch, status):

@@ -40,7 +40,7 @@ def ros(tmp_path):
         yield launch, probe
 
 
-def _status(diags, name="cert_mppi_ros/controller"):
+def _status(diags, name="controller: tracking"):
     return [s for _, a in diags for s in a.status if s.name == name]
 
 
@@ -149,7 +149,7 @@ def test_silent_certificate_monitor_is_a_certificate_nobody_checks(ros):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             if heartbeat and k % 10 == 0:  # the monitor republishes at 5 Hz here
-                status.publish(make_status("cert_mppi_ros/certificate_monitor", "OK", "certificates hold"))
+                status.publish(make_status("certificate_monitor: certificate", "OK", "certificates hold"))
             _send(probe, start + k * STEP, [0.1 * k, 0.0, 0.0, 10.0])
             k += 1
             probe.spin(0.02)

@@ -18,6 +18,7 @@ from foreign_vehicle import ForeignVehicleNode
 from cert_mppi_ros.core.paths import ReferencePath, double_lane_change
 from cert_mppi_ros.nodes import topics
 from cert_mppi_ros.nodes.conversions import status_values
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
 
@@ -64,7 +65,7 @@ def drive(
         )
 
         def status(node: str = "controller"):
-            found = [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{node}"]
+            found = [s for _, a in diags for s in a.status if is_node_status(s.name, node)]
             return found[-1] if found else None
 
         ready = lambda: status() is not None and status_values(status()).get("reference") == "True"  # noqa: E731
@@ -83,7 +84,7 @@ def drive(
             s.message
             for _, a in diags
             for s in a.status
-            if s.name == "cert_mppi_ros/controller" and status_values(s).get("mode") == "stop"
+            if is_node_status(s.name, "controller") and status_values(s).get("mode") == "stop"
         ]
         values = status_values(status())
         filtered = status_values(status("estimator")) if estimator is not None else {}

@@ -48,6 +48,7 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
+from cert_mppi_ros.nodes.diagnostics import TASKS
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
 
@@ -376,7 +377,7 @@ class Fuzzer:
         msg = self.DiagnosticStatus()
         level = self.pick((0, 1, 2, 3, 4, 7, 127, 128, 255))
         msg.level = bytes([level])
-        msg.name = self.pick(("cert_mppi_ros/certificate_monitor", "", "\u2603" * 100, "n" * 65536))
+        msg.name = self.pick(("certificate_monitor: certificate", "", "\u2603" * 100, "n" * 65536))
         msg.message = self.pick(
             ("certificates hold", "", "ERROR", "\u00e9\u2603\U0001f600" * 50, "m" * 100_000)
         )
@@ -471,7 +472,7 @@ class FuzzRun:
 
     def counters_at(self, node: str, when: float) -> dict[str, int]:
         """The numeric keys of the node's last status on /diagnostics received before ``when``."""
-        found = self.statuses(f"cert_mppi_ros/{node}", until=when)
+        found = self.statuses(f"{node}: {TASKS[node]}", until=when)
         if not found:
             return {}
         return {k: int(v) for k, v in status_values(found[-1]).items() if re.fullmatch(r"-?\d+", v)}
@@ -479,7 +480,7 @@ class FuzzRun:
     def counters(self, node: str, until: float = math.inf) -> dict[str, int]:
         """Largest value of every numeric key of the node's status on /diagnostics up to ``until``."""
         out: dict[str, int] = {}
-        for s in self.statuses(f"cert_mppi_ros/{node}", until=until):
+        for s in self.statuses(f"{node}: {TASKS[node]}", until=until):
             for key, value in status_values(s).items():
                 if re.fullmatch(r"-?\d+", value):
                     out[key] = max(out.get(key, 0), int(value))
@@ -609,13 +610,13 @@ def _recover(run: FuzzRun, probe: Probe, launch: Launch, phase: str, timeout: fl
             for k in plant_after
             if k.startswith("dropped_") and plant_after[k] > plant_before.get(k, 0)
         }
-        plant = run.statuses("cert_mppi_ros/plant", since=lo)
+        plant = run.statuses("plant: simulation", since=lo)
         braking = any("braking to a stop on its own" in s.message for s in plant)
-        controller = run.statuses("cert_mppi_ros/controller", since=start)
+        controller = run.statuses("controller: tracking", since=start)
         ctl = status_values(controller[-1]) if controller else {}
-        estimator = run.statuses("cert_mppi_ros/estimator", since=start)
+        estimator = run.statuses("estimator: filter", since=start)
         est_drop = status_values(estimator[-1]).get("last_drop", "") if estimator else "no status"
-        monitor = run.statuses("cert_mppi_ros/certificate_monitor", since=lo)
+        monitor = run.statuses("certificate_monitor: certificate", since=lo)
         seen = ("residual_steps", "estimator_resets", "gated_measurements")
         progress = sum(run.counters_at("certificate_monitor", now).get(k, 0) for k in seen) - sum(
             run.counters_at("certificate_monitor", lo).get(k, 0) for k in seen

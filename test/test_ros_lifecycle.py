@@ -1,4 +1,4 @@
-"""Managed (lifecycle) estimator and certificate monitor as live processes (issue 13, item 4).
+"""Managed (lifecycle) estimator, controller and certificate monitor as live processes (issue 13, item 4).
 
 With ``autostart: false`` a node waits in ``unconfigured`` and publishes nothing but ``/diagnostics``;
 configure and activate through the lifecycle_msgs services (``cert_mppi_ros.nodes.lifecycle``) make it
@@ -24,6 +24,7 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.lifecycle import LifecycleError, bring_up, change_state, get_state
 from cert_mppi_ros.nodes.probe import Probe
@@ -106,9 +107,7 @@ def test_estimator_waits_unconfigured_and_follows_configure_activate_deactivate(
     events = probe.transition_events("estimator")
     launch.start("estimator", {"use_sim_time": True, "autostart": False, "diagnostics_period": 0.2})
     assert get_state(probe, "estimator", 60) == "unconfigured"
-    assert probe.spin_until(
-        _says(diags, "cert_mppi_ros/estimator", "OK", "unconfigured"), 10, launch.check_alive
-    )
+    assert probe.spin_until(_says(diags, "estimator: filter", "OK", "unconfigured"), 10, launch.check_alive)
     assert probe.spin_until(_says(diags, "estimator: runtime", "OK", "unconfigured (lifecycle)"), 10)
     assert status_values(_last(diags, "estimator: runtime"))["lifecycle_state"] == "unconfigured"
 
@@ -122,22 +121,22 @@ def test_estimator_waits_unconfigured_and_follows_configure_activate_deactivate(
         _feed(probe, range(0, 10))
         probe.spin(0.5)
         assert not estimates and not residuals, f"published while {state}"
-    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "inactive"), 10)
-    assert int(status_values(_last(diags, "cert_mppi_ros/estimator")).get("ignored_while_inactive", 0)) > 0
+    assert probe.spin_until(_says(diags, "estimator: filter", "OK", "inactive"), 10)
+    assert int(status_values(_last(diags, "estimator: filter")).get("ignored_while_inactive", 0)) > 0
 
     assert change_state(probe, "estimator", "activate")
     assert get_state(probe, "estimator") == "active"
     _feed(probe, range(10, 20))
     assert probe.spin_until(lambda: len(estimates) >= 10, 10, launch.check_alive), len(estimates)
     assert len(residuals) >= 10
-    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "filtering"), 10)
+    assert probe.spin_until(_says(diags, "estimator: filter", "OK", "filtering"), 10)
 
     assert change_state(probe, "estimator", "deactivate")
     count = len(estimates)
     _feed(probe, range(20, 30))
     probe.spin(1.0)
     assert len(estimates) == count, "estimates after deactivate"
-    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "inactive"), 10)
+    assert probe.spin_until(_says(diags, "estimator: filter", "OK", "inactive"), 10)
 
     # a transition that is not available from the current state is refused, by label or by id (as
     # ros2 lifecycle and Nav2's manager send it); the node lives on, without a callback error
@@ -167,6 +166,73 @@ def test_estimator_waits_unconfigured_and_follows_configure_activate_deactivate(
     assert _in_order(_goals(events), wanted + ["active"]), _goals(events)
 
 
+def test_controller_builds_in_configure_commands_only_while_active_and_stops_on_deactivate(ros):
+    """unconfigured: nothing built, not subscribed; configure builds the nominal controller (inactive: still
+    not subscribed, no command); activate: subscribed, commands on its timer; deactivate: exactly the one
+    stop command (brake), then silence; activate again: commands again."""
+    import time
+
+    from cert_mppi_ros.core.paths import double_lane_change
+    from cert_mppi_ros.nodes.conversions import path_from_points
+
+    launch, probe = ros
+    commands = probe.subscribe(topics.COMMAND)
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    name = "controller: tracking"
+    launch.start(
+        "controller",
+        {"autostart": False, "algorithm": "pure_pursuit", "diagnostics_period": 0.2, "startup_grace": 600.0},
+    )
+    assert get_state(probe, "controller", 60) == "unconfigured"
+    assert probe.spin_until(_says(diags, name, "OK", "unconfigured"), 10, launch.check_alive)
+    path = double_lane_change(200.0)
+    probe.publisher(topics.REFERENCE_PATH).publish(
+        path_from_points(np.stack([path.x, path.y], -1), time.time_ns(), "odom")
+    )
+
+    def feed(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        x = 0.0
+        while time.monotonic() < end:
+            x += 0.2
+            probe.publisher(topics.ESTIMATE).publish(
+                odometry_from_state(STATE + [x, 0.0, 0.0, 0.0], time.time_ns(), "bicycle")
+            )
+            probe.spin(0.02)
+
+    for transition, state in ((None, "unconfigured"), ("configure", "inactive")):
+        if transition is not None:
+            assert change_state(probe, "controller", transition, 60)
+        assert get_state(probe, "controller") == state
+        probe.publisher(topics.ESTIMATE)
+        probe.spin(0.2)
+        assert probe.node.count_subscribers(topics.ESTIMATE) == 0, f"subscribed while {state}"
+        feed(0.5)
+        assert not commands, f"commanded while {state}"
+    assert probe.spin_until(_says(diags, name, "OK", "inactive"), 10)
+
+    assert change_state(probe, "controller", "activate")
+    assert probe.spin_until(lambda: probe.node.count_subscribers(topics.ESTIMATE) == 1, 10)
+    feed(1.5)
+    assert len(commands) >= 15, len(commands)  # 20 Hz
+    assert probe.spin_until(_says(diags, name, "OK", "pure_pursuit running"), 10)
+
+    count = len(commands)
+    assert change_state(probe, "controller", "deactivate")
+    probe.spin(0.3)
+    stops = commands[count:]
+    assert len(stops) == 1, f"{len(stops)} commands after deactivate"
+    assert stops[0][1].vector.y < 0.0, "the last command brakes"
+    feed(1.0)
+    assert len(commands) == count + 1, "commands while inactive"
+    assert probe.spin_until(_says(diags, name, "OK", "inactive"), 10)
+
+    assert change_state(probe, "controller", "activate")
+    feed(1.0)
+    assert len(commands) >= count + 10
+    launch.check_alive()
+
+
 def test_a_failed_configure_leaves_the_estimator_up_with_error_and_can_be_retried(ros, tmp_path):
     launch, probe = ros
     diags = probe.subscribe(topics.DIAGNOSTICS)
@@ -180,7 +246,7 @@ def test_a_failed_configure_leaves_the_estimator_up_with_error_and_can_be_retrie
     assert get_state(probe, "estimator", 60) == "unconfigured"
     assert not change_state(probe, "estimator", "configure", 60)
     assert get_state(probe, "estimator") == "unconfigured"
-    name = "cert_mppi_ros/estimator"
+    name = "estimator: filter"
     assert probe.spin_until(
         _says(diags, name, "ERROR", "no model", "koopman_bicycle.npz"), 10, launch.check_alive
     )
@@ -212,15 +278,15 @@ def test_monitor_publishes_its_status_only_while_active_and_a_failed_configure_i
     launch.start("certificate_monitor", dict(common, models=[str(missing)]), name="monitor_bad")
 
     def of(name: str) -> list:
-        return [m for _, m in status if m.name == f"cert_mppi_ros/{name}"]
+        return [m for _, m in status if is_node_status(m.name, name)]
 
     for node in ("certificate_monitor", "monitor_bad"):
         assert get_state(probe, node, 60) == "unconfigured"
     assert probe.spin_until(
-        _says(diags, "cert_mppi_ros/certificate_monitor", "OK", "unconfigured"), 10, launch.check_alive
+        _says(diags, "certificate_monitor: certificate", "OK", "unconfigured"), 10, launch.check_alive
     )
     assert change_state(probe, "certificate_monitor", "configure", 60)
-    assert probe.spin_until(_says(diags, "cert_mppi_ros/certificate_monitor", "OK", "inactive"), 10)
+    assert probe.spin_until(_says(diags, "certificate_monitor: certificate", "OK", "inactive"), 10)
     probe.spin(1.0)  # five status periods
     assert not of("certificate_monitor") and not of("monitor_bad"), "a status before activation"
 
@@ -230,7 +296,7 @@ def test_monitor_publishes_its_status_only_while_active_and_a_failed_configure_i
     assert status_level(first) in ("OK", "WARN") and "gamma" in status_values(first), first.message
 
     assert change_state(probe, "certificate_monitor", "deactivate")
-    assert probe.spin_until(_says(diags, "cert_mppi_ros/certificate_monitor", "OK", "inactive"), 10)
+    assert probe.spin_until(_says(diags, "certificate_monitor: certificate", "OK", "inactive"), 10)
     count = len(of("certificate_monitor"))
     probe.spin(1.5)
     assert len(of("certificate_monitor")) == count, "status published while inactive"
@@ -242,7 +308,7 @@ def test_monitor_publishes_its_status_only_while_active_and_a_failed_configure_i
     assert not change_state(probe, "monitor_bad", "configure", 60)
     assert get_state(probe, "monitor_bad") == "unconfigured"
     assert probe.spin_until(
-        _says(diags, "cert_mppi_ros/monitor_bad", "ERROR", "koopman_bicycle.npz"), 10, launch.check_alive
+        _says(diags, "monitor_bad: certificate", "ERROR", "koopman_bicycle.npz"), 10, launch.check_alive
     )
     assert probe.spin_until(lambda: bool(of("monitor_bad")), 10)
     assert (
@@ -254,7 +320,7 @@ def test_monitor_publishes_its_status_only_while_active_and_a_failed_configure_i
     _install_shipped_koopman(missing.parent)  # retried with the file in place: configured
     assert change_state(probe, "monitor_bad", "configure", 60)
     assert probe.spin_until(
-        _says(diags, "cert_mppi_ros/monitor_bad", "OK", "inactive"), 10, launch.check_alive
+        _says(diags, "monitor_bad: certificate", "OK", "inactive"), 10, launch.check_alive
     )
     assert probe.spin_until(lambda: status_level(_last(diags, "monitor_bad: runtime")) == "OK", 5)
 
@@ -274,7 +340,7 @@ def test_autostart_by_default_and_shutdown_on_sigint(ros):
         assert probe.wait_for_subscribers(topic, 1, 10), topic
     _feed(probe, range(0, 5))
     assert probe.spin_until(lambda: len(estimates) >= 5, 10, launch.check_alive)
-    assert probe.spin_until(_says(diags, "cert_mppi_ros/estimator", "OK", "filtering"), 10)
+    assert probe.spin_until(_says(diags, "estimator: filter", "OK", "filtering"), 10)
     assert probe.spin_until(_says(diags, "estimator: runtime", "OK", "running"), 10)
     assert status_values(_last(diags, "estimator: runtime"))["lifecycle_state"] == "active"
 

@@ -21,6 +21,7 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.episode import DemoConfig, run_demo
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
@@ -54,7 +55,7 @@ def koopman(tmp_path_factory):
 
 
 def _statuses(diags, name):
-    return [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{name}"]
+    return [s for _, a in diags for s in a.status if is_node_status(s.name, name)]
 
 
 def test_demo_bag_replays_exactly_and_a_changed_model_fails_the_replay(koopman, tmp_path):
@@ -74,7 +75,8 @@ def test_demo_bag_replays_exactly_and_a_changed_model_fails_the_replay(koopman, 
         overrides={
             "estimator": {"model_path": str(model)},
             "certificate_monitor": {"models": [str(model)], "info_models": []},
-            "controller": {"predictor": "nominal", "samples": 256},
+            # eager (the demo's default compiles: ~20 s that this test does not need)
+            "controller": {"predictor": "nominal", "samples": 256, "compile": False},
         },
     )
     summary = run_demo(config)
@@ -233,7 +235,12 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
         )
         launch.start(
             "controller",
-            {"algorithm": "pure_pursuit", "require_certificate": True, "use_sim_time": True, "mode": "lockstep"},
+            {
+                "algorithm": "pure_pursuit",
+                "require_certificate": True,
+                "use_sim_time": True,
+                "mode": "lockstep",
+            },
         )
         path = double_lane_change(100.0)
         probe.publisher(topics.REFERENCE_PATH).publish(
@@ -285,7 +292,7 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
             timeout=60,
         )
         assert echo.returncode == 0, echo.stderr
-        assert "name: cert_mppi_ros/certificate_monitor" in echo.stdout and "key: gamma" in echo.stdout, (
+        assert "name: 'certificate_monitor: certificate'" in echo.stdout and "key: gamma" in echo.stdout, (
             echo.stdout
         )
         assert echo.stdout.rstrip().endswith("---")

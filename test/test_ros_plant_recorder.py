@@ -20,6 +20,7 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
+from cert_mppi_ros.nodes.diagnostics import is_node_status
 from cert_mppi_ros.nodes.gate import is_call_stamp
 from cert_mppi_ros.nodes.launch import Launch, domain_id_for
 from cert_mppi_ros.nodes.probe import Probe
@@ -38,7 +39,7 @@ def ros(tmp_path):
 
 
 def _statuses(diags, name):
-    return [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{name}"]
+    return [s for _, a in diags for s in a.status if is_node_status(s.name, name)]
 
 
 def _answer_calls(probe, command=COMMAND):

@@ -55,6 +55,7 @@ from ..core.errors import CertMppiError
 from . import qos, topics
 from .certificates import CheckResult, FailedLoad, load_checks
 from .conversions import array_from_vector, make_status, stamp_to_ns
+from .diagnostics import TASKS, hardware_id, status_name
 from .lifecycle import AUTOSTART
 from .managed import ManagedNode
 from .params import ParamSpec, declare
@@ -378,13 +379,13 @@ class CertificateMonitorNode(ManagedNode):
                 "inactive": "inactive: not watching the residual, /certificate/status not published",
             }.get(state, f"{state}: not watching, /certificate/status not published")
         values["lifecycle_state"] = state
-        name = f"cert_mppi_ros/{self.get_name()}"
-        status = make_status(name, level, message, values, "cert_mppi_ros")
+        name = status_name(self.get_name(), TASKS["certificate_monitor"])
+        status = make_status(name, level, message, values, hardware_id(self))
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status] + [
             make_status(
-                f"{name}/{r.name}",
+                f"{name} {r.name}",
                 "OK" if r.ok else {"gating": "ERROR", "info": "WARN"}.get(role, "OK"),
                 r.message if r.ok or role != "report" else f"(not used online) {r.message}",
                 {**r.values(), "role": role},

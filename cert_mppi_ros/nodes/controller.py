@@ -31,7 +31,6 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
-from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from visualization_msgs.msg import MarkerArray
 
@@ -56,8 +55,10 @@ from .conversions import (
     unwrap_to,
     vector_from_array,
 )
-from .diagnostics import DiagnosticsReporter
+from .diagnostics import TASKS, DiagnosticsReporter
 from .gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
+from .lifecycle import AUTOSTART
+from .managed import ManagedNode
 from .params import ParamSpec, declare
 from .runtime import code_hash, wall_timer
 from .supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
@@ -186,7 +187,8 @@ SPECS = (
     ParamSpec("command_frame_id", "base_link", "frame_id of the published command"),
     ParamSpec("rollouts_shown", 16, "sampled rollouts published as markers (0: none)", low=0),
     ParamSpec("visual_every", 4, "publish the optimal path and rollouts every N control steps", low=1),
-    ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
+    ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
+    AUTOSTART,
 )
 
 
@@ -201,8 +203,8 @@ def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> ob
     return build_mppi(values, plant, scenario)
 
 
-class ControllerNode(Node):
-    """The controller as a ROS node (topics in the module docstring)."""
+class ControllerNode(ManagedNode):
+    """The controller as a managed ROS node (topics and lifecycle in the module docstring)."""
 
     def __init__(self) -> None:
         super().__init__("controller")
@@ -224,7 +226,7 @@ class ControllerNode(Node):
         self.supervisor = Supervisor(safe=_Unready(), stopper=stopper, speed=speed)
         self.supervisor.certificate_ok = not v["require_certificate"]
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
-        self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
+        self.diag = DiagnosticsReporter(self, TASKS["controller"], period=v["diagnostics_period"])
         self.diag.update(code_hash=code_hash(*CODE)[:16])
         self.scenario: TrackingScenario | None = None
         self.started = wallclock.monotonic()
@@ -233,14 +235,6 @@ class ControllerNode(Node):
         self.busy_until = 0.0  # wall time the last control step ended
         self.first_input: float | None = None  # wall time the first valid input of any kind arrived
         self.certificate_seen: float | None = None  # wall time of the last /certificate/status
-        if self.benchmark == "duffing":
-            self.set_scenario(None)
-        else:
-            # Build (and, with compile, compile: seconds) the nominal controller now, before the
-            # subscriptions exist: the plant waits for them, so it never starts while the controller is
-            # not ready. The reference path replaces this placeholder when /reference/path arrives.
-            self.set_scenario(ReferencePath.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])))
-            self.scenario = None
         self.lockstep = v["mode"] == "lockstep"
         self.gate = InputGate(
             frame_ids={ODOM: v["frame_id"]},
@@ -271,47 +265,105 @@ class ControllerNode(Node):
         self.events = DegradationLog(v["degraded_window"])
         self.mode = ""
         self.mode_reason = ""
+        C = topics.CONTROLLER
+        self.pub_command = self.create_lifecycle_publisher(Vector3Stamped, C.CMD, qos.STREAM)
+        self.pub_cmd_vel = self.create_lifecycle_publisher(TwistStamped, C.CMD_VEL, qos.STREAM)
+        self.pub_path = self.create_lifecycle_publisher(PathMsg, C.OPTIMAL_PATH, qos.VISUAL)
+        self.pub_rollouts = self.create_lifecycle_publisher(MarkerArray, C.ROLLOUTS, qos.VISUAL)
+        # the resolved names (after remapping and namespaces), for messages that name a topic
+        inputs = {
+            ODOM: C.ODOM,
+            XI: C.EXTRINSIC,
+            PLAN: C.PLAN,
+            CERTIFICATE: C.CERTIFICATE,
+            VEHICLE_ODOM: C.VEHICLE_ODOM,
+        }
+        self.names = {key: self.resolve_topic_name(name) for key, name in inputs.items()}
+        self.names[CMD] = self.pub_command.topic_name
+        self.active_entities: list = []  # subscriptions and timers of the active state
+        wall_timer(self, v["diagnostics_period"], self.refresh)  # in every state: /diagnostics says which
 
+    # -- lifecycle (cert_mppi_ros.nodes.managed) ------------------------------------------------
+    def configure(self) -> None:
+        """Build (and, with ``compile``, compile: seconds) the nominal controller, before any subscription
+        exists: a lockstep plant waits for them, so it never starts while the controller is not ready.
+        A nominal model that does not load does not fail the transition: the safe mode needs no model,
+        so the controller runs it and reports ERROR (fail safe)."""
+        if self.benchmark == "duffing":
+            self.set_scenario(None)
+        else:  # the reference path replaces this placeholder when the plan arrives
+            self.set_scenario(ReferencePath.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])))
+            self.scenario = None
+
+    def activate(self) -> None:
+        """Subscribe and start the watchdog and (timer mode) the control timer, from a fresh input state."""
+        v = self.values
+        self.gate = InputGate(
+            frame_ids={ODOM: v["frame_id"]},
+            max_age_ns=seconds_to_ns(v["max_age"]),
+            max_future_ns=seconds_to_ns(v["max_future"]),
+        )
+        self.sync = StampSync([ODOM, XI])
+        self.latest, self.latest_xi, self.last_input, self.first_input = None, None, None, None
+        self.last_seen.clear()
+        self.certificate_seen = None
+        self.supervisor.reset()
+        self.started = wallclock.monotonic()
         overrides = QoSOverridingOptions.with_default_policies()
         # lockstep must not lose a message (reliable, deep); a vehicle's streams are sensor data: a
         # best-effort reader matches reliable and best-effort publishers alike, whenever they appear
         stream = qos.STREAM if self.lockstep else qos.SENSOR
         C = topics.CONTROLLER
-        self.pub_command = self.create_publisher(Vector3Stamped, C.CMD, qos.STREAM)
-        self.pub_cmd_vel = self.create_publisher(TwistStamped, C.CMD_VEL, qos.STREAM)
-        self.pub_path = self.create_publisher(PathMsg, C.OPTIMAL_PATH, qos.VISUAL)
-        self.pub_rollouts = self.create_publisher(MarkerArray, C.ROLLOUTS, qos.VISUAL)
-        subs = {
-            PLAN: self.create_subscription(
+        subs = [
+            self.create_subscription(
                 PathMsg, C.PLAN, self.on_path, qos.ANY_LATCHED, qos_overriding_options=overrides
             ),
-            CERTIFICATE: self.create_subscription(
-                DiagnosticStatus, C.CERTIFICATE, self.on_certificate, qos.LATCHED
-            ),
-            ODOM: self.create_subscription(
+            self.create_subscription(DiagnosticStatus, C.CERTIFICATE, self.on_certificate, qos.LATCHED),
+            self.create_subscription(
                 Odometry, C.ODOM, self.on_estimate, stream, qos_overriding_options=overrides
             ),
-            XI: self.create_subscription(
+            self.create_subscription(
                 Vector3Stamped,
                 C.EXTRINSIC,
                 self.on_extrinsic,
                 stream,
                 qos_overriding_options=overrides,
             ),
-        }
-        if bicycle:  # the vehicle's own odometry: the stop's speed when the estimates are what went stale
-            subs[VEHICLE_ODOM] = self.create_subscription(
-                Odometry, C.VEHICLE_ODOM, self.on_odometry, stream, qos_overriding_options=overrides
+        ]
+        if self.benchmark == "bicycle":  # the vehicle's own odometry: the stop's speed when estimates stall
+            subs.append(
+                self.create_subscription(
+                    Odometry, C.VEHICLE_ODOM, self.on_odometry, stream, qos_overriding_options=overrides
+                )
             )
-        # the resolved names (after remapping and namespaces), for messages that name a topic
-        self.names = {key: sub.topic_name for key, sub in subs.items()}
-        self.names[CMD] = self.pub_command.topic_name
-        self.started = wallclock.monotonic()
-        wall_timer(self, v["watchdog_period"], self.watchdog)
+        self.active_entities = subs + [wall_timer(self, v["watchdog_period"], self.watchdog)]
         if not self.lockstep:  # on the node's clock: wall time, or /clock with use_sim_time
-            self.create_timer(1.0 / v["control_rate"], self.tick)
-        wall_timer(self, v["diagnostics_period"], self.refresh)
-        self.report()
+            self.active_entities.append(self.create_timer(1.0 / v["control_rate"], self.tick))
+
+    def deactivate(self) -> None:
+        """Publish one stop command (the vehicle brakes to rest and holds), then unsubscribe."""
+        try:
+            if self.pub_command.is_activated:
+                stamp = self.command_stamp(self.now_ns())
+                time = self.seconds(stamp) if self.epoch_ns is not None else 0.0
+                decision = self.supervisor.stop(time, "deactivated (lifecycle)", count=False)
+                self.publish_command(stamp, decision.command, stopping=True)
+                self.diag.update(deactivation_stop=f"t={time:.3f} s")
+        finally:
+            for entity in self.active_entities:
+                destroy = (
+                    self.destroy_timer if hasattr(entity, "timer_period_ns") else self.destroy_subscription
+                )
+                destroy(entity)
+            self.active_entities = []
+
+    def cleanup(self) -> None:
+        self.supervisor.nominal, self.supervisor.nominal_error = None, ""
+        self.supervisor.safe = _Unready()
+        self.scenario = None
+
+    def lifecycle_changed(self, state: str) -> None:
+        self.report()  # the mode stays that of the last control step; lifecycle_state says the rest
 
     # -- reference ---------------------------------------------------------------------------
     def set_scenario(self, path: ReferencePath | None) -> None:
@@ -674,6 +726,15 @@ class ControllerNode(Node):
             )
         if not parts:
             parts = ["waiting for inputs" if mode == "waiting" else f"{self.values['algorithm']} running"]
+        state = self.lifecycle_state
+        if state != "active":  # no subscriptions, no commands: say so first
+            what = {
+                "unconfigured": "no controller built, waiting for configure",
+                "inactive": "built, not subscribed, publishing no command",
+                "finalized": "shut down",
+            }.get(state, "not commanding")
+            parts = [f"{state}: {what}"] + [p for p in parts if not p.startswith(("waiting", "stop command"))]
+            parts = [p for p in parts if not p.endswith(" running")]
         return level, parts
 
     def report(self) -> None:
@@ -687,6 +748,7 @@ class ControllerNode(Node):
             level,
             "; ".join(parts),
             mode=self.mode or "waiting",
+            lifecycle_state=self.lifecycle_state,
             algorithm=self.values["algorithm"],
             reference=self.scenario is not None,
             certificate_ok=sup.certificate_ok,

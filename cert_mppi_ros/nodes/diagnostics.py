@@ -1,8 +1,15 @@
 """The ``/diagnostics`` reporter every node uses: a current status plus counted drop reasons.
 
-``report(level, message, **values)`` sets the node's status (published at once when the level changes,
-else every ``period`` seconds); ``drop(reason)`` counts a refused message and reports it as WARN with the
-reason, so a malformed input is visible on ``/diagnostics`` while the node carries on.
+``report(level, message, **values)`` sets the node's status (published at once when the level or the
+message changes, else every ``period`` seconds, 1 s by default); ``drop(reason)`` counts a refused message
+and reports it as WARN with the reason, so a malformed input is visible on ``/diagnostics`` while the node
+carries on.
+
+Names follow diagnostic_updater: ``"<node>: <task>"`` (:data:`TASKS`: ``controller: tracking``,
+``estimator: filter``, ``plant: simulation``, ``recorder: recording``, ``certificate_monitor: certificate``,
+and every node's ``<node>: runtime``); the ``hardware_id`` is the node's fully qualified name
+(``/car1/controller`` under ``-r __ns:=/car1``), which tells two vehicles' statuses apart. Bags recorded
+before these names (``cert_mppi_ros/<node>``) are still read: :func:`is_node_status`.
 """
 
 from __future__ import annotations
@@ -17,14 +24,42 @@ from . import qos, topics
 from .conversions import make_status
 from .runtime import wall_timer
 
+TASKS = {
+    "plant": "simulation",
+    "estimator": "filter",
+    "controller": "tracking",
+    "certificate_monitor": "certificate",
+    "recorder": "recording",
+}
+LEGACY_PREFIX = "cert_mppi_ros/"  # the status names of bags recorded before "<node>: <task>"
+
+
+def status_name(node_name: str, task: str) -> str:
+    """The ``/diagnostics`` status name of ``task`` on node ``node_name``: ``"<node>: <task>"``."""
+    return f"{node_name}: {task}"
+
+
+def is_node_status(name: str, node_name: str) -> bool:
+    """Whether status ``name`` is the main status of node ``node_name`` (``"<node>: <task>"`` for a task
+    of :data:`TASKS`, or the legacy ``cert_mppi_ros/<node>`` of older bags)."""
+    if name == LEGACY_PREFIX + node_name:
+        return True
+    head, sep, task = name.partition(": ")
+    return bool(sep) and head == node_name and task in TASKS.values()
+
+
+def hardware_id(node: Any) -> str:
+    """A node's fully qualified name (namespace included): the ``hardware_id`` of its statuses."""
+    return node.get_fully_qualified_name()
+
 
 class DiagnosticsReporter:
-    """Publish ``diagnostic_msgs/DiagnosticArray`` for one node (status name = ``node.get_name()``)."""
+    """Publish ``diagnostic_msgs/DiagnosticArray`` for one node: status ``"<node>: <task>"``."""
 
-    def __init__(self, node: Any, period: float = 1.0, hardware_id: str = "cert_mppi_ros") -> None:
+    def __init__(self, node: Any, task: str, period: float = 1.0) -> None:
         self.node = node
-        self.name = f"cert_mppi_ros/{node.get_name()}"
-        self.hardware_id = hardware_id
+        self.name = status_name(node.get_name(), task)
+        self.hardware_id = hardware_id(node)
         self.publisher = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
         self.level = "OK"
         self.message = "starting"

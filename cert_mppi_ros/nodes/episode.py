@@ -31,10 +31,16 @@ from ..core.errors import ConfigError
 from ..core.files import config_dirs
 from ..data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
 from . import topics
+from .diagnostics import is_node_status
 from .faults import Fault, check_faults, plant_mutes
 from .launch import NODE_MODULES, Launch, domain_id_for, load_params
+from .lifecycle import LifecycleError, bring_up
 
 START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "plant")
+# managed nodes: started with autostart false and brought up (configure all, then activate all) by the
+# demo through their lifecycle services, as Nav2's lifecycle_manager does; the plant starts after
+MANAGED = ("certificate_monitor", "estimator", "controller")
+BRING_UP_TIMEOUT = 300.0  # [s] per transition: a configure that compiles the rollouts takes seconds
 # what the other nodes publish from start-up on, matched by the recorder before the plant starts
 NODE_OUTPUTS = (
     topics.ESTIMATE,
@@ -124,8 +130,9 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
             check_parameter_names(node, params[node], str(file))
     for node in ("plant", "estimator", "controller", "certificate_monitor"):
         params[node]["benchmark"] = config.benchmark
-    for node in ("estimator", "controller", "certificate_monitor"):
+    for node in MANAGED:
         params[node]["use_sim_time"] = True
+        params[node]["autostart"] = False
     params["plant"].update(mode=config.mode, duration=float(config.duration))
     if config.mode == "realtime":
         # real time: an estimate older than two control periods is stale (dropped and reported) rather
@@ -133,9 +140,10 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
         period = 1.0 / float(params["controller"].get("control_rate", 20.0))
         params["controller"].setdefault("max_age", 2.0 * period)
         params["controller"]["max_age"] = min(float(params["controller"]["max_age"]), 2.0 * period)
-        # fuse the rollouts so that a control step fits in the control period (eager: 74-146 ms per
-        # step here, compiled: ~30 ms); costs seconds of compilation at start-up
-        params["controller"].setdefault("compile", True)
+    # fuse the rollouts (in the controller's configure, before the plant starts), so that the compute
+    # figure the demo prints is the one a deployment sees (3 s lockstep demo, this VM: eager 106 ms median
+    # per step, compiled 19 ms) and a real-time step fits in its period; ~20 s of compilation at start-up
+    params["controller"].setdefault("compile", True)
     params["controller"]["algorithm"] = config.algorithm
     # the controller answers the plant's call steps (lockstep: deterministic; real time: as soon as the
     # estimate of a call step is there). Its timer mode (--set controller.mode=timer) measured 0.318 m
@@ -212,6 +220,12 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
         clock = probe.subscribe(topics.CLOCK) if config.faults else []
         for node in START_ORDER:
             if node == "plant":
+                managed = [n for n in MANAGED if not params[n].get("autostart", False)]
+                try:  # configure (load, build, compile) every managed node, then activate them
+                    bring_up(probe, managed, BRING_UP_TIMEOUT)
+                except LifecycleError as exc:
+                    failure = f"lifecycle bring-up: {exc}"
+                    break
                 # nothing may be published before the recorder has matched the other nodes' publishers
                 # (the plant's own edges are in its wait_for): an unmatched edge would lose messages
                 if not probe.spin_until(lambda: _recorder_matched(diags), 60, launch.check_alive):
@@ -251,9 +265,10 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
             return any(i["node"] == "plant" and wallclock.monotonic() > i["wall"] + 5.0 for i in injected)
 
         try:
-            finished = probe.spin_until(episode_over, max(1.0, deadline - wallclock.monotonic()), check)
-            if not finished:
-                failure = f"the episode did not finish within {config.timeout:.0f} s"
+            if not failure:
+                finished = probe.spin_until(episode_over, max(1.0, deadline - wallclock.monotonic()), check)
+                if not finished:
+                    failure = f"the episode did not finish within {config.timeout:.0f} s"
             probe.spin(1.0)  # the last command and diagnostics reach the recorder
         except ConfigError as exc:
             failure = str(exc)
@@ -341,7 +356,7 @@ def verdict(summary: dict[str, Any]) -> str:
 
 
 def _statuses(diags: list, name: str) -> list:
-    return [s for _, a in diags for s in a.status if s.name == f"cert_mppi_ros/{name}"]
+    return [s for _, a in diags for s in a.status if is_node_status(s.name, name)]
 
 
 def _recording(diags: list) -> bool:
@@ -445,7 +460,7 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
             t
             for t, a in timed
             for s in a.status
-            if s.name == "cert_mppi_ros/plant" and s.message == "finished"
+            if is_node_status(s.name, "plant") and s.message == "finished"
         ),
         None,
     )

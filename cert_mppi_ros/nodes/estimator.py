@@ -56,7 +56,7 @@ from .conversions import (
     state_from_odometry,
     vector_from_array,
 )
-from .diagnostics import DiagnosticsReporter
+from .diagnostics import TASKS, DiagnosticsReporter
 from .gate import InputGate, StampSync, reason_kind
 from .lifecycle import AUTOSTART
 from .managed import ManagedNode
@@ -142,7 +142,7 @@ SPECS = (
         "drop a measurement stamped more than this ahead of the clock [s] (0: off)",
         low=0.0,
     ),
-    ParamSpec("diagnostics_period", 0.5, "period of the /diagnostics status [s]", low=0.05),
+    ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
     AUTOSTART,
 )
 
@@ -173,7 +173,7 @@ class EstimatorNode(ManagedNode):
         v = self.values = declare(self, SPECS)
         self.benchmark = v["benchmark"]
         self.dt_ns = seconds_to_ns(1.0 / v["plant_rate"])
-        self.diag = DiagnosticsReporter(self, period=v["diagnostics_period"])
+        self.diag = DiagnosticsReporter(self, TASKS["estimator"], period=v["diagnostics_period"])
         self.diag.update(code_hash=code_hash(*CODE)[:16])
         self.model = None
         self.filter = None

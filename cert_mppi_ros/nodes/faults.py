@@ -89,7 +89,7 @@ class Fault:
         array.header.stamp = probe.node.get_clock().now().to_msg()
         array.status = [
             make_status(
-                "demo_driver: faults", "WARN", f"injected {self.label}", {"clock": clock}, "cert_mppi_ros"
+                "demo_driver: faults", "WARN", f"injected {self.label}", {"clock": clock}, "demo_driver"
             )
         ]
         probe.publisher(topics.DIAGNOSTICS).publish(array)
@@ -120,13 +120,14 @@ def _speeds(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(times), np.asarray(speeds)
 
 
-def _statuses(bag: Path, name: str) -> list[tuple[int, Any]]:
+def _statuses(bag: Path, node: str) -> list[tuple[int, Any]]:
     from ..data.bag import deserialize, read_bag
+    from .diagnostics import is_node_status
 
     out = []
     for m in read_bag(bag, [topics.DIAGNOSTICS]):
         for status in deserialize(m.data, m.msgtype).status:
-            if status.name == name:
+            if is_node_status(status.name, node):
                 out.append((m.log_time, status))
     return out
 
@@ -206,7 +207,7 @@ def _check(
             "`recorder --repair` completes it)",
         )
     if fault.mute == topics.CLOCK:
-        statuses = _statuses(bag, "cert_mppi_ros/controller")
+        statuses = _statuses(bag, "controller")
         start = _first_mute_ns(bag, fault)
         bad = [
             s
@@ -223,7 +224,7 @@ def _check(
     if fault.node in ("estimator", "plant") or fault.mute in STALE_INPUTS:
         # the controller must stop within stale_timeout of the last complete input set it had
         anchor_topic = topics.EXTRINSIC if fault.mute == topics.EXTRINSIC else topics.ESTIMATE
-        statuses = _statuses(bag, "cert_mppi_ros/controller")
+        statuses = _statuses(bag, "controller")
         after = fault_ns if fault_ns is not None else _first_mute_ns(bag, fault)
         if after is None:
             return _result(fault, False, None, stale + MARGIN, "no fault time found in the bag")
@@ -249,7 +250,7 @@ def _check(
         limit = float(controller.get("certificate_timeout", 3.0)) + float(
             controller.get("watchdog_period", 0.02)
         )
-        statuses = _statuses(bag, "cert_mppi_ros/controller")
+        statuses = _statuses(bag, "controller")
         unsafe = _first_after(statuses, fault_ns or 0, lambda s: _values(s).get("certificate_ok") == "False")
         last = (
             _last_log_time(bag, topics.CERTIFICATE_STATUS, before_ns=unsafe) if unsafe is not None else None
@@ -272,7 +273,7 @@ def _check(
             if lockstep
             else float(plant.get("command_timeout", 0.5)) + 0.02
         )
-        statuses = _statuses(bag, "cert_mppi_ros/plant")
+        statuses = _statuses(bag, "plant")
         braking = _first_after(
             statuses, fault_ns or 0, lambda s: s.message.startswith("braking to a stop on its own")
         )

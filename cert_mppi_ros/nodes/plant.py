@@ -51,7 +51,7 @@ from .conversions import (
     stamp_to_ns,
     vector_from_array,
 )
-from .diagnostics import DiagnosticsReporter
+from .diagnostics import TASKS, DiagnosticsReporter
 from .gate import call_steps
 from .params import ParamSpec, declare
 from .runtime import wall_timer
@@ -273,7 +273,7 @@ class PlantNode(Node):
             topics.REFERENCE_PATH: self.pub_path,
         }
         self.create_subscription(Vector3Stamped, topics.COMMAND, self.on_command, qos.STREAM)
-        self.diag = DiagnosticsReporter(self)
+        self.diag = DiagnosticsReporter(self, TASKS["plant"])
         self.diag.report("OK", "waiting to start", mode=v["mode"], benchmark=benchmark, steps=self.sim.steps)
         if self.scenario.path is not None:
             path = self.scenario.path

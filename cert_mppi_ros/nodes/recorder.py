@@ -55,7 +55,7 @@ from ..data.bag import (
     repair_bag,
 )
 from . import qos, topics
-from .diagnostics import DiagnosticsReporter
+from .diagnostics import TASKS, DiagnosticsReporter
 from .params import ParamSpec, declare
 from .runtime import wall_timer
 
@@ -189,7 +189,7 @@ class RecorderNode(Node):
         self.skipped: dict[str, str] = {}  # topic -> why it is not recorded
         self.resubscribed = 0
         self.dirty = False
-        self.diag = DiagnosticsReporter(self)
+        self.diag = DiagnosticsReporter(self, TASKS["recorder"])
         self.diag.report("OK", f"recording to {self.writer.path}", output=str(self.writer.path))
         self.discover()
         wall_timer(self, v["discovery_period"], self.discover)

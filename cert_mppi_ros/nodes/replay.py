@@ -40,6 +40,7 @@ from .conversions import (
     state_from_odometry,
     status_values,
 )
+from .diagnostics import is_node_status
 from .gate import is_call_stamp
 from .launch import Launch, domain_id_for
 
@@ -215,7 +216,7 @@ def recorded_episode_steps(bag: Path, params: dict[str, dict[str, Any]]) -> int 
     planned = None
     for m in read_bag(bag, [topics.DIAGNOSTICS]):
         for s in deserialize(m.data, m.msgtype).status:
-            if s.name == "cert_mppi_ros/plant":
+            if is_node_status(s.name, "plant"):
                 value = next((kv.value for kv in s.values if kv.key == "steps"), None)
                 if value is not None and value.isdigit():
                     planned = int(value)
@@ -259,10 +260,16 @@ def replay_bag(
     control_dim = 2 if benchmark == "bicycle" else 1
     plant_rate = float(params["controller"].get("plant_rate", 50.0))
     control_rate = float(params["controller"].get("control_rate", 20.0))
-    est_params = dict(params["estimator"], use_sim_time=True)
+    # autostart: the demo records autostart false (it drives the transitions); the replay's nodes start
+    est_params = dict(params["estimator"], use_sim_time=True, autostart=True)
     # the driver is the clock: no stop commands from the wall-clock watchdog while it waits for outputs
     ctl_params = dict(
-        params["controller"], use_sim_time=True, startup_grace=3600.0, stale_timeout=3600.0, mode="lockstep"
+        params["controller"],
+        use_sim_time=True,
+        startup_grace=3600.0,
+        stale_timeout=3600.0,
+        mode="lockstep",
+        autostart=True,
     )
     domain = domain_id or domain_id_for(offset=53)
     if log_dir is None:
@@ -327,7 +334,7 @@ def replay_bag(
         expect_ok = str(_level(initial_status[0]) in (0, 1)) if initial_status else "True"
 
         def controller_ready() -> bool:
-            found = [s for _, a in diags for s in a.status if s.name == "cert_mppi_ros/controller"]
+            found = [s for _, a in diags for s in a.status if is_node_status(s.name, "controller")]
             values = status_values(found[-1]) if found else {}
             reference = values.get("reference") == "True" or benchmark != "bicycle"
             return reference and (values.get("certificate_ok") == expect_ok or not initial_status)
@@ -373,8 +380,9 @@ def replay_bag(
         collect()
         for _, a in diags:
             for s in a.status:
-                node = s.name.rsplit("/", 1)[-1]
-                if node in ("estimator", "controller"):
+                for node in ("estimator", "controller"):
+                    if not is_node_status(s.name, node):
+                        continue
                     for key in ("model_hash", "code_hash"):
                         if key in status_values(s):
                             replayed_hashes[f"{node} {key[:-5]}"] = status_values(s)[key]
@@ -428,6 +436,6 @@ def recorded_hash(bag: Path, node: str, key: str = "model_hash") -> str:
     found = ""
     for m in read_bag(bag, [topics.DIAGNOSTICS]):
         for s in deserialize(m.data, m.msgtype).status:
-            if s.name == f"cert_mppi_ros/{node}":
+            if is_node_status(s.name, node):
                 found = next((kv.value for kv in s.values if kv.key == key), found)
     return found

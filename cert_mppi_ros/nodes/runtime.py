@@ -231,7 +231,13 @@ class RuntimeHealth:
         array = self._array()
         array.header.stamp = self.node.get_clock().now().to_msg()
         array.status = [
-            make_status(f"{self.node.get_name()}: runtime", level, message, values, "cert_mppi_ros")
+            make_status(
+                f"{self.node.get_name()}: runtime",
+                level,
+                message,
+                values,
+                self.node.get_fully_qualified_name(),
+            )
         ]
         self.publisher.publish(array)
 

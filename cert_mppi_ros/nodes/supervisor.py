@@ -93,13 +93,15 @@ class Supervisor:
             return self.stop(time, f"{reason}; safe controller returned {command.tolist()}")
         return self._count(Decision(command, SAFE, reason), time)
 
-    def stop(self, time: float, reason: str) -> Decision:
-        """The stop command at ``time`` [s]: brake to zero speed and hold (never reverse)."""
+    def stop(self, time: float, reason: str, count: bool = True) -> Decision:
+        """The stop command at ``time`` [s]: brake to zero speed and hold (never reverse). ``count=False``
+        for a stop that is not a control step (the one a deactivation publishes): not in :attr:`counts`."""
         speed = self.speed.speed(time) if self.speed is not None else None
-        return self._count(Decision(self.stopper.command(speed), STOP, reason), time)
+        return self._count(Decision(self.stopper.command(speed), STOP, reason), time, count)
 
-    def _count(self, decision: Decision, time: float) -> Decision:
-        self.counts[decision.mode] += 1
+    def _count(self, decision: Decision, time: float, count: bool = True) -> Decision:
+        if count:
+            self.counts[decision.mode] += 1
         if decision.mode != STOP:
             self.stopper.reset()
         if self.speed is not None:
