@@ -2,7 +2,7 @@
 
 Starts the plant, estimator, controller, certificate_monitor and recorder, each as its own process with
 ``share/cert_mppi_ros/config/<node>.yaml`` (``config_dir:=`` for another directory), the topic wiring of
-this project's own system (:data:`cert_mppi_ros.nodes.topics.WIRING`, where the installed version has it)
+this project's own system (:data:`cert_mppi_ros.ros.topics.WIRING`, where the installed version has it)
 and these arguments:
 
 - ``benchmark:=bicycle|duffing``: the plant, and the models the other nodes load;
@@ -35,7 +35,7 @@ SIM_TIME_NODES = ("estimator", "controller", "certificate_monitor")  # the plant
 def remappings(node: str) -> list[tuple[str, str]]:
     """(relative name, topic) rules that wire ``node`` into this project's system ([] if none)."""
     try:
-        from cert_mppi_ros.nodes import topics
+        from cert_mppi_ros.ros import topics
     except ImportError:  # the package is not importable from the launching interpreter
         return []
     return list(getattr(topics, "WIRING", {}).get(node, {}).items())

@@ -105,7 +105,7 @@ class ForeignVehicleNode:
         from nav_msgs.msg import Path as PathMsg
         from rclpy.qos import qos_profile_sensor_data
 
-        from cert_mppi_ros.nodes import qos
+        from cert_mppi_ros.ros import qos
 
         self.node = node
         self.plant = SlipBicycle()
@@ -134,7 +134,7 @@ class ForeignVehicleNode:
             self.command_stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
     def publish_path(self) -> None:
-        from cert_mppi_ros.nodes.conversions import ns_to_stamp, path_from_points
+        from cert_mppi_ros.ros.conversions import ns_to_stamp, path_from_points
 
         if self.running and self.path_msg is not None:
             return  # driving: the path was delivered; publishing a long one (seconds) would stall the sim
@@ -144,7 +144,7 @@ class ForeignVehicleNode:
         self.pub_path.publish(self.path_msg)
 
     def tick(self) -> None:
-        from cert_mppi_ros.nodes.conversions import odometry_from_state
+        from cert_mppi_ros.ros.conversions import odometry_from_state
 
         time.sleep(self.rng.uniform(0.0, self.jitter))  # the simulator's own jitter
         now = time.monotonic()

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from cert_mppi_ros.data.bag import PARAMS_KEY, bag_info
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.launch import domain_id_for
-from cert_mppi_ros.nodes.replay import Comparison, ReplayReport, _load, recorded_episode_steps, replay_bag
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.rostools.launch import domain_id_for
+from cert_mppi_ros.rostools.replay import Comparison, ReplayReport, _load, recorded_episode_steps, replay_bag
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 REFERENCE = ("reference_bicycle", "reference_duffing")

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.control.stop import BrakeToHold, SpeedTracker
+from cert_mppi_ros.control.supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
 from cert_mppi_ros.core.dynamics import rk4_step
 from cert_mppi_ros.core.errors import ConfigError
-from cert_mppi_ros.nodes.gate import call_steps, calls_between, is_call_stamp, is_call_step, step_index
-from cert_mppi_ros.nodes.supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.ros.gate import call_steps, calls_between, is_call_stamp, is_call_step, step_index
 
 
 def test_brake_to_hold_brakes_to_zero_and_never_reverses():
@@ -119,7 +119,7 @@ def test_degradation_log_forgets_after_its_window_and_compute_stats_stay_bounded
 
 
 def test_demo_verdict_and_unknown_parameter_names():
-    from cert_mppi_ros.nodes.episode import EXIT_CODES, DemoConfig, degradation, verdict
+    from cert_mppi_ros.rostools.episode import EXIT_CODES, DemoConfig, degradation, verdict
 
     clean = {
         "complete": True,
@@ -145,7 +145,7 @@ def test_demo_verdict_and_unknown_parameter_names():
 
 
 def test_fault_specs_are_parsed_or_refused_with_the_text():
-    from cert_mppi_ros.nodes.faults import Fault, plant_mutes
+    from cert_mppi_ros.rostools.faults import Fault, plant_mutes
 
     fault = Fault.parse("estimator:kill@8")
     assert (fault.node, fault.signal, fault.time) == ("estimator", "KILL", 8.0)
@@ -161,8 +161,8 @@ def test_a_raising_callback_does_not_kill_the_node(monkeypatch):
     coordinate once raised), reports it, calls the node's hook, and keeps spinning."""
     from rclpy.node import Node
 
-    from cert_mppi_ros.nodes.launch import domain_id_for
-    from cert_mppi_ros.nodes.runtime import run_node
+    from cert_mppi_ros.ros.runtime import run_node
+    from cert_mppi_ros.rostools.launch import domain_id_for
 
     seen: list[BaseException] = []
 

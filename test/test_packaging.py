@@ -192,8 +192,8 @@ def test_launch_description_wires_every_node_to_its_config_and_arguments(monkeyp
     for parent in ("launch", "launch_ros"):
         if parent not in sys.modules:
             monkeypatch.setitem(sys.modules, parent, types.ModuleType(parent))
-    from cert_mppi_ros.nodes import topics
-    from cert_mppi_ros.nodes.launch import NODE_MODULES
+    from cert_mppi_ros.ros import topics
+    from cert_mppi_ros.rostools.launch import NODE_MODULES
 
     arg = made["LaunchConfiguration"]
     (entities,) = _load_launch_file().generate_launch_description().args

@@ -12,12 +12,12 @@ import yaml
 
 from cert_mppi_ros.data import bag
 from cert_mppi_ros.data.bag import bag_info, deserialize, read_bag
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import status_level, status_values
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
 from cert_mppi_ros.nodes.recorder import DEFAULT_TOPICS, ROSOUT
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import status_level, status_values
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(311)

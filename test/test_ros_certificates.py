@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.certify.certificate import content_hash
-from cert_mppi_ros.nodes.certificates import FailedLoad, load_checks
+from cert_mppi_ros.certify.checks import FailedLoad, load_checks
 
 _offsets = itertools.count(151)
 
@@ -142,10 +142,10 @@ def test_the_residual_bound_the_monitor_uses_is_re_derived(koopman):
 def test_a_monitor_with_an_edited_residual_bound_reports_error_naming_the_field(koopman, tmp_path):
     """Live: ``disturbance_rms`` x 1e4 with a recomputed content hash and the model hash untouched was OK
     with a 1e4 x looser bound before the bound was re-derived; now the monitor is ERROR naming the field."""
-    from cert_mppi_ros.nodes import topics
-    from cert_mppi_ros.nodes.conversions import status_level
-    from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-    from cert_mppi_ros.nodes.probe import Probe
+    from cert_mppi_ros.ros import topics
+    from cert_mppi_ros.ros.conversions import status_level
+    from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+    from cert_mppi_ros.rostools.probe import Probe
 
     path = _copy(koopman, tmp_path)
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.core.paths import double_lane_change
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     array_from_vector,
     make_status,
     odometry_from_state,
@@ -18,9 +18,9 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(41)
@@ -137,7 +137,7 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     # the clock runs on, the inputs do not: a stale estimate is dropped, and a stop command follows
     from rosgraph_msgs.msg import Clock
 
-    from cert_mppi_ros.nodes.conversions import ns_to_stamp
+    from cert_mppi_ros.ros.conversions import ns_to_stamp
 
     # (counted from before the clock jump: the watchdog may already stop at the new clock time when the last
     # valid input is older than stale_timeout, as on a loaded machine, and it stops once per clock time)

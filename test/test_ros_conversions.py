@@ -10,10 +10,10 @@ import pytest
 from cert_mppi_ros.core.errors import ConfigError, NonFiniteError, ShapeError
 from cert_mppi_ros.core.scenario import double_lane_change_scenario
 from cert_mppi_ros.core.simulate import run_closed_loop
-from cert_mppi_ros.nodes import conversions as cv
-from cert_mppi_ros.nodes.gate import InputGate, StampSync, call_steps, is_call_stamp
-from cert_mppi_ros.nodes.params import ParamSpec, help_text
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.ros import conversions as cv
+from cert_mppi_ros.ros.gate import InputGate, StampSync, call_steps, is_call_stamp
+from cert_mppi_ros.ros.params import ParamSpec, help_text
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.3, -2.9, math.pi - 1e-6, 3.5])
@@ -163,7 +163,7 @@ def test_input_gate_reject_restores_the_previous_stamp():
 def test_every_node_prints_help_without_starting_ros(node, capsys):
     import importlib
 
-    from cert_mppi_ros.nodes.launch import NODE_MODULES
+    from cert_mppi_ros.rostools.launch import NODE_MODULES
 
     module = importlib.import_module(NODE_MODULES[node])
     assert module.main(["--help"]) == 0

@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     odometry_from_state,
     stamp_to_ns,
     state_from_odometry,
@@ -22,9 +22,9 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(131)

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.core.paths import double_lane_change
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     array_from_vector,
     make_status,
     odometry_from_state,
@@ -25,8 +25,8 @@ from cert_mppi_ros.nodes.conversions import (
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(211)

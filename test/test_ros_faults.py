@@ -14,9 +14,9 @@ import itertools
 import pytest
 
 from cert_mppi_ros.data.bag import bag_info
-from cert_mppi_ros.nodes.episode import DemoConfig, run_demo
-from cert_mppi_ros.nodes.faults import Fault
-from cert_mppi_ros.nodes.launch import domain_id_for
+from cert_mppi_ros.rostools.episode import DemoConfig, run_demo
+from cert_mppi_ros.rostools.faults import Fault
+from cert_mppi_ros.rostools.launch import domain_id_for
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 _offsets = itertools.count(281)

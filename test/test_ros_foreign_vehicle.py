@@ -16,11 +16,11 @@ import pytest
 from foreign_vehicle import ForeignVehicleNode
 
 from cert_mppi_ros.core.paths import ReferencePath, double_lane_change
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import status_values
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import status_values
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 _offsets = itertools.count(391)

@@ -40,17 +40,17 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.core.paths import double_lane_change
-from cert_mppi_ros.nodes import qos, topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.conversions import (
     odometry_from_state,
     path_from_points,
     stamp_to_ns,
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.diagnostics import TASKS
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.ros.diagnostics import TASKS
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(251)

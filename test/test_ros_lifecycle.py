@@ -1,7 +1,7 @@
 """Managed (lifecycle) estimator, controller and certificate monitor as live processes (issue 13, item 4).
 
 With ``autostart: false`` a node waits in ``unconfigured`` and publishes nothing but ``/diagnostics``;
-configure and activate through the lifecycle_msgs services (``cert_mppi_ros.nodes.lifecycle``) make it
+configure and activate through the lifecycle_msgs services (``cert_mppi_ros.ros.lifecycle``) make it
 work, deactivate stops its outputs, the transition events are published; a configure that cannot load
 the model fails, leaves the node up with ERROR and can be retried; the default (autostart) is as before.
 """
@@ -17,17 +17,17 @@ import numpy as np
 import pytest
 
 import cert_mppi_ros
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     odometry_from_state,
     status_level,
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.lifecycle import LifecycleError, bring_up, change_state, get_state
-from cert_mppi_ros.nodes.probe import Probe
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.ros.lifecycle import LifecycleError, bring_up, change_state, get_state
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(351)
@@ -144,7 +144,7 @@ def test_estimator_waits_unconfigured_and_follows_configure_activate_deactivate(
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState
 
-    from cert_mppi_ros.nodes.lifecycle import call_service
+    from cert_mppi_ros.ros.lifecycle import call_service
 
     request = ChangeState.Request()
     request.transition.id = Transition.TRANSITION_DEACTIVATE
@@ -173,7 +173,7 @@ def test_controller_builds_in_configure_commands_only_while_active_and_stops_on_
     import time
 
     from cert_mppi_ros.core.paths import double_lane_change
-    from cert_mppi_ros.nodes.conversions import path_from_points
+    from cert_mppi_ros.ros.conversions import path_from_points
 
     launch, probe = ros
     commands = probe.subscribe(topics.COMMAND)
@@ -220,11 +220,12 @@ def test_controller_builds_in_configure_commands_only_while_active_and_stops_on_
     count = len(commands)
     assert change_state(probe, "controller", "deactivate")
     probe.spin(0.3)
-    stops = commands[count:]
-    assert len(stops) == 1, f"{len(stops)} commands after deactivate"
-    assert stops[0][1].vector.y < 0.0, "the last command brakes"
+    after = commands[count:]  # the stop, and at most one tick command already in flight before it
+    assert 1 <= len(after) <= 2, f"{len(after)} commands after deactivate"
+    assert after[-1][1].vector.y < 0.0 and after[-1][1].vector.x == 0.0, "the last command brakes"
+    count = len(commands)
     feed(1.0)
-    assert len(commands) == count + 1, "commands while inactive"
+    assert len(commands) == count, "commands while inactive"
     assert probe.spin_until(_says(diags, name, "OK", "inactive"), 10)
 
     assert change_state(probe, "controller", "activate")
@@ -358,7 +359,7 @@ def test_hooks_that_raise_fail_the_transition_and_never_kill_the_node():
     from std_msgs.msg import String
 
     from cert_mppi_ros.core.errors import CertMppiError
-    from cert_mppi_ros.nodes.managed import ManagedNode
+    from cert_mppi_ros.ros.managed import ManagedNode
 
     failing: set[str] = {"configure"}
     calls: list[tuple[str, bool]] = []  # (hook, lifecycle publisher enabled during it)

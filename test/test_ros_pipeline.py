@@ -14,18 +14,18 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.data.bag import bag_info
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     odometry_from_state,
     status_level,
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.episode import DemoConfig, run_demo
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
-from cert_mppi_ros.nodes.replay import replay_bag
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.rostools.episode import DemoConfig, run_demo
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
+from cert_mppi_ros.rostools.replay import replay_bag
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(71)
@@ -159,7 +159,7 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
 
         # the controller cannot load its model: it keeps running, in safe mode once it has a reference
         from cert_mppi_ros.core.paths import double_lane_change
-        from cert_mppi_ros.nodes.conversions import path_from_points
+        from cert_mppi_ros.ros.conversions import path_from_points
 
         path = double_lane_change(100.0)
         probe.publisher(topics.REFERENCE_PATH).publish(
@@ -222,7 +222,7 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
 
 def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back(koopman, tmp_path):
     from cert_mppi_ros.core.paths import double_lane_change
-    from cert_mppi_ros.nodes.conversions import path_from_points
+    from cert_mppi_ros.ros.conversions import path_from_points
 
     domain = domain_id_for(offset=next(_offsets) * 7)
     with Launch(domain, tmp_path / "logs") as launch, Probe(domain) as probe:

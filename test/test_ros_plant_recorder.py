@@ -12,19 +12,19 @@ import pytest
 from cert_mppi_ros.core.scenario import double_lane_change_scenario
 from cert_mppi_ros.core.simulate import run_closed_loop
 from cert_mppi_ros.data.bag import bag_info, deserialize, read_bag, repair_bag
-from cert_mppi_ros.nodes import topics
-from cert_mppi_ros.nodes.conversions import (
+from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     stamp_to_ns,
     state_from_odometry,
     status_level,
     status_values,
     vector_from_array,
 )
-from cert_mppi_ros.nodes.diagnostics import is_node_status
-from cert_mppi_ros.nodes.gate import is_call_stamp
-from cert_mppi_ros.nodes.launch import Launch, domain_id_for
-from cert_mppi_ros.nodes.probe import Probe
-from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.ros.gate import is_call_stamp
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
+from cert_mppi_ros.rostools.probe import Probe
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(11)

@@ -60,9 +60,10 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
+    from cert_mppi_ros.rostools.episode import EXIT_CODES, DemoConfig, run_demo
+    from cert_mppi_ros.rostools.faults import Fault
+
     from ..core.errors import ConfigError
-    from ..nodes.episode import EXIT_CODES, DemoConfig, run_demo
-    from ..nodes.faults import Fault
 
     overrides: dict[str, dict[str, object]] = {}
     for item in args.set:

@@ -90,8 +90,9 @@ def _echo_live(args: argparse.Namespace, count: int) -> int:
     import rclpy
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
+    from cert_mppi_ros.ros import topics
+
     from ..core.errors import ConfigError
-    from ..nodes import topics
 
     rclpy.init()
     try:

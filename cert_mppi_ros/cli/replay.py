@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import json
 
-    from ..nodes.replay import Tolerances, replay_bag
+    from cert_mppi_ros.rostools.replay import Tolerances, replay_bag
 
     report = replay_bag(
         args.bag,

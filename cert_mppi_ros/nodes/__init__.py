@@ -1,8 +1,9 @@
-"""ROS 2 nodes: thin adapters message -> array -> core -> array -> message.
+"""ROS 2 nodes: the five executables, thin adapters message -> array -> library -> array -> message.
 
-One module per executable (``plant``, ``estimator``, ``controller``, ``certificate_monitor``, ``recorder``);
-``conversions`` (messages <-> arrays), ``gate`` (input checks and stamp synchronization, no rclpy),
-``params`` (declared parameters with descriptors), ``qos`` (QoS profiles), ``topics`` (names and types),
-``diagnostics`` (the ``/diagnostics`` reporter) and ``runtime`` (``main()`` plumbing) support them.
+``plant``, ``estimator``, ``controller``, ``certificate_monitor``, ``recorder``: one module each, with its
+``main()``. The ROS plumbing they share is :mod:`cert_mppi_ros.ros` (QoS, topic names, parameters,
+runtime, diagnostics, message conversions, input gating, lifecycle); the tooling around them (launcher,
+demo episode, replay, probe, fault injection) is :mod:`cert_mppi_ros.rostools`; what they compute lives
+in the ROS-free library (``plants``, ``koopman``, ``certify``, ``control``, ``mppi``, ``neural``).
 Topics, messages and conventions are documented in ``docs/ros.md``.
 """

@@ -1,9 +1,10 @@
 """``certificate_monitor`` node: re-verify every model's certificate and watch the online residual.
 
 At start-up and every ``reverify_period`` seconds each model's certificate is re-verified in numpy
-(:mod:`cert_mppi_ros.nodes.certificates`). Online, the estimator's one-step prediction residual
-(``/estimator/residual``, x = ``||nu||`` in the filter's scaled units) is compared with what the Koopman
-estimator certificate allows (:mod:`cert_mppi_ros.nodes.koopman_adapter`): the RMS of the last ``window``
+(:mod:`cert_mppi_ros.certify.checks`). Online, the estimator's one-step prediction residual
+(relative name ``residual``, in this project's system ``/estimator/residual``; x = ``||nu||`` in the
+filter's scaled units) is compared with what the Koopman
+estimator certificate allows (:mod:`cert_mppi_ros.certify.koopman_check`): the RMS of the last ``window``
 residuals must stay below ``ResidualBound.bound(window)``; ``violations`` consecutive steps above it are a
 violation. Steps where the estimator re-initialized (z = 1) restart the window; measurements its
 innovation gate rejected (z = 2) are kept out of it and counted instead.
@@ -19,14 +20,15 @@ Faults in the estimator's data (each ERROR is latched like a residual violation 
   stamps: WARN "no residual checked" (never OK "certificates hold" while checking nothing).
 
 Published: ``/diagnostics`` (one status per model with gamma, margins and model hash, plus the overall
-status) and the overall status on the latched ``/certificate/status`` (diagnostic_msgs/DiagnosticStatus;
+status) and the overall status on the latched ``certificate/status`` (relative: ``/certificate/status``
+in the root namespace) (diagnostic_msgs/DiagnosticStatus;
 ``cert-mppi echo /certificate/status`` prints it). Levels: ERROR if a gating certificate fails or the data
 leave its bound (the controller then falls back to its safe mode); WARN if an informational certificate
 fails, or the estimator residual is missing (none ``residual_timeout`` wall seconds after start-up, or
 none for ``residual_timeout`` seconds of /clock time while the clock runs: a finished or paused episode
 is not a missing residual); OK otherwise.
 
-A managed (lifecycle) node (:mod:`cert_mppi_ros.nodes.managed`): ``configure`` loads every model and
+A managed (lifecycle) node (:mod:`cert_mppi_ros.ros.managed`): ``configure`` loads every model and
 certificate and verifies them once; it fails (back to ``unconfigured``, a later configure retries) when
 there is no gating model or a gating model or certificate cannot be loaded (missing, corrupt, edited, of
 another model). A monitor that cannot check must not be silent: after a failed configure it still
@@ -51,15 +53,15 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.publisher import Publisher
 
-from ..core.errors import CertMppiError
-from . import qos, topics
-from .certificates import CheckResult, FailedLoad, load_checks
-from .conversions import array_from_vector, make_status, stamp_to_ns
-from .diagnostics import TASKS, hardware_id, status_name
-from .lifecycle import AUTOSTART
-from .managed import ManagedNode
-from .params import ParamSpec, declare
-from .runtime import wall_timer
+from cert_mppi_ros.certify.checks import CheckResult, FailedLoad, load_checks
+from cert_mppi_ros.core.errors import CertMppiError
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.conversions import array_from_vector, make_status, stamp_to_ns
+from cert_mppi_ros.ros.diagnostics import TASKS, hardware_id, status_name
+from cert_mppi_ros.ros.lifecycle import AUTOSTART
+from cert_mppi_ros.ros.managed import ManagedNode
+from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.runtime import wall_timer
 
 DESCRIPTION = """Load every model's certificate, re-verify it at start-up and on a timer (numpy check of P), watch the
 estimator's one-step prediction residual against the ISS bound, and publish diagnostic_msgs/DiagnosticArray
@@ -140,10 +142,13 @@ class CertificateMonitorNode(ManagedNode):
         self.last_status: tuple[str, str] | None = None
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
         self.pub_status = self.create_lifecycle_publisher(
-            DiagnosticStatus, topics.CERTIFICATE_STATUS, qos.LATCHED
+            DiagnosticStatus, topics.MONITOR.STATUS, qos.LATCHED
         )
         # subscribed in every state, as an unmanaged monitor was; residuals count only while active
-        self.create_subscription(Vector3Stamped, topics.RESIDUAL, self.on_residual, qos.STREAM)
+        residual = self.create_subscription(
+            Vector3Stamped, topics.MONITOR.RESIDUAL, self.on_residual, qos.STREAM
+        )
+        self.residual_topic = residual.topic_name  # resolved (remaps, namespace), for messages
         self._reverify_timer = None  # made by activate()
         wall_timer(self, v["status_period"], self.publish)  # in every state: /diagnostics says which
 
@@ -168,7 +173,7 @@ class CertificateMonitorNode(ManagedNode):
         self.last_residual_stamp: int | None = None
         self.started = wallclock.monotonic()
 
-    # -- lifecycle (cert_mppi_ros.nodes.managed) ----------------------------------------------------
+    # -- lifecycle (cert_mppi_ros.ros.managed) ----------------------------------------------------
     def configure(self) -> None:
         """Load every model's checks and verify them once; raise when a gating one cannot be loaded."""
         v = self.values
@@ -221,7 +226,9 @@ class CertificateMonitorNode(ManagedNode):
                 raise CertMppiError(f"z={flag!r} is not a step kind (0 update, 1 reset, 2 rejected)")
         except CertMppiError as exc:
             self.drops += 1
-            self.get_logger().warning(f"dropped input: {topics.RESIDUAL}: {exc}", throttle_duration_sec=1.0)
+            self.get_logger().warning(
+                f"dropped input: {self.residual_topic}: {exc}", throttle_duration_sec=1.0
+            )
             return
         stamp = stamp_to_ns(msg.header.stamp)
         self.last_residual_stamp = stamp
@@ -404,7 +411,7 @@ class CertificateMonitorNode(ManagedNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .runtime import run_node
+    from cert_mppi_ros.ros.runtime import run_node
 
     return run_node(CertificateMonitorNode, "certificate_monitor", DESCRIPTION, SPECS, argv)
 

@@ -4,13 +4,13 @@ Inputs: ``/estimator/odom`` (nav_msgs/Odometry), ``/plant/extrinsic`` (xi, Vecto
 ``/reference/path`` (nav_msgs/Path, latched; bicycle), ``/certificate/status`` (DiagnosticStatus, latched),
 and optionally ``/plant/odom_measured`` (the vehicle's raw odometry: its speed keeps the stop's
 dead-reckoned speed honest while the estimates are stale).
-An estimate and the xi of the same stamp form one step (:class:`~cert_mppi_ros.nodes.gate.StampSync`);
+An estimate and the xi of the same stamp form one step (:class:`~cert_mppi_ros.ros.gate.StampSync`);
 at steps on the controller grid (20 Hz on the 50 Hz plant grid) the controller publishes the command
 stamped like the estimate on ``/controller/command`` (Vector3Stamped: bicycle x = steering angle delta
 [rad], y = longitudinal acceleration a [m/s^2]; Duffing x = u), the optimal predicted trajectory on
 ``/controller/optimal_path`` (nav_msgs/Path) and sampled rollouts on ``/controller/rollouts``
 (visualization_msgs/MarkerArray). Modes (nominal / safe / stop) are those of
-:mod:`cert_mppi_ros.nodes.supervisor`; the mode and the compute time per control step are on
+:mod:`cert_mppi_ros.control.supervisor`; the mode and the compute time per control step are on
 ``/diagnostics``.
 
 Watchdogs (wall clock, every ``watchdog_period``): no complete input set (estimate and xi of one stamp)
@@ -34,14 +34,15 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from visualization_msgs.msg import MarkerArray
 
-from ..control.baseline import DuffingPD, PurePursuit
-from ..control.stop import BrakeToHold, SpeedTracker, roll
-from ..core.errors import CertMppiError, ConfigError, NonFiniteError
-from ..core.paths import ReferencePath
-from ..core.scenario import Schedule, TrackingScenario
-from ..plants import NOMINAL_EXTRINSIC, make_plant
-from . import qos, topics
-from .conversions import (
+from cert_mppi_ros.control.baseline import DuffingPD, PurePursuit
+from cert_mppi_ros.control.stop import BrakeToHold, SpeedTracker, roll
+from cert_mppi_ros.control.supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
+from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
+from cert_mppi_ros.core.paths import ReferencePath
+from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
+from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.conversions import (
     MAX_SPEED,
     array_from_vector,
     path_from_states,
@@ -55,13 +56,12 @@ from .conversions import (
     unwrap_to,
     vector_from_array,
 )
-from .diagnostics import TASKS, DiagnosticsReporter
-from .gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
-from .lifecycle import AUTOSTART
-from .managed import ManagedNode
-from .params import ParamSpec, declare
-from .runtime import code_hash, wall_timer
-from .supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
+from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
+from cert_mppi_ros.ros.gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
+from cert_mppi_ros.ros.lifecycle import AUTOSTART
+from cert_mppi_ros.ros.managed import ManagedNode
+from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.runtime import code_hash, wall_timer
 
 MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
 
@@ -80,8 +80,8 @@ CODE = (
     "cert_mppi_ros.mppi",
     "cert_mppi_ros.control.baseline",
     "cert_mppi_ros.nodes.controller",
-    "cert_mppi_ros.nodes.supervisor",
-    "cert_mppi_ros.nodes.mppi_adapter",
+    "cert_mppi_ros.control.supervisor",
+    "cert_mppi_ros.control.mppi_nominal",
     "cert_mppi_ros.neural.residual",
     "cert_mppi_ros.neural.features",
 )
@@ -198,7 +198,7 @@ def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> ob
         if values["benchmark"] == "bicycle":
             return PurePursuit(plant, scenario)
         return DuffingPD(plant, scenario)
-    from .mppi_adapter import build_mppi
+    from cert_mppi_ros.control.mppi_nominal import build_mppi
 
     return build_mppi(values, plant, scenario)
 
@@ -283,7 +283,7 @@ class ControllerNode(ManagedNode):
         self.active_entities: list = []  # subscriptions and timers of the active state
         wall_timer(self, v["diagnostics_period"], self.refresh)  # in every state: /diagnostics says which
 
-    # -- lifecycle (cert_mppi_ros.nodes.managed) ------------------------------------------------
+    # -- lifecycle (cert_mppi_ros.ros.managed) ------------------------------------------------
     def configure(self) -> None:
         """Build (and, with ``compile``, compile: seconds) the nominal controller, before any subscription
         exists: a lockstep plant waits for them, so it never starts while the controller is not ready.
@@ -779,7 +779,7 @@ class _Unready:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .runtime import run_node
+    from cert_mppi_ros.ros.runtime import run_node
 
     return run_node(ControllerNode, "controller", DESCRIPTION, SPECS, argv)
 

@@ -1,6 +1,6 @@
 """``estimator`` node: the certified Koopman predictor as a Kalman filter in lifted coordinates.
 
-Inputs, synchronized by stamp (:class:`~cert_mppi_ros.nodes.gate.StampSync`): ``/plant/odom_measured``
+Inputs, synchronized by stamp (:class:`~cert_mppi_ros.ros.gate.StampSync`): ``/plant/odom_measured``
 (the noisy state y_k, nav_msgs/Odometry), ``/plant/control_applied`` (u over [t_k-1, t_k)) and
 ``/plant/extrinsic`` (xi over [t_k, t_k+1)). Step k predicts with u and the disturbance
 ``w = model.disturbance(t_k-1, xi_k-1)`` of the previous step, then updates with y_k
@@ -15,7 +15,7 @@ NIS exceeds ``nis_gate`` (predict-only step, ``gated_measurements``, WARN naming
 1 s); after ``reinit_after`` consecutive rejections the filter re-initializes at the measurement.
 
 Outputs, stamped t_k: ``/estimator/odom`` (nav_msgs/Odometry, the estimate with its n x n covariance,
-layout in :mod:`cert_mppi_ros.nodes.conversions`) and ``/estimator/residual`` (Vector3Stamped: x = the
+layout in :mod:`cert_mppi_ros.ros.conversions`) and ``/estimator/residual`` (Vector3Stamped: x = the
 one-step prediction residual ``||nu / scale||`` in the filter's scaled units, the quantity the ISS
 residual bound is about; y = ``||nu||`` in state units; z = 1 if the filter was re-initialized at this
 step, 2 if the innovation gate rejected the measurement (then x and y are those of the rejected
@@ -23,7 +23,7 @@ innovation), else 0) and ``/estimator/innovation`` (Vector3Stamped: x = the NIS 
 innovation, y = the gate (0: none), z = consecutive rejected measurements). A missing or corrupt model file leaves the node up with ERROR on ``/diagnostics`` and no
 estimate (so the controller's inputs go stale and it stops).
 
-A managed (lifecycle) node (:mod:`cert_mppi_ros.nodes.managed`): ``configure`` loads the model and builds
+A managed (lifecycle) node (:mod:`cert_mppi_ros.ros.managed`): ``configure`` loads the model and builds
 the filter (a missing or corrupt model, or timing parameters the model cannot run at, fail it: ERROR
 "no model: ..." on ``/diagnostics``, back to ``unconfigured``, a later configure retries); ``activate``
 enables the outputs with a fresh input state (the next measurement initializes the filter);
@@ -44,10 +44,10 @@ import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
 
-from ..core.errors import CertMppiError
-from ..plants import NOMINAL_EXTRINSIC
-from . import qos, topics
-from .conversions import (
+from cert_mppi_ros.core.errors import CertMppiError
+from cert_mppi_ros.plants import NOMINAL_EXTRINSIC
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.conversions import (
     array_from_vector,
     covariance_from_odometry,
     odometry_from_state,
@@ -56,14 +56,14 @@ from .conversions import (
     state_from_odometry,
     vector_from_array,
 )
-from .diagnostics import TASKS, DiagnosticsReporter
-from .gate import InputGate, StampSync, reason_kind
-from .lifecycle import AUTOSTART
-from .managed import ManagedNode
-from .params import ParamSpec, declare
-from .runtime import code_hash
+from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
+from cert_mppi_ros.ros.gate import InputGate, StampSync, reason_kind
+from cert_mppi_ros.ros.lifecycle import AUTOSTART
+from cert_mppi_ros.ros.managed import ManagedNode
+from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.runtime import code_hash
 
-CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.nodes.conversions")
+CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.ros.conversions")
 
 NIS_WINDOW = 250  # steps of the reported NIS median (5 s at 50 Hz)
 WARN_HOLD_NS = 1_000_000_000  # a gap or gate WARN is held this long (stamp time) after its last event
@@ -156,7 +156,7 @@ def certified_measurement(model_path: Path) -> str:
     'lifted' when there is none. The monitor verifies the certificate itself; this only reads the field."""
     import json
 
-    from ..certify.certificate import certificate_path
+    from cert_mppi_ros.certify.certificate import certificate_path
 
     file = certificate_path(model_path, "estimator")
     try:
@@ -223,15 +223,15 @@ class EstimatorNode(ManagedNode):
         self.names = {key: sub.topic_name for key, sub in subs.items()}  # resolved, for messages
         # the first status comes with the first lifecycle state (lifecycle_changed)
 
-    # -- lifecycle (cert_mppi_ros.nodes.managed) ----------------------------------------------------
+    # -- lifecycle (cert_mppi_ros.ros.managed) ----------------------------------------------------
     def configure(self) -> None:
         """Load the model and build the filter; raise (after reporting ERROR) when that is impossible."""
         path = self.model_path
         self.model, self.filter, self.online, self.model_error = None, None, None, ""
         self.measurement_cov = None
         try:
-            from ..core.files import sha256_file
-            from ..koopman.model import KoopmanModel
+            from cert_mppi_ros.core.files import sha256_file
+            from cert_mppi_ros.koopman.model import KoopmanModel
 
             self.model = KoopmanModel.load(path)
             self.model_hash = sha256_file(path)
@@ -281,7 +281,7 @@ class EstimatorNode(ManagedNode):
         return StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
 
     def _make_filter(self, measurement_cov: np.ndarray | None) -> object:
-        from ..koopman.estimator import LiftedKalmanFilter
+        from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
 
         return LiftedKalmanFilter(
             self.model,
@@ -292,7 +292,7 @@ class EstimatorNode(ManagedNode):
         )
 
     def _make_online(self, kf: object) -> object:
-        from ..koopman.online import OnlineEstimator
+        from cert_mppi_ros.koopman.online import OnlineEstimator
 
         v = self.values
         return OnlineEstimator(
@@ -515,7 +515,7 @@ class EstimatorNode(ManagedNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .runtime import run_node
+    from cert_mppi_ros.ros.runtime import run_node
 
     return run_node(EstimatorNode, "estimator", DESCRIPTION, SPECS, argv)
 

@@ -7,7 +7,7 @@ that was applied over ``[t_k-1, t_k)``, zeros at k = 0). The reference path is l
 ``/reference/path`` (bicycle). Commands arrive on ``/controller/command``.
 
 Modes: ``lockstep`` (deterministic: at each controller call step, see
-:func:`~cert_mppi_ros.nodes.gate.call_steps`, the plant waits for the command stamped ``t_k``; between
+:func:`~cert_mppi_ros.ros.gate.call_steps`, the plant waits for the command stamped ``t_k``; between
 calls it holds the last command, as :func:`cert_mppi_ros.core.simulate.run_closed_loop` does) and
 ``realtime`` (a wall-clock timer at the plant rate applies the newest command; a tick more than 1.5
 periods after the previous one counts as a deadline miss, and the real-time factor sim time / wall time
@@ -35,14 +35,19 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from ..control.stop import BrakeToHold
-from ..core.dynamics import rk4_step
-from ..core.errors import CertMppiError, ConfigError
-from ..core.paths import load_waypoints_csv
-from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
-from ..plants import make_plant
-from . import qos, topics
-from .conversions import (
+from cert_mppi_ros.control.stop import BrakeToHold
+from cert_mppi_ros.core.dynamics import rk4_step
+from cert_mppi_ros.core.errors import CertMppiError, ConfigError
+from cert_mppi_ros.core.paths import load_waypoints_csv
+from cert_mppi_ros.core.scenario import (
+    Schedule,
+    TrackingScenario,
+    double_lane_change_scenario,
+    duffing_scenario,
+)
+from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.conversions import (
     array_from_vector,
     ns_to_stamp,
     odometry_from_state,
@@ -51,10 +56,10 @@ from .conversions import (
     stamp_to_ns,
     vector_from_array,
 )
-from .diagnostics import TASKS, DiagnosticsReporter
-from .gate import call_steps
-from .params import ParamSpec, declare
-from .runtime import wall_timer
+from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
+from cert_mppi_ros.ros.gate import call_steps
+from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.runtime import wall_timer
 
 DESCRIPTION = """Simulate a benchmark plant (kinematic bicycle or Duffing) at the plant rate and publish its true
 and noisy state as nav_msgs/Odometry, the extrinsic input xi and the applied control as
@@ -65,7 +70,7 @@ realtime: wall-clock timer)."""
 
 def default_noise(benchmark: str) -> list[float]:
     """The measurement noise std the shipped Koopman estimator assumes (its R), so filter and sensor agree."""
-    from ..koopman.training import DEFAULT_MEASUREMENT_STD
+    from cert_mppi_ros.koopman.training import DEFAULT_MEASUREMENT_STD
 
     return list(DEFAULT_MEASUREMENT_STD[benchmark])
 
@@ -525,7 +530,7 @@ def _parse_wait(item: str) -> tuple[str, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .runtime import run_node
+    from cert_mppi_ros.ros.runtime import run_node
 
     return run_node(PlantNode, "plant", DESCRIPTION, SPECS, argv)
 

@@ -2,7 +2,7 @@
 
 Messages are written as the serialized bytes that arrived (no deserialization), with the wall-clock
 receive time as log time and the publisher's source timestamp as publish time. Topic types come from the
-graph (or :data:`cert_mppi_ros.nodes.topics.TYPES` for ours, subscribed before their publishers start); a
+graph (or :data:`cert_mppi_ros.ros.topics.TYPES` for ours, subscribed before their publishers start); a
 topic that appears later is picked up when it does. Any message type whose definition can be found is
 recorded: rosbags' Jazzy store, else the installed ``.msg`` files (:func:`~cert_mppi_ros.data.bag.find_message_definition`);
 a type without one is reported on ``/diagnostics`` (WARN, naming it) and skipped.
@@ -42,8 +42,8 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from ..core.errors import ConfigError
-from ..data.bag import (
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.data.bag import (
     PARAMS_KEY,
     BagError,
     BagInfo,
@@ -54,10 +54,10 @@ from ..data.bag import (
     qos_profile,
     repair_bag,
 )
-from . import qos, topics
-from .diagnostics import TASKS, DiagnosticsReporter
-from .params import ParamSpec, declare
-from .runtime import wall_timer
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
+from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.runtime import wall_timer
 
 ROSOUT = "/rosout"
 # what the recorder records by default: the demo's topics (topics.RECORDED), the clock and every node's log
@@ -403,7 +403,7 @@ def _offline(argv: list[str]) -> int | None:
             if i + 1 >= len(argv):
                 print(f"recorder: error: {flag} needs a bag directory", file=sys.stderr)
                 return 2
-            from ..core.errors import CertMppiError
+            from cert_mppi_ros.core.errors import CertMppiError
 
             try:
                 info = repair_bag(argv[i + 1]) if flag == "--repair" else bag_info(argv[i + 1])
@@ -429,7 +429,7 @@ def _offline(argv: list[str]) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .runtime import run_node, wants_help
+    from cert_mppi_ros.ros.runtime import run_node, wants_help
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not wants_help(argv):

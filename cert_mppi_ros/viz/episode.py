@@ -13,7 +13,7 @@ import numpy as np
 
 
 def plot_episode(arrays: dict[str, Any], file: str | Path) -> Path:
-    """``arrays`` from :func:`cert_mppi_ros.nodes.episode.summarize_bag`; writes and returns the PNG."""
+    """``arrays`` from :func:`cert_mppi_ros.rostools.episode.summarize_bag`; writes and returns the PNG."""
     file = Path(file)
     times, states = arrays["times"], arrays["states"]
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))

@@ -20,9 +20,9 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 
-from . import qos, topics
-from .conversions import make_status
-from .runtime import wall_timer
+from cert_mppi_ros.ros import qos, topics
+from cert_mppi_ros.ros.conversions import make_status
+from cert_mppi_ros.ros.runtime import wall_timer
 
 TASKS = {
     "plant": "simulation",

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import ArtifactError, CertMppiError, ConfigError
+from cert_mppi_ros.core.errors import ArtifactError, CertMppiError, ConfigError
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ class CsodeCheck(CertificateCheck):
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
-        from ..neural.models import load_model
+        from cert_mppi_ros.neural.models import load_model
 
         model = load_model(path, "csode")
         self.model_hash = model.metadata["weights"]["sha256"]
@@ -119,7 +119,7 @@ class CsodeCheck(CertificateCheck):
             self.gamma = float(cert["gamma_nn"])
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
-        from ..neural.lmi import omega_matrix
+        from cert_mppi_ros.neural.lmi import omega_matrix
 
         if not self.feasible:
             return False, f"certificate infeasible as trained: {self.message}", {}
@@ -145,7 +145,7 @@ class IcodeCheck(CertificateCheck):
         super().__init__(path)
         import torch
 
-        from ..neural.models import load_model
+        from cert_mppi_ros.neural.models import load_model
 
         model = load_model(path, "icode")
         self.model_hash = model.metadata["weights"]["sha256"]
@@ -163,7 +163,7 @@ class IcodeCheck(CertificateCheck):
             self.gamma = None if cond is None else float(np.sqrt(cond))
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
-        from ..neural.lmi import contraction_residuals
+        from cert_mppi_ros.neural.lmi import contraction_residuals
 
         if not self.feasible:
             return False, f"not certified contracting as trained: {self.message}", {}
@@ -187,7 +187,7 @@ class HashOnly(CertificateCheck):
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
-        from ..neural.io import read_artifact
+        from cert_mppi_ros.neural.io import read_artifact
 
         _, meta = read_artifact(path)
         self.model_hash = meta["weights"]["sha256"]
@@ -220,11 +220,11 @@ def load_checks(path: str | Path) -> list[CertificateCheck]:
     kind = "unknown"
     try:
         if path.suffix == ".npz":
-            from .koopman_adapter import koopman_checks
+            from cert_mppi_ros.certify.koopman_check import koopman_checks
 
             return koopman_checks(path)
         if path.suffix in (".json", ".safetensors"):
-            from ..neural.io import read_metadata
+            from cert_mppi_ros.neural.io import read_metadata
 
             kind = str(read_metadata(path).get("model"))
             if kind == "csode":

@@ -5,7 +5,7 @@ RMSE, estimator error, compute time per control step, the monitor's final status
 prints. The node parameters of the run are stored in the bag (``custom_data``), so a bag is
 self-describing and ``cert-mppi replay`` can restart the estimator and controller exactly as they ran.
 
-Faults (``DemoConfig.faults``, ``cert-mppi demo --fault``, see :mod:`cert_mppi_ros.nodes.faults`) are
+Faults (``DemoConfig.faults``, ``cert-mppi demo --fault``, see :mod:`cert_mppi_ros.rostools.faults`) are
 injected at a simulated time: a signal to a node process (KILL, TERM, STOP = stall) or a plant output
 muted; after the run each fault is checked against its documented safe state and reaction time, from
 the bag. The verdict (:func:`verdict`): ``ok`` (exit 0), ``degraded`` (exit 3: the run finished but
@@ -27,14 +27,14 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..core.errors import ConfigError
-from ..core.files import config_dirs
-from ..data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
-from . import topics
-from .diagnostics import is_node_status
-from .faults import Fault, check_faults, plant_mutes
-from .launch import NODE_MODULES, Launch, domain_id_for, load_params
-from .lifecycle import LifecycleError, bring_up
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.core.files import config_dirs
+from cert_mppi_ros.data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.ros.lifecycle import LifecycleError, bring_up
+from cert_mppi_ros.rostools.faults import Fault, check_faults, plant_mutes
+from cert_mppi_ros.rostools.launch import NODE_MODULES, Launch, domain_id_for, load_params
 
 START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "plant")
 # managed nodes: started with autostart false and brought up (configure all, then activate all) by the
@@ -208,7 +208,7 @@ def reserved_domain(given: int | None) -> Iterator[int]:
 
 
 def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int) -> dict[str, Any]:
-    from .probe import Probe
+    from cert_mppi_ros.rostools.probe import Probe
 
     logs = bag.parent / f"{bag.name}.logs"
     finished = False
@@ -291,7 +291,7 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
     summary["ok"] = summary["verdict"] != "failed"
     summary["logs"] = str(logs)
     if config.plot and summary.get("arrays"):
-        from ..viz.episode import plot_episode
+        from cert_mppi_ros.viz.episode import plot_episode
 
         summary["plot"] = str(plot_episode(summary["arrays"], bag.parent / f"{bag.name}.png"))
     summary["text"] = format_summary(summary)
@@ -426,7 +426,7 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
     arrays: dict[str, Any] = {"benchmark": benchmark, "times": times, "states": states}
     if benchmark == "bicycle":
         states[:, 2] = np.unwrap(states[:, 2])
-        from ..core.paths import ReferencePath
+        from cert_mppi_ros.core.paths import ReferencePath
 
         paths = _messages(bag, topics.REFERENCE_PATH)
         if paths:

@@ -40,8 +40,8 @@ below, which the base class calls with every exception caught (a failed transiti
     passage through "inactive" during autostart (so the first status is the outcome: active, or the
     error of a failed configure).
 
-``autostart`` (parameter, :data:`~cert_mppi_ros.nodes.lifecycle.AUTOSTART`, default true): the runtime
-(:func:`~cert_mppi_ros.nodes.runtime.run_node`) calls :meth:`ManagedNode.start_lifecycle` right after
+``autostart`` (parameter, :data:`~cert_mppi_ros.ros.lifecycle.AUTOSTART`, default true): the runtime
+(:func:`~cert_mppi_ros.ros.runtime.run_node`) calls :meth:`ManagedNode.start_lifecycle` right after
 construction, which configures and then activates the node, so a bare ``ros2 run`` works as an unmanaged
 node did (no callback runs before: the executor spins only afterwards, so inputs that arrive during a
 long configure wait in their queues); with ``autostart:=false`` the node waits in ``unconfigured`` for a lifecycle manager (the

@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import ConfigError
-from ..data.bag import BagError, bag_info, deserialize, read_bag
-from . import topics
-from .conversions import (
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.data.bag import BagError, bag_info, deserialize, read_bag
+from cert_mppi_ros.ros import topics
+from cert_mppi_ros.ros.conversions import (
     array_from_vector,
     covariance_from_odometry,
     ns_to_stamp,
@@ -40,9 +40,9 @@ from .conversions import (
     state_from_odometry,
     status_values,
 )
-from .diagnostics import is_node_status
-from .gate import is_call_stamp
-from .launch import Launch, domain_id_for
+from cert_mppi_ros.ros.diagnostics import is_node_status
+from cert_mppi_ros.ros.gate import is_call_stamp
+from cert_mppi_ros.rostools.launch import Launch, domain_id_for
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ class _Step:
 
 
 def _load(bag: Path) -> tuple[dict, list[_Step], dict, list[bytes], bytes | None]:
-    from .episode import recorded_parameters
+    from cert_mppi_ros.rostools.episode import recorded_parameters
 
     params = recorded_parameters(bag)
     if not params.get("estimator") or not params.get("controller"):
@@ -246,7 +246,7 @@ def replay_bag(
     max_steps: int | None = None,
 ) -> ReplayReport:
     """Replay ``bag`` through fresh estimator and controller processes; see the module docstring."""
-    from .probe import Probe
+    from cert_mppi_ros.rostools.probe import Probe
 
     start = wallclock.monotonic()
     bag = Path(bag)

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import ConfigError
-from . import topics
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.ros import topics
 
 SIGNALS = {"KILL": signal.SIGKILL, "TERM": signal.SIGTERM, "INT": signal.SIGINT, "STOP": signal.SIGSTOP}
 STALE_INPUTS = (topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC)
@@ -81,7 +81,7 @@ class Fault:
         bag records when it happened. Returns the injection record."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from .conversions import make_status
+        from cert_mppi_ros.ros.conversions import make_status
 
         wall = wallclock.monotonic()
         launch.nodes[self.node].signal(SIGNALS[self.signal])
@@ -110,7 +110,7 @@ def plant_mutes(faults: tuple[Fault, ...] | list[Fault]) -> list[str]:
 # -- checking the safe state from the bag -------------------------------------------------------------
 def _speeds(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     """(simulated times [s], true speeds [m/s]) of the recorded plant states (bicycle)."""
-    from ..data.bag import deserialize, read_bag
+    from cert_mppi_ros.data.bag import deserialize, read_bag
 
     times, speeds = [], []
     for m in read_bag(bag, [topics.ODOM_TRUE]):
@@ -121,8 +121,8 @@ def _speeds(bag: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _statuses(bag: Path, node: str) -> list[tuple[int, Any]]:
-    from ..data.bag import deserialize, read_bag
-    from .diagnostics import is_node_status
+    from cert_mppi_ros.data.bag import deserialize, read_bag
+    from cert_mppi_ros.ros.diagnostics import is_node_status
 
     out = []
     for m in read_bag(bag, [topics.DIAGNOSTICS]):
@@ -133,7 +133,7 @@ def _statuses(bag: Path, node: str) -> list[tuple[int, Any]]:
 
 
 def _last_log_time(bag: Path, topic: str, before_ns: int | None = None) -> int | None:
-    from ..data.bag import read_bag
+    from cert_mppi_ros.data.bag import read_bag
 
     times = [m.log_time for m in read_bag(bag, [topic]) if before_ns is None or m.log_time <= before_ns]
     return max(times) if times else None
@@ -181,7 +181,7 @@ def _result(fault: Fault, ok: bool, reaction: float | None, limit: float | None,
 def _check(
     bag: Path, fault: Fault, record: dict | None, controller: dict[str, Any], plant: dict[str, Any]
 ) -> dict[str, Any]:
-    from ..data.bag import bag_info
+    from cert_mppi_ros.data.bag import bag_info
 
     fault_ns = record["wall_ns"] if record else None
     sim_time = float(record["clock"]) if record else fault.time
@@ -293,7 +293,7 @@ def _check(
 
 
 def _messages(bag: Path, topic: str) -> list:
-    from ..data.bag import deserialize, read_bag
+    from cert_mppi_ros.data.bag import deserialize, read_bag
 
     return [deserialize(m.data, m.msgtype) for m in read_bag(bag, [topic])]
 
@@ -303,7 +303,7 @@ def _stamp_seconds(msg: Any) -> float:
 
 
 def params_flush(bag: Path) -> float:
-    from .episode import recorded_parameters
+    from cert_mppi_ros.rostools.episode import recorded_parameters
 
     return float(recorded_parameters(bag).get("recorder", {}).get("flush_period", 0.5))
 

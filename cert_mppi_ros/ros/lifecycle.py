@@ -6,9 +6,9 @@ state, so ``shutdown`` works from any primary state) and returns whether the nod
 ``get_state`` reads ``/<node>/get_state``; :func:`bring_up` is what a lifecycle manager does at start-up
 (configure every node in order, then activate every node in order, stopping at the first failure),
 :func:`deactivate_all` its pause (deactivate in reverse order).
-``probe`` is a :class:`~cert_mppi_ros.nodes.probe.Probe` (anything with ``.node`` and ``.spin_until``):
+``probe`` is a :class:`~cert_mppi_ros.rostools.probe.Probe` (anything with ``.node`` and ``.spin_until``):
 it is spun while waiting, so its subscriptions keep collecting. rclpy and lifecycle_msgs are imported
-when a function runs, not with this module; the node side is :mod:`cert_mppi_ros.nodes.managed`.
+when a function runs, not with this module; the node side is :mod:`cert_mppi_ros.ros.managed`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from ..core.errors import CertMppiError
-from .params import ParamSpec
+from cert_mppi_ros.core.errors import CertMppiError
+from cert_mppi_ros.ros.params import ParamSpec
 
 AUTOSTART = ParamSpec(
     "autostart",

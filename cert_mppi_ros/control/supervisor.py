@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..control.stop import BrakeToHold, SpeedTracker
-from ..core.simulate import Controller
+from cert_mppi_ros.control.stop import BrakeToHold, SpeedTracker
+from cert_mppi_ros.core.simulate import Controller
 
 NOMINAL, SAFE, STOP = "nominal", "safe", "stop"
 

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from ..core.errors import ConfigError
+from cert_mppi_ros.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

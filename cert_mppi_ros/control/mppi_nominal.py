@@ -18,23 +18,23 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import ConfigError
-from ..core.scenario import TrackingScenario
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.core.scenario import TrackingScenario
 
 PREDICTORS = ("residual", "nominal", "koopman", "node", "csode", "icode")
 
 
 def load_predictor_model(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
     """(dynamics model, integrator, model sha256) for a predictor name."""
-    from ..plants import make_plant
+    from cert_mppi_ros.plants import make_plant
 
     if predictor not in PREDICTORS:
         raise ConfigError(f"predictor={predictor!r} is unknown; expected one of {PREDICTORS}")
     if predictor == "nominal":
         return make_plant(benchmark), "euler", ""
     if predictor == "koopman":
-        from ..core.files import sha256_file
-        from ..koopman.model import KoopmanModel
+        from cert_mppi_ros.core.files import sha256_file
+        from cert_mppi_ros.koopman.model import KoopmanModel
 
         path = (
             Path(model_path)
@@ -44,12 +44,12 @@ def load_predictor_model(predictor: str, benchmark: str, model_path: str) -> tup
         model = KoopmanModel.load(path)
         return model, "discrete", sha256_file(path)
     if predictor == "residual":
-        from ..neural.residual import load_residual
+        from cert_mppi_ros.neural.residual import load_residual
 
         model = load_residual(model_path or None, benchmark=benchmark)
         return model, "euler", str(model.metadata.get("weights", {}).get("sha256", ""))
-    from ..neural.io import default_model_path
-    from ..neural.models import load_model
+    from cert_mppi_ros.neural.io import default_model_path
+    from cert_mppi_ros.neural.models import load_model
 
     model = load_model(model_path or default_model_path(predictor, benchmark), predictor)
     integrator = "euler" if callable(getattr(model, "derivative", None)) else "discrete"
@@ -85,7 +85,7 @@ class NodeMppi:
     """
 
     def __init__(self, values: dict, plant: Any, scenario: TrackingScenario) -> None:
-        from ..mppi import MppiController, default_config, default_cost, scenario_reference
+        from cert_mppi_ros.mppi import MppiController, default_config, default_cost, scenario_reference
 
         benchmark = values["benchmark"]
         model, integrator, self.model_hash = load_predictor_model(
@@ -117,7 +117,7 @@ class NodeMppi:
 
     def set_scenario(self, scenario: TrackingScenario) -> None:
         """Track ``scenario`` from now on, keeping the built (and possibly compiled) rollouts."""
-        from ..mppi import scenario_reference
+        from cert_mppi_ros.mppi import scenario_reference
 
         self.mppi.reference = scenario_reference(scenario)
         self.mppi.reset()

@@ -3,7 +3,7 @@
 The estimator and the controller use relative names (:data:`CONTROLLER`, :data:`ESTIMATOR`), so that
 ``-r __ns:=/car1`` moves them and ``-r odom:=/my/odom`` wires them to any vehicle. This project's own
 system (the demo, replay, the tests) wires them to the absolute names below with :data:`WIRING`, which
-:class:`~cert_mppi_ros.nodes.launch.Launch` applies as remappings.
+:class:`~cert_mppi_ros.rostools.launch.Launch` applies as remappings.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def message_class(msgtype: str) -> type:
         raise ValueError(f"message type {msgtype!r} is not installed") from None
 
 
-# -- the contract: relative names of the estimator's and the controller's inputs and outputs ----------
+# -- the contract: relative names of the estimator's, controller's and monitor's inputs and outputs ----------
 class CONTROLLER:
     ODOM = "odom"  # nav_msgs/Odometry: the state estimate (or any odometry)
     PLAN = "plan"  # nav_msgs/Path, transient-local or volatile
@@ -100,6 +100,11 @@ class ESTIMATOR:
     FILTERED = "odometry/filtered"  # nav_msgs/Odometry: the estimate
     RESIDUAL = "residual"
     INNOVATION = "innovation"
+
+
+class MONITOR:
+    RESIDUAL = "residual"  # Vector3Stamped: the estimator's [residual norm, innovation norm, flag]
+    STATUS = "certificate/status"  # diagnostic_msgs/DiagnosticStatus, transient-local: the verdict
 
 
 # node -> {relative name: absolute topic of this project's own system}
@@ -124,6 +129,7 @@ WIRING: dict[str, dict[str, str]] = {
         CONTROLLER.OPTIMAL_PATH: OPTIMAL_PATH,
         CONTROLLER.ROLLOUTS: ROLLOUTS,
     },
+    "certificate_monitor": {MONITOR.RESIDUAL: RESIDUAL, MONITOR.STATUS: CERTIFICATE_STATUS},
 }
 
 

@@ -15,7 +15,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from ..core.errors import ConfigError
+from cert_mppi_ros.core.errors import ConfigError
 
 
 @dataclass

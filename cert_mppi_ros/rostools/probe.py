@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from . import qos, topics
+from cert_mppi_ros.ros import qos, topics
 
 
 class Probe:
@@ -71,14 +71,14 @@ class Probe:
         return self.spin_until(lambda: pub.get_subscription_count() >= count, timeout)
 
     def change_state(self, node_name: str, transition: str, timeout: float = 30.0) -> bool:
-        """Ask a managed node for a lifecycle transition (:func:`cert_mppi_ros.nodes.lifecycle.change_state`)."""
-        from .lifecycle import change_state
+        """Ask a managed node for a lifecycle transition (:func:`cert_mppi_ros.ros.lifecycle.change_state`)."""
+        from cert_mppi_ros.ros.lifecycle import change_state
 
         return change_state(self, node_name, transition, timeout)
 
     def lifecycle_state(self, node_name: str, timeout: float = 10.0) -> str:
-        """A managed node's current lifecycle state (:func:`cert_mppi_ros.nodes.lifecycle.get_state`)."""
-        from .lifecycle import get_state
+        """A managed node's current lifecycle state (:func:`cert_mppi_ros.ros.lifecycle.get_state`)."""
+        from cert_mppi_ros.ros.lifecycle import get_state
 
         return get_state(self, node_name, timeout)
 
@@ -86,7 +86,7 @@ class Probe:
         """Collect ``(monotonic time, lifecycle_msgs/TransitionEvent)`` of ``/<node>/transition_event``."""
         from lifecycle_msgs.msg import TransitionEvent
 
-        from .lifecycle import service_name
+        from cert_mppi_ros.ros.lifecycle import service_name
 
         topic = service_name(node_name, "transition_event")
         box = self.received.setdefault(topic, [])

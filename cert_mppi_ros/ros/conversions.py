@@ -33,7 +33,7 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..core.errors import ConfigError, NonFiniteError, ShapeError
+from cert_mppi_ros.core.errors import ConfigError, NonFiniteError, ShapeError
 
 # benchmark -> (state entries mapped to pose rows, state entries mapped to twist rows)
 _POSE_ROWS = {"bicycle": {0: 0, 1: 1, 2: 5}, "duffing": {0: 0}}

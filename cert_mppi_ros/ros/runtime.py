@@ -13,7 +13,7 @@ here, counted, logged on ``/rosout`` and reported as ERROR on ``/diagnostics`` (
 stop command there); the node spins on. The same status warns about parameters the node does not declare
 (a typo such as ``sampels`` is ignored by ROS) and about params files with no section for this node.
 
-Managed (lifecycle) nodes (:class:`~cert_mppi_ros.nodes.managed.ManagedNode`): right after construction
+Managed (lifecycle) nodes (:class:`~cert_mppi_ros.ros.managed.ManagedNode`): right after construction
 the runtime calls ``start_lifecycle()`` (with the ``autostart`` parameter, default true: configure, then
 activate; ``autostart:=false``: the node waits in ``unconfigured`` for a lifecycle manager), and before
 ``close()`` the ``shutdown`` transition (``finish_lifecycle()``). The ``<node>: runtime`` status carries
@@ -31,8 +31,8 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ..core.errors import CertMppiError
-from .params import ParamSpec, help_text, params_file_warnings, unknown_parameters
+from cert_mppi_ros.core.errors import CertMppiError
+from cert_mppi_ros.ros.params import ParamSpec, help_text, params_file_warnings, unknown_parameters
 
 
 def wants_help(argv: Sequence[str]) -> bool:
@@ -77,7 +77,7 @@ def run_node(
     status = 0
     try:
         node = factory()
-        from .managed import ManagedNode
+        from cert_mppi_ros.ros.managed import ManagedNode
 
         managed = isinstance(node, ManagedNode)
         health = RuntimeHealth(node, specs, argv, announce=not managed)
@@ -155,7 +155,7 @@ class RuntimeHealth:
     ) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from . import qos, topics
+        from cert_mppi_ros.ros import qos, topics
 
         self.node = node
         self.errors = 0
@@ -200,7 +200,7 @@ class RuntimeHealth:
         self.publish()
 
     def publish(self) -> None:
-        from .conversions import make_status
+        from cert_mppi_ros.ros.conversions import make_status
 
         values: dict[str, object] = {"callback_errors": self.errors}
         if self.dropped_clock:

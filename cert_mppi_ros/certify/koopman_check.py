@@ -22,8 +22,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..core.errors import ArtifactError
-from .certificates import CertificateCheck, FailedLoad
+from cert_mppi_ros.certify.checks import CertificateCheck, FailedLoad
+from cert_mppi_ros.core.errors import ArtifactError
 
 SUBJECTS = ("estimator", "model")
 
@@ -35,9 +35,13 @@ class KoopmanCheck(CertificateCheck):
 
     def __init__(self, path: Path, subject: str) -> None:
         super().__init__(path)
-        from ..certify.certificate import certificate_path, derive_residual_bound, load_certificate
-        from ..core.files import sha256_file
-        from ..koopman.model import KoopmanModel
+        from cert_mppi_ros.certify.certificate import (
+            certificate_path,
+            derive_residual_bound,
+            load_certificate,
+        )
+        from cert_mppi_ros.core.files import sha256_file
+        from cert_mppi_ros.koopman.model import KoopmanModel
 
         self.subject = subject
         self.name = f"{self.path.stem}.{subject}"
@@ -49,7 +53,7 @@ class KoopmanCheck(CertificateCheck):
             self.residual_bound = derive_residual_bound(self.certificate, self.model)
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
-        from ..certify.certificate import verify_certificate
+        from cert_mppi_ros.certify.certificate import verify_certificate
 
         cert = self.certificate
         if not cert.feasible:
@@ -66,8 +70,8 @@ class KoopmanCheck(CertificateCheck):
 
 def koopman_checks(path: Path) -> list[CertificateCheck]:
     """Every certificate beside ``path`` as a check; a model without any is a failed check."""
-    from ..certify.certificate import certificate_path
-    from ..core.errors import CertMppiError
+    from cert_mppi_ros.certify.certificate import certificate_path
+    from cert_mppi_ros.core.errors import CertMppiError
 
     path = Path(path)
     found = [s for s in SUBJECTS if certificate_path(path, s).is_file()]
@@ -98,7 +102,7 @@ def koopman_checks(path: Path) -> list[CertificateCheck]:
 def _primary_subject(path: Path) -> str | None:
     """The model's ``primary_subject`` metadata (None if unreadable: then every certificate gates)."""
     try:
-        from ..koopman.model import KoopmanModel
+        from cert_mppi_ros.koopman.model import KoopmanModel
 
         return KoopmanModel.load(path).metadata.get("primary_subject")
     except Exception:  # an unreadable model is reported by its checks themselves

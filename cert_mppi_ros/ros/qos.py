@@ -69,7 +69,7 @@ CLOCK = QoSProfile(
 
 def for_topic(topic: str) -> QoSProfile:
     """The profile a publisher of ``topic`` offers (and its subscribers should request)."""
-    from . import topics
+    from cert_mppi_ros.ros import topics
 
     if topic in topics.LATCHED:
         return LATCHED

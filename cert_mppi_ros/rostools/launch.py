@@ -19,7 +19,7 @@ from typing import IO, Any
 
 import yaml
 
-from ..core.errors import ConfigError
+from cert_mppi_ros.core.errors import ConfigError
 
 NODE_MODULES = {
     "plant": "cert_mppi_ros.nodes.plant",
@@ -149,7 +149,7 @@ class Launch:
         for source, target in (remaps or {}).items():  # first: rcl applies the first matching rule
             command += ["-r", f"{source}:={target}"]
         if wiring:
-            from .topics import remap_args
+            from cert_mppi_ros.ros.topics import remap_args
 
             command += remap_args(node)
         log_path = self.log_dir / f"{name}.log"

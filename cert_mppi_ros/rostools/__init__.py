@@ -1,0 +1,1 @@
+"""Tooling around the nodes: the launcher, the demo episode, bag replay, the probe and fault injection."""
