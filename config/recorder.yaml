@@ -1,4 +1,4 @@
-# recorder node: rosbag2 MCAP bag of the run (topics default to cert_mppi_ros.nodes.topics.RECORDED plus /clock and /rosout).
+# recorder node: rosbag2 MCAP bag of the run (topics default to cert_mppi_ros.ros.topics.RECORDED plus /clock and /rosout).
 recorder:
   ros__parameters:
     output: ""                # empty: bags/run_<UTC time>
