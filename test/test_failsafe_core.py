@@ -187,3 +187,44 @@ def test_a_raising_callback_does_not_kill_the_node(monkeypatch):
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain_id_for(offset=977)))
     assert run_node(Flaky, "flaky", "a node whose callbacks raise", (), []) == 0
     assert [type(e) for e in seen] == [MemoryError, ValueError]
+
+
+def test_controller_status_roll_up_levels_and_order():
+    """The controller's status roll-up (control.supervisor.roll_up): the worst level wins, the parts say
+    why, most important first, and a node that is not active says its lifecycle state first."""
+    from cert_mppi_ros.control.supervisor import roll_up
+
+    base = dict(
+        mode="nominal",
+        reason="",
+        nominal_error="",
+        certificate_ok=True,
+        certificate_reason="",
+        recent={},
+        window=5.0,
+        algorithm="mppi",
+    )
+    assert roll_up(**base) == ("OK", ["mppi running"])
+    assert roll_up(**dict(base, mode="")) == ("OK", ["waiting for inputs"])
+    level, parts = roll_up(**dict(base, mode="stop", reason="no /odom for over 0.4 s"))
+    assert level == "WARN" and parts == ["stop command: no /odom for over 0.4 s"]
+    level, parts = roll_up(**dict(base, certificate_ok=False, certificate_reason="ERROR: gamma"))
+    assert level == "WARN" and parts == ["will use safe mode: ERROR: gamma"]
+    # a model that did not load is an ERROR even while the safe mode drives well
+    level, parts = roll_up(
+        **dict(base, mode="safe", reason="nominal unavailable", nominal_error="missing.pt")
+    )
+    assert level == "ERROR" and parts == ["safe mode: nominal unavailable"]
+    level, parts = roll_up(**dict(base, nominal_error="missing.pt", recent={"stale input": 3}))
+    assert level == "ERROR"
+    assert parts == ["nominal controller unavailable: missing.pt", "degraded (last 5 s): 3 stale input"]
+    level, parts = roll_up(**dict(base, recent={"deadline misses": 2, "skipped control steps": 1}))
+    assert level == "WARN" and parts == ["degraded (last 5 s): 2 deadline misses, 1 skipped control steps"]
+    level, parts = roll_up(**dict(base, mode="stop", reason="x", lifecycle_state="inactive"))
+    assert level == "WARN" and parts == ["inactive: built, not subscribed, publishing no command"]
+    level, parts = roll_up(**dict(base, lifecycle_state="unconfigured", nominal_error="bad"))
+    assert level == "ERROR"
+    assert parts == [
+        "unconfigured: no controller built, waiting for configure",
+        "nominal controller unavailable: bad",
+    ]

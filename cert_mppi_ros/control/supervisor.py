@@ -17,6 +17,9 @@ Modes (reported on ``/diagnostics`` as ``mode``):
     hold it there, never reversing (the speed is the newest estimate dead-reckoned with the commanded
     accelerations, :class:`~cert_mppi_ros.control.stop.SpeedTracker`; unknown speed: a = 0); Duffing:
     u = 0. Published on a wall-clock watchdog, since stale inputs produce no step to answer.
+
+Also here: :class:`ComputeStats` and :class:`DegradationLog` (what the status counts) and
+:func:`roll_up`, the status level and message the node publishes.
 """
 
 from __future__ import annotations
@@ -154,3 +157,58 @@ class DegradationLog:
         for _, kind, count in self.events:
             counts[kind] += count
         return dict(counts)
+
+
+LIFECYCLE_SAYS = {
+    "unconfigured": "no controller built, waiting for configure",
+    "inactive": "built, not subscribed, publishing no command",
+    "finalized": "shut down",
+}
+
+
+def roll_up(
+    mode: str,
+    reason: str,
+    nominal_error: str,
+    certificate_ok: bool,
+    certificate_reason: str,
+    recent: dict[str, int],
+    window: float,
+    algorithm: str,
+    lifecycle_state: str = "active",
+) -> tuple[str, list[str]]:
+    """The controller's status: (level 'OK' | 'WARN' | 'ERROR', message parts, most important first).
+
+    ``mode`` is the last control step's ('' before any: waiting) and ``reason`` why; ``nominal_error`` a
+    nominal controller that failed to build (ERROR: the vehicle runs on the safe mode); a certificate that
+    is not OK is WARN (the next step will be safe mode); degradation events of the last ``window``
+    seconds (``recent``, kind -> count, :class:`DegradationLog`) are WARN; a node that is not active says
+    its lifecycle state first and drops what only an active controller can be doing.
+    """
+    mode = mode or "waiting"
+    level, parts = "OK", []
+    if mode == STOP:
+        level, parts = "WARN", [f"stop command: {reason}"]
+    elif mode == SAFE:
+        level, parts = "WARN", [f"safe mode: {reason}"]
+    if nominal_error:
+        level = "ERROR"
+        if mode != SAFE:
+            parts.append(f"nominal controller unavailable: {nominal_error}")
+    if not certificate_ok and mode != SAFE:
+        level = "ERROR" if level == "ERROR" else "WARN"
+        parts.append(f"will use safe mode: {certificate_reason}")
+    if recent:
+        level = "ERROR" if level == "ERROR" else "WARN"
+        parts.append(
+            f"degraded (last {window:g} s): " + ", ".join(f"{n} {what}" for what, n in recent.items())
+        )
+    if not parts:
+        parts = ["waiting for inputs" if mode == "waiting" else f"{algorithm} running"]
+    if lifecycle_state != "active":  # no subscriptions, no commands: say so first
+        what = LIFECYCLE_SAYS.get(lifecycle_state, "not commanding")
+        kept = [
+            p for p in parts if not p.startswith(("waiting", "stop command")) and not p.endswith(" running")
+        ]
+        parts = [f"{lifecycle_state}: {what}", *kept]
+    return level, parts

@@ -6,13 +6,14 @@ A scenario is data (frozen dataclasses), so an episode is a pure function of (sc
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from ..plants import make_plant
 from .arrays import check_positive
 from .errors import ConfigError
-from .paths import ReferencePath, double_lane_change
+from .paths import ReferencePath, double_lane_change, load_waypoints_csv
 
 DT = 0.02  # 50 Hz, the paper's sample rate
 
@@ -177,3 +178,48 @@ def default_scenario(benchmark: str) -> TrackingScenario:
         return duffing_scenario()
     make_plant(benchmark)  # raises the standard unknown-benchmark error
     raise AssertionError("unreachable")
+
+
+def scenario_from_parameters(values: dict) -> TrackingScenario:
+    """The episode a plant's parameters describe (the ``plant`` node's: benchmark, speed, mu_before,
+    mu_after, drop_time, wind, duration, waypoints_csv, extrinsic_schedule, initial_state, amplitude_w):
+    the default episodes of this module with those settings."""
+    benchmark = values["benchmark"]
+    if benchmark == "bicycle":
+        base = double_lane_change_scenario(
+            speed=values["speed"],
+            mu_before=values["mu_before"],
+            mu_after=values["mu_after"],
+            drop_time=values["drop_time"],
+            wind=values["wind"],
+            duration=values["duration"],
+        )
+        path = base.path
+        if values["waypoints_csv"]:
+            path = load_waypoints_csv(Path(values["waypoints_csv"]))
+    else:
+        base = duffing_scenario(amplitude_w=values["amplitude_w"], duration=values["duration"])
+        path = None
+    width = base.extrinsic.values.shape[1]
+    extrinsic = (
+        Schedule.parse(values["extrinsic_schedule"], width)
+        if values["extrinsic_schedule"]
+        else base.extrinsic
+    )
+    initial = (
+        np.asarray(values["initial_state"], dtype=float) if values["initial_state"] else base.initial_state
+    )
+    if benchmark == "bicycle" and values["waypoints_csv"] and not values["initial_state"]:
+        assert path is not None
+        initial = np.array([path.x[0], path.y[0], path.heading[0], values["speed"]])
+    return TrackingScenario(
+        benchmark=benchmark,
+        duration=values["duration"],
+        extrinsic=extrinsic,
+        initial_state=initial,
+        path=path,
+        speed=values["speed"] if benchmark == "bicycle" else base.speed,
+        ref_amplitude=base.ref_amplitude,
+        ref_omega=base.ref_omega,
+        name=base.name,
+    )

@@ -8,7 +8,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..plants import Plant
+from ..plants import Plant, make_plant
 from .arrays import check_finite, check_shape
 from .dynamics import rk4_step
 from .errors import ConfigError
@@ -106,3 +106,46 @@ def run_closed_loop(
     return EpisodeResult(
         times, states, controls, extrinsic, scenario.reference(times), np.asarray(compute_ms)
     )
+
+
+class PlantSimulation:
+    """The plant side of the closed loop, without ROS: state, step, noisy measurement.
+
+    ``step(control)`` applies the (clipped) control over one ``dt`` with RK4 and zero-order hold on
+    control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`.
+    """
+
+    def __init__(self, scenario: TrackingScenario, dt: float, noise_std: np.ndarray, seed: int) -> None:
+        self.plant = make_plant(scenario.benchmark)
+        self.scenario = scenario
+        self.dt = float(dt)
+        self.noise_std = np.asarray(noise_std, dtype=float)
+        if self.noise_std.shape != (self.plant.state_dim,) or np.any(self.noise_std < 0):
+            raise ConfigError(
+                f"noise_std={self.noise_std.tolist()} must be {self.plant.state_dim} numbers >= 0 "
+                f"({', '.join(self.plant.state_names)})"
+            )
+        self.rng = np.random.default_rng(seed)
+        self.steps = int(round(scenario.duration / self.dt))
+        self.k = 0
+        self.state = scenario.initial_state.copy()
+        self.applied = np.zeros(self.plant.control_dim)
+
+    @property
+    def time(self) -> float:
+        return self.k * self.dt
+
+    @property
+    def extrinsic(self) -> np.ndarray:
+        return self.scenario.extrinsic.at(self.time)
+
+    def measure(self) -> np.ndarray:
+        return self.state + self.noise_std * self.rng.standard_normal(self.state.shape)
+
+    def step(self, control: np.ndarray) -> None:
+        control = self.plant.clip_control(np.asarray(control, dtype=float).reshape(-1))
+        self.state = rk4_step(
+            self.plant, self.time, self.state[None], control[None], self.extrinsic[None], self.dt
+        )[0]
+        self.applied = control
+        self.k += 1

@@ -36,7 +36,14 @@ from visualization_msgs.msg import MarkerArray
 
 from cert_mppi_ros.control.baseline import DuffingPD, PurePursuit
 from cert_mppi_ros.control.stop import BrakeToHold, SpeedTracker, roll
-from cert_mppi_ros.control.supervisor import NOMINAL, STOP, ComputeStats, DegradationLog, Supervisor
+from cert_mppi_ros.control.supervisor import (
+    NOMINAL,
+    STOP,
+    ComputeStats,
+    DegradationLog,
+    Supervisor,
+    roll_up,
+)
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
 from cert_mppi_ros.core.paths import ReferencePath
 from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
@@ -704,38 +711,17 @@ class ControllerNode(ManagedNode):
 
     def level(self) -> tuple[str, list[str]]:
         sup = self.supervisor
-        mode = self.mode or "waiting"
-        level, parts = "OK", []
-        if mode == STOP:
-            level, parts = "WARN", [f"stop command: {self.mode_reason}"]
-        elif mode == "safe":
-            level, parts = "WARN", [f"safe mode: {self.mode_reason}"]
-        if sup.nominal_error:
-            level = "ERROR"
-            if mode != "safe":
-                parts.append(f"nominal controller unavailable: {sup.nominal_error}")
-        if not sup.certificate_ok and mode != "safe":
-            level = "ERROR" if level == "ERROR" else "WARN"
-            parts.append(f"will use safe mode: {sup.certificate_reason}")
-        recent = self.events.recent(wallclock.monotonic())
-        if recent:
-            level = "ERROR" if level == "ERROR" else "WARN"
-            parts.append(
-                f"degraded (last {self.values['degraded_window']:g} s): "
-                + ", ".join(f"{n} {what}" for what, n in recent.items())
-            )
-        if not parts:
-            parts = ["waiting for inputs" if mode == "waiting" else f"{self.values['algorithm']} running"]
-        state = self.lifecycle_state
-        if state != "active":  # no subscriptions, no commands: say so first
-            what = {
-                "unconfigured": "no controller built, waiting for configure",
-                "inactive": "built, not subscribed, publishing no command",
-                "finalized": "shut down",
-            }.get(state, "not commanding")
-            parts = [f"{state}: {what}"] + [p for p in parts if not p.startswith(("waiting", "stop command"))]
-            parts = [p for p in parts if not p.endswith(" running")]
-        return level, parts
+        return roll_up(
+            mode=self.mode,
+            reason=self.mode_reason,
+            nominal_error=sup.nominal_error,
+            certificate_ok=sup.certificate_ok,
+            certificate_reason=sup.certificate_reason,
+            recent=self.events.recent(wallclock.monotonic()),
+            window=self.values["degraded_window"],
+            algorithm=self.values["algorithm"],
+            lifecycle_state=self.lifecycle_state,
+        )
 
     def report(self) -> None:
         sup = self.supervisor

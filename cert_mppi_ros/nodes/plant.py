@@ -26,7 +26,6 @@ output topics from a simulated time on (fault injection: ``'/plant/extrinsic@8'`
 from __future__ import annotations
 
 import time as wallclock
-from pathlib import Path
 
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
@@ -36,16 +35,9 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from cert_mppi_ros.control.stop import BrakeToHold
-from cert_mppi_ros.core.dynamics import rk4_step
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError
-from cert_mppi_ros.core.paths import load_waypoints_csv
-from cert_mppi_ros.core.scenario import (
-    Schedule,
-    TrackingScenario,
-    double_lane_change_scenario,
-    duffing_scenario,
-)
-from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.core.scenario import scenario_from_parameters
+from cert_mppi_ros.core.simulate import PlantSimulation
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,
@@ -138,92 +130,6 @@ SPECS = (
 )
 
 
-class PlantSimulation:
-    """The plant side of the closed loop, without ROS: state, step, noisy measurement.
-
-    ``step(control)`` applies the (clipped) control over one ``dt`` with RK4 and zero-order hold on
-    control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`.
-    """
-
-    def __init__(self, scenario: TrackingScenario, dt: float, noise_std: np.ndarray, seed: int) -> None:
-        self.plant = make_plant(scenario.benchmark)
-        self.scenario = scenario
-        self.dt = float(dt)
-        self.noise_std = np.asarray(noise_std, dtype=float)
-        if self.noise_std.shape != (self.plant.state_dim,) or np.any(self.noise_std < 0):
-            raise ConfigError(
-                f"noise_std={self.noise_std.tolist()} must be {self.plant.state_dim} numbers >= 0 "
-                f"({', '.join(self.plant.state_names)})"
-            )
-        self.rng = np.random.default_rng(seed)
-        self.steps = int(round(scenario.duration / self.dt))
-        self.k = 0
-        self.state = scenario.initial_state.copy()
-        self.applied = np.zeros(self.plant.control_dim)
-
-    @property
-    def time(self) -> float:
-        return self.k * self.dt
-
-    @property
-    def extrinsic(self) -> np.ndarray:
-        return self.scenario.extrinsic.at(self.time)
-
-    def measure(self) -> np.ndarray:
-        return self.state + self.noise_std * self.rng.standard_normal(self.state.shape)
-
-    def step(self, control: np.ndarray) -> None:
-        control = self.plant.clip_control(np.asarray(control, dtype=float).reshape(-1))
-        self.state = rk4_step(
-            self.plant, self.time, self.state[None], control[None], self.extrinsic[None], self.dt
-        )[0]
-        self.applied = control
-        self.k += 1
-
-
-def build_scenario(values: dict) -> TrackingScenario:
-    """The plant's scenario from its parameters (default episodes of :mod:`cert_mppi_ros.core.scenario`)."""
-    benchmark = values["benchmark"]
-    if benchmark == "bicycle":
-        base = double_lane_change_scenario(
-            speed=values["speed"],
-            mu_before=values["mu_before"],
-            mu_after=values["mu_after"],
-            drop_time=values["drop_time"],
-            wind=values["wind"],
-            duration=values["duration"],
-        )
-        path = base.path
-        if values["waypoints_csv"]:
-            path = load_waypoints_csv(Path(values["waypoints_csv"]))
-    else:
-        base = duffing_scenario(amplitude_w=values["amplitude_w"], duration=values["duration"])
-        path = None
-    width = base.extrinsic.values.shape[1]
-    extrinsic = (
-        Schedule.parse(values["extrinsic_schedule"], width)
-        if values["extrinsic_schedule"]
-        else base.extrinsic
-    )
-    initial = (
-        np.asarray(values["initial_state"], dtype=float) if values["initial_state"] else base.initial_state
-    )
-    if benchmark == "bicycle" and values["waypoints_csv"] and not values["initial_state"]:
-        assert path is not None
-        initial = np.array([path.x[0], path.y[0], path.heading[0], values["speed"]])
-    return TrackingScenario(
-        benchmark=benchmark,
-        duration=values["duration"],
-        extrinsic=extrinsic,
-        initial_state=initial,
-        path=path,
-        speed=values["speed"] if benchmark == "bicycle" else base.speed,
-        ref_amplitude=base.ref_amplitude,
-        ref_omega=base.ref_omega,
-        name=base.name,
-    )
-
-
 class PlantNode(Node):
     """The plant as a ROS node (topics and modes in the module docstring)."""
 
@@ -231,7 +137,7 @@ class PlantNode(Node):
         super().__init__("plant")
         self.values = declare(self, SPECS)
         v = self.values
-        self.scenario = build_scenario(v)
+        self.scenario = scenario_from_parameters(v)
         benchmark = v["benchmark"]
         noise = v["noise_std"] or default_noise(benchmark)
         self.sim = PlantSimulation(self.scenario, 1.0 / v["rate"], np.asarray(noise), v["seed"])
