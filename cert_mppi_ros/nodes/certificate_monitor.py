@@ -7,7 +7,9 @@ filter's scaled units) is compared with what the Koopman
 estimator certificate allows (:mod:`cert_mppi_ros.certify.koopman_check`): the RMS of the last ``window``
 residuals must stay below ``ResidualBound.bound(window)``; ``violations`` consecutive steps above it are a
 violation. Steps where the estimator re-initialized (z = 1) restart the window; measurements its
-innovation gate rejected (z = 2) are kept out of it and counted instead.
+innovation gate rejected (z = 2) are kept out of it and counted instead. The window, the counters and the
+status roll-up are ROS-free (:mod:`cert_mppi_ros.certify.residual_watch`); this node reads the parameters
+and messages, keeps the timers and publishes.
 
 Faults in the estimator's data (each ERROR is latched like a residual violation when ``latch_error``):
 
@@ -45,15 +47,14 @@ from __future__ import annotations
 
 import sys
 import time as wallclock
-from collections import deque
 from pathlib import Path
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.publisher import Publisher
 
 from cert_mppi_ros.certify.checks import CheckResult, FailedLoad, load_checks
+from cert_mppi_ros.certify.residual_watch import ResidualWatch, WatchSettings, roll_up, step_kind
 from cert_mppi_ros.core.errors import CertMppiError
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import array_from_vector, make_status, stamp_to_ns
@@ -153,25 +154,19 @@ class CertificateMonitorNode(ManagedNode):
         wall_timer(self, v["status_period"], self.publish)  # in every state: /diagnostics says which
 
     def _reset_watch(self) -> None:
-        """The online state (residual window, counters, errors): fresh at every configure."""
+        """The online state (residual window, counters, errors): fresh at every configure/activation."""
         v = self.values
-        self.recent: deque[float] = deque(maxlen=v["window"])
-        self.flags: deque[int] = deque(maxlen=v["window"])  # z of the last `window` residual messages
-        self.reset_stamps: deque[int] = deque()  # stamps of the re-initializations within reset_window
-        self.resets = 0
-        self.gated = 0
-        self.gate_error = ""
-        self.reset_error = ""
-        self.first_residual_stamp: int | None = None
-        self.last_checked_stamp: int | None = None  # stamp of the last residual compared with the bound
-        self.drops = 0
-        self.over = 0
-        self.residual_error = ""
-        self.last_residual: tuple[float, float] | None = None  # (residual, bound)
-        self.max_ratio = 0.0
-        self.residual_count = 0
-        self.last_residual_stamp: int | None = None
-        self.started = wallclock.monotonic()
+        settings = WatchSettings(
+            window=v["window"],
+            violations=v["violations"],
+            max_resets=v["max_resets"],
+            reset_window=v["reset_window"],
+            max_gated=v["max_gated"],
+            latch_error=v["latch_error"],
+            residual_timeout=v["residual_timeout"],
+            watch_residual=v["watch_residual"],
+        )
+        self.watch = ResidualWatch(settings, self.bound, started_s=wallclock.monotonic())
 
     # -- lifecycle (cert_mppi_ros.ros.managed) ----------------------------------------------------
     def configure(self) -> None:
@@ -221,156 +216,27 @@ class CertificateMonitorNode(ManagedNode):
         if not self.is_active:
             return
         try:
-            residual, _, flag = array_from_vector(msg, 3)
-            if flag not in (0.0, 1.0, 2.0):
-                raise CertMppiError(f"z={flag!r} is not a step kind (0 update, 1 reset, 2 rejected)")
+            residual, _, z = array_from_vector(msg, 3)
+            flag = step_kind(z)
         except CertMppiError as exc:
-            self.drops += 1
+            self.watch.drops += 1
             self.get_logger().warning(
                 f"dropped input: {self.residual_topic}: {exc}", throttle_duration_sec=1.0
             )
             return
         stamp = stamp_to_ns(msg.header.stamp)
-        self.last_residual_stamp = stamp
-        if self.first_residual_stamp is None:
-            self.first_residual_stamp = stamp
-        if self.bound is None or not self.values["watch_residual"]:
+        self.watch.seen(stamp)
+        if not self.watch.watching:
             return
         before = self.overall()[0]
-        self.flags.append(int(flag))
-        if flag == 1.0:
-            self._on_reset(stamp)
-        elif flag == 2.0:
-            self._on_rejected(stamp)
-        else:
-            self._check(stamp, float(residual))
-        if self.gate_error and not self.values["latch_error"] and 2 not in self.flags:
-            self.gate_error = ""
+        self.watch.step(stamp, float(residual), flag)
         if self.overall()[0] != before:
             self.publish()
 
-    def _on_reset(self, stamp: int) -> None:
-        self.recent.clear()
-        self.resets += 1
-        self.reset_stamps.append(stamp)
-        horizon = stamp - int(self.values["reset_window"] * 1e9)
-        while self.reset_stamps and self.reset_stamps[0] <= horizon:
-            self.reset_stamps.popleft()
-        count = len(self.reset_stamps)
-        if count > self.values["max_resets"] and not self.reset_error:
-            self.reset_error = (
-                f"estimator re-initialized {count} times within {self.values['reset_window']:g} s up to "
-                f"t={stamp * 1e-9:.2f} s: its estimate is the raw measurement and the residual check restarts "
-                "each time"
-            )
-        elif self.reset_error and not self.values["latch_error"] and count <= self.values["max_resets"]:
-            self.reset_error = ""
-
-    def _on_rejected(self, stamp: int) -> None:
-        self.gated += 1
-        recent = self.flags.count(2)
-        if recent >= self.values["max_gated"] and not self.gate_error:
-            self.gate_error = (
-                f"measurements the estimator cannot explain: {recent} of the last {len(self.flags)} rejected "
-                f"by its innovation gate (t={stamp * 1e-9:.2f} s)"
-            )
-
-    def _check(self, stamp: int, residual: float) -> None:
-        self.last_checked_stamp = stamp
-        self.recent.append(residual)
-        rms = float(np.sqrt(np.mean(np.square(self.recent))))
-        bound = float(self.bound.bound(len(self.recent)))
-        self.residual_count += 1
-        self.last_residual = (rms, bound)
-        self.max_ratio = max(self.max_ratio, rms / bound if bound > 0 else np.inf)
-        self.over = self.over + 1 if rms > bound else 0
-        if self.over >= self.values["violations"] and not self.residual_error:
-            self.residual_error = (
-                f"residual RMS {rms:.4g} over {len(self.recent)} steps above the ISS bound {bound:.4g} "
-                f"for {self.over} steps (t={stamp * 1e-9:.2f} s)"
-            )
-        elif self.residual_error and not self.values["latch_error"] and self.over == 0:
-            self.residual_error = ""
-
     # -- status -----------------------------------------------------------------------------------
     def overall(self) -> tuple[str, str, dict]:
-        failed_gating = [r for r, role in self.results if role == "gating" and not r.ok]
-        failed_info = [r for r, role in self.results if role == "info" and not r.ok]
-        values: dict[str, object] = {
-            "certificates": len(self.results),
-            "failed": ",".join(r.name for r in failed_gating + failed_info) or "-",
-        }
-        gating = [r for r, role in self.results if role == "gating"]
-        if gating and gating[0].gamma is not None:
-            values["gamma"] = gating[0].gamma
-        for r in gating:
-            values.update(
-                {
-                    f"{r.name}.{k}": v
-                    for k, v in r.values().items()
-                    if k.startswith("margin") or k in ("model_hash", "gamma")
-                }
-            )
-        if self.last_residual is not None:
-            values.update(
-                residual_rms=self.last_residual[0],
-                bound=self.last_residual[1],
-                max_ratio=self.max_ratio,
-                residual_steps=self.residual_count,
-            )
-        if self.drops:
-            values["dropped_residuals"] = self.drops
-        if self.first_residual_stamp is not None:
-            values.update(estimator_resets=self.resets, gated_measurements=self.gated)
-        if not gating:
-            return "ERROR", "no gating certificate configured or shipped", values
-        if failed_gating:
-            r = failed_gating[0]
-            return "ERROR", f"certificate {r.name} failed: {r.message}", values
-        for error in (self.gate_error, self.reset_error, self.residual_error):
-            if error:
-                return "ERROR", error, values
-        if failed_info:
-            r = failed_info[0]
-            return "WARN", f"informational certificate {r.name} failed: {r.message}", values
-        if self.values["watch_residual"] and self.bound is not None:
-            timeout = self.values["residual_timeout"]
-            rejected = list(self.flags).count(2)
-            if rejected:
-                values["gated_recent"] = rejected
-                return (
-                    "WARN",
-                    f"{rejected} measurement(s) of the last {len(self.flags)} rejected by the estimator's "
-                    "innovation gate (isolated outliers)",
-                    values,
-                )
-            if self.last_residual_stamp is not None:
-                since = (
-                    self.last_checked_stamp
-                    if self.last_checked_stamp is not None
-                    else self.first_residual_stamp
-                )
-                unchecked = (self.last_residual_stamp - since) * 1e-9
-                if unchecked > timeout:
-                    values["unchecked_s"] = unchecked
-                    return (
-                        "WARN",
-                        f"no residual checked for {unchecked:.3g} s of estimator steps ({self.resets} resets, "
-                        f"{self.gated} rejected measurements)",
-                        values,
-                    )
-            if self.last_residual_stamp is None:
-                silent = wallclock.monotonic() - self.started
-            else:
-                silent = (self.get_clock().now().nanoseconds - self.last_residual_stamp) * 1e-9
-            if silent > timeout:
-                values["residual_silent_s"] = silent
-                return "WARN", "certificates hold; no estimator residual", values
-        return (
-            "OK",
-            "certificates hold" + (", residual within the ISS bound" if self.last_residual else ""),
-            values,
-        )
+        """(level, message, values) of :func:`~cert_mppi_ros.certify.residual_watch.roll_up` now."""
+        return roll_up(self.results, self.watch, self.get_clock().now().nanoseconds, wallclock.monotonic())
 
     def publish(self) -> None:
         """/diagnostics, and /certificate/status when active (or, as ERROR, after a failed configure)."""
