@@ -95,8 +95,23 @@ def parse_overrides(items: list[str]) -> dict:
 
 
 def dataset_command(manifest: dict, out: str) -> list[str]:
-    """The ``cert-mppi dataset`` command that regenerates a dataset with ``manifest``'s spec."""
+    """The ``cert-mppi dataset`` command that regenerates a dataset with ``manifest``'s spec (for one
+    converted from bags: the ``--from-bag`` conversion of the bags it names)."""
     spec = manifest["spec"]
+    if spec.get("source") == "bags":
+        conversion = spec["conversion"]
+        argv = ["cert-mppi", "dataset", "--from-bag", *(s["bag"] for s in manifest["source_bags"])]
+        argv += ["--odom", conversion["odom"], "--cmd", conversion["cmd"]]
+        if conversion.get("extrinsic"):
+            argv += ["--extrinsic", conversion["extrinsic"]]
+        argv += ["--benchmark", spec["benchmark"], "--window", f"{conversion['window']:g}"]
+        argv += [
+            "--max-gap",
+            f"{conversion['max_gap']:g}",
+            "--command-timeout",
+            f"{conversion['command_timeout']:g}",
+        ]
+        return [*argv, "--out", out]
     argv = [
         "cert-mppi",
         "dataset",

@@ -23,7 +23,6 @@ message; Vector3Stamped is stamped (needed for lockstep and staleness checks) an
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -35,27 +34,28 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from cert_mppi_ros.core.errors import ConfigError, NonFiniteError, ShapeError
 
-# benchmark -> (state entries mapped to pose rows, state entries mapped to twist rows)
-_POSE_ROWS = {"bicycle": {0: 0, 1: 1, 2: 5}, "duffing": {0: 0}}
-_TWIST_ROWS = {"bicycle": {3: 0}, "duffing": {1: 0}}
-STATE_DIM = {"bicycle": 4, "duffing": 2}
+# the readers are ROS-free (the bag tools use them too): core.messages; re-exported here
+from cert_mppi_ros.core.messages import (
+    _POSE_ROWS,
+    _TWIST_ROWS,
+    STATE_DIM,
+    _benchmark,
+    yaw_to_quaternion,
+)
+from cert_mppi_ros.core.messages import array_from_vector as array_from_vector
+from cert_mppi_ros.core.messages import covariance_from_odometry as covariance_from_odometry
+from cert_mppi_ros.core.messages import points_from_path as points_from_path
+from cert_mppi_ros.core.messages import quaternion_to_yaw as quaternion_to_yaw
+from cert_mppi_ros.core.messages import seconds_to_ns as seconds_to_ns
+from cert_mppi_ros.core.messages import stamp_to_ns as stamp_to_ns
+from cert_mppi_ros.core.messages import state_from_odometry as state_from_odometry
+from cert_mppi_ros.core.messages import unwrap_to as unwrap_to
 
 LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
 LEVEL_NAMES = {v: k for k, v in LEVELS.items()}
 
 
-def _benchmark(benchmark: str) -> str:
-    if benchmark not in STATE_DIM:
-        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {tuple(STATE_DIM)}")
-    return benchmark
-
-
 # -- time -----------------------------------------------------------------------------------------
-def stamp_to_ns(stamp: Time) -> int:
-    """``builtin_interfaces/Time`` -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def ns_to_stamp(ns: int) -> Time:
     """Integer nanoseconds (>= 0) -> ``builtin_interfaces/Time``."""
     ns = int(ns)
@@ -64,67 +64,8 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-def seconds_to_ns(seconds: float) -> int:
-    """Seconds -> nanoseconds, rounded to the nearest nanosecond (so 50 Hz steps stay exact)."""
-    return int(round(float(seconds) * 1e9))
-
-
 # -- angles ----------------------------------------------------------------------------------------
-def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by ``yaw`` [rad] about z."""
-    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
-
-
-def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
-    """Yaw [rad] in (-pi, pi] of a quaternion (need not be normalized, must not be zero)."""
-    norm = math.sqrt(x * x + y * y + z * z + w * w)
-    if not math.isfinite(norm) or norm < 1e-9:
-        raise NonFiniteError(f"orientation quaternion ({x}, {y}, {z}, {w}) is zero or non-finite")
-    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
-
-
-def unwrap_to(angle: float, reference: float) -> float:
-    """``angle`` shifted by a multiple of 2 pi to lie within pi of ``reference`` [rad]."""
-    return reference + (angle - reference + math.pi) % (2.0 * math.pi) - math.pi
-
-
 # -- odometry -------------------------------------------------------------------------------------
-def state_from_odometry(msg: Odometry, benchmark: str) -> np.ndarray:
-    """The state (n,) an Odometry message carries (layout in the module docstring).
-
-    Raises :class:`NonFiniteError` naming the field when a used field is NaN or inf. The bicycle's
-    heading comes back in (-pi, pi]; :func:`unwrap_to` makes it continuous.
-    """
-    pose, twist = msg.pose.pose, msg.twist.twist
-    if _benchmark(benchmark) == "bicycle":
-        q = pose.orientation
-        values = {
-            "pose.position.x": pose.position.x,
-            "pose.position.y": pose.position.y,
-            "pose.orientation": q.x + q.y + q.z + q.w,
-            "twist.linear.x": twist.linear.x,
-        }
-        _check_fields(values)
-        yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
-        return np.array([pose.position.x, pose.position.y, yaw, twist.linear.x])
-    values = {"pose.position.x": pose.position.x, "twist.linear.x": twist.linear.x}
-    _check_fields(values)
-    return np.array([pose.position.x, twist.linear.x])
-
-
-def covariance_from_odometry(msg: Odometry, benchmark: str) -> np.ndarray:
-    """The (n, n) state covariance an Odometry message carries (cross pose/twist terms are 0)."""
-    n = STATE_DIM[_benchmark(benchmark)]
-    pose_cov = np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)
-    twist_cov = np.asarray(msg.twist.covariance, dtype=float).reshape(6, 6)
-    cov = np.zeros((n, n))
-    for rows, block in ((_POSE_ROWS[benchmark], pose_cov), (_TWIST_ROWS[benchmark], twist_cov)):
-        for i, ri in rows.items():
-            for j, rj in rows.items():
-                cov[i, j] = block[ri, rj]
-    return cov
-
-
 def odometry_from_state(
     state: np.ndarray,
     stamp_ns: int,
@@ -170,12 +111,6 @@ def odometry_from_state(
     return msg
 
 
-def _check_fields(values: dict[str, float]) -> None:
-    for name, value in values.items():
-        if not math.isfinite(value):
-            raise NonFiniteError(f"field {name} is {value!r}")
-
-
 # -- vectors ----------------------------------------------------------------------------------------
 def vector_from_array(values: np.ndarray, stamp_ns: int, frame_id: str = "") -> Vector3Stamped:
     """A Vector3Stamped holding up to 3 finite values in x, y, z (the rest 0)."""
@@ -191,17 +126,6 @@ def vector_from_array(values: np.ndarray, stamp_ns: int, frame_id: str = "") -> 
     msg.header.frame_id = frame_id
     msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in padded)
     return msg
-
-
-def array_from_vector(msg: Vector3Stamped, dim: int) -> np.ndarray:
-    """The first ``dim`` (1 to 3) components of a Vector3Stamped; :class:`NonFiniteError` if non-finite."""
-    if not 1 <= dim <= 3:
-        raise ShapeError(f"vector dim={dim}: expected 1 to 3")
-    values = np.array([msg.vector.x, msg.vector.y, msg.vector.z][:dim])
-    for name, value in zip("xyz", values, strict=False):
-        if not math.isfinite(value):
-            raise NonFiniteError(f"field vector.{name} is {float(value)!r}")
-    return values
 
 
 # -- paths ------------------------------------------------------------------------------------------
@@ -230,15 +154,6 @@ def path_from_points(
         poses.append(pose)
     msg.poses = poses
     return msg
-
-
-def points_from_path(msg: Path) -> np.ndarray:
-    """The (P, 2) positions of a nav_msgs/Path; :class:`NonFiniteError` if any is NaN or inf."""
-    points = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses], dtype=float).reshape(-1, 2)
-    if not np.isfinite(points).all():
-        row = int(np.argwhere(~np.isfinite(points))[0][0])
-        raise NonFiniteError(f"path pose {row} has a non-finite position {points[row].tolist()}")
-    return points
 
 
 def path_from_states(states: np.ndarray, stamp_ns: int, benchmark: str, frame_id: str = "odom") -> Path:
