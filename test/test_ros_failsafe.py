@@ -236,3 +236,51 @@ def test_bad_parameters_are_one_line_errors_and_unknown_ones_warn(tmp_path, ros)
     assert "'controler'" in message, message
     assert proc.alive()
     assert "unknown parameter 'sampels'" in proc.log()  # also on /rosout via the logger
+
+
+def test_a_stalled_controller_resumes_without_a_false_stop(ros):
+    """Timer mode: the controller process is stopped (SIGSTOP) for 1 s while the estimates keep coming.
+    When it runs again, the estimates that arrived meanwhile are still queued behind its watchdog: that
+    tick counts a stall and defers its decision, so the controller goes on commanding instead of
+    publishing a stop for inputs that were never stale. Inputs that really stop still stop it."""
+    import signal
+
+    from cert_mppi_ros.ros.conversions import path_from_points
+
+    launch, probe = ros
+    commands = probe.subscribe(topics.COMMAND)
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    launch.start(
+        "controller", {"algorithm": "pure_pursuit", "diagnostics_period": 0.2, "startup_grace": 600.0}
+    )
+    path = double_lane_change(400.0)
+    probe.publisher(topics.REFERENCE_PATH).publish(
+        path_from_points(np.stack([path.x, path.y], -1), time.time_ns(), "odom")
+    )
+    x = [0.0]
+
+    def feed(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            x[0] += 0.2
+            probe.publisher(topics.ESTIMATE).publish(
+                odometry_from_state(np.array([x[0], 0.0, 0.0, 10.0]), time.time_ns(), "bicycle")
+            )
+            probe.spin(0.02)
+
+    feed(3.0)
+    assert len(commands) > 5, "no commands before the stall"
+    launch.nodes["controller"].signal(signal.SIGSTOP)
+    feed(1.0)
+    launch.nodes["controller"].signal(signal.SIGCONT)
+    resumed = len(commands)
+    feed(1.5)
+    after = [m for _, m in commands[resumed:]]
+    assert len(after) > 10, "no commands after the stall"
+    assert all(m.vector.y >= -0.5 for m in after), "a stop (brake) command after the stall"
+    values = status_values(_status(diags)[-1])
+    assert int(values["stalls"]) >= 1 and float(values["last_stall_ms"]) > 500.0, values
+    assert int(values.get("steps_stop", 0)) == 0, values
+    # inputs that really stop: the stop comes (within stale_timeout plus a watchdog period or two)
+    probe.spin(1.0)
+    assert int(status_values(_status(diags)[-1]).get("steps_stop", 0)) > 0

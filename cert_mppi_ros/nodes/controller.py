@@ -266,6 +266,9 @@ class ControllerNode(ManagedNode):
         self.last_command_stamp = -1  # stamp of the last published command (any mode)
         self.last_answered = -1  # plant step of the last step answered by the supervisor
         self.compute = ComputeStats()
+        self.last_watchdog: float | None = None  # wall time of the last watchdog tick
+        self.stalls = 0  # watchdog ticks that came late: this process was not running
+        self.deferred = False  # the last tick deferred its stale decision (a stall)
         self.visual_count = 0
         self.deadline_misses = 0
         self.skipped_steps = 0
@@ -343,6 +346,7 @@ class ControllerNode(ManagedNode):
                     Odometry, C.VEHICLE_ODOM, self.on_odometry, stream, qos_overriding_options=overrides
                 )
             )
+        self.last_watchdog = None
         self.active_entities = subs + [wall_timer(self, v["watchdog_period"], self.watchdog)]
         if not self.lockstep:  # on the node's clock: wall time, or /clock with use_sim_time
             self.active_entities.append(self.create_timer(1.0 / v["control_rate"], self.tick))
@@ -652,6 +656,19 @@ class ControllerNode(ManagedNode):
     def watchdog(self) -> None:
         now = wallclock.monotonic()
         v = self.values
+        # this process itself stalled (a long step, the GC, the OS): messages that arrived meanwhile are
+        # still queued behind this tick, so their absence is no evidence of stale inputs. Count it and
+        # decide on the next tick, after the queued inputs were taken; never twice in a row (a process
+        # that is late on every tick still stops on stale inputs, one watchdog period later).
+        late = now - self.last_watchdog if self.last_watchdog is not None else 0.0
+        self.last_watchdog = now
+        if late > max(3.0 * v["watchdog_period"], 0.1) and not self.deferred:
+            self.stalls += 1
+            self.deferred = True
+            self.events.add("controller stalls")
+            self.diag.update(stalls=self.stalls, last_stall_ms=round(late * 1e3, 1))
+            return
+        self.deferred = False
         # the certificate heartbeat: a monitor that stops republishing is a certificate nobody checks
         sup = self.supervisor
         if self.certificate_seen is not None and not sup.certificate_reason.startswith("no "):
