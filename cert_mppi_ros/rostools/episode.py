@@ -145,11 +145,10 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     # per step, compiled 19 ms) and a real-time step fits in its period; ~20 s of compilation at start-up
     params["controller"].setdefault("compile", True)
     params["controller"]["algorithm"] = config.algorithm
-    # the controller answers the plant's call steps (lockstep: deterministic; real time: as soon as the
-    # estimate of a call step is there). Its timer mode (--set controller.mode=timer) measured 0.318 m
-    # lateral RMSE against 0.184 m in the 12 s real-time demo: on /clock its ticks quantize to the 50 Hz
-    # plant steps and come one estimate later (docs/ros.md)
-    params["controller"].setdefault("mode", "lockstep")
+    # lockstep: the controller answers the plant's call steps (deterministic, bags replay bit-exact); real
+    # time: its own timer, as on a vehicle (12 s real-time demo, this VM, quiet: timer 0.122-0.125 m
+    # lateral RMSE, 2-3 stale estimates; call-grid answering 0.34-0.51 m, 61-67 stale; docs/ros.md)
+    params["controller"].setdefault("mode", "lockstep" if config.mode == "lockstep" else "timer")
     for node, values in config.overrides.items():
         params[node].update(values)
     # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;
