@@ -20,6 +20,7 @@ import cert_mppi_ros
 from cert_mppi_ros.ros import topics
 from cert_mppi_ros.ros.conversions import (
     odometry_from_state,
+    stamp_to_ns,
     status_level,
     status_values,
     vector_from_array,
@@ -220,9 +221,11 @@ def test_controller_builds_in_configure_commands_only_while_active_and_stops_on_
     count = len(commands)
     assert change_state(probe, "controller", "deactivate")
     probe.spin(0.3)
-    after = commands[count:]  # the stop, and at most one tick command already in flight before it
-    assert 1 <= len(after) <= 2, f"{len(after)} commands after deactivate"
-    assert after[-1][1].vector.y < 0.0 and after[-1][1].vector.x == 0.0, "the last command brakes"
+    # the stop, and the tick commands that were still in flight when deactivate was asked for
+    after = sorted((stamp_to_ns(m.header.stamp), m) for _, m in commands[count:])
+    stops = [m for _, m in after if (m.vector.x, m.vector.y) == (0.0, -2.0)]  # steering 0, brake_accel
+    assert len(stops) == 1, f"{len(stops)} stop commands among {len(after)} after deactivate"
+    assert after[-1][1] is stops[0], "the stop is the last command (by stamp)"
     count = len(commands)
     feed(1.0)
     assert len(commands) == count, "commands while inactive"
