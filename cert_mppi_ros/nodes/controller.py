@@ -1,24 +1,32 @@
-"""``controller`` node: ICODE-MPPI on the state estimate, the reference path and xi.
+"""``controller`` node: ICODE-MPPI (or pure pursuit) tracking a path from a state estimate, a managed node.
 
-Inputs: ``/estimator/odom`` (nav_msgs/Odometry), ``/plant/extrinsic`` (xi, Vector3Stamped),
-``/reference/path`` (nav_msgs/Path, latched; bicycle), ``/certificate/status`` (DiagnosticStatus, latched),
-and optionally ``/plant/odom_measured`` (the vehicle's raw odometry: its speed keeps the stop's
-dead-reckoned speed honest while the estimates are stale).
-An estimate and the xi of the same stamp form one step (:class:`~cert_mppi_ros.ros.gate.StampSync`);
-at steps on the controller grid (20 Hz on the 50 Hz plant grid) the controller publishes the command
-stamped like the estimate on ``/controller/command`` (Vector3Stamped: bicycle x = steering angle delta
-[rad], y = longitudinal acceleration a [m/s^2]; Duffing x = u), the optimal predicted trajectory on
-``/controller/optimal_path`` (nav_msgs/Path) and sampled rollouts on ``/controller/rollouts``
-(visualization_msgs/MarkerArray). Modes (nominal / safe / stop) are those of
-:mod:`cert_mppi_ros.control.supervisor`; the mode and the compute time per control step are on
-``/diagnostics``.
+Names are relative (``-r __ns:=/car1`` moves them; docs/ros.md has the table): in ``odom``
+(nav_msgs/Odometry, the estimate), ``plan`` (nav_msgs/Path, transient-local or volatile), ``extrinsic``
+(xi, Vector3Stamped; optional in timer mode: ``extrinsic_default``), ``vehicle_odom`` (the raw odometry:
+its speed keeps the stop's dead-reckoned speed honest while the estimates are stale), ``certificate/status``
+(DiagnosticStatus, the monitor's verdict and heartbeat); out ``cmd`` (Vector3Stamped: bicycle x =
+steering angle delta [rad], y = acceleration a [m/s^2]; Duffing x = u), ``cmd_vel`` (TwistStamped),
+``optimal_path`` and ``rollouts``.
 
-Watchdogs (wall clock, every ``watchdog_period``): no complete input set (estimate and xi of one stamp)
-for ``stale_timeout`` s -> stop (brake to zero speed and hold), the reason naming the input that is
-missing; no ``/certificate/status`` for ``certificate_timeout`` s after one was received (or at all,
-with ``require_certificate``) -> the certificate counts as unknown -> safe mode. Degradation (inputs
-dropped as stale, deadline misses, skipped control steps, incomplete input sets, callback errors) in the
-last ``degraded_window`` s makes the status WARN ("degraded: ...") with cumulative counters.
+``mode: timer`` (default): a command every ``1/control_rate`` s of the node's clock from the newest
+estimate, rolled forward through the plant model by its age plus ``actuation_delay``; MPPI's rollout step
+is the command period. ``mode: lockstep``: the estimates of the plant's call grid (20 Hz on the 50 Hz
+plant grid), synchronized with xi by stamp (:class:`~cert_mppi_ros.ros.gate.StampSync`), each answered
+by a command stamped like it (the demo, the replay: deterministic). Modes nominal / safe / stop are those
+of :mod:`cert_mppi_ros.control.supervisor`; the mode and the compute time per step are on ``/diagnostics``
+(``controller: tracking``).
+
+Lifecycle (:mod:`cert_mppi_ros.ros.managed`): configure builds (and compiles) the nominal controller;
+activate subscribes and starts the timers; deactivate publishes one stop command and unsubscribes;
+``autostart`` (default true) does configure + activate at start-up.
+
+Watchdogs (wall clock, every ``watchdog_period``): no estimate (lockstep: no complete input set) for
+``stale_timeout`` s -> stop (brake to zero speed and hold), the reason naming the input that is missing;
+a tick that comes late (this process stalled) defers that decision once; no ``certificate/status`` for
+``certificate_timeout`` s after one was received (or at all, with ``require_certificate``) -> the
+certificate counts as unknown -> safe mode. Degradation (inputs dropped as stale, deadline misses, skipped
+control steps, incomplete input sets, stalls, callback errors) in the last ``degraded_window`` s makes the
+status WARN ("degraded: ...") with cumulative counters.
 """
 
 from __future__ import annotations
@@ -346,7 +354,7 @@ class ControllerNode(ManagedNode):
                     Odometry, C.VEHICLE_ODOM, self.on_odometry, stream, qos_overriding_options=overrides
                 )
             )
-        self.last_watchdog = None
+        self.last_watchdog, self.deferred = None, False
         self.active_entities = subs + [wall_timer(self, v["watchdog_period"], self.watchdog)]
         if not self.lockstep:  # on the node's clock: wall time, or /clock with use_sim_time
             self.active_entities.append(self.create_timer(1.0 / v["control_rate"], self.tick))
