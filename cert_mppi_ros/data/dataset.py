@@ -232,18 +232,27 @@ def generate_dataset(
                 "controls": [spec.trajectories, spec.steps, plant.control_dim],
                 "extrinsic": [spec.trajectories, spec.steps, plant.extrinsic_dim],
             },
-            "dtype": "float32",
-            "shards": shards,
-            "content_hash": hashlib.sha256("".join(s["sha256"] for s in shards).encode()).hexdigest(),
         }
-        (partial / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(partial, out_dir)
+        publish(partial, out_dir, manifest, shards)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
     return out_dir
+
+
+def publish(partial: Path, out_dir: Path, manifest: dict, shards: list[dict]) -> None:
+    """Finish a dataset written into ``partial``: add its shards and content hash to ``manifest``, write
+    it last (its presence marks the dataset complete) and rename ``partial`` into place at ``out_dir``."""
+    manifest = {
+        **manifest,
+        "dtype": "float32",
+        "shards": shards,
+        "content_hash": hashlib.sha256("".join(s["sha256"] for s in shards).encode()).hexdigest(),
+    }
+    (partial / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    os.replace(partial, out_dir)
 
 
 class Dataset:

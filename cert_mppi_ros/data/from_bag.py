@@ -26,11 +26,8 @@ end, or a segment shorter than one window, is dropped (counted in the manifest).
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import json
 import math
-import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -43,7 +40,7 @@ from ..core.messages import array_from_vector, stamp_to_ns, state_from_odometry
 from ..core.scenario import DT
 from ..plants import BENCHMARKS, NOMINAL_EXTRINSIC, make_plant
 from .bag import BagError, _mcap_file, bag_info, deserialize, read_bag
-from .dataset import FORMAT, MANIFEST
+from .dataset import FORMAT, publish
 
 ODOMETRY = "nav_msgs/msg/Odometry"
 VECTOR = "geometry_msgs/msg/Vector3Stamped"
@@ -328,14 +325,8 @@ def bag_dataset(
                 "controls": list(controls.shape),
                 "extrinsic": list(extrinsic.shape),
             },
-            "dtype": "float32",
-            "shards": shards,
-            "content_hash": hashlib.sha256("".join(s["sha256"] for s in shards).encode()).hexdigest(),
         }
-        (partial / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(partial, out_dir)
+        publish(partial, out_dir, manifest, shards)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
