@@ -38,9 +38,18 @@ def service_name(node_name: str, service: str) -> str:
     return f"{node_name.rstrip('/')}/{service}" if node_name.startswith("/") else f"/{node_name}/{service}"
 
 
-def call_service(probe: Any, srv_type: Any, name: str, request: Any, timeout: float) -> Any:
+RESEND_AFTER = 5.0  # [s] an idempotent request unanswered this long is sent again
+
+
+def call_service(
+    probe: Any, srv_type: Any, name: str, request: Any, timeout: float, idempotent: bool = False
+) -> Any:
     """Call service ``name`` from ``probe`` and return the response, spinning the probe meanwhile; raises
-    :class:`LifecycleError` when it is not available or does not answer within ``timeout`` seconds."""
+    :class:`LifecycleError` when it is not available or does not answer within ``timeout`` seconds.
+
+    With ``idempotent`` a request unanswered for :data:`RESEND_AFTER` seconds is sent again: a service
+    can be "ready" (its request reader matched) before the server has matched this client's response
+    reader, and DDS then drops the response (seen with Fast DDS under load)."""
     import time
 
     end = time.monotonic() + timeout
@@ -48,10 +57,15 @@ def call_service(probe: Any, srv_type: Any, name: str, request: Any, timeout: fl
     try:
         if not probe.spin_until(client.service_is_ready, timeout):
             raise LifecycleError(f"service {name} is not available (waited {timeout:g} s)")
-        future = client.call_async(request)
-        if not probe.spin_until(future.done, max(0.0, end - time.monotonic())):
-            raise LifecycleError(f"service {name} did not answer within {timeout:g} s")
-        return future.result()
+        while True:
+            left = end - time.monotonic()
+            future = client.call_async(request)
+            wait = min(left, RESEND_AFTER) if idempotent else left
+            if probe.spin_until(future.done, max(0.0, wait)):
+                return future.result()
+            client.remove_pending_request(future)
+            if time.monotonic() >= end:
+                raise LifecycleError(f"service {name} did not answer within {timeout:g} s")
     finally:
         probe.node.destroy_client(client)
 
@@ -79,7 +93,7 @@ def get_state(probe: Any, node_name: str, timeout: float = 10.0) -> str:
     from lifecycle_msgs.srv import GetState
 
     response = call_service(
-        probe, GetState, service_name(node_name, "get_state"), GetState.Request(), timeout
+        probe, GetState, service_name(node_name, "get_state"), GetState.Request(), timeout, idempotent=True
     )
     return str(response.current_state.label)
 
