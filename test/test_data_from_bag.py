@@ -218,3 +218,36 @@ def test_cli_converts_and_a_residual_trains_one_epoch_on_it(tmp_path):
 
     model = load_residual(tmp_path / "model" / "residual_bicycle.safetensors", benchmark="bicycle")
     assert model.metadata["weights"]["sha256"]
+
+
+def test_a_koopman_model_fits_on_a_bag_dataset_and_says_why_its_lifted_estimator_is_not_certified(tmp_path):
+    """Koopman EDMD on a dataset converted from bags: the model fits; the lifted-measurement estimator
+    certificate needs reference states from a generator spec that a bag dataset does not have, and says so
+    in the certificate instead of a traceback (open work of "Bring your own vehicle")."""
+    config = BagConversion(
+        odom="/plant/odom_true", cmd="/controller/command", extrinsic="/plant/extrinsic", window=1.0
+    )
+    bag_dataset([REFERENCE], config, tmp_path / "ds")
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cert_mppi_ros.cli.main",
+            "train",
+            "koopman",
+            "--data",
+            str(tmp_path / "ds"),
+            "--out",
+            str(tmp_path / "k.npz"),
+            "--degree",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert (tmp_path / "k.npz").is_file()
+    certificate = json.loads((tmp_path / "k.estimator.cert.json").read_text())
+    assert certificate["feasible"] is False
+    assert "converted from bags" in done.stdout + done.stderr

@@ -110,6 +110,12 @@ def reference_states(model: KoopmanModel, trajectories: int = REFERENCE_TRAJECTO
             "lifted measurement: the model's metadata has no data spec to draw reference states from; "
             "pass reference_states (S, n) or use measurement='state'"
         )
+    if spec_dict.get("source") == "bags":
+        raise ConfigError(
+            "lifted measurement: the model was identified on a dataset converted from bags, which has no "
+            "generator spec to draw reference states from (not implemented yet); pass reference_states "
+            "(S, n) or use measurement='state'"
+        )
     from ..data.dataset import DatasetSpec, _generate_shard
     from ..plants import make_plant
 
