@@ -142,13 +142,17 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     # (counted from before the clock jump: the watchdog may already stop at the new clock time when the last
     # valid input is older than stale_timeout, as on a loaded machine, and it stops once per clock time)
     n3 = len(commands)
-    probe.publisher(topics.CLOCK).publish(Clock(clock=ns_to_stamp(10 * 10**9)))
-    probe.spin(0.3)
-    _send_step(probe, 18, np.array([3.0, 0.0, 0.0, 10.0]))  # 0.36 s, 9.6 s behind the clock
+
+    def jump_and_send() -> None:  # repeated until seen: one /clock or estimate can be lost under load
+        probe.publisher(topics.CLOCK).publish(Clock(clock=ns_to_stamp(10 * 10**9)))
+        probe.spin(0.3)
+        _send_step(probe, 18, np.array([3.0, 0.0, 0.0, 10.0]))  # 0.36 s, 9.6 s behind the clock
+        launch.check_alive()
+
     assert probe.spin_until(
         lambda: any("dropped_stale" in status_values(s) for s in _controller_status(diags)),
-        5,
-        launch.check_alive,
+        10,
+        jump_and_send,
     )
     assert probe.spin_until(lambda: len(commands) > n3, 5)
     stop = commands[-1][1]
