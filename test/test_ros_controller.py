@@ -142,17 +142,18 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
     # (counted from before the clock jump: the watchdog may already stop at the new clock time when the last
     # valid input is older than stale_timeout, as on a loaded machine, and it stops once per clock time)
     n3 = len(commands)
-
-    def jump_and_send() -> None:  # repeated until seen: one /clock or estimate can be lost under load
-        probe.publisher(topics.CLOCK).publish(Clock(clock=ns_to_stamp(10 * 10**9)))
-        probe.spin(0.3)
-        _send_step(probe, 18, np.array([3.0, 0.0, 0.0, 10.0]))  # 0.36 s, 9.6 s behind the clock
-        launch.check_alive()
-
+    # the /clock publisher must be matched before its one message: a publisher made at the jump can lose
+    # it to discovery, and the estimate (on a matched publisher) then arrives before the new clock
+    clock = probe.publisher(topics.CLOCK)
+    assert probe.spin_until(lambda: clock.get_subscription_count() >= 1, 10)
+    probe.spin(0.2)
+    clock.publish(Clock(clock=ns_to_stamp(10 * 10**9)))
+    probe.spin(0.3)
+    _send_step(probe, 18, np.array([3.0, 0.0, 0.0, 10.0]))  # 0.36 s, 9.6 s behind the clock
     assert probe.spin_until(
         lambda: any("dropped_stale" in status_values(s) for s in _controller_status(diags)),
-        10,
-        jump_and_send,
+        5,
+        launch.check_alive,
     )
     assert probe.spin_until(lambda: len(commands) > n3, 5)
     stop = commands[-1][1]
