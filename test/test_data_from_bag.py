@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from foreign_vehicle import SlipBicycle
 
-from cert_mppi_ros.core.errors import ConfigError, DatasetError
+from cert_mppi_ros.core.errors import ArtifactError, ConfigError, DatasetError
 from cert_mppi_ros.core.files import sha256_file
 from cert_mppi_ros.core.messages import array_from_vector, stamp_to_ns, state_from_odometry
 from cert_mppi_ros.data.bag import BagWriter, deserialize, read_bag
@@ -170,8 +170,9 @@ def test_bad_input_is_one_clear_error(tmp_path):
 
 
 def test_cli_converts_and_a_residual_trains_one_epoch_on_it(tmp_path):
-    """End to end: a recorded bag -> `cert-mppi dataset --from-bag` -> `cert-mppi train residual
-    --epochs 1` writes a loadable model."""
+    """End to end: a recorded bag -> `cert-mppi dataset --from-bag ... --vehicle` -> `cert-mppi train
+    residual --epochs 1` writes a loadable model whose nominal plant has the vehicle's parameters (from
+    the manifest), recorded in its artifact; commands are clipped to the vehicle's own limits."""
     _foreign_bag(tmp_path / "car", seconds=24.0)
     cli = [sys.executable, "-m", "cert_mppi_ros.cli.main"]
     done = subprocess.run(
@@ -184,6 +185,10 @@ def test_cli_converts_and_a_residual_trains_one_epoch_on_it(tmp_path):
             "/car/odom",
             "--cmd",
             "/car/cmd",
+            "--vehicle",
+            "steer_limit=0.2",
+            "--vehicle",
+            "wheelbase=2.5",
             "--out",
             str(tmp_path / "ds"),
         ],
@@ -193,6 +198,10 @@ def test_cli_converts_and_a_residual_trains_one_epoch_on_it(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert "trajectories x 100 steps from 1 bag(s)" in done.stdout
+    dataset = Dataset(tmp_path / "ds")
+    assert dataset.plant_parameters["steer_limit"] == 0.2 and dataset.plant_parameters["wheelbase"] == 2.5
+    steering = np.abs(dataset.load().controls[..., 0])
+    assert steering.max() == pytest.approx(0.2, abs=1e-6)  # the bag's steering exceeds 0.2 rad: clipped
     done = subprocess.run(
         [
             *cli,
@@ -218,12 +227,23 @@ def test_cli_converts_and_a_residual_trains_one_epoch_on_it(tmp_path):
 
     model = load_residual(tmp_path / "model" / "residual_bicycle.safetensors", benchmark="bicycle")
     assert model.metadata["weights"]["sha256"]
+    assert model.plant.params.steer_limit == 0.2 and model.metadata["plant_parameters"]["steer_limit"] == 0.2
+    # the training record regenerates the dataset with the same vehicle parameters
+    assert "steer_limit=0.2" in model.metadata["training"]["data"]["command"]
+    bad = subprocess.run(
+        [*cli, "dataset", "--from-bag", str(tmp_path / "car"), "--odom", "/car/odom", "--cmd", "/car/cmd"]
+        + ["--vehicle", "wheelbase:2.7", "--out", str(tmp_path / "bad")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode != 0 and "--vehicle 'wheelbase:2.7': expected NAME=NUMBER" in bad.stderr, bad.stderr
 
 
-def test_a_koopman_model_fits_on_a_bag_dataset_and_says_why_its_lifted_estimator_is_not_certified(tmp_path):
-    """Koopman EDMD on a dataset converted from bags: the model fits; the lifted-measurement estimator
-    certificate needs reference states from a generator spec that a bag dataset does not have, and says so
-    in the certificate instead of a traceback (open work of "Bring your own vehicle")."""
+def test_a_koopman_model_fits_on_a_bag_dataset_and_its_lifted_estimator_is_certified(tmp_path):
+    """Koopman EDMD on a dataset converted from bags: the model fits and its lifted-measurement estimator
+    is certified, its noise covariance averaged over held-out states of the bag that the model keeps
+    (covered by its digest; a bag dataset has no generator to simulate its distribution again)."""
     config = BagConversion(
         odom="/plant/odom_true", cmd="/controller/command", extrinsic="/plant/extrinsic", window=1.0
     )
@@ -248,6 +268,23 @@ def test_a_koopman_model_fits_on_a_bag_dataset_and_says_why_its_lifted_estimator
     )
     assert "Traceback" not in done.stderr, done.stderr[-2000:]
     assert (tmp_path / "k.npz").is_file()
+    assert done.returncode == 0, done.stderr[-2000:]
+    from cert_mppi_ros.koopman.estimator import reference_states
+    from cert_mppi_ros.koopman.model import KoopmanModel
+
+    model = KoopmanModel.load(tmp_path / "k.npz")
+    states = reference_states(model)  # held-out states of the bag, kept in the model (no generator)
+    assert 10 <= len(states) <= 500 and np.isfinite(states).all()
+    assert states[:, 3].min() > 5.0  # the recorded car's speeds (10 m/s episode), not a simulated spread
     certificate = json.loads((tmp_path / "k.estimator.cert.json").read_text())
-    assert certificate["feasible"] is False
-    assert "converted from bags" in done.stdout + done.stderr
+    assert certificate["feasible"] is True, certificate["message"]
+    assert certificate["model_sha256"] == sha256_file(tmp_path / "k.npz")
+    # the reference states are part of the model: editing them breaks its digest
+    with np.load(tmp_path / "k.npz") as data:
+        payload = {k: data[k] for k in data.files}
+    meta = json.loads(str(payload["metadata"][()]))
+    meta["reference_states"][0][3] += 1.0
+    payload["metadata"] = np.array(json.dumps(meta, sort_keys=True))
+    np.savez(tmp_path / "edited.npz", **payload)
+    with pytest.raises(ArtifactError, match="digest"):
+        KoopmanModel.load(tmp_path / "edited.npz")

@@ -180,3 +180,32 @@ def test_shipped_bicycle_residual_beats_the_nominal_model_under_low_friction(tmp
     err_model = (pred[:, -1, :2] - windows.states[:, -1, :2]).norm(dim=-1).mean()
     err_nominal = (nom_pred[:, -1, :2] - windows.states[:, -1, :2]).norm(dim=-1).mean()
     assert float(err_model) < 0.5 * float(err_nominal)
+
+
+def test_the_vehicle_parameters_are_recorded_and_a_model_for_another_vehicle_is_refused(tmp_path):
+    """A residual trained for a 2.7 m, 0.45 rad car records those parameters; it loads with them (the
+    nominal part is that car's bicycle, not the default one) and a controller with the default wheelbase
+    refuses it, naming the field and both values. Old artifacts (no record) count as the default plant."""
+    from cert_mppi_ros.control.mppi_nominal import check_vehicle, load_predictor_model
+
+    car = {"wheelbase": 2.7, "steer_limit": 0.45}
+    net = ResidualNet("bicycle", seed=1, plant_parameters=car)
+    with pytest.raises(ConfigError, match=r"wheelbase 2\.7 \(network\) vs 2\.5 \(plant\)"):
+        ResidualDynamics(make_plant("bicycle"), net)
+    model = ResidualDynamics(make_plant("bicycle", car), net)
+    meta_path = save_residual(tmp_path / "car", model)
+    assert json.loads(meta_path.read_text())["plant_parameters"]["wheelbase"] == 2.7
+    loaded = load_residual(meta_path)
+    assert loaded.plant.params.wheelbase == 2.7 and loaded.plant.params.steer_limit == 0.45
+    # the nominal part turns like a 2.7 m car: yaw rate v tan(delta) / L at low lateral acceleration
+    state, control = np.array([[0.0, 0.0, 0.0, 5.0]]), np.array([[0.05, 0.0]])
+    yaw = loaded.nominal_derivative(0.0, state, control)[0, 2]
+    assert yaw == pytest.approx(5.0 * math.tan(0.05) / 2.7, rel=1e-3)
+    own = make_plant("bicycle", car)
+    assert load_predictor_model("residual", "bicycle", str(meta_path), own)[0].plant.params.wheelbase == 2.7
+    with pytest.raises(ConfigError, match=r"wheelbase=2\.7 \(this node: 2\.5\), steer_limit=0\.45"):
+        load_predictor_model("residual", "bicycle", str(meta_path), make_plant("bicycle"))
+    check_vehicle(None, make_plant("bicycle"), "an old model")  # no record: the default plant, accepted
+    with pytest.raises(ConfigError, match=r"wheelbase=2\.5 \(this node: 2\.7\)"):
+        load_predictor_model("residual", "bicycle", "", own)  # the shipped model, on the 2.7 m car
+    assert load_predictor_model("nominal", "bicycle", "", own)[0] is own

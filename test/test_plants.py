@@ -136,3 +136,20 @@ def test_unknown_benchmark_and_bad_params_are_named():
         make_plant("car")
     with pytest.raises(ConfigError, match="wheelbase"):
         BicycleParams(wheelbase=-1.0)
+
+
+def test_plant_parameters_are_parameters_with_clear_errors():
+    from cert_mppi_ros.plants import parameter_mismatch, plant_parameters
+
+    car = make_plant("bicycle", {"wheelbase": 2.7, "accel_max": 2})
+    assert car.params.wheelbase == 2.7 and car.control_high.tolist() == [0.5, 2.0]
+    assert plant_parameters(car)["drag"] == BicycleParams().drag
+    assert parameter_mismatch(plant_parameters(car), car) == {}
+    assert parameter_mismatch(None, car) == {"wheelbase": (2.5, 2.7), "accel_max": (3.0, 2.0)}
+    with pytest.raises(ConfigError, match=r"bicycle parameter 'wheel_base' is unknown; expected one of"):
+        make_plant("bicycle", {"wheel_base": 2.7})
+    with pytest.raises(ConfigError, match=r"wheelbase=nan must be a finite number"):
+        make_plant("bicycle", {"wheelbase": float("nan")})
+    with pytest.raises(ConfigError, match=r"wheelbase=-1\.0 must be a finite number > 0"):
+        make_plant("bicycle", {"wheelbase": -1.0})
+    assert make_plant("duffing", {"damping": 0.5}).params.damping == 0.5

@@ -137,6 +137,12 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
             "controller",
             {"predictor": "residual", "model_path": str(weights.with_suffix(".json")), "use_sim_time": True},
         )
+        # a model trained for another vehicle: the shipped residual (wheelbase 2.5 m) on a 2.7 m car
+        launch.start(
+            "controller",
+            {"predictor": "residual", "wheelbase": 2.7, "use_sim_time": True},
+            name="controller_wheelbase",
+        )
 
         def status_of(name):
             found = _statuses(diags, name)
@@ -174,6 +180,17 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
             launch.check_alive,
         ), status_of("controller")
         assert status_level(status_of("controller")) == "ERROR"
+        assert probe.spin_until(
+            lambda: (
+                status_of("controller_wheelbase") is not None
+                and "nominal controller unavailable" in status_of("controller_wheelbase").message
+            ),
+            20,
+            launch.check_alive,
+        ), status_of("controller_wheelbase")
+        refused = status_of("controller_wheelbase")
+        assert status_level(refused) == "ERROR", refused.message
+        assert "wheelbase=2.5 (this node: 2.7)" in refused.message, refused.message
 
         # the estimator: NaN, wrong frame, stale and out-of-order measurements are dropped and reported
         state = np.array([0.0, 0.0, 0.0, 10.0])

@@ -32,6 +32,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--command-timeout", type=float, default=0.5, help="--from-bag: older held command cuts [s] (0.5)"
     )
+    parser.add_argument(
+        "--vehicle",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="--from-bag: a vehicle parameter (wheelbase, steer_limit, accel_min, accel_max, drag, ...; "
+        "repeat for several), recorded in the manifest for the models trained on it",
+    )
     parser.add_argument("--trajectories", type=int, default=64, help="number of trajectories (default 64)")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per trajectory (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -50,6 +58,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--force", action="store_true", help="replace an existing output directory")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
+
+
+def parse_vehicle(items: list[str]) -> dict[str, float]:
+    """``["wheelbase=2.7", ...]`` -> ``{"wheelbase": 2.7}``; a malformed item is a ConfigError naming it."""
+    from ..core.errors import ConfigError
+
+    values: dict[str, float] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            values[name.strip()] = float(text)
+        except ValueError:
+            raise ConfigError(f"--vehicle {item!r}: expected NAME=NUMBER, e.g. wheelbase=2.7") from None
+    return values
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
             max_gap=args.max_gap,
             command_timeout=args.command_timeout,
             shard_size=args.shard_size,
+            plant_parameters=parse_vehicle(args.vehicle),
         )
         out = bag_dataset(args.from_bag, config, args.out, overwrite=args.force)
         from ..data.dataset import Dataset

@@ -97,6 +97,8 @@ def parse_overrides(items: list[str]) -> dict:
 def dataset_command(manifest: dict, out: str) -> list[str]:
     """The ``cert-mppi dataset`` command that regenerates a dataset with ``manifest``'s spec (for one
     converted from bags: the ``--from-bag`` conversion of the bags it names)."""
+    from ..plants import make_plant, plant_parameters
+
     spec = manifest["spec"]
     if spec.get("source") == "bags":
         conversion = spec["conversion"]
@@ -111,6 +113,10 @@ def dataset_command(manifest: dict, out: str) -> list[str]:
             "--command-timeout",
             f"{conversion['command_timeout']:g}",
         ]
+        defaults = plant_parameters(make_plant(spec["benchmark"]))
+        for name, value in (manifest.get("plant_parameters") or {}).items():
+            if defaults.get(name) != value:
+                argv += ["--vehicle", f"{name}={value:g}"]
         return [*argv, "--out", out]
     argv = [
         "cert-mppi",
@@ -168,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
     dt = dataset.dt
     train = cut_windows(train_shard, config.horizon, config.stride, dt)
     val = cut_windows(val_shard, config.horizon, config.stride, dt)
-    model = build_model(args.model, args.benchmark, config)
+    # the vehicle the data came from (a bag dataset's manifest; None: the benchmark's default plant)
+    model = build_model(args.model, args.benchmark, config, dataset.plant_parameters)
     module = model.net if args.model == "residual" else model
     checkpoint = None if args.no_checkpoint else Path(args.out) / f".{stem}.checkpoint.pt"
     resumed = checkpoint is not None and checkpoint.is_file()

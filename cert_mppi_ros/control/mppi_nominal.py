@@ -24,14 +24,47 @@ from cert_mppi_ros.core.scenario import TrackingScenario
 PREDICTORS = ("residual", "nominal", "koopman", "node", "csode", "icode")
 
 
-def load_predictor_model(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
-    """(dynamics model, integrator, model sha256) for a predictor name."""
+def load_predictor_model(
+    predictor: str, benchmark: str, model_path: str, plant: Any = None
+) -> tuple[Any, str, str]:
+    """(dynamics model, integrator, model sha256) for a predictor name.
+
+    ``plant`` is the controller's own plant (its vehicle parameters; None: the benchmark's default): the
+    ``nominal`` predictor is that plant, and a learned model recorded for other vehicle parameters is
+    refused (:func:`check_vehicle`)."""
     from cert_mppi_ros.plants import make_plant
 
     if predictor not in PREDICTORS:
         raise ConfigError(f"predictor={predictor!r} is unknown; expected one of {PREDICTORS}")
+    plant = plant if plant is not None else make_plant(benchmark)
     if predictor == "nominal":
-        return make_plant(benchmark), "euler", ""
+        return plant, "euler", ""
+    model, integrator, digest = _load_learned(predictor, benchmark, model_path)
+    if predictor == "residual":
+        from cert_mppi_ros.plants import plant_parameters
+
+        recorded = plant_parameters(model.plant)
+    else:
+        recorded = model.metadata.get("plant_parameters")
+    check_vehicle(recorded, plant, model_path or f"the shipped {predictor} model of {benchmark}")
+    return model, integrator, digest
+
+
+def check_vehicle(recorded: dict | None, plant: Any, source: str) -> None:
+    """Raise :class:`ConfigError` when the vehicle parameters a model records (``plant_parameters``; None:
+    the benchmark's defaults) differ from ``plant``'s, naming each field with both values."""
+    from cert_mppi_ros.plants import parameter_mismatch
+
+    mismatch = parameter_mismatch(recorded, plant)
+    if mismatch:
+        fields = ", ".join(f"{k}={a:g} (this node: {b:g})" for k, (a, b) in mismatch.items())
+        raise ConfigError(
+            f"model {source} was trained for a vehicle with {fields}: set the node's parameters to the "
+            f"vehicle's, or train a model on this vehicle's data (docs/your_vehicle.md)"
+        )
+
+
+def _load_learned(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
     if predictor == "koopman":
         from cert_mppi_ros.core.files import sha256_file
         from cert_mppi_ros.koopman.model import KoopmanModel
@@ -89,7 +122,7 @@ class NodeMppi:
 
         benchmark = values["benchmark"]
         model, integrator, self.model_hash = load_predictor_model(
-            values["predictor"], benchmark, values["model_path"]
+            values["predictor"], benchmark, values["model_path"], plant
         )
         dt = rollout_step(values, integrator)
         overrides: dict[str, Any] = dict(

@@ -284,6 +284,12 @@ class Dataset:
     def content_hash(self) -> str:
         return self.manifest["content_hash"]
 
+    @property
+    def plant_parameters(self) -> dict[str, float] | None:
+        """The parameters of the plant the data came from (a bag dataset: the vehicle's, as given at the
+        conversion); None for a simulated dataset (the benchmark's default plant)."""
+        return self.manifest.get("plant_parameters")
+
     def shards(self, verify: bool = True) -> Iterator[Shard]:
         """Yield each :class:`Shard` in order (float32 arrays), checking its hash and shapes."""
         for entry in self.manifest["shards"]:

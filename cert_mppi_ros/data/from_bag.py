@@ -38,7 +38,7 @@ from ..core.errors import ConfigError, DatasetError, NonFiniteError
 from ..core.files import sha256_file
 from ..core.messages import array_from_vector, stamp_to_ns, state_from_odometry
 from ..core.scenario import DT
-from ..plants import BENCHMARKS, NOMINAL_EXTRINSIC, make_plant
+from ..plants import BENCHMARKS, NOMINAL_EXTRINSIC, make_plant, plant_parameters
 from .bag import BagError, _mcap_file, bag_info, deserialize, read_bag
 from .dataset import FORMAT, publish
 
@@ -56,6 +56,9 @@ class BagConversion:
     window : trajectory length in the dataset [s]; a whole number (>= 1) of ``dt``.
     max_gap : an odometry gap longer than this cuts the segment [s].
     command_timeout : a held command (or xi) older than this at a grid point cuts the segment [s].
+    plant_parameters : the vehicle's own parameters (fields of :class:`~cert_mppi_ros.plants.BicycleParams`:
+        wheelbase, steer_limit, accel_min, accel_max, ...; the others keep their defaults). Commands are
+        clipped to these limits, and the manifest records all of them for the models trained on it.
     """
 
     odom: str
@@ -68,6 +71,7 @@ class BagConversion:
     command_timeout: float = 0.5
     extrinsic_default: tuple[float, ...] | None = None
     shard_size: int = 250
+    plant_parameters: dict[str, float] = field(default_factory=dict)
     steps: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -90,7 +94,8 @@ class BagConversion:
             raise ConfigError(f"max_gap={self.max_gap!r} s must be at least one step dt={self.dt!r} s")
         if isinstance(self.shard_size, bool) or not isinstance(self.shard_size, int) or self.shard_size < 1:
             raise ConfigError(f"shard_size={self.shard_size!r} must be an integer >= 1")
-        plant = make_plant(self.benchmark)
+        plant = make_plant(self.benchmark, self.plant_parameters)  # raises naming a bad field
+        object.__setattr__(self, "plant_parameters", plant_parameters(plant))
         default = (
             NOMINAL_EXTRINSIC[self.benchmark] if self.extrinsic_default is None else self.extrinsic_default
         )
@@ -168,7 +173,7 @@ def convert_bag(bag: str | Path, config: BagConversion) -> tuple[dict[str, np.nd
     ``window_start_ns``: the stamp each window starts at)."""
     bag = Path(bag)
     _check_topics(bag, config)
-    plant = make_plant(config.benchmark)
+    plant = make_plant(config.benchmark, config.plant_parameters)
     odom = _series(bag, config.odom, "odom", plant.state_dim, config.benchmark)
     cmd = _series(bag, config.cmd, "vector", plant.control_dim, config.benchmark)
     xi = (
@@ -258,7 +263,7 @@ def bag_dataset(
         raise DatasetError(
             f"out_dir {str(out_dir)!r} already exists (pass overwrite=True / --force to replace it)"
         )
-    plant = make_plant(config.benchmark)
+    plant = make_plant(config.benchmark, config.plant_parameters)
     arrays: dict[str, list[np.ndarray]] = {"states": [], "controls": [], "extrinsic": []}
     sources = []
     for bag in bags:
@@ -318,6 +323,7 @@ def bag_dataset(
             "state_names": list(plant.state_names),
             "control_names": list(plant.control_names),
             "extrinsic_names": list(plant.extrinsic_names),
+            "plant_parameters": plant_parameters(plant),  # the vehicle the data came from
             "extrinsic": config.extrinsic or f"constant {list(config.extrinsic_default or ())} (no topic)",
             "source_bags": sources,
             "shapes": {

@@ -100,7 +100,10 @@ def reference_states(model: KoopmanModel, trajectories: int = REFERENCE_TRAJECTO
     without needing the dataset files (0.3-0.8 s). A dictionary of only linear observables has a constant
     Jacobian, so it needs no data: one zero state is returned.
 
-    Raises ConfigError when the observables are nonlinear and the metadata records no dataset spec.
+    A model identified on bags (no generator to simulate) keeps held-out states of its data in its
+    metadata (``reference_states``, covered by the model's digest); those are returned.
+
+    Raises ConfigError when the observables are nonlinear and the metadata records neither.
     """
     if _has_constant_jacobian(model):
         return np.zeros((1, model.state_dim))
@@ -111,11 +114,17 @@ def reference_states(model: KoopmanModel, trajectories: int = REFERENCE_TRAJECTO
             "pass reference_states (S, n) or use measurement='state'"
         )
     if spec_dict.get("source") == "bags":
-        raise ConfigError(
-            "lifted measurement: the model was identified on a dataset converted from bags, which has no "
-            "generator spec to draw reference states from (not implemented yet); pass reference_states "
-            "(S, n) or use measurement='state'"
-        )
+        recorded = model.metadata.get("reference_states")
+        if not recorded:
+            raise ConfigError(
+                "lifted measurement: the model was identified on a dataset converted from bags and its "
+                "metadata keeps no reference_states (re-train it with this version); pass reference_states "
+                "(S, n) or use measurement='state'"
+            )
+        states = np.asarray(recorded, dtype=np.float64)
+        check_shape("metadata reference_states", states, (None, model.state_dim))
+        check_finite("metadata reference_states", states)
+        return states
     from ..data.dataset import DatasetSpec, _generate_shard
     from ..plants import make_plant
 

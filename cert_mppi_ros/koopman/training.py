@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from ..core.errors import ConfigError, DatasetError
 from ..data.dataset import Dataset, Shard
-from ..plants import make_plant
+from ..plants import make_plant, plant_parameters
 from .dictionary import (
     DictionarySpec,
     candidate_monomials,
@@ -47,6 +47,8 @@ from .dictionary import (
 from .disturbance import DisturbanceMap, default_disturbance
 from .edmd import EdmdFit, Moments, fit_edmd, residual_covariance, residual_rms
 from .model import KoopmanModel
+
+REFERENCE_STATES = 500  # states kept in a bag-trained model's metadata for its estimator certificate
 
 DICTIONARIES = ("polynomial", "sindy-rbf")
 DEFAULT_MEASUREMENT_STD = {"bicycle": (0.1, 0.1, 0.02, 0.1), "duffing": (0.02, 0.05)}
@@ -152,7 +154,7 @@ class KoopmanFitter:
                 raise DatasetError(
                     f"test dt={self.test_dataset.dt} differs from training dt={self.dataset.dt}"
                 )
-        self.plant = make_plant(self.benchmark)
+        self.plant = make_plant(self.benchmark, self.dataset.plant_parameters)  # the vehicle's limits
         self.dt = self.dataset.dt
         self.disturbance = default_disturbance(self.benchmark)
         self.progress = progress
@@ -376,14 +378,29 @@ class KoopmanFitter:
             metadata=meta,
         )
 
+    def _reference_states(self) -> list[list[float]] | None:
+        """For a dataset converted from bags (no generator to simulate its distribution again): up to
+        :data:`REFERENCE_STATES` states of the held-out trajectories, evenly strided, which the lifted
+        estimator certificate averages its noise covariance over. None for a simulated dataset (the
+        estimator re-simulates its spec)."""
+        if (self.dataset.manifest.get("spec") or {}).get("source") != "bags":
+            return None
+        states = self.eval_.states.reshape(-1, self.plant.state_dim).astype(np.float64)
+        stride = max(1, int(np.ceil(len(states) / REFERENCE_STATES)))
+        return states[::stride].tolist()
+
     def _metadata(self, fit: EdmdFit, spec: DictionarySpec) -> dict[str, Any]:
         test = self.test_dataset
+        extra = {} if (refs := self._reference_states()) is None else {"reference_states": refs}
         return {
+            **extra,
             "benchmark": self.benchmark,
             "dt": self.dt,
             "state_names": list(self.plant.state_names),
             "control_names": list(self.plant.control_names),
             "extrinsic_names": list(self.plant.extrinsic_names),
+            # the vehicle the data came from (bag datasets record it; simulated ones: the default plant)
+            "plant_parameters": plant_parameters(self.plant),
             "disturbance": self.disturbance.describe(),
             "primary_subject": PRIMARY_SUBJECT[self.benchmark],
             "regularization": fit.regularization,

@@ -8,6 +8,7 @@ eval mode) or a :class:`~cert_mppi_ros.neural.residual.ResidualDynamics`, with i
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +23,12 @@ from .training import TrainConfig
 NeuralModel = NeuralODE | CSODE | ICODE | ResidualDynamics
 
 
-def build_model(kind: str, benchmark: str, config: TrainConfig) -> NeuralModel:
-    """A freshly (seeded) initialized model of ``kind`` for ``benchmark`` from ``config``'s model fields."""
-    from ..plants import make_plant
+def build_model(
+    kind: str, benchmark: str, config: TrainConfig, plant_parameters: Mapping[str, float] | None = None
+) -> NeuralModel:
+    """A freshly (seeded) initialized model of ``kind`` for ``benchmark`` from ``config``'s model fields;
+    ``plant_parameters`` (the vehicle's wheelbase and limits, e.g. from the dataset's manifest) set the
+    residual's nominal plant (the other kinds have none)."""
 
     if kind == "node":
         return NeuralODE(benchmark, hidden=config.hidden, seed=config.seed)
@@ -48,8 +52,14 @@ def build_model(kind: str, benchmark: str, config: TrainConfig) -> NeuralModel:
             contraction_target=config.contraction_target,
         )
     if kind == "residual":
-        net = ResidualNet(benchmark, hidden=config.hidden, seed=config.seed, init_scale=config.init_scale)
-        return ResidualDynamics(make_plant(benchmark), net, NOMINAL_EXTRINSIC[benchmark])
+        net = ResidualNet(
+            benchmark,
+            hidden=config.hidden,
+            seed=config.seed,
+            init_scale=config.init_scale,
+            plant_parameters=plant_parameters,
+        )
+        return ResidualDynamics(net.plant, net, NOMINAL_EXTRINSIC[benchmark])
     raise ConfigError(f"kind={kind!r} is unknown; expected one of {MODEL_KINDS}")
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,13 @@ from torch import nn
 
 from ..core.dynamics import Array
 from ..core.errors import ArtifactError, ConfigError, ShapeError
-from ..plants import NOMINAL_EXTRINSIC, Plant, make_plant  # NOMINAL_EXTRINSIC re-exported by neural
+from ..plants import (  # NOMINAL_EXTRINSIC re-exported by neural
+    NOMINAL_EXTRINSIC,
+    Plant,
+    make_plant,
+    parameter_mismatch,
+    plant_parameters,
+)
 from .features import Frame, make_frame
 from .io import default_model_path, read_artifact, write_artifact
 from .rollout import ContinuousRolloutMixin
@@ -58,10 +64,18 @@ class ResidualNet(nn.Module):
     seed : seed of the weight initialization (the same seed gives bit-identical weights)
     init_scale : standard deviation of the output layer and of the N_j at initialization (small, so an
         untrained residual is a small perturbation of the nominal model)
+    plant_parameters : the nominal plant's parameters (the vehicle's wheelbase and limits; fields of
+        :class:`~cert_mppi_ros.plants.BicycleParams`), None for the defaults; they set the features' control
+        limits and are recorded in the artifact
     """
 
     def __init__(
-        self, benchmark: str, hidden: Sequence[int] = (16, 16), seed: int = 0, init_scale: float = 1e-2
+        self,
+        benchmark: str,
+        hidden: Sequence[int] = (16, 16),
+        seed: int = 0,
+        init_scale: float = 1e-2,
+        plant_parameters: Mapping[str, float] | None = None,
     ) -> None:
         super().__init__()
         hidden = tuple(int(h) for h in hidden)
@@ -73,7 +87,7 @@ class ResidualNet(nn.Module):
         if not (np.isfinite(init_scale) and init_scale >= 0):
             raise ConfigError(f"init_scale={init_scale!r} must be finite and >= 0")
         self.benchmark = benchmark
-        self.plant: Plant = make_plant(benchmark)
+        self.plant: Plant = make_plant(benchmark, plant_parameters)
         self.frame: Frame = make_frame(self.plant)
         self.hidden = hidden
         self.seed = int(seed)
@@ -152,6 +166,11 @@ class ResidualDynamics(ContinuousRolloutMixin):
                 f"plant {getattr(plant, 'name', type(plant).__name__)!r} does not match the residual network's "
                 f"benchmark {net.benchmark!r}"
             )
+        mismatch = parameter_mismatch(plant_parameters(net.plant), plant)
+        if mismatch:
+            raise ConfigError(
+                f"the nominal plant's parameters differ from the residual network's: {_describe(mismatch)}"
+            )
         if nominal_extrinsic is None:
             nominal_extrinsic = NOMINAL_EXTRINSIC[net.benchmark]
         nominal = np.asarray(nominal_extrinsic, dtype=float).reshape(-1)
@@ -215,6 +234,10 @@ class ResidualDynamics(ContinuousRolloutMixin):
         return residual_metadata(self.net, self.nominal_extrinsic)["architecture"]
 
 
+def _describe(mismatch: dict[str, tuple[float, float]]) -> str:
+    return ", ".join(f"{k} {a:g} (network) vs {b:g} (plant)" for k, (a, b) in mismatch.items())
+
+
 def _as_tensor(time: Array | float, dtype: torch.dtype) -> torch.Tensor | float:
     if isinstance(time, int | float):
         return float(time)
@@ -236,6 +259,8 @@ def residual_metadata(net: ResidualNet, nominal_extrinsic: np.ndarray) -> dict[s
             "extrinsic_feature_dim": net.frame.extrinsic_feature_dim,
         },
         "nominal_extrinsic": [float(v) for v in nominal_extrinsic],
+        # the vehicle it was trained for: the nominal plant's parameters (wheelbase, limits, ...)
+        "plant_parameters": plant_parameters(net.plant),
     }
 
 
@@ -258,6 +283,8 @@ def load_residual(
     """Load a residual artifact (a stem, ``.json`` or ``.safetensors`` path), verifying its sha256.
 
     With ``path=None``, loads the shipped default of ``benchmark`` (see :func:`default_residual_path`).
+    The nominal plant gets the parameters the artifact records (``plant_parameters``: the vehicle it was
+    trained for; an artifact without the record was trained on the default plant).
 
     Raises
     ------
@@ -274,7 +301,11 @@ def load_residual(
     try:
         arch = meta["architecture"]
         net = ResidualNet(
-            meta["benchmark"], hidden=arch["hidden"], seed=arch["seed"], init_scale=arch["init_scale"]
+            meta["benchmark"],
+            hidden=arch["hidden"],
+            seed=arch["seed"],
+            init_scale=arch["init_scale"],
+            plant_parameters=meta.get("plant_parameters"),  # absent in older artifacts: the defaults
         )
         nominal = meta["nominal_extrinsic"]
     except (KeyError, TypeError, ConfigError) as exc:
@@ -285,7 +316,7 @@ def load_residual(
         raise ArtifactError(f"{path}: output_scale {arch.get('output_scale')} differs from this code's")
     load_state(net, tensors, str(path))
     net.eval()
-    return ResidualDynamics(make_plant(meta["benchmark"]), net, nominal, metadata=meta)
+    return ResidualDynamics(net.plant, net, nominal, metadata=meta)
 
 
 def default_residual_path(benchmark: str) -> Path:

@@ -124,6 +124,12 @@ SPECS = (
         high=1.0,
     ),
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
+    # the vehicle (bicycle): the nominal model's, pure pursuit's and the stop's parameters; a model trained
+    # for other values is refused (its artifact records them)
+    ParamSpec("wheelbase", 2.5, "bicycle: the vehicle's wheelbase L [m]", low=0.1, high=20.0),
+    ParamSpec("steer_limit", 0.5, "bicycle: the steering angle limit [rad]", low=0.01, high=1.5),
+    ParamSpec("accel_min", -4.0, "bicycle: the strongest braking [m/s^2]", low=-20.0, high=-0.01),
+    ParamSpec("accel_max", 3.0, "bicycle: the strongest acceleration [m/s^2]", low=0.01, high=20.0),
     ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0, high=64),
     ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
     ParamSpec(
@@ -207,6 +213,16 @@ SPECS = (
 )
 
 
+VEHICLE = ("wheelbase", "steer_limit", "accel_min", "accel_max")
+
+
+def vehicle_parameters(values: dict) -> dict[str, float] | None:
+    """The plant parameters the node's parameters set (bicycle: :data:`VEHICLE`; Duffing: none)."""
+    if values["benchmark"] != "bicycle":
+        return None
+    return {name: float(values[name]) for name in VEHICLE}
+
+
 def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> object:
     """The nominal tracking controller for ``scenario`` (raises on a missing or corrupt model)."""
     if values["algorithm"] == "pure_pursuit":
@@ -225,7 +241,7 @@ class ControllerNode(ManagedNode):
         super().__init__("controller")
         v = self.values = declare(self, SPECS)
         self.benchmark = v["benchmark"]
-        self.plant = make_plant(self.benchmark)
+        self.plant = make_plant(self.benchmark, vehicle_parameters(v))
         self.dt = 1.0 / v["plant_rate"]
         if v["control_rate"] > v["plant_rate"]:
             raise ConfigError(

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Mapping
+
 from ..core.errors import ConfigError
 from .bicycle import BicycleParams, KinematicBicycle
 from .duffing import Duffing, DuffingParams
@@ -13,24 +17,58 @@ BENCHMARKS = ("bicycle", "duffing")
 NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {"bicycle": (0.9, 0.0), "duffing": (0.0,)}
 
 Plant = KinematicBicycle | Duffing
+PARAMETER_TYPES: dict[str, type] = {"bicycle": BicycleParams, "duffing": DuffingParams}
 
 
-def make_plant(benchmark: str) -> Plant:
-    """Return the default plant of ``benchmark`` ('bicycle' or 'duffing')."""
-    if benchmark == "bicycle":
-        return KinematicBicycle()
-    if benchmark == "duffing":
-        return Duffing()
-    raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {BENCHMARKS}")
+def make_plant(benchmark: str, parameters: Mapping[str, float] | None = None) -> Plant:
+    """The plant of ``benchmark`` ('bicycle' or 'duffing') with its default parameters, or with
+    ``parameters`` (field names of :class:`BicycleParams` / :class:`DuffingParams`; the fields not given
+    keep their defaults): a vehicle's own wheelbase and limits are parameters, not code.
+
+    Raises :class:`ConfigError` naming an unknown benchmark, an unknown field, or a bad value.
+    """
+    if benchmark not in PARAMETER_TYPES:
+        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {BENCHMARKS}")
+    kind = PARAMETER_TYPES[benchmark]
+    fields = [f.name for f in dataclasses.fields(kind)]
+    values = dict(parameters or {})
+    for name, value in values.items():
+        if name not in fields:
+            raise ConfigError(f"{benchmark} parameter {name!r} is unknown; expected one of {fields}")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ConfigError(f"{benchmark} parameter {name}={value!r} must be a finite number")
+    params = kind(**{k: float(v) for k, v in values.items()})
+    return KinematicBicycle(params) if benchmark == "bicycle" else Duffing(params)
+
+
+def plant_parameters(plant: Plant) -> dict[str, float]:
+    """All parameters of ``plant`` as ``{field: value}`` (what artifacts and manifests record)."""
+    return {k: float(v) for k, v in dataclasses.asdict(plant.params).items()}
+
+
+def parameter_mismatch(recorded: Mapping[str, float] | None, plant: Plant) -> dict[str, tuple[float, float]]:
+    """``{field: (recorded, plant's)}`` for every parameter in which ``recorded`` (a model's record; None
+    or missing fields: the defaults, which every model made before the record existed was trained with)
+    differs from ``plant``'s by more than 1e-9 relative. Empty when they match."""
+    expected = plant_parameters(make_plant(plant.name, recorded))
+    own = plant_parameters(plant)
+    return {
+        name: (value, own[name])
+        for name, value in expected.items()
+        if abs(value - own[name]) > 1e-9 * max(1.0, abs(value), abs(own[name]))
+    }
 
 
 __all__ = [
     "BENCHMARKS",
     "NOMINAL_EXTRINSIC",
+    "PARAMETER_TYPES",
     "BicycleParams",
     "Duffing",
     "DuffingParams",
     "KinematicBicycle",
     "Plant",
     "make_plant",
+    "parameter_mismatch",
+    "plant_parameters",
 ]
