@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,7 +86,11 @@ class SlipBicycle:
 class ForeignVehicleNode:
     """The slip bicycle as a ROS node on a Probe's rclpy node (spun by the test): wall-clock timer at
     ``rate`` Hz with up to ``jitter`` s of random delay per tick, best-effort ``odom_topic``, ``cmd_topic``
-    in, the path on ``path_topic`` (volatile, every second). Records (wall time, state, command)."""
+    in, the path on ``path_topic`` (volatile, every second). Records (wall time, state, command).
+
+    ``friction(t)`` sets the road's friction coefficient ``mu`` at ``t`` seconds of driving (default: the
+    plant's constant 0.9); with ``extrinsic_topic`` the vehicle publishes ``[mu, 0]`` there each tick (a
+    road-condition estimate, geometry_msgs/Vector3Stamped; this vehicle has no wind), else nothing."""
 
     def __init__(
         self,
@@ -99,6 +104,8 @@ class ForeignVehicleNode:
         cmd_topic: str = "/vehicle/cmd",
         path_topic: str = "/vehicle/plan",
         noise: tuple[float, float, float, float] = (0.02, 0.02, 0.005, 0.02),
+        friction: Callable[[float], float] | None = None,
+        extrinsic_topic: str | None = None,
     ) -> None:
         from geometry_msgs.msg import Vector3Stamped
         from nav_msgs.msg import Odometry
@@ -121,6 +128,11 @@ class ForeignVehicleNode:
         self.last_wall: float | None = None
         self.running = False
         self.path_msg = None
+        self.friction = friction
+        self.driving_since: float | None = None
+        self.pub_xi = (
+            node.create_publisher(Vector3Stamped, extrinsic_topic, qos.STREAM) if extrinsic_topic else None
+        )
         self.pub_odom = node.create_publisher(Odometry, odom_topic, qos_profile_sensor_data)
         self.pub_path = node.create_publisher(PathMsg, path_topic, qos.VISUAL)  # volatile
         node.create_subscription(Vector3Stamped, cmd_topic, self.on_cmd, qos.STREAM)
@@ -148,6 +160,12 @@ class ForeignVehicleNode:
 
         time.sleep(self.rng.uniform(0.0, self.jitter))  # the simulator's own jitter
         now = time.monotonic()
+        if self.running and self.driving_since is None:
+            self.driving_since = now
+        if self.friction is not None:
+            self.plant.mu = float(
+                self.friction(0.0 if self.driving_since is None else now - self.driving_since)
+            )
         if self.running and self.last_wall is not None:
             self.plant.step(self.command, now - self.last_wall)
         self.last_wall = now
@@ -159,5 +177,108 @@ class ForeignVehicleNode:
         msg.twist.twist.linear.y = float(s[4])
         msg.twist.twist.angular.z = float(s[5])
         self.pub_odom.publish(msg)
+        if self.pub_xi is not None:
+            from cert_mppi_ros.ros.conversions import vector_from_array
+
+            self.pub_xi.publish(vector_from_array([self.plant.mu, 0.0], time.time_ns(), "base_link"))
         if self.running:
             self.log.append((now, s.copy(), self.command.copy()))
+
+
+SPEED = 10.0  # the double lane change's speed [m/s]
+REMAPS = {"odom": "/vehicle/odom", "plan": "/vehicle/plan", "cmd": "/vehicle/cmd"}
+
+
+def drive(
+    tmp_path,
+    domain: int,
+    algorithm: str,
+    seconds: float,
+    params: dict | None = None,
+    estimator: dict | None = None,
+    seed: int = 3,
+    friction: Callable[[float], float] | None = None,
+) -> dict:
+    """Drive the double lane change on the foreign vehicle (a ROS node in this process) with the
+    ``controller`` executable (``algorithm``, ``params``) on ROS domain ``domain``; return rate, ages,
+    modes and tracking. With ``estimator`` (its parameters) the controller follows the estimator's
+    filtered odometry (inputs: held) instead of the raw one. With ``friction(t)`` the road's friction
+    changes over the drive and the vehicle publishes it on ``/vehicle/extrinsic``, which the controller
+    (and estimator) take as xi. ``seed``: the vehicle's noise and jitter."""
+    from cert_mppi_ros.core.paths import ReferencePath, double_lane_change
+    from cert_mppi_ros.ros import topics
+    from cert_mppi_ros.ros.conversions import status_values
+    from cert_mppi_ros.ros.diagnostics import is_node_status
+    from cert_mppi_ros.rostools.launch import Launch
+    from cert_mppi_ros.rostools.probe import Probe
+
+    path = double_lane_change(SPEED * max(seconds, 12.0) + 40.0)
+    points = np.stack([path.x, path.y], -1)
+    extrinsic = "/vehicle/extrinsic" if friction is not None else None
+    with Launch(domain, tmp_path / f"logs_{algorithm}") as launch, Probe(domain) as probe:
+        diags = probe.subscribe(topics.DIAGNOSTICS)
+        vehicle = ForeignVehicleNode(
+            probe.node, points, speed=SPEED, seed=seed, friction=friction, extrinsic_topic=extrinsic
+        )
+        remaps = dict(REMAPS)
+        if extrinsic is not None:
+            remaps["extrinsic"] = extrinsic
+        if estimator is not None:
+            launch.start(
+                "estimator",
+                {"inputs": "held", **estimator},
+                wiring=False,
+                remaps={
+                    "odom": "/vehicle/odom",
+                    "cmd": "/vehicle/cmd",
+                    "odometry/filtered": "/vehicle/filtered",
+                    **({"extrinsic": extrinsic} if extrinsic else {}),
+                },
+            )
+            remaps.update(odom="/vehicle/filtered", vehicle_odom="/vehicle/odom")
+        launch.start(
+            "controller",
+            {"algorithm": algorithm, "reference_speed": SPEED, "startup_grace": 600.0, **(params or {})},
+            wiring=False,
+            remaps=remaps,
+        )
+
+        def status(node: str = "controller"):
+            found = [s for _, a in diags for s in a.status if is_node_status(s.name, node)]
+            return found[-1] if found else None
+
+        ready = lambda: status() is not None and status_values(status()).get("reference") == "True"  # noqa: E731
+        assert probe.spin_until(ready, 240, launch.check_alive), "the controller never got the volatile path"
+        assert probe.spin_until(lambda: len(vehicle.command_stamps) > 5, 30, launch.check_alive)
+        vehicle.running = True
+        start = time.time_ns()
+        probe.spin_until(lambda: False, seconds, launch.check_alive)
+        end = time.time_ns()
+        probe.spin(1.2)  # the last commands and the next periodic status
+        # the controller's rate, by the stamps it put on its commands (not by when the test process,
+        # busy simulating the vehicle, got round to them)
+        stamps = [s for s in vehicle.command_stamps if start <= s < end]
+        commands, elapsed = len(stamps) - 1, (stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 1.0
+        stops = [
+            s.message
+            for _, a in diags
+            for s in a.status
+            if is_node_status(s.name, "controller") and status_values(s).get("mode") == "stop"
+        ]
+        values = status_values(status())
+        filtered = status_values(status("estimator")) if estimator is not None else {}
+        assert launch.nodes["controller"].alive()
+    states = np.array([s for _, s, _ in vehicle.log])
+    _, lateral = ReferencePath.from_waypoints(points).project(states[:, :2])
+    return {
+        "rate_hz": commands / elapsed,
+        "age_ms_median": float(values.get("command_age_ms_median", "nan")),
+        "steps_stop": int(values.get("steps_stop", 0)),
+        "steps_safe": int(values.get("steps_safe", 0)),
+        "lateral_rmse_m": float(np.sqrt(np.mean(lateral**2))),
+        "lateral_max_m": float(np.abs(lateral).max()),
+        "compute_ms_median": float(values.get("compute_ms_median", "nan")),
+        "message": status().message,
+        "estimator_nis_median": float(filtered.get("nis_median", "nan")),
+        "stop_reasons": sorted(set(stops))[:3],
+    }

@@ -9,100 +9,19 @@ from __future__ import annotations
 
 import itertools
 import os
-import time
 
-import numpy as np
 import pytest
-from foreign_vehicle import ForeignVehicleNode
+from foreign_vehicle import drive as drive_on
 
-from cert_mppi_ros.core.paths import ReferencePath, double_lane_change
-from cert_mppi_ros.ros import topics
-from cert_mppi_ros.ros.conversions import status_values
-from cert_mppi_ros.ros.diagnostics import is_node_status
-from cert_mppi_ros.rostools.launch import Launch, domain_id_for
-from cert_mppi_ros.rostools.probe import Probe
+from cert_mppi_ros.rostools.launch import domain_id_for
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 _offsets = itertools.count(391)
-SPEED = 10.0
-REMAPS = {"odom": "/vehicle/odom", "plan": "/vehicle/plan", "cmd": "/vehicle/cmd"}
 
 
-def drive(
-    tmp_path,
-    algorithm: str,
-    seconds: float,
-    params: dict | None = None,
-    estimator: dict | None = None,
-) -> dict:
-    """Drive the double lane change on the foreign vehicle; return rate, ages, modes and tracking. With
-    ``estimator`` the controller follows the estimator's filtered odometry (inputs: held) instead of the
-    raw one."""
+def drive(tmp_path, algorithm: str, seconds: float, params=None, estimator=None) -> dict:
     domain = domain_id_for(offset=next(_offsets) * 7)
-    path = double_lane_change(SPEED * max(seconds, 12.0) + 40.0)
-    points = np.stack([path.x, path.y], -1)
-    with Launch(domain, tmp_path / f"logs_{algorithm}") as launch, Probe(domain) as probe:
-        diags = probe.subscribe(topics.DIAGNOSTICS)
-        vehicle = ForeignVehicleNode(probe.node, points, speed=SPEED, seed=3)
-        remaps = dict(REMAPS)
-        if estimator is not None:
-            launch.start(
-                "estimator",
-                {"inputs": "held", **estimator},
-                wiring=False,
-                remaps={
-                    "odom": "/vehicle/odom",
-                    "cmd": "/vehicle/cmd",
-                    "odometry/filtered": "/vehicle/filtered",
-                },
-            )
-            remaps.update(odom="/vehicle/filtered", vehicle_odom="/vehicle/odom")
-        launch.start(
-            "controller",
-            {"algorithm": algorithm, "reference_speed": SPEED, "startup_grace": 600.0, **(params or {})},
-            wiring=False,
-            remaps=remaps,
-        )
-
-        def status(node: str = "controller"):
-            found = [s for _, a in diags for s in a.status if is_node_status(s.name, node)]
-            return found[-1] if found else None
-
-        ready = lambda: status() is not None and status_values(status()).get("reference") == "True"  # noqa: E731
-        assert probe.spin_until(ready, 240, launch.check_alive), "the controller never got the volatile path"
-        assert probe.spin_until(lambda: len(vehicle.command_stamps) > 5, 30, launch.check_alive)
-        vehicle.running = True
-        start = time.time_ns()
-        probe.spin_until(lambda: False, seconds, launch.check_alive)
-        end = time.time_ns()
-        probe.spin(1.2)  # the last commands and the next periodic status
-        # the controller's rate, by the stamps it put on its commands (not by when the test process,
-        # busy simulating the vehicle, got round to them)
-        stamps = [s for s in vehicle.command_stamps if start <= s < end]
-        commands, elapsed = len(stamps) - 1, (stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 1.0
-        stops = [
-            s.message
-            for _, a in diags
-            for s in a.status
-            if is_node_status(s.name, "controller") and status_values(s).get("mode") == "stop"
-        ]
-        values = status_values(status())
-        filtered = status_values(status("estimator")) if estimator is not None else {}
-        assert launch.nodes["controller"].alive()
-    states = np.array([s for _, s, _ in vehicle.log])
-    _, lateral = ReferencePath.from_waypoints(points).project(states[:, :2])
-    return {
-        "rate_hz": commands / elapsed,
-        "age_ms_median": float(values.get("command_age_ms_median", "nan")),
-        "steps_stop": int(values.get("steps_stop", 0)),
-        "steps_safe": int(values.get("steps_safe", 0)),
-        "lateral_rmse_m": float(np.sqrt(np.mean(lateral**2))),
-        "lateral_max_m": float(np.abs(lateral).max()),
-        "compute_ms_median": float(values.get("compute_ms_median", "nan")),
-        "message": status().message,
-        "estimator_nis_median": float(filtered.get("nis_median", "nan")),
-        "stop_reasons": sorted(set(stops))[:3],
-    }
+    return drive_on(tmp_path, domain, algorithm, seconds, params, estimator)
 
 
 def test_the_controller_drives_a_foreign_vehicle_on_the_wall_clock(tmp_path):
