@@ -209,3 +209,18 @@ def test_the_vehicle_parameters_are_recorded_and_a_model_for_another_vehicle_is_
     with pytest.raises(ConfigError, match=r"wheelbase=2\.5 \(this node: 2\.7\)"):
         load_predictor_model("residual", "bicycle", "", own)  # the shipped model, on the 2.7 m car
     assert load_predictor_model("nominal", "bicycle", "", own)[0] is own
+
+
+def test_the_controllers_mppi_samples_within_its_vehicles_limits():
+    """MPPI's control box is the controller's vehicle's (steer_limit, accel limits), not the default's."""
+    from cert_mppi_ros.control.mppi_nominal import NodeMppi
+    from cert_mppi_ros.core.scenario import double_lane_change_scenario
+    from cert_mppi_ros.nodes.controller import SPECS, vehicle_parameters
+
+    values = {spec.name: spec.default for spec in SPECS} | {"predictor": "nominal", "samples": 64}
+    values |= {"steer_limit": 0.3, "accel_max": 2.0}
+    plant = make_plant("bicycle", vehicle_parameters(values))
+    mppi = NodeMppi(values, plant, double_lane_change_scenario())
+    assert list(mppi.mppi.config.control_high) == pytest.approx([0.3, 2.0])
+    command = mppi.command(0.0, np.array([0.0, 2.0, 0.5, 10.0]), np.array([0.9, 0.0]))
+    assert abs(command[0]) <= 0.3 + 1e-9 and command[1] <= 2.0 + 1e-9

@@ -134,6 +134,9 @@ class NodeMppi:
             threads=int(values["threads"]) if values["threads"] > 0 else None,
             compile=bool(values["compile"]),
             workers=int(values["workers"]),
+            # the vehicle's own limits (the controller's plant; a model for other ones was refused)
+            control_low=tuple(float(v) for v in plant.control_low),
+            control_high=tuple(float(v) for v in plant.control_high),
         )
         if integrator == "discrete":
             overrides["integrator"] = "discrete"
