@@ -215,7 +215,8 @@ def test_the_controllers_mppi_samples_within_its_vehicles_limits():
     """MPPI's control box is the controller's vehicle's (steer_limit, accel limits), not the default's."""
     from cert_mppi_ros.control.mppi_nominal import NodeMppi
     from cert_mppi_ros.core.scenario import double_lane_change_scenario
-    from cert_mppi_ros.nodes.controller import SPECS, vehicle_parameters
+    from cert_mppi_ros.nodes.controller import SPECS
+    from cert_mppi_ros.ros.params import vehicle_parameters
 
     values = {spec.name: spec.default for spec in SPECS} | {"predictor": "nominal", "samples": 64}
     values |= {"steer_limit": 0.3, "accel_max": 2.0}

@@ -77,3 +77,17 @@ def test_measurements_are_seeded_and_the_noise_is_checked():
         PlantSimulation(scenario, 0.02, np.array([0.1, -0.1, 0.0, 0.0]), seed=0)
     with pytest.raises(ConfigError, match="noise_std"):
         PlantSimulation(scenario, 0.02, np.zeros(3), seed=0)
+
+
+def test_the_simulated_vehicle_takes_its_parameters():
+    """PlantSimulation (the plant node's) with a 5 m wheelbase turns half as fast as the default 2.5 m."""
+    from cert_mppi_ros.core.scenario import double_lane_change_scenario
+    from cert_mppi_ros.core.simulate import PlantSimulation
+
+    scenario = double_lane_change_scenario(wind=0.0)
+    rates = []
+    for parameters in (None, {"wheelbase": 5.0}):
+        sim = PlantSimulation(scenario, 0.02, np.zeros(4), 0, parameters)
+        sim.step(np.array([0.02, 0.0]))
+        rates.append(sim.state[2] / 0.02)
+    assert rates[1] == pytest.approx(rates[0] / 2.0, rel=1e-2)  # tanh saturation: 0.3 % off linear

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time as wallclock
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -112,11 +113,19 @@ class PlantSimulation:
     """The plant side of the closed loop, without ROS: state, step, noisy measurement.
 
     ``step(control)`` applies the (clipped) control over one ``dt`` with RK4 and zero-order hold on
-    control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`.
+    control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`. ``plant_parameters``: the
+    simulated vehicle's (:func:`~cert_mppi_ros.plants.make_plant`), None for the benchmark's default.
     """
 
-    def __init__(self, scenario: TrackingScenario, dt: float, noise_std: np.ndarray, seed: int) -> None:
-        self.plant = make_plant(scenario.benchmark)
+    def __init__(
+        self,
+        scenario: TrackingScenario,
+        dt: float,
+        noise_std: np.ndarray,
+        seed: int,
+        plant_parameters: Mapping[str, float] | None = None,
+    ) -> None:
+        self.plant = make_plant(scenario.benchmark, plant_parameters)
         self.scenario = scenario
         self.dt = float(dt)
         self.noise_std = np.asarray(noise_std, dtype=float)

@@ -75,7 +75,7 @@ from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
 from cert_mppi_ros.ros.gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
-from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, vehicle_parameters
 from cert_mppi_ros.ros.runtime import code_hash, wall_timer
 
 MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
@@ -126,10 +126,7 @@ SPECS = (
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
     # the vehicle (bicycle): the nominal model's, pure pursuit's and the stop's parameters; a model trained
     # for other values is refused (its artifact records them)
-    ParamSpec("wheelbase", 2.5, "bicycle: the vehicle's wheelbase L [m]", low=0.1, high=20.0),
-    ParamSpec("steer_limit", 0.5, "bicycle: the steering angle limit [rad]", low=0.01, high=1.5),
-    ParamSpec("accel_min", -4.0, "bicycle: the strongest braking [m/s^2]", low=-20.0, high=-0.01),
-    ParamSpec("accel_max", 3.0, "bicycle: the strongest acceleration [m/s^2]", low=0.01, high=20.0),
+    *VEHICLE_SPECS,
     ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0, high=64),
     ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
     ParamSpec(
@@ -211,16 +208,6 @@ SPECS = (
     ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
     AUTOSTART,
 )
-
-
-VEHICLE = ("wheelbase", "steer_limit", "accel_min", "accel_max")
-
-
-def vehicle_parameters(values: dict) -> dict[str, float] | None:
-    """The plant parameters the node's parameters set (bicycle: :data:`VEHICLE`; Duffing: none)."""
-    if values["benchmark"] != "bicycle":
-        return None
-    return {name: float(values[name]) for name in VEHICLE}
 
 
 def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> object:

@@ -50,7 +50,7 @@ from cert_mppi_ros.ros.conversions import (
 )
 from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
 from cert_mppi_ros.ros.gate import call_steps
-from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, vehicle_parameters
 from cert_mppi_ros.ros.runtime import wall_timer
 
 DESCRIPTION = """Simulate a benchmark plant (kinematic bicycle or Duffing) at the plant rate and publish its true
@@ -69,6 +69,7 @@ def default_noise(benchmark: str) -> list[float]:
 
 SPECS = (
     ParamSpec("benchmark", "bicycle", "plant to simulate", choices=("bicycle", "duffing")),
+    *VEHICLE_SPECS,  # the simulated vehicle (bicycle): the same parameters the controller takes
     ParamSpec("mode", "lockstep", "lockstep (deterministic) or realtime", choices=("lockstep", "realtime")),
     ParamSpec("rate", 50.0, "plant rate [Hz] (dt = 1/rate)", low=1.0, high=1000.0),
     ParamSpec("control_rate", 20.0, "controller call rate [Hz] on the plant grid (lockstep)", low=0.1),
@@ -140,7 +141,9 @@ class PlantNode(Node):
         self.scenario = scenario_from_parameters(v)
         benchmark = v["benchmark"]
         noise = v["noise_std"] or default_noise(benchmark)
-        self.sim = PlantSimulation(self.scenario, 1.0 / v["rate"], np.asarray(noise), v["seed"])
+        self.sim = PlantSimulation(
+            self.scenario, 1.0 / v["rate"], np.asarray(noise), v["seed"], vehicle_parameters(v)
+        )
         self.noise_cov = np.diag(np.asarray(noise, dtype=float) ** 2)
         self.lockstep = v["mode"] == "lockstep"
         self.calls = call_steps(self.sim.steps + 1, self.sim.dt, v["control_rate"])

@@ -209,3 +209,21 @@ def params_file_warnings(files: Sequence[str], node_name: str, namespace: str = 
                 f"params file {file!r} has no section for node {fqn!r}: sections {keys}{hint}; its values are ignored"
             )
     return out
+
+
+# The vehicle (bicycle benchmark): the plant parameters a node takes as ROS parameters, shared by the
+# simulator (``plant``) and the ``controller`` (its nominal model, pure pursuit and stop), and recorded in
+# the models trained for a vehicle (a controller refuses a model recorded for other values).
+VEHICLE_SPECS = (
+    ParamSpec("wheelbase", 2.5, "bicycle: the vehicle's wheelbase L [m]", low=0.1, high=20.0),
+    ParamSpec("steer_limit", 0.5, "bicycle: the steering angle limit [rad]", low=0.01, high=1.5),
+    ParamSpec("accel_min", -4.0, "bicycle: the strongest braking [m/s^2]", low=-20.0, high=-0.01),
+    ParamSpec("accel_max", 3.0, "bicycle: the strongest acceleration [m/s^2]", low=0.01, high=20.0),
+)
+
+
+def vehicle_parameters(values: dict) -> dict[str, float] | None:
+    """The plant parameters that :data:`VEHICLE_SPECS` set in a node's ``values`` (None for Duffing)."""
+    if values["benchmark"] != "bicycle":
+        return None
+    return {spec.name: float(values[spec.name]) for spec in VEHICLE_SPECS}
