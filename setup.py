@@ -14,6 +14,7 @@ CONSOLE_SCRIPTS = [
     "controller = cert_mppi_ros.nodes.controller:main",
     "certificate_monitor = cert_mppi_ros.nodes.certificate_monitor:main",
     "recorder = cert_mppi_ros.nodes.recorder:main",
+    "exciter = cert_mppi_ros.nodes.exciter:main",
 ]
 
 setup(

@@ -34,6 +34,29 @@ def console_scripts() -> list[str]:
     raise AssertionError("setup.py has no CONSOLE_SCRIPTS list")
 
 
+def console_script_targets() -> dict[str, str]:
+    """``{executable: module:function}`` of setup.py's CONSOLE_SCRIPTS."""
+    tree = ast.parse((ROOT / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "CONSOLE_SCRIPTS":
+            pairs = [ast.literal_eval(elt).split("=") for elt in node.value.elts]
+            return {name.strip(): target.strip() for name, target in pairs}
+    raise AssertionError("setup.py has no CONSOLE_SCRIPTS list")
+
+
+def test_every_node_has_its_executable_its_config_and_a_launcher_entry():
+    """The six node executables (the exciter too, which no launch file starts: it drives a real vehicle)
+    are the nodes Launch.start knows, each with config/<node>.yaml."""
+    from cert_mppi_ros.rostools.launch import NODE_MODULES
+
+    targets = console_script_targets()
+    nodes = {name: target for name, target in targets.items() if name != "cert-mppi"}
+    assert set(nodes) == set(NODE_MODULES) == {*LAUNCHED, "exciter"}
+    for name, target in nodes.items():
+        assert target == f"{NODE_MODULES[name]}:main", name
+        assert (ROOT / "config" / f"{name}.yaml").is_file(), name
+
+
 def test_package_xml_declares_ament_python_and_depends():
     root = ElementTree.parse(ROOT / "package.xml").getroot()
     assert root.attrib["format"] == "3"

@@ -30,6 +30,7 @@ TASKS = {
     "controller": "tracking",
     "certificate_monitor": "certificate",
     "recorder": "recording",
+    "exciter": "excitation",
 }
 LEGACY_PREFIX = "cert_mppi_ros/"  # the status names of bags recorded before "<node>: <task>"
 

@@ -107,6 +107,13 @@ class MONITOR:
     STATUS = "certificate/status"  # diagnostic_msgs/DiagnosticStatus, transient-local: the verdict
 
 
+class EXCITER:
+    ODOM = "odom"  # nav_msgs/Odometry: the vehicle's own odometry (best-effort or reliable publisher)
+    CMD = "cmd"  # geometry_msgs/Vector3Stamped: x = steering angle [rad], y = acceleration [m/s^2]
+    CMD_VEL = "cmd_vel"  # geometry_msgs/TwistStamped: linear.x = speed [m/s], angular.z = yaw rate [rad/s]
+    REFERENCE = "excitation/reference"  # nav_msgs/Path, transient-local: the random reference
+
+
 # node -> {relative name: absolute topic of this project's own system}
 WIRING: dict[str, dict[str, str]] = {
     "estimator": {

@@ -27,6 +27,7 @@ NODE_MODULES = {
     "controller": "cert_mppi_ros.nodes.controller",
     "certificate_monitor": "cert_mppi_ros.nodes.certificate_monitor",
     "recorder": "cert_mppi_ros.nodes.recorder",
+    "exciter": "cert_mppi_ros.nodes.exciter",
 }
 
 
