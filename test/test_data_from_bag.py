@@ -143,6 +143,17 @@ def test_a_foreign_vehicles_bag_is_aligned_and_cut_at_gaps_nans_and_command_outa
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["trajectories"] == windows
     assert "constant [0.9, 0.0]" in manifest["extrinsic"]
+    # the vehicle's actuation delay: a command acts command_delay after its stamp
+    delayed = BagConversion(odom="/car/odom", cmd="/car/cmd", window=2.0, command_delay=0.07)
+    arrays, summary = convert_bag(tmp_path / "car", delayed)
+    for controls, start_ns in zip(arrays["controls"], summary["window_start_ns"], strict=True):
+        times = (start_ns - t0) * 1e-9 + 0.02 * np.arange(100)
+        index = np.searchsorted(truth["cmd_t"], times - 0.07 + 1e-9, side="right") - 1
+        np.testing.assert_allclose(controls, plant.clip_control(truth["cmd"][index]), rtol=0, atol=1e-12)
+    with pytest.raises(
+        ConfigError, match=r"command_delay=0\.6 must be a finite number in \[0, command_timeout"
+    ):
+        BagConversion(odom="/o", cmd="/c", command_delay=0.6)
 
 
 def test_bad_input_is_one_clear_error(tmp_path):

@@ -225,3 +225,23 @@ def test_the_controllers_mppi_samples_within_its_vehicles_limits():
     assert list(mppi.mppi.config.control_high) == pytest.approx([0.3, 2.0])
     command = mppi.command(0.0, np.array([0.0, 2.0, 0.5, 10.0]), np.array([0.9, 0.0]))
     assert abs(command[0]) <= 0.3 + 1e-9 and command[1] <= 2.0 + 1e-9
+
+
+def test_a_model_trained_on_delayed_commands_needs_the_same_actuation_delay():
+    """Bags converted with command_delay d teach the model the input as it reaches the vehicle: the
+    controller must plan from the state its command meets, actuation_delay = d, else it refuses."""
+    from types import SimpleNamespace
+
+    from cert_mppi_ros.control.mppi_nominal import check_command_delay
+
+    def trained(delay):
+        spec = {"source": "bags", "conversion": {"command_delay": delay}}
+        return SimpleNamespace(metadata={"training": {"data": {"spec": spec}}})
+
+    check_command_delay(trained(0.08), 0.08, "car.json")
+    check_command_delay(trained(0.0), 0.08, "car.json")  # no delay in training: any compensation
+    check_command_delay(SimpleNamespace(metadata={}), 0.3, "old.json")
+    with pytest.raises(
+        ConfigError, match=r"car\.json was trained with command_delay=0\.08 s .*actuation_delay:=0\.08"
+    ):
+        check_command_delay(trained(0.08), 0.0, "car.json")

@@ -33,6 +33,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--command-timeout", type=float, default=0.5, help="--from-bag: older held command cuts [s] (0.5)"
     )
     parser.add_argument(
+        "--command-delay",
+        type=float,
+        default=0.0,
+        help="--from-bag: the vehicle's actuation delay [s]: a command acts this long after its stamp "
+        "(deploy with the controller's actuation_delay set alike; default 0)",
+    )
+    parser.add_argument(
         "--vehicle",
         action="append",
         default=[],
@@ -96,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
             command_timeout=args.command_timeout,
             shard_size=args.shard_size,
             plant_parameters=parse_vehicle(args.vehicle),
+            command_delay=args.command_delay,
         )
         out = bag_dataset(args.from_bag, config, args.out, overwrite=args.force)
         from ..data.dataset import Dataset

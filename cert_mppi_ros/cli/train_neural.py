@@ -113,6 +113,8 @@ def dataset_command(manifest: dict, out: str) -> list[str]:
             "--command-timeout",
             f"{conversion['command_timeout']:g}",
         ]
+        if conversion.get("command_delay"):
+            argv += ["--command-delay", f"{conversion['command_delay']:g}"]
         defaults = plant_parameters(make_plant(spec["benchmark"]))
         for name, value in (manifest.get("plant_parameters") or {}).items():
             if defaults.get(name) != value:

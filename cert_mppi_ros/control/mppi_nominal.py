@@ -64,6 +64,20 @@ def check_vehicle(recorded: dict | None, plant: Any, source: str) -> None:
         )
 
 
+def check_command_delay(model: Any, actuation_delay: float, source: str) -> None:
+    """Raise :class:`ConfigError` when ``model`` was trained on bags converted with a ``command_delay``
+    (its inputs are the commands as they reach the vehicle) and the controller's ``actuation_delay``,
+    which plans from the state its command meets, is not that delay."""
+    spec = ((getattr(model, "metadata", None) or {}).get("training") or {}).get("data", {}).get("spec") or {}
+    delay = float((spec.get("conversion") or {}).get("command_delay") or 0.0)
+    if delay > 0.0 and abs(delay - actuation_delay) > 1e-9:
+        raise ConfigError(
+            f"model {source or 'the shipped model'} was trained with command_delay={delay:g} s (its inputs act "
+            f"that long after their stamp): set the controller's actuation_delay:={delay:g} (it is "
+            f"{actuation_delay:g})"
+        )
+
+
 def _load_learned(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
     if predictor == "koopman":
         from cert_mppi_ros.core.files import sha256_file
@@ -124,6 +138,7 @@ class NodeMppi:
         model, integrator, self.model_hash = load_predictor_model(
             values["predictor"], benchmark, values["model_path"], plant
         )
+        check_command_delay(model, float(values.get("actuation_delay", 0.0)), values["model_path"])
         dt = rollout_step(values, integrator)
         overrides: dict[str, Any] = dict(
             samples=int(values["samples"]),

@@ -13,8 +13,8 @@ Alignment (all times are the messages' ``header.stamp``, integer nanoseconds):
   the grid (this project's lockstep bags reproduce their states bit for bit).
 * **Commands** (``geometry_msgs/Vector3Stamped`` on ``cmd``: x = steering [rad], y = acceleration
   [m/s^2]) are held from their stamp to the next (zero-order hold, as a vehicle applies them) and clipped
-  to the plant's limits: ``u_k`` is the newest command stamped at or before ``t_k``, applied over
-  ``[t_k, t_k+1)``.
+  to the plant's (the vehicle's) limits: ``u_k`` is the newest command stamped at or before ``t_k -
+  command_delay`` (default 0: at or before ``t_k``), applied over ``[t_k, t_k+1)``.
 * **xi** (``extrinsic``, Vector3Stamped, optional) is held the same way; without a topic it is the
   constant ``extrinsic_default`` (default: the benchmark's nominal xi) and the manifest says so.
 
@@ -56,6 +56,10 @@ class BagConversion:
     window : trajectory length in the dataset [s]; a whole number (>= 1) of ``dt``.
     max_gap : an odometry gap longer than this cuts the segment [s].
     command_timeout : a held command (or xi) older than this at a grid point cuts the segment [s].
+    command_delay : the vehicle's actuation delay [s]: a command acts from ``stamp + command_delay`` on
+        (``u_k`` = the newest command stamped at or before ``t_k - command_delay``), so that the model
+        learns the dynamics of the input as it reaches the vehicle; deploy the model with the controller's
+        ``actuation_delay`` set to the same value (it plans from the state its command meets).
     plant_parameters : the vehicle's own parameters (fields of :class:`~cert_mppi_ros.plants.BicycleParams`:
         wheelbase, steer_limit, accel_min, accel_max, ...; the others keep their defaults). Commands are
         clipped to these limits, and the manifest records all of them for the models trained on it.
@@ -72,6 +76,7 @@ class BagConversion:
     extrinsic_default: tuple[float, ...] | None = None
     shard_size: int = 250
     plant_parameters: dict[str, float] = field(default_factory=dict)
+    command_delay: float = 0.0
     steps: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -90,6 +95,14 @@ class BagConversion:
         steps = round(self.window / self.dt)
         if steps < 1 or abs(steps * self.dt - self.window) > 1e-9:
             raise ConfigError(f"window={self.window!r} s must be a whole number (>= 1) of dt={self.dt!r} s")
+        delay = self.command_delay
+        if not (
+            isinstance(delay, int | float) and math.isfinite(delay) and 0.0 <= delay < self.command_timeout
+        ):
+            raise ConfigError(
+                f"command_delay={delay!r} must be a finite number in [0, command_timeout="
+                f"{self.command_timeout!r}) [s]"
+            )
         if self.max_gap < self.dt:
             raise ConfigError(f"max_gap={self.max_gap!r} s must be at least one step dt={self.dt!r} s")
         if isinstance(self.shard_size, bool) or not isinstance(self.shard_size, int) or self.shard_size < 1:
@@ -176,6 +189,8 @@ def convert_bag(bag: str | Path, config: BagConversion) -> tuple[dict[str, np.nd
     plant = make_plant(config.benchmark, config.plant_parameters)
     odom = _series(bag, config.odom, "odom", plant.state_dim, config.benchmark)
     cmd = _series(bag, config.cmd, "vector", plant.control_dim, config.benchmark)
+    delay_ns = round(config.command_delay * 1e9)  # a command acts from stamp + command_delay on
+    cmd = _Series(cmd.times + delay_ns, cmd.values, cmd.bad + delay_ns)
     xi = (
         _series(bag, config.extrinsic, "vector", plant.extrinsic_dim, config.benchmark)
         if config.extrinsic is not None
