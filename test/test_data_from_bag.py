@@ -253,7 +253,7 @@ def test_cli_converts_and_a_residual_trains_one_epoch_on_it(tmp_path):
 
 def test_a_koopman_model_fits_on_a_bag_dataset_and_its_lifted_estimator_is_certified(tmp_path):
     """Koopman EDMD on a dataset converted from bags: the model fits and its lifted-measurement estimator
-    is certified, its noise covariance averaged over held-out states of the bag that the model keeps
+    is certified, its noise covariance averaged over states of the bag that the model keeps
     (covered by its digest; a bag dataset has no generator to simulate its distribution again)."""
     config = BagConversion(
         odom="/plant/odom_true", cmd="/controller/command", extrinsic="/plant/extrinsic", window=1.0
@@ -284,7 +284,7 @@ def test_a_koopman_model_fits_on_a_bag_dataset_and_its_lifted_estimator_is_certi
     from cert_mppi_ros.koopman.model import KoopmanModel
 
     model = KoopmanModel.load(tmp_path / "k.npz")
-    states = reference_states(model)  # held-out states of the bag, kept in the model (no generator)
+    states = reference_states(model)  # states of the bag, kept in the model (no generator)
     assert 10 <= len(states) <= 500 and np.isfinite(states).all()
     assert states[:, 3].min() > 5.0  # the recorded car's speeds (10 m/s episode), not a simulated spread
     certificate = json.loads((tmp_path / "k.estimator.cert.json").read_text())

@@ -100,7 +100,7 @@ def reference_states(model: KoopmanModel, trajectories: int = REFERENCE_TRAJECTO
     without needing the dataset files (0.3-0.8 s). A dictionary of only linear observables has a constant
     Jacobian, so it needs no data: one zero state is returned.
 
-    A model identified on bags (no generator to simulate) keeps held-out states of its data in its
+    A model identified on bags (no generator to simulate) keeps states of its data (strided) in its
     metadata (``reference_states``, covered by the model's digest); those are returned.
 
     Raises ConfigError when the observables are nonlinear and the metadata records neither.

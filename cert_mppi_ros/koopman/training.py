@@ -292,9 +292,14 @@ class KoopmanFitter:
         eval_parts: list[Shard] = []
         need = self.config.eval_trajectories
 
+        from_bags = (self.dataset.manifest.get("spec") or {}).get("source") == "bags"
+        self.state_samples_: list[np.ndarray] = []
+
         def consume(shard: Shard, moments: Moments) -> None:
             for z, u, w, z1 in self._lifted_pairs(spec, shard):
                 moments.add(z, u, w, z1)
+            if from_bags:  # the reference states of its estimator certificate (a bag dataset is small)
+                self.state_samples_.append(shard.states[:, ::10].reshape(-1, self.plant.state_dim))
 
         def keep(shard: Shard) -> None:
             nonlocal need
@@ -380,12 +385,12 @@ class KoopmanFitter:
 
     def _reference_states(self) -> list[list[float]] | None:
         """For a dataset converted from bags (no generator to simulate its distribution again): up to
-        :data:`REFERENCE_STATES` states of the held-out trajectories, evenly strided, which the lifted
-        estimator certificate averages its noise covariance over. None for a simulated dataset (the
+        :data:`REFERENCE_STATES` states of its trajectories (every 10th, then evenly strided), which the
+        lifted estimator certificate averages its noise covariance over. None for a simulated dataset (the
         estimator re-simulates its spec)."""
-        if (self.dataset.manifest.get("spec") or {}).get("source") != "bags":
+        if not getattr(self, "state_samples_", None):
             return None
-        states = self.eval_.states.reshape(-1, self.plant.state_dim).astype(np.float64)
+        states = np.concatenate(self.state_samples_).astype(np.float64)
         stride = max(1, int(np.ceil(len(states) / REFERENCE_STATES)))
         return states[::stride].tolist()
 
