@@ -53,6 +53,7 @@ from ..koopman.estimator import (
 from ..koopman.model import KoopmanModel
 from .hinf import exact_gain
 from .lmi import LmiCheck, gain_of, verify_lmi
+from .riccati import riccati_certificate_p
 from .sdp import DEFAULT_MARGIN, solve_iss_sdp
 
 DERIVE_RTOL = 1e-6  # relative agreement of a stored residual-bound number with its re-derivation
@@ -193,8 +194,14 @@ class Certificate:
             },
             "solver": self.sdp.get("solver"),
             "solver_status": self.sdp.get("status"),
-            "method": f"SDP ({self.sdp.get('formulation')}, cvxpy/{self.sdp.get('solver')}) verified in numpy; "
-            f"exact gamma* by {self.exact.get('method')}",
+            "method": (
+                f"{self.sdp['fallback']['method']} at gamma = (1 + {self.sdp['fallback']['eps']:g}) gamma*, "
+                f"verified in numpy (fallback: SDP {self.sdp.get('formulation')}, cvxpy/{self.sdp.get('solver')} "
+                f"status {self.sdp.get('status')})"
+                if self.sdp.get("fallback")
+                else f"SDP ({self.sdp.get('formulation')}, cvxpy/{self.sdp.get('solver')}) verified in numpy"
+            )
+            + f"; exact gamma* by {self.exact.get('method')}",
         }
         out.update({k: v for k, v in d.items() if k not in out})
         return out
@@ -270,7 +277,12 @@ def certify_system(
 
     If the SDP's P fails the numpy check at the SDP's gamma but its (1,1) block is negative definite, the
     gamma certified by that P (:func:`~cert_mppi_ros.certify.lmi.gain_of`, times 1 + margin) is used and
-    the message says so; a certificate is feasible only if the numpy check passes.
+    the message says so. If the solver fails (any status but optimal/optimal_inaccurate, a solver error, or
+    a P that still fails the check) while exact_gain finds A Schur stable with a finite gamma* > 0, P is the
+    bounded-real Riccati solution at ``gamma = (1 + eps) gamma*``
+    (:func:`~cert_mppi_ros.certify.riccati.riccati_certificate_p`), verified in numpy like an SDP's P; the
+    message says "bounded-real Riccati fallback" and ``sdp_dict['fallback']`` records it. A certificate is
+    feasible only if the numpy check passes.
     """
     exact = exact_gain(A, E)
     sdp = solve_iss_sdp(A, E, margin=margin, solver=solver, formulation=formulation)
@@ -280,7 +292,8 @@ def certify_system(
         msg = f"infeasible: SDP status {sdp.status}; {sdp.message}"
         if exact.stable:
             msg += f" (but the exact method finds gamma*={exact.gamma:.6g}: solver failure)"
-        return False, None, None, check, exact.to_dict(), sdp.to_dict(), msg
+        failed = (False, None, None, check, msg)
+        return _riccati_fallback(A, E, exact, sdp.to_dict(), margin, failed, sdp.status)
     gamma = sdp.gamma
     check = verify_lmi(sdp.P, A, E, gamma)
     msg = "feasible: SDP solution verified in numpy"
@@ -291,16 +304,41 @@ def certify_system(
             check = verify_lmi(sdp.P, A, E, gamma)
             msg = f"SDP P failed the check at the SDP's gamma; certified at the gamma of P ({gamma:.8g})"
         if not check.ok:
-            return (
-                False,
-                None,
-                sdp.P,
-                check,
-                exact.to_dict(),
-                sdp.to_dict(),
-                "infeasible: SDP P fails the numpy check",
-            )
+            failed = (False, None, sdp.P, check, "infeasible: SDP P fails the numpy check")
+            reason = f"{sdp.status}, but its P fails the numpy check"
+            return _riccati_fallback(A, E, exact, sdp.to_dict(), margin, failed, reason)
     return True, float(gamma), sdp.P, check, exact.to_dict(), sdp.to_dict(), msg
+
+
+def _riccati_fallback(
+    A: np.ndarray, E: np.ndarray, exact: Any, sdp: dict, margin: float, failed: tuple, reason: str
+) -> tuple[bool, float | None, np.ndarray | None, LmiCheck, dict, dict, str]:
+    """The bounded-real Riccati certificate when the SDP path failed (``reason``); ``failed`` = (feasible,
+    gamma, P, check, message) of the failure, returned (with the fallback's error appended) if it fails too.
+    The Riccati P is re-verified here with the same call as an SDP's P."""
+    feasible, gamma, P, check, msg = failed
+    if not (exact.stable and np.isfinite(exact.gamma) and exact.gamma > 0):
+        return feasible, gamma, P, check, exact.to_dict(), sdp, msg
+    try:
+        ric = riccati_certificate_p(A, E, exact.gamma, margin=margin)
+    except ConfigError as exc:
+        return (
+            feasible,
+            gamma,
+            P,
+            check,
+            exact.to_dict(),
+            sdp,
+            f"{msg}; bounded-real Riccati fallback failed: {exc}",
+        )
+    ric_check = verify_lmi(ric.P, A, E, ric.gamma)
+    if not ric_check.ok:  # never feasible without the numpy check
+        return feasible, gamma, P, check, exact.to_dict(), sdp, f"{msg}; the Riccati P fails the numpy check"
+    msg = (
+        f"feasible: bounded-real Riccati fallback at gamma = {ric.gamma:.8g} = (1 + {ric.eps:g}) gamma* "
+        f"(solver: {reason}); verified in numpy"
+    )
+    return True, float(ric.gamma), ric.P, ric_check, exact.to_dict(), dict(sdp, fallback=ric.to_dict()), msg
 
 
 def certify_model(
