@@ -46,6 +46,10 @@ STAGES = ("record", "convert", "train", "evaluate", "deploy")
 # the vehicle's spec sheet (test/foreign_vehicle.py): l_f + l_r, steering and acceleration limits
 VEHICLE = {"wheelbase": 2.5, "steer_limit": 0.5, "accel_min": -4.0, "accel_max": 3.0}
 SERVO_LAG = 0.08  # [s] its steering servo's time constant: the controller's actuation_delay (issue 13)
+# the exciter's limits for this vehicle: the double lane change at mu 0.3 asks for more lateral
+# acceleration than the grip gives, so the data must reach the friction limit (the default 4 m/s^2 and
+# 0.03 rad of steering dither stay below it at the low-friction levels' speeds: docs/your_vehicle.md)
+EXCITATION = {"max_lateral_accel": 6.0, "steer_dither": 0.08}
 SPEED = 10.0
 DROP_TIME, MU_BEFORE, MU_AFTER = 5.0, 0.9, 0.3
 CLI = [sys.executable, "-m", "cert_mppi_ros.cli.main"]
@@ -105,7 +109,12 @@ def record(out: Path, seconds: float, seed: int) -> dict:
         probe.spin(3.0)  # the recorder subscribes before the drive starts
         launch.start(
             "exciter",
-            {"duration": float(seconds), "seed": int(seed), "wheelbase": VEHICLE["wheelbase"]},
+            {
+                "duration": float(seconds),
+                "seed": int(seed),
+                "wheelbase": VEHICLE["wheelbase"],
+                **EXCITATION,
+            },
             wiring=False,
             remaps={"odom": "/vehicle/odom", "cmd": "/vehicle/cmd"},
         )
@@ -169,7 +178,16 @@ def train(out: Path) -> dict:
         out / "train_residual.log",
     )
     koopman = run(
-        [*CLI, "train", "koopman", "--data", out / "dataset", "--out", models / "koopman_vehicle.npz"],
+        [
+            *CLI,
+            "train",
+            "koopman",
+            "--data",
+            out / "dataset",
+            "--out",
+            models / "koopman_vehicle.npz",
+            "--force",
+        ],
         out / "train_koopman.log",
     )
     check = run([*CLI, "certify", models / "koopman_vehicle.npz", "--check"], out / "certify.log")
@@ -188,11 +206,14 @@ def controller_values(predictor: str, model_path: str, seed: int) -> dict:
     return values | VEHICLE | {"predictor": predictor, "model_path": model_path, "seed": seed}
 
 
-def closed_loop(predictor: str, model_path: str, seed: int, seconds: float = 12.0) -> dict:
+def closed_loop(task: tuple[str, str, int, bool]) -> dict:
     """The double lane change with the friction drop on the foreign vehicle, offline: the controller's
-    MPPI (``NodeMppi``, timer-mode settings) every 50 ms on the noisy odometry rolled ``actuation_delay``
-    ahead under the held command (``control.stop.roll``, as the node does), the vehicle at 50 Hz holding
-    each command. ``predictor='pure_pursuit'``: the model-free baseline (no delay compensation)."""
+    MPPI (``NodeMppi``, timer-mode settings) every 50 ms on the estimate rolled ``actuation_delay`` ahead
+    under the held command (``control.stop.roll``, as the node does), the vehicle at 50 Hz holding each
+    command. The estimate is the vehicle's noisy odometry, or (``filtered``) the estimator's filter of
+    issue 13 on it: the shipped Koopman model's lifted Kalman filter, Q x 10, R = the odometry's
+    covariance. ``predictor='pure_pursuit'``: the model-free baseline (no delay compensation).
+    ``task = (predictor, model_path, seed, filtered)``."""
     import torch
     from foreign_vehicle import SlipBicycle
 
@@ -200,7 +221,12 @@ def closed_loop(predictor: str, model_path: str, seed: int, seconds: float = 12.
     from cert_mppi_ros.control.mppi_nominal import NodeMppi
     from cert_mppi_ros.control.stop import roll
     from cert_mppi_ros.core.scenario import double_lane_change_scenario
+    from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
+    from cert_mppi_ros.koopman.model import KoopmanModel
     from cert_mppi_ros.plants import make_plant
+
+    predictor, model_path, seed, filtered = task
+    seconds = 12.0
 
     torch.set_num_threads(1)
     scenario = double_lane_change_scenario(
@@ -218,14 +244,22 @@ def closed_loop(predictor: str, model_path: str, seed: int, seconds: float = 12.
     car.state[:4] = [0.0, 0.0, 0.0, SPEED]
     noise = np.array([0.02, 0.02, 0.005, 0.02])  # the vehicle node's odometry noise
     rng = np.random.default_rng(seed)
+    koopman = KoopmanModel.load(ROOT / "cert_mppi_ros" / "models" / "koopman_bicycle.npz")
+    kf = LiftedKalmanFilter(koopman, process_cov=koopman.Q * 10.0, measurement_cov=np.diag(noise**2))
+    kf.reset(car.state[:4].copy())
     command, lateral, compute = np.zeros(2), [], []
     for k in range(round(seconds / 0.02)):
         t = k * 0.02
         car.mu = drop_friction(t)
         xi = np.array([car.mu, 0.0])
+        measured = car.state[:4] + noise * rng.standard_normal(4)  # the odometry, 50 Hz
+        if filtered and k > 0:
+            kf.predict(command, koopman.disturbance(t, xi[None])[0])
+            estimate = kf.update(measured).state
+        else:
+            estimate = measured
         if k % 5 == 0:  # 20 Hz
-            measured = car.state[:4] + noise * rng.standard_normal(4)
-            state = roll(plant, measured, command, xi, t, delay) if delay > 0 else measured
+            state = roll(plant, estimate, command, xi, t, delay) if delay > 0 else estimate
             began = time.perf_counter()
             command = np.asarray(controller.command(t + delay, state, xi), dtype=float)
             compute.append(time.perf_counter() - began)
@@ -251,13 +285,22 @@ def models(out: Path) -> dict[str, tuple[str, str]]:
     }
 
 
-def evaluate(out: Path, seeds: int) -> dict:
+def evaluate(out: Path, seeds: int, filtered: bool, first_seed: int) -> dict:
+    """Every model of :func:`models` on seeds ``first_seed ... first_seed + seeds - 1`` (two processes)."""
+    from multiprocessing import Pool
+
+    from tqdm import tqdm
+
+    tasks = [
+        (predictor, path, seed, filtered)
+        for predictor, path in models(out).values()
+        for seed in range(first_seed, first_seed + seeds)
+    ]
+    with Pool(2) as pool:
+        done = list(tqdm(pool.imap(closed_loop, tasks), total=len(tasks), desc="closed loops"))
     results = {}
-    for label, (predictor, path) in models(out).items():
-        runs = []
-        for seed in range(seeds):
-            runs.append(closed_loop(predictor, path, seed))
-            print(f"  {label}, seed {seed}: {runs[-1]['lateral_rmse_m']:.3f} m", flush=True)
+    for index, (label, (predictor, path)) in enumerate(models(out).items()):
+        runs = done[index * seeds : (index + 1) * seeds]
         rmse = np.array([r["lateral_rmse_m"] for r in runs])
         results[label] = {
             "predictor": predictor,
@@ -269,7 +312,7 @@ def evaluate(out: Path, seeds: int) -> dict:
             "lateral_max_m": [r["lateral_max_m"] for r in runs],
             "after_drop_rmse_m": [r["after_drop_rmse_m"] for r in runs],
             "compute_ms_median": float(np.median([r["compute_ms_median"] for r in runs])),
-            "trace_seed0": runs[0]["lateral_m"],
+            "trace_first_seed": runs[0]["lateral_m"],
         }
     return results
 
@@ -317,18 +360,23 @@ def report(out: Path, results: dict) -> None:
         ]
     if "convert" in results:
         lines += [f"Dataset: {results['convert']['output']}", ""]
-    if "evaluate" in results:
+    for condition, evaluation in results.get("evaluate", {}).items():
+        source = {
+            "filtered": "the estimator's filter (shipped Koopman model, Q x 10) on the odometry",
+            "odometry": "the raw odometry",
+        }[condition]
         lines += [
             "Double lane change at 10 m/s, friction 0.9 -> 0.3 at t = 5 s, offline (the controller's MPPI, "
-            "timer-mode settings), lateral RMSE [m] per seed:",
+            f"timer-mode settings), planning from {source}; lateral RMSE [m]:",
             "",
-            "| model | mean +- s.e. | median | per seed | after the drop (mean) | max (worst) |",
+            "| model | mean +- s.e. | median | runs > 0.3 m | after the drop (mean) | max (worst) |",
             "|---|---|---|---|---|---|",
         ]
-        for label, r in results["evaluate"].items():
+        for label, r in evaluation.items():
+            rmse = np.array(r["lateral_rmse_m"])
             lines.append(
                 f"| {label} | {r['mean_m']:.3f} +- {r['sem_m']:.3f} | {r['median_m']:.3f} | "
-                f"{', '.join(f'{v:.3f}' for v in r['lateral_rmse_m'])} | {np.mean(r['after_drop_rmse_m']):.3f} | "
+                f"{int((rmse > 0.3).sum())} of {len(rmse)} | {np.mean(r['after_drop_rmse_m']):.3f} | "
                 f"{max(r['lateral_max_m']):.2f} |"
             )
         lines.append("")
@@ -348,7 +396,7 @@ def report(out: Path, results: dict) -> None:
     (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if "evaluate" in results:
-        plot(out, results["evaluate"])
+        plot(out, results["evaluate"]["filtered"])
 
 
 def plot(out: Path, evaluation: dict) -> None:
@@ -362,14 +410,15 @@ def plot(out: Path, evaluation: dict) -> None:
         values = r["lateral_rmse_m"]
         left.scatter(np.full(len(values), index), values, s=18)
         left.errorbar(index, r["mean_m"], yerr=r["sem_m"], fmt="k_", capsize=6)
-        trace = np.array(r["trace_seed0"])
+        trace = np.array(r["trace_first_seed"])
         right.plot(np.arange(len(trace)) * 0.02, trace, label=label, lw=1)
     left.set_xticks(range(len(evaluation)), [k.split(" (")[0] if k[0] != "(" else k[:3] for k in evaluation])
+    left.set_yscale("log")  # a diverged run is hundreds of metres off
     left.set_ylabel("lateral RMSE [m]")
     left.set_title("per seed, mean +- s.e.")
     right.axvline(DROP_TIME, color="grey", ls="--", lw=0.8)
     right.set_xlabel("t [s]")
-    right.set_ylabel("lateral error [m] (seed 0)")
+    right.set_ylabel("lateral error [m] (first seed)")
     right.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "your_vehicle.png", dpi=120)
@@ -380,14 +429,18 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--record-seconds", type=float, default=330.0, help="excitation time [s] (330)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the excitation and the friction (0)")
-    parser.add_argument("--seeds", type=int, default=8, help="seeds per model in the evaluation (8)")
+    parser.add_argument("--seeds", type=int, default=20, help="seeds per model in the evaluation (20)")
+    parser.add_argument(
+        "--first-seed", type=int, default=100, help="first evaluation seed (100; the pilot runs used 0-9)"
+    )
     parser.add_argument("--from-stage", choices=STAGES, default="record", help="start at this stage")
     parser.add_argument("--to-stage", choices=STAGES, default="deploy", help="stop after this stage")
+    parser.add_argument("--report-only", action="store_true", help="only rewrite the tables and the plot")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     file = args.out / "results.json"
     results = json.loads(file.read_text()) if file.is_file() else {}
-    todo = STAGES[STAGES.index(args.from_stage) : STAGES.index(args.to_stage) + 1]
+    todo = [] if args.report_only else STAGES[STAGES.index(args.from_stage) : STAGES.index(args.to_stage) + 1]
     for stage in todo:
         print(f"== {stage}", flush=True)
         began = time.monotonic()
@@ -398,7 +451,10 @@ def main() -> int:
         elif stage == "train":
             results[stage] = train(args.out)
         elif stage == "evaluate":
-            results[stage] = evaluate(args.out, args.seeds)
+            results[stage] = {
+                condition: evaluate(args.out, args.seeds, condition == "filtered", args.first_seed)
+                for condition in ("filtered", "odometry")
+            }
         else:
             results[stage] = deploy(args.out)
         results.setdefault("seconds", {})[stage] = time.monotonic() - began
