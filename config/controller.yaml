@@ -17,6 +17,12 @@ controller:
     safe_speed_scale: 0.5     # safe mode: pure pursuit at half the reference speed
     brake_accel: -2.0         # m/s^2, the stop command when inputs are stale
     require_certificate: true # safe mode until the certificate monitor has reported OK/WARN
+    max_tracking_error: 2.0   # m: safe mode while the estimate is this far off the path (0: off)
+    # the vehicle (a model trained for other values is refused; docs/your_vehicle.md)
+    wheelbase: 2.5            # m
+    steer_limit: 0.5          # rad
+    accel_min: -4.0           # m/s^2
+    accel_max: 3.0            # m/s^2
     stale_timeout: 0.4        # s wall
     startup_grace: 30.0       # s wall: no stop command before the first estimate during start-up
     max_age: 1.0              # s

@@ -3,6 +3,10 @@
 plant:
   ros__parameters:
     benchmark: bicycle
+    wheelbase: 2.5            # m: the simulated vehicle (the controller takes the same parameters)
+    steer_limit: 0.5          # rad
+    accel_min: -4.0           # m/s^2
+    accel_max: 3.0            # m/s^2
     mode: lockstep            # lockstep (deterministic) | realtime (wall-clock 50 Hz)
     rate: 50.0                # Hz
     control_rate: 20.0        # Hz, the controller's grid (lockstep waits for those commands)

@@ -84,6 +84,39 @@ def test_supervisor_records_every_command_for_the_stop():
     assert nan.mode == STOP and np.isfinite(nan.command).all()
 
 
+def test_a_vehicle_far_off_its_path_is_driven_by_the_safe_mode_until_it_is_back():
+    """The tracking-error watchdog: above max_tracking_error the model-free safe mode drives (an MPPI
+    whose model mispredicts a sliding vehicle can oscillate away from the path); it hands back only
+    below half the limit (no chattering at the threshold); off (limit 0) nothing changes."""
+    from cert_mppi_ros.control.supervisor import SAFE
+    from cert_mppi_ros.core.paths import ReferencePath
+
+    class Fixed:
+        def __init__(self, steer):
+            self.steer = steer
+
+        def reset(self):
+            pass
+
+        def command(self, time, state, extrinsic):
+            return np.array([self.steer, 0.0])
+
+    path = ReferencePath.from_waypoints(np.array([[0.0, 0.0], [100.0, 0.0]]))
+    supervisor = Supervisor(
+        safe=Fixed(-0.1), stopper=BrakeToHold(2, 1), nominal=Fixed(0.1), tracking_error=path.distance
+    )
+    supervisor.tracking_limit = 2.0
+    xi = np.array([0.9, 0.0])
+    modes = []
+    for lateral in (0.5, 1.9, 2.5, 1.5, 1.01, 0.99, 0.5, -2.2, np.nan):
+        decision = supervisor.command(0.0, np.array([50.0, lateral, 0.0, 10.0]), xi)
+        modes.append(decision.mode)
+    assert modes == [NOMINAL, NOMINAL, SAFE, SAFE, SAFE, NOMINAL, NOMINAL, SAFE, STOP]
+    assert "max_tracking_error=2 m" in supervisor.command(0.0, np.array([50.0, 3.0, 0.0, 10.0]), xi).reason
+    supervisor.tracking_limit = 0.0
+    assert supervisor.command(0.0, np.array([50.0, 30.0, 0.0, 10.0]), xi).mode == NOMINAL
+
+
 @pytest.mark.parametrize("rate", [20.0, 10.0, 50.0, 7.0, 33.3, 12.5, 0.3])
 def test_the_o1_call_grid_matches_the_closed_loop_grid(rate):
     dt = 0.02

@@ -250,8 +250,14 @@ def test_a_stalled_controller_resumes_without_a_false_stop(ros):
     launch, probe = ros
     commands = probe.subscribe(topics.COMMAND)
     diags = probe.subscribe(topics.DIAGNOSTICS)
-    launch.start(
-        "controller", {"algorithm": "pure_pursuit", "diagnostics_period": 0.2, "startup_grace": 600.0}
+    launch.start(  # the fed estimates run straight past the lane changes: no tracking-error watchdog
+        "controller",
+        {
+            "algorithm": "pure_pursuit",
+            "diagnostics_period": 0.2,
+            "startup_grace": 600.0,
+            "max_tracking_error": 0.0,
+        },
     )
     path = double_lane_change(400.0)
     probe.publisher(topics.REFERENCE_PATH).publish(

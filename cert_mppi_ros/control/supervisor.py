@@ -8,7 +8,8 @@ Modes (reported on ``/diagnostics`` as ``mode``):
     the documented safe mode: model-free pure pursuit at ``safe_speed_scale`` times the reference speed
     (bicycle) or PD plus feed-forward (Duffing), :mod:`cert_mppi_ros.control.baseline`. Entered while the
     certificate monitor reports ERROR (a certificate failed, or the data left its bound), while the
-    nominal controller could not be built (missing or corrupt model file), and for any step in which the
+    nominal controller could not be built (missing or corrupt model file), while the tracking error
+    exceeds ``max_tracking_error`` (until it is back below half of it), and for any step in which the
     nominal controller returns a non-finite command or raises.
 ``stop``
     the safe command for stale inputs: no complete input set (estimate and xi) for ``stale_timeout``
@@ -25,6 +26,7 @@ Also here: :class:`ComputeStats` and :class:`DegradationLog` (what the status co
 from __future__ import annotations
 
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,7 +52,9 @@ class Supervisor:
 
     ``nominal`` may be None (it failed to build: ``nominal_error`` says why). ``certificate_ok`` is
     updated from the monitor's status. ``speed`` (None: the plant has no speed, the stop is zeros) sees
-    every estimate and every command given, so that a stop knows the speed.
+    every estimate and every command given, so that a stop knows the speed. ``tracking_error(state)`` [m]
+    (e.g. the distance to the reference path) with ``tracking_limit`` > 0: safe mode from the step the
+    error exceeds the limit until it is back below half of it (hysteresis, so the modes do not chatter).
     """
 
     safe: Controller
@@ -60,7 +64,10 @@ class Supervisor:
     nominal_error: str = ""
     certificate_ok: bool = True
     certificate_reason: str = ""
+    tracking_error: Callable[[np.ndarray], float] | None = None
+    tracking_limit: float = 0.0
     counts: dict[str, int] = field(default_factory=lambda: {NOMINAL: 0, SAFE: 0, STOP: 0})
+    off_track: bool = False
 
     def reset(self) -> None:
         self.safe.reset()
@@ -78,6 +85,11 @@ class Supervisor:
             reason = f"nominal controller unavailable: {self.nominal_error}"
         elif not self.certificate_ok:
             reason = f"certificate monitor: {self.certificate_reason or 'ERROR'}"
+        elif self._is_off_track(state):
+            reason = (
+                f"tracking error above max_tracking_error={self.tracking_limit:g} m (safe mode until it is "
+                f"below {0.5 * self.tracking_limit:g} m)"
+            )
         else:
             try:
                 command = np.asarray(self.nominal.command(time, state, extrinsic), dtype=float)
@@ -95,6 +107,18 @@ class Supervisor:
         if not np.isfinite(command).all() or command.shape != (self.stopper.control_dim,):
             return self.stop(time, f"{reason}; safe controller returned {command.tolist()}")
         return self._count(Decision(command, SAFE, reason), time)
+
+    def _is_off_track(self, state: np.ndarray) -> bool:
+        """Whether the tracking error is too large (entered above the limit, left below half of it)."""
+        if self.tracking_error is None or self.tracking_limit <= 0:
+            self.off_track = False
+            return False
+        error = float(self.tracking_error(state))
+        if not np.isfinite(error) or error > self.tracking_limit:
+            self.off_track = True
+        elif error < 0.5 * self.tracking_limit:
+            self.off_track = False
+        return self.off_track
 
     def stop(self, time: float, reason: str, count: bool = True) -> Decision:
         """The stop command at ``time`` [s]: brake to zero speed and hold (never reverse). ``count=False``

@@ -137,6 +137,11 @@ class ReferencePath:
         cross = seg[idx, 0] * rel[rows, idx, 1] - seg[idx, 1] * rel[rows, idx, 0]
         return s, np.sign(cross) * np.sqrt(dist2[rows, idx])
 
+    def distance(self, state: np.ndarray) -> float:
+        """Distance [m] of the position ``state[:2]`` from the path (the absolute lateral offset)."""
+        _, lateral = self.project(np.asarray(state, dtype=float)[None, :2])
+        return float(abs(lateral[0]))
+
     def to_csv(self, file: str | FilePath) -> None:
         """Write the path as a ``x,y`` waypoint CSV with a header."""
         with open(file, "w", newline="") as handle:

@@ -162,6 +162,13 @@ SPECS = (
     ),
     ParamSpec("require_certificate", False, "stay in safe mode until the monitor has reported OK or WARN"),
     ParamSpec(
+        "max_tracking_error",
+        2.0,
+        "bicycle: safe mode while the estimate is farther than this from the path (until back below half) "
+        "[m]; 0: off",
+        low=0.0,
+    ),
+    ParamSpec(
         "certificate_timeout",
         3.0,
         "safe mode when /certificate/status has not been republished for this long [s wall]",
@@ -242,6 +249,7 @@ class ControllerNode(ManagedNode):
         )
         speed = SpeedTracker(self.plant, speed_index=3) if bicycle else None
         self.supervisor = Supervisor(safe=_Unready(), stopper=stopper, speed=speed)
+        self.supervisor.tracking_limit = v["max_tracking_error"] if bicycle else 0.0
         self.supervisor.certificate_ok = not v["require_certificate"]
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
         self.diag = DiagnosticsReporter(self, TASKS["controller"], period=v["diagnostics_period"])
@@ -416,6 +424,8 @@ class ControllerNode(ManagedNode):
             safe = DuffingPD(self.plant, scenario)
         self.scenario = scenario
         self.supervisor.safe = safe
+        if scenario is not None and scenario.path is not None:
+            self.supervisor.tracking_error = scenario.path.distance
         nominal = self.supervisor.nominal
         try:
             if nominal is not None and hasattr(nominal, "set_scenario"):
