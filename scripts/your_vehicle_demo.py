@@ -43,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "test"))  # the foreign vehicle is a test fixture: the plant we did not build
 
 STAGES = ("record", "convert", "train", "evaluate", "deploy")
+CONDITIONS = ("filtered", "odometry", "supervised")  # what MPPI plans from (closed_loop)
 # the vehicle's spec sheet (test/foreign_vehicle.py): l_f + l_r, steering and acceleration limits
 VEHICLE = {"wheelbase": 2.5, "steer_limit": 0.5, "accel_min": -4.0, "accel_max": 3.0}
 SERVO_LAG = 0.08  # [s] its steering servo's time constant: the controller's actuation_delay (issue 13)
@@ -206,26 +207,31 @@ def controller_values(predictor: str, model_path: str, seed: int) -> dict:
     return values | VEHICLE | {"predictor": predictor, "model_path": model_path, "seed": seed}
 
 
-def closed_loop(task: tuple[str, str, int, bool]) -> dict:
+def closed_loop(task: tuple[str, str, int, str]) -> dict:
     """The double lane change with the friction drop on the foreign vehicle, offline: the controller's
     MPPI (``NodeMppi``, timer-mode settings) every 50 ms on the estimate rolled ``actuation_delay`` ahead
     under the held command (``control.stop.roll``, as the node does), the vehicle at 50 Hz holding each
     command. The estimate is the vehicle's noisy odometry, or (``filtered``) the estimator's filter of
     issue 13 on it: the shipped Koopman model's lifted Kalman filter, Q x 10, R = the odometry's
-    covariance. ``predictor='pure_pursuit'``: the model-free baseline (no delay compensation).
-    ``task = (predictor, model_path, seed, filtered)``."""
+    covariance. ``condition``: 'odometry', 'filtered', or 'supervised' (filtered, and the controller node's
+    :class:`~cert_mppi_ros.control.supervisor.Supervisor` with its default tracking-error watchdog: the
+    safe mode, pure pursuit at half speed, while the estimate is more than 2 m off the path).
+    ``predictor='pure_pursuit'``: the model-free baseline (no delay compensation).
+    ``task = (predictor, model_path, seed, condition)``."""
     import torch
     from foreign_vehicle import SlipBicycle
 
     from cert_mppi_ros.control.baseline import PurePursuit
     from cert_mppi_ros.control.mppi_nominal import NodeMppi
-    from cert_mppi_ros.control.stop import roll
+    from cert_mppi_ros.control.stop import BrakeToHold, roll
+    from cert_mppi_ros.control.supervisor import SAFE, Supervisor
     from cert_mppi_ros.core.scenario import double_lane_change_scenario
     from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
     from cert_mppi_ros.koopman.model import KoopmanModel
     from cert_mppi_ros.plants import make_plant
 
-    predictor, model_path, seed, filtered = task
+    predictor, model_path, seed, condition = task
+    filtered = condition in ("filtered", "supervised")
     seconds = 12.0
 
     torch.set_num_threads(1)
@@ -240,6 +246,15 @@ def closed_loop(task: tuple[str, str, int, bool]) -> dict:
             NodeMppi(controller_values(predictor, model_path, seed), plant, scenario),
             SERVO_LAG,
         )
+        if condition == "supervised":
+            controller = Supervisor(
+                safe=PurePursuit(plant, scenario, speed_scale=0.5),
+                stopper=BrakeToHold(2, 1),
+                nominal=controller,
+                tracking_error=scenario.path.distance,
+                tracking_limit=2.0,  # the controller node's max_tracking_error default
+            )
+    safe_steps = 0
     car = SlipBicycle()
     car.state[:4] = [0.0, 0.0, 0.0, SPEED]
     noise = np.array([0.02, 0.02, 0.005, 0.02])  # the vehicle node's odometry noise
@@ -261,7 +276,11 @@ def closed_loop(task: tuple[str, str, int, bool]) -> dict:
         if k % 5 == 0:  # 20 Hz
             state = roll(plant, estimate, command, xi, t, delay) if delay > 0 else estimate
             began = time.perf_counter()
-            command = np.asarray(controller.command(t + delay, state, xi), dtype=float)
+            decision = controller.command(t + delay, state, xi)
+            if isinstance(controller, Supervisor):
+                safe_steps += decision.mode == SAFE
+                decision = decision.command
+            command = np.asarray(decision, dtype=float)
             compute.append(time.perf_counter() - began)
         car.step(command, 0.02)
         lateral.append(float(scenario.path.project(car.state[None, :2])[1][0]))
@@ -271,6 +290,7 @@ def closed_loop(task: tuple[str, str, int, bool]) -> dict:
         "lateral_max_m": float(np.abs(lateral).max()),
         "after_drop_rmse_m": float(np.sqrt(np.mean(lateral[round(DROP_TIME / 0.02) :] ** 2))),
         "compute_ms_median": 1e3 * float(np.median(compute)),
+        "safe_steps": int(safe_steps),
         "lateral_m": lateral.tolist(),
     }
 
@@ -285,14 +305,14 @@ def models(out: Path) -> dict[str, tuple[str, str]]:
     }
 
 
-def evaluate(out: Path, seeds: int, filtered: bool, first_seed: int) -> dict:
+def evaluate(out: Path, seeds: int, condition: str, first_seed: int) -> dict:
     """Every model of :func:`models` on seeds ``first_seed ... first_seed + seeds - 1`` (two processes)."""
     from multiprocessing import Pool
 
     from tqdm import tqdm
 
     tasks = [
-        (predictor, path, seed, filtered)
+        (predictor, path, seed, condition)
         for predictor, path in models(out).values()
         for seed in range(first_seed, first_seed + seeds)
     ]
@@ -312,6 +332,7 @@ def evaluate(out: Path, seeds: int, filtered: bool, first_seed: int) -> dict:
             "lateral_max_m": [r["lateral_max_m"] for r in runs],
             "after_drop_rmse_m": [r["after_drop_rmse_m"] for r in runs],
             "compute_ms_median": float(np.median([r["compute_ms_median"] for r in runs])),
+            "safe_steps": [r["safe_steps"] for r in runs],
             "trace_first_seed": runs[0]["lateral_m"],
         }
     return results
@@ -364,20 +385,21 @@ def report(out: Path, results: dict) -> None:
         source = {
             "filtered": "the estimator's filter (shipped Koopman model, Q x 10) on the odometry",
             "odometry": "the raw odometry",
+            "supervised": "the filter, under the controller's supervisor (safe mode while > 2 m off the path)",
         }[condition]
         lines += [
             "Double lane change at 10 m/s, friction 0.9 -> 0.3 at t = 5 s, offline (the controller's MPPI, "
             f"timer-mode settings), planning from {source}; lateral RMSE [m]:",
             "",
-            "| model | mean +- s.e. | median | runs > 0.3 m | after the drop (mean) | max (worst) |",
-            "|---|---|---|---|---|---|",
+            "| model | mean +- s.e. | median | runs > 0.3 m | after the drop (mean) | max (worst) | safe-mode steps |",
+            "|---|---|---|---|---|---|---|",
         ]
         for label, r in evaluation.items():
             rmse = np.array(r["lateral_rmse_m"])
             lines.append(
                 f"| {label} | {r['mean_m']:.3f} +- {r['sem_m']:.3f} | {r['median_m']:.3f} | "
                 f"{int((rmse > 0.3).sum())} of {len(rmse)} | {np.mean(r['after_drop_rmse_m']):.3f} | "
-                f"{max(r['lateral_max_m']):.2f} |"
+                f"{max(r['lateral_max_m']):.2f} | {sum(r.get('safe_steps', [0]))} |"
             )
         lines.append("")
     if "deploy" in results:
@@ -435,6 +457,13 @@ def main() -> int:
     )
     parser.add_argument("--from-stage", choices=STAGES, default="record", help="start at this stage")
     parser.add_argument("--to-stage", choices=STAGES, default="deploy", help="stop after this stage")
+    parser.add_argument(
+        "--conditions",
+        nargs="+",
+        choices=CONDITIONS,
+        default=list(CONDITIONS),
+        help="evaluate: what MPPI plans from",
+    )
     parser.add_argument("--report-only", action="store_true", help="only rewrite the tables and the plot")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -451,9 +480,9 @@ def main() -> int:
         elif stage == "train":
             results[stage] = train(args.out)
         elif stage == "evaluate":
-            results[stage] = {
-                condition: evaluate(args.out, args.seeds, condition == "filtered", args.first_seed)
-                for condition in ("filtered", "odometry")
+            results[stage] = results.get(stage, {}) | {
+                condition: evaluate(args.out, args.seeds, condition, args.first_seed)
+                for condition in args.conditions
             }
         else:
             results[stage] = deploy(args.out)
