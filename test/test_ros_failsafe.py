@@ -202,6 +202,35 @@ def test_input_burst_is_counted_as_skipped_steps_and_degrades(ros):
     assert answered + skipped >= 350, (answered, skipped)
 
 
+def test_a_whole_number_sets_a_float_parameter():
+    """`-p duration:=360` (an INTEGER for a DOUBLE, which rclpy refuses with a type error) is taken as
+    360.0; a string is still refused, naming the parameter, and ranges still hold."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from cert_mppi_ros.core.errors import ConfigError
+    from cert_mppi_ros.ros.params import ParamSpec, declare
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        specs = [ParamSpec("duration", 10.0, "s", low=1.0), ParamSpec("count", 1, "n", low=0)]
+        overrides = [Parameter("duration", value=360), Parameter("count", value=3)]
+        node = Node("whole_number", context=context, parameter_overrides=overrides)
+        values = declare(node, specs)
+        assert values == {"duration": 360.0, "count": 3} and isinstance(values["duration"], float)
+        for bad, message in (("long", "duration='long' must be a number"), (0, "duration=0 is below")):
+            other = Node(
+                "bad_number", context=context, parameter_overrides=[Parameter("duration", value=bad)]
+            )
+            with pytest.raises(ConfigError, match=message):
+                declare(other, specs[:1])
+    finally:
+        rclpy.shutdown(context=context)
+
+
 def test_bad_parameters_are_one_line_errors_and_unknown_ones_warn(tmp_path, ros):
     launch, probe = ros
     bad_yaml = tmp_path / "bad.yaml"

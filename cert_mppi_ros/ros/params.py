@@ -86,6 +86,10 @@ def declare(
     by_name = {spec.name: spec for spec in specs}
     for spec in specs:
         descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+        # a float parameter takes a whole number too (`-p duration:=360`, which rclpy would refuse as an
+        # INTEGER for a DOUBLE): typed dynamically, checked by the spec, handed on as a float
+        is_float = isinstance(spec.default, float)
+        descriptor.dynamic_typing = is_float
         if spec.choices:
             descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
         if isinstance(spec.default, float) and (spec.low is not None or spec.high is not None):
@@ -130,7 +134,7 @@ def declare(
         reason = spec.check(value)
         if reason is not None:
             raise ConfigError(f"parameter {reason}")
-        values[spec.name] = value
+        values[spec.name] = float(value) if is_float else value
 
     def _on_set(parameters: list) -> Any:
         for parameter in parameters:
@@ -142,7 +146,11 @@ def declare(
                 return SetParametersResult(successful=False, reason=reason)
         for parameter in parameters:
             if parameter.name in by_name and on_change is not None:
-                on_change(parameter.name, parameter.value)
+                value = parameter.value
+                on_change(
+                    parameter.name,
+                    float(value) if isinstance(by_name[parameter.name].default, float) else value,
+                )
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(_on_set)
