@@ -30,11 +30,15 @@ def test_omega_matrix_matches_eq4_blocks_for_numpy_and_torch():
     np.testing.assert_allclose(as_torch.numpy(), omega)
 
 
-def test_omega_feasible_for_a_stable_symmetric_matrix_with_gamma_one():
-    # A = -2 I: P = I is optimal (the condition number cannot go below 1), so gamma_NN = 1.
+def test_omega_feasible_for_a_stable_symmetric_matrix_with_overshoot_one():
+    # A = -2 I: P = I is optimal (the condition number cannot go below 1), so sqrt(cond P) = 1 (the paper's
+    # gamma_NN). The L2 gain w -> z (now gamma_nn) is that of the worst sector member phi = kappa z:
+    # 1 / (2 - kappa) = 1/1.9, up to the certificate's 1e-4 relative margin.
     cert = solve_omega(-2.0 * np.eye(3), kappa=0.1)
     assert cert.feasible and cert.solver == "CLARABEL"
-    assert cert.gamma_nn == pytest.approx(1.0, abs=1e-4)
+    assert cert.overshoot_sqrt_cond_p == pytest.approx(1.0, abs=1e-4)
+    assert cert.gamma_nn == pytest.approx(1.0 / 1.9, rel=2e-4) and cert.gamma_nn >= 1.0 / 1.9
+    assert cert.l2_gain["feasible"] and cert.l2_gain["gamma"] == cert.gamma_nn
     assert cert.omega_max_eig < 0
     # the returned point satisfies the LMI in numpy
     assert np.linalg.eigvalsh(omega_matrix(-2.0 * np.eye(3), cert.P, cert.lam, 0.1)).max() < 0
@@ -44,6 +48,7 @@ def test_omega_infeasible_for_an_unstable_matrix():
     # He(PA) + P = 3P > 0 for A = I whatever P > 0: the (1,1) block can never be negative.
     cert = solve_omega(np.eye(2), kappa=0.1)
     assert not cert.feasible and cert.P is None and cert.gamma_nn is None
+    assert cert.overshoot_sqrt_cond_p is None and not cert.l2_gain["feasible"]
     assert cert.slack > 0 and "infeasible" in cert.message
 
 

@@ -265,7 +265,12 @@ def run(args: argparse.Namespace) -> int:
             omega, sector = cert["omega"], cert["sector"]
             print(
                 f"  sector: worst margin held-out {sector['heldout_worst_margin']:.3g}, box {sector['box_worst_margin']:.3g};"
-                f" Omega feasible={omega['feasible']} gamma_NN={omega['gamma_nn']} ({omega['message']})"
+                f" Omega feasible={omega['feasible']} overshoot sqrt(cond P)={_opt(omega['overshoot_sqrt_cond_p'])}"
+                f" ({omega['message']})"
+            )
+            print(
+                f"  L2 gain (S-procedure, sector kappa {omega['kappa']:g}, output z): gamma_NN (w -> z)"
+                f" {_opt(cert['gamma_l2'])}, control u~ -> z {_opt(cert['gamma_l2_control'])}"
             )
         else:
             print(
@@ -275,6 +280,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"  bundle loss {metrics['bundle_loss']:.3g} (delta_b {metrics['delta_b']:.3g})")
     print(f"wrote {path}")
     return 0
+
+
+def _opt(value: float | None) -> str:
+    return "none (infeasible)" if value is None else f"{value:.4g}"
 
 
 def _fmt(values: list[float]) -> str:

@@ -7,8 +7,13 @@
 * ``conditions`` (residual only): the same split by the extrinsic input over the window. Bicycle:
   ``low_friction`` (mu < 0.5 throughout), ``strong_wind`` (|wind| > 3 m/s throughout), ``benign``
   (mu > 0.8 and |wind| < 1 throughout). Duffing: ``strong_forcing`` (a_w > 0.6), ``weak_forcing`` (a_w < 0.2);
-* ``certificate``: CSODE -- the sector check (Assumption 1) and Omega of eq. (4); ICODE -- the contraction
-  LMIs; latent models also report the bundle loss (Theorem 1's ``delta_b^2``) and its square root.
+* ``certificate``: CSODE -- the sector check (Assumption 1), Omega of eq. (4) (``omega``; its
+  ``overshoot_sqrt_cond_p`` is the paper's ``gamma_NN = sqrt(cond P)``, an overshoot constant) and the L2 gains of
+  the S-procedure LMI (:func:`~cert_mppi_ros.neural.lmi.l2_gain_lmi`, sector of Assumption 1, output the latent
+  state ``z``): ``gamma_l2`` (= ``omega.gamma_nn``) for Theorem 1's additive disturbance ``w`` (``B = I``) and
+  ``gamma_l2_control`` for the control features ``u~`` through ``B_theta``, with the full results under
+  ``l2_gain``; ICODE -- the contraction LMIs; latent models also report the bundle loss (Theorem 1's
+  ``delta_b^2``) and its square root.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import torch
 from .csode import CSODE, sector_check
 from .icode import ICODE, interaction_spectrum
 from .latent import LatentODE
-from .lmi import solve_omega
+from .lmi import l2_gain_lmi, solve_omega
 from .residual import ResidualDynamics
 from .rollout import Windows, prediction_errors, rollout_continuous
 
@@ -86,8 +91,22 @@ def evaluate_model(model: Any, benchmark: str, windows: Windows, dt: float, seed
     if isinstance(model, CSODE):
         sector = sector_check(model, windows, dt, seed=seed)
         with torch.no_grad():
-            omega = solve_omega(model.A.double().numpy(), model.kappa)
-        out["certificate"] = {"type": "csode_omega_eq4", "sector": sector, "omega": omega.to_dict()}
+            A, B = model.A.double().numpy(), model.B.double().numpy()
+        omega = solve_omega(A, model.kappa)
+        control = l2_gain_lmi(
+            A,
+            B,
+            model.kappa,
+            system="the CSODE dz = A_theta z + Phi_theta(z, xi) + B_theta u~ (u~: control features), y = z",
+        )
+        out["certificate"] = {
+            "type": "csode_omega_eq4",
+            "sector": sector,
+            "omega": omega.to_dict(),
+            "gamma_l2": omega.gamma_nn,
+            "gamma_l2_control": control.gamma,
+            "l2_gain": {"disturbance": omega.l2_gain, "control": control.to_dict()},
+        }
     if isinstance(model, ICODE):
         cert = model.certificate()
         out["certificate"] = {"type": "icode_contraction", **cert.to_dict(), **interaction_spectrum(model)}
