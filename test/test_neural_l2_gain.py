@@ -193,7 +193,7 @@ def test_shipped_csode_l2_gains_are_feasible_and_recheck(benchmark):
     for channel, BB in (("disturbance w (B = I)", np.eye(n)), ("control u~ (B_theta)", B)):
         cert = l2_gain_lmi(A, BB, model.kappa)
         assert cert.feasible, (channel, cert.message)
-        assert np.isfinite(cert.gamma) and cert.gamma > 0
+        assert np.isfinite(cert.gamma) and cert.gamma > 0 and f"gamma = {cert.gamma:.6g}" in cert.statement
         lmi = l2_gain_matrix(A, BB, model.kappa, cert.P, cert.lam, cert.gamma)
         assert np.linalg.eigvalsh(lmi).max() < 0 and np.linalg.eigvalsh(cert.P).min() > 0
         print(f"csode_{benchmark} {channel}: L2 gain {cert.gamma:.4f}")

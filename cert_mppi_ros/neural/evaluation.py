@@ -97,7 +97,9 @@ def evaluate_model(model: Any, benchmark: str, windows: Windows, dt: float, seed
             A,
             B,
             model.kappa,
-            system="the CSODE dz = A_theta z + Phi_theta(z, xi) + B_theta u~ (u~: control features), y = z",
+            system="the CSODE latent dynamics dz = A_theta z + Phi_theta(z, xi) + B_theta u~ "
+            "(u~: the control features), output z",
+            names=("Phi_theta", "u~", "z"),
         )
         out["certificate"] = {
             "type": "csode_omega_eq4",

@@ -140,7 +140,9 @@ def solve_omega(
         np.eye(r),
         kappa,
         solver=solver,
-        system="the CSODE dz = A z + Phi(z, xi) + w (Theorem 1's additive disturbance w), y = z",
+        system="the CSODE latent dynamics dz = A_theta z + Phi_theta(z, xi) + w "
+        "(w: Theorem 1's additive disturbance), output z",
+        names=("Phi_theta", "w", "z"),
     )
     return replace(cert, gamma_nn=l2.gamma, l2_gain=l2.to_dict())
 
@@ -440,6 +442,7 @@ def l2_gain_lmi(
     rel_margin: float = 1e-4,
     gamma_max: float = 1e6,
     system: str = "dz = A z + phi + B u, y = C z",
+    names: tuple[str, str, str] = ("phi", "u", "y"),
 ) -> L2GainCertificate:
     r"""Smallest L2 gain from ``u`` to ``y`` certified by the S-procedure for ``dz = A z + phi + B u``, ``y = C z``.
 
@@ -486,6 +489,9 @@ def l2_gain_lmi(
     ``(P, lam, gamma)`` is re-verified in numpy (largest LMI eigenvalue < 0, ``P > 0``). ``feasible`` is true
     only if that check passes. ``A`` not Hurwitz, a solver failure or ``gamma_optimal > gamma_max`` give
     ``feasible = False`` with the reason and ``gamma = None``.
+
+    ``system`` and ``names`` (the nonlinearity, input and output as ``system`` spells them) only word the
+    ``statement``.
     """
     import cvxpy as cp
 
@@ -501,12 +507,24 @@ def l2_gain_lmi(
     if sector not in SECTORS:
         raise ConfigError(f"sector={sector!r}: expected one of {SECTORS}")
     kappa = float(kappa)
-    form = "phi^T (z - phi/kappa) >= 0" if sector == "assumption1" else "||phi|| <= kappa ||z||"
-    statement = (
-        f"For {system} from z(0) = 0, with any phi(t) satisfying {form} (kappa = {kappa:g}) pointwise in time "
-        f"for all z (global), ||y||_L2[0,T] <= gamma ||u||_L2[0,T] for every input u and every T >= 0 "
-        f"(input u: {B.shape[1]} channel(s) through B; output y = C z, {C.shape[0]} channel(s))."
+    nl, inp, outp = names
+    form = f"{nl}^T (z - {nl}/kappa) >= 0" if sector == "assumption1" else f"||{nl}|| <= kappa ||z||"
+
+    over = "(z, xi)" if "xi" in system else "z"
+    where = (
+        f"with {nl} = 0 (kappa = 0)"
+        if kappa == 0
+        else f"with any {nl} satisfying {form} (kappa = {kappa:g}) for all {over} (global) at every time"
     )
+
+    def sentence(gamma: float | None) -> str:
+        bound = "no finite gamma is certified such that" if gamma is None else f"with gamma = {gamma:.6g},"
+        return (
+            f"For {system}, from z(0) = 0 and {where}, {bound} ||{outp}||_L2[0,T] <= gamma ||{inp}||_L2[0,T] for every input "
+            f"{inp} ({B.shape[1]} channel(s)) and every T >= 0 (output {outp}: {C.shape[0]} channel(s))."
+        )
+
+    statement = sentence(None)
 
     def fail(status: str, message: str, gamma_opt: float | None = None) -> L2GainCertificate:
         return L2GainCertificate(
@@ -585,7 +603,7 @@ def l2_gain_lmi(
                     lmi_eig,
                     p_min,
                     f"feasible (re-verified in numpy at gamma = (1 + {rho:.0e}) gamma_optimal)",
-                    statement.replace("<= gamma", f"<= gamma = {gamma:.6g}"),
+                    sentence(float(gamma)),
                 )
             last = f"the solver's point fails the numpy re-check (LMI max eig {lmi_eig:.3g}, P min eig {p_min:.3g})"
         else:
