@@ -217,7 +217,12 @@ def test_shipped_defaults_load_and_their_recorded_certificates_recheck(kind, ben
             assert np.linalg.eigvalsh(omega_matrix(A, P, omega["lam"], model.kappa)).max() < 0
             assert np.linalg.eigvalsh(P).min() > 0
             ratio = np.linalg.eigvalsh(P)
-            assert omega["gamma_nn"] == pytest.approx(float(np.sqrt(ratio.max() / ratio.min())), rel=1e-6)
+            overshoot = float(np.sqrt(ratio.max() / ratio.min()))
+            if "overshoot_sqrt_cond_p" in omega:  # models trained since gamma_nn is the true L2 gain
+                assert omega["overshoot_sqrt_cond_p"] == pytest.approx(overshoot, rel=1e-6)
+                assert omega["gamma_nn"] == pytest.approx(cert["gamma_l2"], rel=1e-12)
+            else:  # the shipped models, trained when gamma_nn was sqrt(cond P)
+                assert omega["gamma_nn"] == pytest.approx(overshoot, rel=1e-6)
     elif kind == "icode":
         if cert["contracting"]:
             with torch.no_grad():
