@@ -199,3 +199,25 @@ def test_shipped_csode_l2_gains_are_feasible_and_recheck(benchmark):
         print(f"csode_{benchmark} {channel}: L2 gain {cert.gamma:.4f}")
     omega = solve_omega(A, model.kappa)
     assert omega.gamma_nn == pytest.approx(l2_gain_lmi(A, np.eye(n), model.kappa).gamma, rel=1e-3)
+
+
+@pytest.mark.parametrize("benchmark", ["bicycle", "duffing"])
+def test_the_monitors_check_reports_the_l2_gain_of_an_old_artifact(benchmark):
+    """The shipped CSODE artifacts store gamma_nn = sqrt(cond P) (trained before it was the L2 gain): the
+    monitor's check re-derives the L2 gain w -> z from the weights instead of publishing that number."""
+    from cert_mppi_ros.certify.checks import CsodeCheck
+    from cert_mppi_ros.neural.io import artifact_paths, default_model_path
+    from cert_mppi_ros.neural.models import load_model
+
+    path = default_model_path("csode", benchmark)
+    if not all(p.exists() for p in artifact_paths(path)):
+        pytest.skip(f"shipped model csode_{benchmark} is absent ({path})")
+    stored = load_model(path, "csode").metadata["metrics"]["certificate"]["omega"]
+    check = CsodeCheck(path)
+    if "l2_gain" in stored:
+        assert check.gamma == pytest.approx(stored["gamma_nn"])
+    else:
+        model = load_model(path, "csode")
+        A = model.A.detach().double().numpy()
+        assert check.gamma == pytest.approx(l2_gain_lmi(A, np.eye(len(A)), model.kappa).gamma, rel=1e-9)
+        assert check.gamma > 1.2 * stored["gamma_nn"]  # 1.81 / 1.70 vs the stored 1.000

@@ -116,7 +116,13 @@ class CsodeCheck(CertificateCheck):
         if self.feasible:
             self.P = _matrix(cert.get("P"), self.A.shape, path, "omega.P")
             self.lam = float(cert["lam"])
-            self.gamma = float(cert["gamma_nn"])
+            if "l2_gain" in cert:  # gamma_nn is the L2 gain w -> z (the S-procedure LMI)
+                self.gamma = float(cert["gamma_nn"])
+            else:  # trained when gamma_nn was sqrt(cond P), an overshoot constant: re-derive the L2 gain
+                from cert_mppi_ros.neural.lmi import l2_gain_lmi
+
+                gain = l2_gain_lmi(self.A, np.eye(self.A.shape[0]), self.kappa)
+                self.gamma = float(gain.gamma) if gain.feasible and gain.gamma is not None else None
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
         from cert_mppi_ros.neural.lmi import omega_matrix
