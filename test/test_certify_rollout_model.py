@@ -77,7 +77,8 @@ def max_jacobian_norm(net64: ResidualNet, x: np.ndarray, u: np.ndarray, xi: np.n
 def test_residual_bound_is_sound_and_reported(which: str, shipped: ResidualDynamics) -> None:
     model = shipped if which == "shipped" else random_model()
     region = Region.for_plant(model.plant)
-    bound = residual_lipschitz(model.net, region, pieces=200)
+    pieces, refinements = (50, 3000) if which == "shipped" else (20, 800)
+    bound = residual_lipschitz(model.net, region, pieces=pieces, refinements=refinements)
     assert math.isfinite(bound.total) and bound.total > 0
     rng = np.random.default_rng(0)
     x1, x2, u, xi = sample_pairs(rng, region, 20000)
@@ -92,8 +93,10 @@ def test_residual_bound_is_sound_and_reported(which: str, shipped: ResidualDynam
     )
     assert observed <= bound.total  # the soundness check proper
     assert observed / bound.total > 1e-3  # and not absurdly loose
-    # the one-piece bound is sound too, and looser
-    assert residual_lipschitz(model.net, region, pieces=1).total >= bound.total
+    # refining never loosens the bound (each term is monotone under box inclusion)
+    coarse = [residual_lipschitz(model.net, region, pieces=k).total for k in (1, 4, pieces)]
+    assert coarse[0] >= coarse[1] >= coarse[2] >= bound.total
+    print(f"{which}: unrefined L_residual {coarse} -> {bound.total:.4g}")
 
 
 def test_nominal_bound_is_sound_and_tight() -> None:
@@ -163,7 +166,7 @@ def test_euler_rollouts_stay_in_the_tube(field: str, shipped: ResidualDynamics) 
     region = Region.for_plant(shipped.plant)
     lip = nominal_lipschitz(shipped.plant, region, shipped.nominal_extrinsic).total
     if field == "model":
-        lip += residual_lipschitz(shipped.net, region, pieces=200).total
+        lip += residual_lipschitz(shipped.net, region, pieces=20, refinements=200).total
     tube = prediction_tube(lip, delta, HORIZON, DT)
     xs, ys = euler_pair(shipped, field, delta)
     assert len(tube.euler) == len(xs) == 101
@@ -194,7 +197,7 @@ def test_tube_formulas_are_exact_where_they_should_be() -> None:
 
 
 def test_verify_accepts_fresh_and_refuses_tampered(shipped: ResidualDynamics) -> None:
-    cert = certify_rollout_model(shipped, delta=0.1, speed_pieces=50)
+    cert = certify_rollout_model(shipped, delta=0.1, speed_pieces=10, refinements=50)
     assert verify_rollout_certificate(cert, shipped).ok
     again = RolloutModelCertificate.from_dict(json.loads(json.dumps(cert.to_dict())))
     assert again == cert
@@ -223,7 +226,9 @@ def test_verify_accepts_fresh_and_refuses_tampered(shipped: ResidualDynamics) ->
         assert (name if name != "sha256" else "sha256") in result.message, result.message
     # a certificate of another network is refused for its hash even with its own consistent numbers
     other = random_model(seed=5)
-    assert not verify_rollout_certificate(certify_rollout_model(other, speed_pieces=10), shipped).ok
+    assert not verify_rollout_certificate(
+        certify_rollout_model(other, speed_pieces=10, refinements=0), shipped
+    ).ok
     # and a model whose weights were changed after loading fails on the numbers
     changed = load_residual(None, "bicycle")
     with torch.no_grad():

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import heapq
 import itertools
 import math
 from collections.abc import Sequence
@@ -51,7 +52,8 @@ if TYPE_CHECKING:
 CREATED_BY = "cert_mppi_ros.certify.rollout_model"
 TUBE_TIMES = (0.5, 1.0, 2.0)
 RELATIVE_TOLERANCE = 1e-9
-SPEED_PIECES = 200  # speed sub-intervals of the residual bound (0.1 m/s each over [0, 20] m/s)
+SPEED_PIECES = 50  # speed sub-intervals of the residual bound (0.4 m/s each over [0, 20] m/s)
+REFINEMENTS = 3000  # box splits of the residual bound after the speed pieces (about 3 s of numpy)
 STATEMENT = (
     "System: explicit-Euler rollouts (step dt) of the nominal kinematic bicycle at xi_nom plus the ICODE "
     "residual network, F(x, u, xi) = f(x, u, xi_nom) + r(x, u, xi). Input: state x = [p_x, p_y, psi, v] "
@@ -192,8 +194,17 @@ def _interval_linear(w: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarra
     return mid - spread, mid + spread
 
 
-def residual_lipschitz(net: ResidualNet, region: Region | None = None, pieces: int = 1) -> LipschitzBound:
+def residual_lipschitz(
+    net: ResidualNet, region: Region | None = None, pieces: int = 1, refinements: int = 0
+) -> LipschitzBound:
     r"""Sound upper bound on the Lipschitz constant of ``x -> r(x, u, xi)`` (2-norm) over ``region``.
+
+    ``refinements``: after the speed pieces, the box with the largest bound is split in two (along its
+    widest side relative to the region's: speed, steering, acceleration, mu or wind) that many times, in a
+    fixed order (so a re-verification recomputes the same number). The result is the largest bound over
+    the final boxes, which cover the region: for a fixed ``(u, xi)`` the pair ``x1, x2`` and the segment
+    between them lie in the boxes containing that ``(u, xi)``, which cover the speed interval, and the
+    piece argument below applies to them.
 
     ``pieces``: the speed interval is cut into that many equal pieces and the bound below is computed on
     each (its own ``m_lo``, ``c`` interval and output box); the result is the largest. This is still a
@@ -218,6 +229,13 @@ def residual_lipschitz(net: ResidualNet, region: Region | None = None, pieces: i
        ``c = v tan(delta) / (5 L)`` in an interval ``[c_lo, c_hi]`` (corners of the speed x tan-steering box);
        ``||A [0.1, c, 0]||`` is convex in ``c`` so its sup is at ``c_lo`` or ``c_hi`` (exact, no sampling).
        This is <= the plain ``||W_1^phi|| Lip(phi)`` product, also reported.
+    3'. Local slopes: with the pre-activation box ``[z_lo, z_hi]`` of each hidden layer from (5),
+       ``tanh(z_i(v1)) - tanh(z_i(v2)) = theta_i (z_i(v1) - z_i(v2))`` with ``0 <= theta_i <= sigma_i =
+       max tanh'`` over ``[z_lo_i, z_hi_i]`` (mean value theorem; the segment's pre-activations stay in the
+       box). Writing ``diag(theta) = diag(sigma) diag(theta / sigma)`` with the second factor a contraction,
+       ``||A diag(theta)|| <= ||A diag(sigma)||``, so the chain of (3) also holds with ``||W_{i+1}
+       diag(sigma_i)||`` in place of ``||W_{i+1}||`` (and ``||D S W_L diag(sigma_L)||`` last); the smaller
+       of the two chains is used.
     4. Bilinear part: ``||D S sum_j s_j C_j (phi(v1) - phi(v2))|| <= sup ||D S sum_j s_j C_j [0.1, c, 0]||
        |v1 - v2|`` over ``s`` in the xi box's image and ``c`` in ``[c_lo, c_hi]``; the function is convex in
        ``s`` for fixed ``c`` and in ``c`` for fixed ``s``, so its sup over the box is at a vertex
@@ -238,18 +256,52 @@ def residual_lipschitz(net: ResidualNet, region: Region | None = None, pieces: i
         region = Region.for_plant(net.plant)
     if isinstance(pieces, bool) or not isinstance(pieces, int) or pieces < 1:
         raise ConfigError(f"pieces={pieces!r} must be an integer >= 1")
+    if isinstance(refinements, bool) or not isinstance(refinements, int) or refinements < 0:
+        raise ConfigError(f"refinements={refinements!r} must be an integer >= 0")
     w = net_weights(net)
     edges = np.linspace(region.speed_low, region.speed_high, pieces + 1)
-    best: LipschitzBound | None = None
+    heap: list[tuple[float, int, Region, LipschitzBound]] = []
     for k in range(pieces):
         lo, hi = float(edges[k]), float(edges[k + 1]) if k + 1 < pieces else region.speed_high
         piece = dataclasses.replace(region, speed_low=lo if k else region.speed_low, speed_high=hi)
         bound = _residual_lipschitz_piece(net, w, piece)
-        if best is None or bound.total > best.total:
-            best = bound
-    assert best is not None
-    terms = dict(best.terms, pieces=float(pieces))
+        heapq.heappush(heap, (-bound.total, k, piece, bound))
+    width = np.array(_box(region)[1]) - np.array(_box(region)[0])
+    width[width == 0] = 1.0
+    counter = pieces
+    for _ in range(refinements):
+        _, _, box, _ = heapq.heappop(heap)
+        low, high = (np.array(b) for b in _box(box))
+        axis = int(np.argmax((high - low) / width))
+        middle = 0.5 * (low[axis] + high[axis])
+        for new_low, new_high in ((low[axis], middle), (middle, high[axis])):
+            a, b = low.copy(), high.copy()
+            a[axis], b[axis] = new_low, new_high
+            child = _from_box(a, b)
+            bound = _residual_lipschitz_piece(net, w, child)
+            heapq.heappush(heap, (-bound.total, counter, child, bound))
+            counter += 1
+    best = heap[0][3]
+    terms = dict(best.terms, pieces=float(pieces), refinements=float(refinements))
     return LipschitzBound(best.total, terms, best.layer_norms)
+
+
+def _box(region: Region) -> tuple[list[float], list[float]]:
+    """``(low, high)`` of ``[v, delta, a, mu, wind]``."""
+    low = [region.speed_low, *region.control_low, *region.extrinsic_low]
+    high = [region.speed_high, *region.control_high, *region.extrinsic_high]
+    return low, high
+
+
+def _from_box(low: np.ndarray, high: np.ndarray) -> Region:
+    return Region(
+        float(low[0]),
+        float(high[0]),
+        (float(low[1]), float(low[2])),
+        (float(high[1]), float(high[2])),
+        (float(low[3]), float(low[4])),
+        (float(high[3]), float(high[4])),
+    )
 
 
 def _residual_lipschitz_piece(net: ResidualNet, w: dict[str, np.ndarray], region: Region) -> LipschitzBound:
@@ -270,6 +322,24 @@ def _residual_lipschitz_piece(net: ResidualNet, w: dict[str, np.ndarray], region
     hidden = [(w[f"hidden{i}.weight"], w[f"hidden{i}.bias"]) for i in range(len(net.layers))]
     w_out, b_out = w["out.weight"], w["out.bias"]
 
+    # boxes of s, phi and (interval bound propagation) of every hidden layer's pre-activation
+    xi_lo, xi_hi = np.array(region.extrinsic_low), np.array(region.extrinsic_high)
+    plant_lo = np.asarray(net.plant.extrinsic_low, float)
+    plant_hi = np.asarray(net.plant.extrinsic_high, float)
+    s_lo = (2.0 * xi_lo - (plant_lo + plant_hi)) / (plant_hi - plant_lo)  # s is affine increasing in xi
+    s_hi = (2.0 * xi_hi - (plant_lo + plant_hi)) / (plant_hi - plant_lo)
+    phi_lo = np.array([region.speed_low / 10.0, 0.0, a_lo / 4.0])
+    phi_hi = np.array([region.speed_high / 10.0, 0.0, a_hi / 4.0])
+    lat = [v2 * t / (10.0 * wheelbase) for v2 in (v2min, vmax * vmax) for t in (t_lo, t_hi)]
+    phi_lo[1], phi_hi[1] = min(lat), max(lat)
+    lo, hi = np.concatenate([phi_lo, s_lo]), np.concatenate([phi_hi, s_hi])
+    slopes = []  # sigma_i = max tanh' over each unit's pre-activation interval
+    for wi, bi in hidden:
+        z_lo, z_hi = _interval_linear(wi, bi, lo, hi)
+        nearest = np.where((z_lo <= 0) & (z_hi >= 0), 0.0, np.minimum(np.abs(z_lo), np.abs(z_hi)))
+        slopes.append(1.0 - np.tanh(nearest) ** 2)
+        lo, hi = np.tanh(z_lo), np.tanh(z_hi)
+
     # (3) the MLP part
     layer_norms: dict[str, float] = {}
     for i, (wi, _) in enumerate(hidden):
@@ -283,8 +353,13 @@ def _residual_lipschitz_piece(net: ResidualNet, w: dict[str, np.ndarray], region
         middle = math.prod(float(np.linalg.norm(wi, 2)) for wi, _ in hidden[1:])
         last = float(np.linalg.norm(ds[:, None] * w_out, 2))
         layer_norms["DS_Wout"] = last
-        mlp = head * middle * last
         mlp_plain = layer_norms["W1_phi"] * lip_phi * middle * last
+        # (3') the same chain with the local tanh slopes: ||DS W_L diag(sigma_L)|| ... ||W_2 diag(sigma_1)||
+        local = math.prod(
+            float(np.linalg.norm(wi * slopes[i - 1][None, :], 2)) for i, (wi, _) in enumerate(hidden) if i
+        )
+        local *= float(np.linalg.norm((ds[:, None] * w_out) * slopes[-1][None, :], 2))
+        mlp = min(head * middle * last, head * local)
     else:
         mlp = head
         mlp_plain = layer_norms["W1_phi"] * lip_phi
@@ -293,13 +368,6 @@ def _residual_lipschitz_piece(net: ResidualNet, w: dict[str, np.ndarray], region
     q, n = net.frame.extrinsic_feature_dim, net.frame.state_dim
     cw = w["coupling.weight"].reshape(q, n, p)
     cb = w["coupling.bias"].reshape(q, n)
-    xi_lo, xi_hi = np.array(region.extrinsic_low), np.array(region.extrinsic_high)
-    plant_lo, plant_hi = (
-        np.asarray(net.plant.extrinsic_low, float),
-        np.asarray(net.plant.extrinsic_high, float),
-    )
-    s_lo = (2.0 * xi_lo - (plant_lo + plant_hi)) / (plant_hi - plant_lo)  # s is affine increasing in xi
-    s_hi = (2.0 * xi_hi - (plant_lo + plant_hi)) / (plant_hi - plant_lo)
     bilinear = 0.0
     for s_vertex in itertools.product(*zip(s_lo.tolist(), s_hi.tolist(), strict=True)):
         mat = ds[:, None] * np.tensordot(np.asarray(s_vertex), cw, axes=1)
@@ -309,16 +377,7 @@ def _residual_lipschitz_piece(net: ResidualNet, w: dict[str, np.ndarray], region
     layer_norms.update({f"N{j + 1}": float(np.linalg.norm(cw[j], 2)) for j in range(q)})
     lip_o = mlp + bilinear
 
-    # (5) output magnitude by interval bound propagation
-    phi_lo = np.array([region.speed_low / 10.0, 0.0, a_lo / 4.0])
-    phi_hi = np.array([region.speed_high / 10.0, 0.0, a_hi / 4.0])
-    v2max = vmax * vmax
-    lat = [v2 * t / (10.0 * wheelbase) for v2 in (v2min, v2max) for t in (t_lo, t_hi)]
-    phi_lo[1], phi_hi[1] = min(lat), max(lat)
-    lo, hi = np.concatenate([phi_lo, s_lo]), np.concatenate([phi_hi, s_hi])
-    for wi, bi in hidden:
-        lo, hi = _interval_linear(wi, bi, lo, hi)
-        lo, hi = np.tanh(lo), np.tanh(hi)
+    # (5) output magnitude by interval bound propagation (the hidden layers' boxes come from above)
     g_lo, g_hi = _interval_linear(w_out, b_out, lo, hi)
     for j in range(q):
         y_lo, y_hi = _interval_linear(cw[j], cb[j], phi_lo, phi_hi)
@@ -478,6 +537,7 @@ class RolloutModelCertificate:
     horizon: float
     dt: float
     speed_pieces: int
+    refinements: int
     tube_euler: dict[str, float]
     tube_continuous: dict[str, float]
     statement: str
@@ -499,6 +559,7 @@ class RolloutModelCertificate:
         for name in ("L_residual", "L_nominal", "L_total", "delta", "horizon", "dt"):
             fields[name] = float(data[name])
         fields["speed_pieces"] = int(data["speed_pieces"])
+        fields["refinements"] = int(data["refinements"])
         return cls(**fields)
 
 
@@ -516,17 +577,19 @@ def certify_rollout_model(
     horizon: float | None = None,
     dt: float | None = None,
     speed_pieces: int = SPEED_PIECES,
+    refinements: int = REFINEMENTS,
 ) -> RolloutModelCertificate:
     """Build the certificate of ``model`` over ``region`` (default :meth:`Region.for_plant`) for a model
     error ``delta`` [state units / s]; ``horizon`` and ``dt`` default to MPPI's (``default_config``: 2 s,
-    0.02 s). The tube is recorded at 0.5, 1 and 2 s (those within the horizon). ``speed_pieces``: see
-    :func:`residual_lipschitz` (more pieces, a tighter bound; recorded so verification recomputes it)."""
+    0.02 s). The tube is recorded at 0.5, 1 and 2 s (those within the horizon). ``speed_pieces`` and
+    ``refinements``: see :func:`residual_lipschitz` (more, a tighter bound and a longer computation;
+    recorded so verification recomputes the same number)."""
     if region is None:
         region = Region.for_plant(model.plant)
     default_horizon, default_dt = _default_timing()
     horizon = default_horizon if horizon is None else float(horizon)
     dt = default_dt if dt is None else float(dt)
-    residual = residual_lipschitz(model.net, region, pieces=speed_pieces)
+    residual = residual_lipschitz(model.net, region, pieces=speed_pieces, refinements=refinements)
     nominal = nominal_lipschitz(model.plant, region, extrinsic=model.nominal_extrinsic)
     total = nominal.total + residual.total
     tube = prediction_tube(total, delta, horizon, dt)
@@ -545,6 +608,7 @@ def certify_rollout_model(
         horizon=horizon,
         dt=dt,
         speed_pieces=int(speed_pieces),
+        refinements=int(refinements),
         tube_euler={f"{t:g}": tube.at(t, "euler") for t in times},
         tube_continuous={f"{t:g}": tube.at(t, "continuous") for t in times},
         statement=STATEMENT.format(region=region.describe(), delta=float(delta)),
@@ -583,7 +647,13 @@ def verify_rollout_certificate(cert: RolloutModelCertificate, model: ResidualDyn
         if cert.benchmark != model.net.benchmark:
             return RolloutVerification(False, f"benchmark {cert.benchmark!r} != {model.net.benchmark!r}")
         fresh = certify_rollout_model(
-            model, cert.region, cert.delta, cert.horizon, cert.dt, speed_pieces=cert.speed_pieces
+            model,
+            cert.region,
+            cert.delta,
+            cert.horizon,
+            cert.dt,
+            speed_pieces=cert.speed_pieces,
+            refinements=cert.refinements,
         )
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         return RolloutVerification(False, f"cannot recompute the certificate: {exc}")
