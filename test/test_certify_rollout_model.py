@@ -253,3 +253,34 @@ def test_shipped_certificate(shipped: ResidualDynamics) -> None:
     )
     with pytest.raises(ConfigError):
         Region(speed_low=5.0, speed_high=1.0)
+
+
+@pytest.mark.parametrize("hidden", [(), (8,), (32, 32)])
+def test_bound_is_sound_for_other_architectures(hidden: tuple[int, ...]) -> None:
+    net = ResidualNet("bicycle", hidden=hidden, seed=11, init_scale=0.5)
+    region = Region(speed_low=0.0, speed_high=12.0, extrinsic_low=(0.4, -3.0), extrinsic_high=(0.9, 6.0))
+    bound = residual_lipschitz(net, region, pieces=12, refinements=300)
+    rng = np.random.default_rng(7)
+    x1, x2, u, xi = sample_pairs(rng, region, 8000)
+    net64, evaluate = residual64(net)
+    ratio = np.linalg.norm(evaluate(x1, u, xi) - evaluate(x2, u, xi), axis=1) / np.linalg.norm(
+        x1 - x2, axis=1
+    )
+    observed = max(float(ratio.max()), max_jacobian_norm(net64, x1[:2000], u[:2000], xi[:2000]))
+    print(
+        f"\nhidden={hidden}: L_residual={bound.total:.4g}, observed={observed:.4g}, ratio={observed / bound.total:.3g}"
+    )
+    assert math.isfinite(bound.total) and observed <= bound.total
+
+
+def test_region_and_benchmark_checks() -> None:
+    model = random_model()
+    assert Region.for_plant(model.plant) == Region()
+    assert Region.from_dict(json.loads(json.dumps(Region().to_dict()))) == Region()
+    with pytest.raises(ConfigError):
+        Region(control_low=(0.5, -4.0), control_high=(-0.5, 3.0))
+    with pytest.raises(ConfigError):
+        residual_lipschitz(model.net, pieces=0)
+    duffing = ResidualNet("duffing", hidden=(4,))
+    with pytest.raises(ConfigError, match="only the bicycle"):
+        residual_lipschitz(duffing)
