@@ -34,7 +34,8 @@ exciter:
     stop_ramp_time: 0.8       # s: the stop brakes at v / stop_ramp_time near rest (>= 4 x the brake's lag)
     # the node
     command_rate: 20.0        # Hz wall
-    odom_timeout: 0.3         # s wall without odometry: brake to rest and hold until it returns
+    odom_timeout: 0.3         # s wall without odometry: brake to rest and hold
+    resume_after_stale: false # false: a stale episode ends the run (restart the node); true: resume
     frame_id: odom            # frame of the odometry (and of the published reference)
     command_frame_id: base_link
     reference_spacing: 1.0    # m between poses of excitation/reference

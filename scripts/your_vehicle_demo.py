@@ -50,7 +50,7 @@ SERVO_LAG = 0.08  # [s] its steering servo's time constant: the controller's act
 # the exciter's limits for this vehicle: the double lane change at mu 0.3 asks for more lateral
 # acceleration than the grip gives, so the data must reach the friction limit (the default 4 m/s^2 and
 # 0.03 rad of steering dither stay below it at the low-friction levels' speeds: docs/your_vehicle.md)
-EXCITATION = {"max_lateral_accel": 6.0, "steer_dither": 0.08}
+EXCITATION = {"max_lateral_accel": 6.0, "steer_dither": 0.08, "resume_after_stale": True}
 SPEED = 10.0
 DROP_TIME, MU_BEFORE, MU_AFTER = 5.0, 0.9, 0.3
 CLI = [sys.executable, "-m", "cert_mppi_ros.cli.main"]

@@ -292,8 +292,19 @@ def test_after_the_duration_it_brakes_to_rest_holds_and_never_reverses(run):
     assert run["exciter"].finished(120.0)
 
 
-def test_hold_brakes_on_the_dead_reckoned_speed_without_odometry():
+def test_stale_odometry_ends_the_run_unless_told_to_resume():
+    """Default: a stale episode ends the excitation; when the odometry returns the exciter brakes to rest
+    and holds instead of driving off again."""
     exciter = Exciter(LIMITS, ExcitationSettings(seed=1, duration=100.0))
+    out = closed_loop(exciter, 30.0)
+    exciter.hold(30.0)
+    assert exciter.mode == STALE and "stale" in exciter.end_reason
+    u = exciter.command(30.05, out["x"][-1, :4])
+    assert exciter.finished(30.05) and exciter.mode in (STOPPING, DONE) and u[1] <= 0.0
+
+
+def test_hold_brakes_on_the_dead_reckoned_speed_without_odometry():
+    exciter = Exciter(LIMITS, ExcitationSettings(seed=1, duration=100.0, resume_after_stale=True))
     assert exciter.mode == WAITING and exciter.hold(0.0).tolist() == [0.0, 0.0]
     out = closed_loop(exciter, 30.0)
     speed = out["x"][-1, 3]

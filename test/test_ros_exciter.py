@@ -38,6 +38,7 @@ PARAMS = {
     "steer_limit": 0.5,
     "geofence_radius": 90.0,
     "wheelbase": 2.5,  # the slip bicycle's l_front + l_rear
+    "resume_after_stale": True,  # a loaded test machine may starve the odometry for 0.3 s
 }
 
 

@@ -152,6 +152,8 @@ class ExcitationSettings:
     projection_window : arc length ahead of the last progress searched by the local projection [m].
     stop_ramp_time : the stop's soft landing [s]: below ``max_decel * stop_ramp_time`` m/s it brakes at
         ``v / stop_ramp_time`` (no overshoot into reverse for an actuator lag up to a quarter of it).
+    resume_after_stale : False (default): a stale-odometry episode ends the run (brake to rest and hold;
+        a person restarts it); True: the excitation resumes when the odometry returns.
     """
 
     seed: int = 0
@@ -173,13 +175,18 @@ class ExcitationSettings:
     path_spacing: float = 0.5
     projection_window: float = 40.0
     stop_ramp_time: float = 0.8
+    resume_after_stale: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"ExcitationSettings.seed={self.seed!r} must be an integer >= 0")
         zero_ok = {"steer_dither", "accel_dither", "geofence_margin", "lookahead_time"}
+        if not isinstance(self.resume_after_stale, bool):
+            raise ConfigError(
+                f"ExcitationSettings.resume_after_stale={self.resume_after_stale!r} must be a bool"
+            )
         for f in fields(self):
-            if f.name != "seed":
+            if f.name not in ("seed", "resume_after_stale"):
                 _positive("ExcitationSettings", f.name, getattr(self, f.name), allow_zero=f.name in zero_ok)
         for low, high in (
             ("dither_hold_min", "dither_hold_max"),
@@ -556,10 +563,14 @@ class Exciter:
 
     def hold(self, time: float) -> np.ndarray:
         """The command (2,) without a fresh state (stale odometry): brake to rest on the dead-reckoned
-        speed and hold, steering held; mode ``stale``. (Before :meth:`start`: zeros.)"""
+        speed and hold, steering held; mode ``stale``. Unless ``resume_after_stale``, this ends the run:
+        when the odometry returns the exciter brakes to rest and holds (``done``). (Before :meth:`start`:
+        zeros.)"""
         if self.reference is None or self.t0 is None:
             return np.zeros(2)
         elapsed = self.elapsed = float(time) - self.t0
+        if not self.settings.resume_after_stale and not self.end_reason:
+            self.end_reason = "the odometry went stale (resume_after_stale is false: restart to drive again)"
         speed = self._tracker.speed(elapsed)
         braking = self._stopper.command(speed)
         self.mode = STALE

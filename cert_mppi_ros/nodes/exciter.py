@@ -155,6 +155,11 @@ SPECS = (
         low=1.0,
     ),
     ParamSpec(
+        "resume_after_stale",
+        _S.resume_after_stale,
+        "false: stale odometry ends the run (brake to rest, hold; restart the node); true: resume when it returns",
+    ),
+    ParamSpec(
         "stop_ramp_time",
         _S.stop_ramp_time,
         "the stop lands softly: below max_decel * stop_ramp_time m/s it brakes at v / stop_ramp_time [s] "
@@ -189,7 +194,10 @@ def build_exciter(values: dict) -> Exciter:
             f"(2 / command_rate = {2.0 / values['command_rate']:g} s): the stop would overshoot into reverse"
         )
     settings = ExcitationSettings(
-        **{name: values[name] if name == "seed" else float(values[name]) for name in SETTING_FIELDS}
+        **{
+            name: values[name] if name in ("seed", "resume_after_stale") else float(values[name])
+            for name in SETTING_FIELDS
+        }
     )
     return Exciter(limits, settings)
 
