@@ -14,7 +14,8 @@ starts at the first odometry (the reference is anchored at that pose); ``duratio
 command brakes to rest and holds there, and the node keeps publishing the hold command (a vehicle base
 with a command timeout must not be left to coast) with mode ``done``, until SIGINT (then one last hold
 command). No odometry for ``odom_timeout`` seconds: brake to rest on the dead-reckoned speed and hold
-(mode ``stale``, WARN); the excitation resumes when odometry returns. A malformed odometry message (NaN,
+(mode ``stale``, WARN); that ends the run (brake to rest, hold) unless ``resume_after_stale``, which
+resumes the excitation when odometry returns. A malformed odometry message (NaN,
 a wrong frame, an impossible state, a repeated or reordered stamp) is dropped and counted; stamps of any
 epoch are accepted (freshness is judged by arrival on the wall clock; a stamp more than a second before
 the last one is a new epoch). ``/diagnostics`` (``exciter: excitation``): mode (waiting, exciting,
@@ -171,7 +172,7 @@ SPECS = (
     ParamSpec(
         "odom_timeout",
         0.3,
-        "no odometry for this long: brake to rest and hold until it returns [s wall]",
+        "no odometry for this long: brake to rest and hold (resume_after_stale: until it returns) [s wall]",
         low=0.01,
         high=10.0,
     ),
