@@ -20,7 +20,6 @@ from cert_mppi_ros.control.excitation import (
     Exciter,
     apply_envelope,
     curvature_bound,
-    local_projection,
     random_dither,
     random_speed_profile,
 )
@@ -171,7 +170,7 @@ def test_the_local_projection_stays_on_its_lap_where_the_path_crosses_itself():
     point = np.array(path.sample(lap + 10.0)[:2]) + np.array([0.3, 0.0])
     s_global, _ = path.project(point[None])
     assert s_global[0] < lap  # the global nearest point is on the first lap
-    s_local, lateral = local_projection(path, point, lap + 5.0, lap + 45.0)
+    s_local, lateral = path.project_local(point, lap + 5.0, lap + 45.0)
     assert abs(s_local - (lap + 10.0)) < 0.5 and abs(lateral) < 0.31
 
 

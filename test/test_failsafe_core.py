@@ -261,3 +261,24 @@ def test_controller_status_roll_up_levels_and_order():
         "unconfigured: no controller built, waiting for configure",
         "nominal controller unavailable: bad",
     ]
+
+
+def test_the_tracked_path_distance_decides_like_the_global_projection():
+    """PathDistance (the controller's per-step check, O(window)) against ReferencePath.distance (O(path))
+    along a drive with noise and a jump: equal whenever either exceeds exact_above, and never below."""
+    from cert_mppi_ros.core.paths import PathDistance, double_lane_change
+
+    path = double_lane_change(600.0)
+    tracked = PathDistance(path, exact_above=1.0)
+    rng = np.random.default_rng(0)
+    for k in range(400):
+        s = 1.2 * k if k < 200 else 400.0 + 1.2 * (k - 200)  # a jump of 160 m at k = 200
+        pose = path.sample(s)
+        offset = rng.normal(0.0, 0.8) if k % 50 else 3.0
+        state = np.array(
+            [pose[0] - offset * np.sin(pose[2]), pose[1] + offset * np.cos(pose[2]), pose[2], 10.0]
+        )
+        exact, local = path.distance(state), tracked(state)
+        assert local >= exact - 1e-9
+        if max(local, exact) > 1.0:
+            assert local == pytest.approx(exact, abs=1e-9), (k, local, exact)

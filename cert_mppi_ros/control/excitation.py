@@ -374,25 +374,6 @@ def random_dither(amplitude: float, settings: ExcitationSettings, rng: np.random
     return Dither(np.asarray(times), levels, settings.dither_transition)
 
 
-def local_projection(
-    path: ReferencePath, point: np.ndarray, s_from: float, s_to: float
-) -> tuple[float, float]:
-    """Closest point of ``path`` to ``point`` (2,) [m] among the segments within arc length ``[s_from,
-    s_to]``: its arc length [m] and the signed lateral error [m] (positive left of the path)."""
-    lo = max(0, int(np.searchsorted(path.s, s_from, side="right")) - 1)
-    hi = min(len(path.s) - 1, int(np.searchsorted(path.s, s_to, side="left")) + 1)
-    hi = max(hi, lo + 1)
-    x0, y0 = path.x[lo:hi], path.y[lo:hi]
-    dx, dy = path.x[lo + 1 : hi + 1] - x0, path.y[lo + 1 : hi + 1] - y0
-    rx, ry = point[0] - x0, point[1] - y0
-    t = np.clip((rx * dx + ry * dy) / (dx * dx + dy * dy), 0.0, 1.0)
-    ex, ey = rx - t * dx, ry - t * dy
-    j = int(np.argmin(ex * ex + ey * ey))
-    s = float(path.s[lo + j] + t[j] * (path.s[lo + j + 1] - path.s[lo + j]))
-    cross = dx[j] * ry[j] - dy[j] * rx[j]
-    return s, float(math.copysign(math.hypot(ex[j], ey[j]), cross))
-
-
 def apply_envelope(
     command: np.ndarray, speed: float, limits: ExcitationLimits, wheelbase: float
 ) -> tuple[np.ndarray, list[str]]:
@@ -539,8 +520,8 @@ class Exciter:
         elapsed = self.elapsed = time - self.t0
         v = float(state[3])
         self._tracker.measured(elapsed, state, self.xi)
-        self.progress, self.lateral = local_projection(
-            self.reference, state[:2], self.progress - BEHIND, self.progress + self.window
+        self.progress, self.lateral = self.reference.project_local(
+            state[:2], self.progress - BEHIND, self.progress + self.window
         )
         self._check_vehicle(state)
         steer = self._pursuit(state)

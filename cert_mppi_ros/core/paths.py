@@ -21,6 +21,7 @@ value and the limit): every coordinate finite with |x|, |y| <= ``MAX_COORDINATE`
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
@@ -137,6 +138,23 @@ class ReferencePath:
         cross = seg[idx, 0] * rel[rows, idx, 1] - seg[idx, 1] * rel[rows, idx, 0]
         return s, np.sign(cross) * np.sqrt(dist2[rows, idx])
 
+    def project_local(self, point: np.ndarray, s_from: float, s_to: float) -> tuple[float, float]:
+        """Closest point to ``point`` (2,) [m] among the segments within arc length ``[s_from, s_to]``: its
+        arc length [m] and the signed lateral error [m] (positive left of the path). O(window), and on a
+        path that crosses itself it stays on the lap the window is on (:meth:`project` may not)."""
+        lo = max(0, int(np.searchsorted(self.s, s_from, side="right")) - 1)
+        hi = min(len(self.s) - 1, int(np.searchsorted(self.s, s_to, side="left")) + 1)
+        hi = max(hi, lo + 1)
+        x0, y0 = self.x[lo:hi], self.y[lo:hi]
+        dx, dy = self.x[lo + 1 : hi + 1] - x0, self.y[lo + 1 : hi + 1] - y0
+        rx, ry = point[0] - x0, point[1] - y0
+        t = np.clip((rx * dx + ry * dy) / (dx * dx + dy * dy), 0.0, 1.0)
+        ex, ey = rx - t * dx, ry - t * dy
+        j = int(np.argmin(ex * ex + ey * ey))
+        s = float(self.s[lo + j] + t[j] * (self.s[lo + j + 1] - self.s[lo + j]))
+        cross = dx[j] * ry[j] - dy[j] * rx[j]
+        return s, float(math.copysign(math.hypot(ex[j], ey[j]), cross))
+
     def distance(self, state: np.ndarray) -> float:
         """Distance [m] of the position ``state[:2]`` from the path (the absolute lateral offset)."""
         _, lateral = self.project(np.asarray(state, dtype=float)[None, :2])
@@ -148,6 +166,31 @@ class ReferencePath:
             writer = csv.writer(handle)
             writer.writerow(["x", "y"])
             writer.writerows(np.stack([self.x, self.y], -1).tolist())
+
+
+class PathDistance:
+    """Distance [m] of a state's position from ``path``, for a check every control step: the projection
+    local to the last progress (``window`` m around it, O(window)), and the global :meth:`ReferencePath.
+    project` (O(path)) only when that local distance exceeds ``exact_above`` m or there is no progress yet.
+    The local distance is never below the global one, so any decision against a threshold at or above
+    ``exact_above`` is the one the global projection gives."""
+
+    def __init__(self, path: ReferencePath, exact_above: float, window: float = 20.0) -> None:
+        self.path, self.exact_above, self.window = path, float(exact_above), float(window)
+        self.progress: float | None = None
+
+    def __call__(self, state: np.ndarray) -> float:
+        point = np.asarray(state, dtype=float)[:2]
+        if self.progress is not None:
+            s, lateral = self.path.project_local(
+                point, self.progress - self.window, self.progress + self.window
+            )
+            if abs(lateral) <= self.exact_above:
+                self.progress = s
+                return abs(lateral)
+        s_all, lateral_all = self.path.project(point[None])
+        self.progress = float(s_all[0])
+        return float(abs(lateral_all[0]))
 
 
 def double_lane_change(length: float = 120.0, spacing: float = 0.25) -> ReferencePath:

@@ -53,7 +53,7 @@ from cert_mppi_ros.control.supervisor import (
     roll_up,
 )
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
-from cert_mppi_ros.core.paths import ReferencePath
+from cert_mppi_ros.core.paths import PathDistance, ReferencePath
 from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
 from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
 from cert_mppi_ros.ros import qos, topics
@@ -424,8 +424,9 @@ class ControllerNode(ManagedNode):
             safe = DuffingPD(self.plant, scenario)
         self.scenario = scenario
         self.supervisor.safe = safe
-        if scenario is not None and scenario.path is not None:
-            self.supervisor.tracking_error = scenario.path.distance
+        if scenario is not None and scenario.path is not None:  # local projection: O(window) per step
+            limit = self.supervisor.tracking_limit
+            self.supervisor.tracking_error = PathDistance(scenario.path, exact_above=0.5 * limit)
         nominal = self.supervisor.nominal
         try:
             if nominal is not None and hasattr(nominal, "set_scenario"):
