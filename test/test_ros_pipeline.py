@@ -171,25 +171,17 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
         probe.publisher(topics.REFERENCE_PATH).publish(
             path_from_points(np.stack([path.x, path.y], -1), 0, "odom", headings=path.heading)
         )
-        assert probe.spin_until(
-            lambda: (
-                status_of("controller") is not None
-                and "nominal controller unavailable" in status_of("controller").message
-            ),
-            20,
-            launch.check_alive,
-        ), status_of("controller")
-        assert status_level(status_of("controller")) == "ERROR"
-        assert probe.spin_until(
-            lambda: (
-                status_of("controller_wheelbase") is not None
-                and "nominal controller unavailable" in status_of("controller_wheelbase").message
-            ),
-            20,
-            launch.check_alive,
-        ), status_of("controller_wheelbase")
+        for name in ("controller", "controller_wheelbase"):  # a corrupt model; one for another vehicle
+            assert probe.spin_until(
+                lambda name=name: (
+                    status_of(name) is not None
+                    and "nominal controller unavailable" in status_of(name).message
+                ),
+                20,
+                launch.check_alive,
+            ), status_of(name)
+            assert status_level(status_of(name)) == "ERROR", status_of(name).message
         refused = status_of("controller_wheelbase")
-        assert status_level(refused) == "ERROR", refused.message
         assert "wheelbase=2.5 (this node: 2.7)" in refused.message, refused.message
 
         # the estimator: NaN, wrong frame, stale and out-of-order measurements are dropped and reported

@@ -56,7 +56,7 @@ from cert_mppi_ros.ros.conversions import (
     vector_from_array,
 )
 from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
-from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare
 from cert_mppi_ros.ros.runtime import wall_timer
 
 MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
@@ -71,6 +71,7 @@ it brakes to rest and holds. Record odom and cmd with the recorder; docs/exciter
 safety driver and an open area the geofence fits in."""
 
 _L, _S = ExcitationLimits(), ExcitationSettings()
+VEHICLE_WHEELBASE = next(spec for spec in VEHICLE_SPECS if spec.name == "wheelbase")
 SPECS = (
     ParamSpec("duration", _S.duration, "excitation time [s wall] from the first command; then stop", low=1.0),
     ParamSpec("seed", _S.seed, "seed of the reference, the speed profile and the dither", low=0),
@@ -106,7 +107,7 @@ SPECS = (
         "stop when the vehicle is farther than this from the reference [m]",
         low=0.1,
     ),
-    ParamSpec("wheelbase", _S.wheelbase, "the vehicle's wheelbase [m]", low=0.1, high=20.0),
+    VEHICLE_WHEELBASE,  # the controller's and the plant's parameter: one params file sets all three
     ParamSpec(
         "lookahead_time", _S.lookahead_time, "pure pursuit look-ahead per speed [s]", low=0.0, high=5.0
     ),
