@@ -86,7 +86,6 @@ def run(cmd: list[str], log: Path) -> str:
 def record(out: Path, seconds: float, seed: int) -> dict:
     from foreign_vehicle import ForeignVehicleNode
 
-    from cert_mppi_ros.core.paths import ReferencePath
     from cert_mppi_ros.ros import topics
     from cert_mppi_ros.ros.conversions import status_values
     from cert_mppi_ros.ros.diagnostics import is_node_status
@@ -153,7 +152,6 @@ def record(out: Path, seconds: float, seed: int) -> dict:
         "max_distance_from_start_m": float(np.hypot(*(states[:, :2] - origin).T).max()),
         "friction_levels": sorted({round(mu(t), 3) for t in np.arange(0.0, seconds, 1.0)}),
     }
-    del ReferencePath
     print(f"  recorded: {summary}", flush=True)
     return summary
 
