@@ -70,17 +70,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def parse_vehicle(items: list[str]) -> dict[str, float]:
     """``["wheelbase=2.7", ...]`` -> ``{"wheelbase": 2.7}``; a malformed item is a ConfigError naming it."""
     from ..core.errors import ConfigError
+    from .train_neural import parse_assignments
 
-    values: dict[str, float] = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        try:
-            if not sep or not name.strip():
-                raise ValueError
-            values[name.strip()] = float(text)
-        except ValueError:
-            raise ConfigError(f"--vehicle {item!r}: expected NAME=NUMBER, e.g. wheelbase=2.7") from None
-    return values
+    expected = "NAME=NUMBER, e.g. wheelbase=2.7"
+    values = parse_assignments(items, "--vehicle", expected)
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"--vehicle {name}={value!r}: expected {expected}")
+    return {name: float(value) for name, value in values.items()}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -77,21 +77,28 @@ def _command(args: argparse.Namespace) -> list[str]:
 
 
 def parse_overrides(items: list[str]) -> dict:
-    """``["key=value", ...]`` -> ``{key: YAML-parsed value}`` (ConfigError naming a malformed item)."""
+    """``--set`` items ``["key=value", ...]`` -> ``{key: YAML-parsed value}`` (ConfigError naming a
+    malformed item)."""
+    return parse_assignments(items, "--set")
+
+
+def parse_assignments(items: list[str], option: str, expected: str = "KEY=VALUE") -> dict:
+    """``["key=value", ...]`` given with ``option`` -> ``{key: YAML-parsed value}``; a malformed item is a
+    ConfigError naming the option, the item and ``expected``."""
     import yaml
 
     from ..core.errors import ConfigError
 
-    overrides = {}
+    values = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+            raise ConfigError(f"{option} {item!r}: expected {expected}")
         try:
-            overrides[key.strip()] = yaml.safe_load(text)
+            values[key.strip()] = yaml.safe_load(text)
         except yaml.YAMLError as exc:
-            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({exc})") from None
-    return overrides
+            raise ConfigError(f"{option} {item!r}: the value is not valid YAML ({exc})") from None
+    return values
 
 
 def dataset_command(manifest: dict, out: str) -> list[str]:
