@@ -242,3 +242,40 @@ def test_repeated_reinitialization_is_an_error_and_unchecked_residuals_a_warning
         10,
         launch.check_alive,
     ), status_values(_statuses(diags, "monitor_lax")[-1])
+
+
+def test_the_estimator_node_filters_with_a_pose_frame_model_in_the_wind(ros, trajectory):
+    """``model_path:=`` the shipped pose-frame bilinear model: the node runs the state EKF (measurement
+    'state'), with 3 m/s of wind in xi and 1.8e9 s wall-clock stamps, and its estimate beats the
+    measurement (issue 15)."""
+    from cert_mppi_ros.experiments.methods import MODELS_DIR
+
+    launch, probe = ros
+    states, controls, _, noisy = trajectory
+    windy = np.tile([0.9, 3.0], (STEPS + 1, 1))
+    from cert_mppi_ros.core.simulate import simulate_batch
+    from cert_mppi_ros.plants import make_plant
+
+    states = simulate_batch(make_plant("bicycle"), states[:1], controls[None], windy[None, :-1], 0.02)[0]
+    noisy = states + np.random.default_rng(8).normal(size=states.shape) * NOISE_STD
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    estimates = probe.subscribe(topics.ESTIMATE)
+    launch.start(
+        "estimator", {"use_sim_time": True, "model_path": str(MODELS_DIR / "koopman_bicycle_pose.npz")}
+    )
+    for topic in (topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC):
+        assert probe.wait_for_subscribers(topic, 1, 30), f"nobody subscribed to {topic}"
+    base = 1_800_000_000 * 1_000_000_000
+    stamps = [base + k * DT_NS for k in range(STEPS + 1)]
+    for k in range(STEPS + 1):
+        _send(probe, (states, controls, windy, noisy), k, stamps[k])
+    assert probe.spin_until(lambda: len(estimates) >= STEPS + 1, 30, launch.check_alive), len(estimates)
+    got = _estimates(estimates)
+    est = np.array([got[s] for s in stamps])
+    rmse = np.sqrt(np.mean((est[25:] - states[25:]) ** 2, axis=0))
+    raw = np.sqrt(np.mean((noisy[25:] - states[25:]) ** 2, axis=0))
+    assert np.all(rmse < 0.6 * raw), (rmse, raw)
+    assert probe.spin_until(lambda: bool(_statuses(diags, "estimator")), 10, launch.check_alive)
+    values = status_values(_statuses(diags, "estimator")[-1])
+    assert values["measurement"] == "state" and values["resets"] == "1", values
+    print(f"pose-frame EKF in 3 m/s wind: estimate RMSE {rmse.round(4)} vs measurement {raw.round(4)}")

@@ -104,6 +104,7 @@ def subject_system(
     with this ``measurement`` ('lifted' or 'state') is designed from the model's Q and R, unless ``gain``
     (N, M) is given (as a stored certificate does; then nothing else is computed, so this is cheap)."""
     check_subject(subject)
+    model.require_linear(f"the {subject!r} ISS certificate")
     if subject == "model":
         return SubjectSystem(model.A, model.E)
     c = measurement_matrix(model, check_measurement(measurement))

@@ -16,6 +16,13 @@ below :meth:`~cert_mppi_ros.koopman.estimator.ResidualBound.bound` ``(T)``. That
 the loaded model at load time (:func:`~cert_mppi_ros.certify.certificate.derive_residual_bound`: gain, R,
 d_bar, norms, tr(P Sigma), and gamma against the gain its P certifies); a certificate whose stored numbers
 disagree with it is refused (a failed check naming the field).
+
+A pose-frame (bilinear) model has no (A, E) certificates; beside it are ``MODEL.invariant-block.cert.json``
+(:mod:`~cert_mppi_ros.certify.invariant_block`: ISS of its speed block over the input box, re-derived in
+numpy from the loaded model at every check) and ``MODEL.state-filter.cert.json``
+(:mod:`~cert_mppi_ros.certify.state_filter`: the acceptance of its state EKF on held-out data, bound to the
+model's sha256 and the data's content hash; its verdict is what is checked, since re-running it needs the
+data). Both gate.
 """
 
 from __future__ import annotations
@@ -68,6 +75,73 @@ class KoopmanCheck(CertificateCheck):
         return False, "Psi_K or P fails the numpy re-check", margins
 
 
+class InvariantBlockCheck(CertificateCheck):
+    """The ISS certificate of a pose-frame model's invariant block, re-derived at every check."""
+
+    kind = "koopman-invariant-block"
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        from cert_mppi_ros.certify.invariant_block import certificate_path, load_invariant_certificate
+        from cert_mppi_ros.core.files import sha256_file
+        from cert_mppi_ros.koopman.model import KoopmanModel
+
+        self.name = f"{self.path.stem}.invariant-block"
+        self.model = KoopmanModel.load(self.path)
+        self.model_hash = sha256_file(self.path)
+        self.certificate = load_invariant_certificate(certificate_path(self.path), self.path)
+
+    def _verify(self) -> tuple[bool, str, dict[str, float]]:
+        from cert_mppi_ros.certify.invariant_block import verify_invariant_block
+
+        ok, reason = verify_invariant_block(self.certificate, self.model)
+        rho = self.certificate.rho
+        return ok, reason, ({} if rho is None else {"rho_minus_1": rho - 1.0})
+
+
+class StateFilterCheck(CertificateCheck):
+    """The held-out acceptance of a pose-frame model's state filter: its verdict, bound to the model."""
+
+    kind = "koopman-state-filter"
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        from cert_mppi_ros.certify.state_filter import certificate_path, load_state_filter_certificate
+        from cert_mppi_ros.core.files import sha256_file
+
+        self.name = f"{self.path.stem}.state-filter"
+        self.model_hash = sha256_file(self.path)
+        self.certificate = load_state_filter_certificate(certificate_path(self.path), self.path)
+
+    def _verify(self) -> tuple[bool, str, dict[str, float]]:
+        cert = self.certificate
+        return cert.feasible, cert.message, {"nis_minus_limit": cert.mean_nis - cert.nis_limit}
+
+
+def _pose_checks(path: Path) -> list[CertificateCheck] | None:
+    """The checks of a pose-frame model's certificates, or None when ``path`` has none of them."""
+    from cert_mppi_ros.certify import invariant_block, state_filter
+    from cert_mppi_ros.core.errors import CertMppiError
+
+    kinds = (
+        (invariant_block.certificate_path(path), InvariantBlockCheck, "invariant-block"),
+        (state_filter.certificate_path(path), StateFilterCheck, "state-filter"),
+    )
+    if not any(file.is_file() for file, _, _ in kinds):
+        return None
+    checks: list[CertificateCheck] = []
+    for file, cls, subject in kinds:
+        try:
+            if not file.is_file():
+                raise ArtifactError(f"no {file.name} beside {path.name}")
+            check: CertificateCheck = cls(path)
+        except (CertMppiError, OSError, KeyError, TypeError, ValueError) as exc:
+            check = FailedLoad(path, cls.kind, f"{type(exc).__name__}: {exc}")
+            check.name = f"{path.stem}.{subject}"
+        checks.append(check)
+    return checks
+
+
 def koopman_checks(path: Path) -> list[CertificateCheck]:
     """Every certificate beside ``path`` as a check; a model without any is a failed check."""
     from cert_mppi_ros.certify.certificate import certificate_path
@@ -77,6 +151,9 @@ def koopman_checks(path: Path) -> list[CertificateCheck]:
     found = [s for s in SUBJECTS if certificate_path(path, s).is_file()]
     if not path.is_file():
         return [FailedLoad(path, "koopman", f"model file {str(path)!r} does not exist")]
+    pose = _pose_checks(path) if not found else None
+    if pose is not None:
+        return pose
     if not found:
         return [
             FailedLoad(

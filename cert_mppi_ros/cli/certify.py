@@ -16,7 +16,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Certify SUBJECT of MODEL: 'model' = the predictor z+ = A z + B u + E w (eq. 7 on (A, E)), "
         "'estimator' = the error dynamics of the steady-state lifted Kalman filter. Computes gamma* exactly "
         "(symplectic pencil), solves the SDP (cvxpy), re-verifies the SDP's P in numpy. With --check, loads the "
-        "certificate beside the model instead (refusing one whose model sha256 differs) and re-verifies it.",
+        "certificate beside the model instead (refusing one whose model sha256 differs) and re-verifies it. "
+        "A pose-frame (bilinear) model has other certificates: the ISS of its invariant block (re-derived in "
+        "numpy) and its state filter's acceptance on held-out data (checked for its binding to the model).",
     )
     parser.add_argument("model", help="Koopman model .npz")
     parser.add_argument(
@@ -56,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
     model_path = Path(args.model)
     model = KoopmanModel.load(model_path)
+    if model.frame.is_pose or model.is_bilinear:
+        return run_pose(args, model, model_path)
     subject = args.subject or model.metadata.get("primary_subject", "model")
     if args.check is not None:
         cert_file = Path(args.check) if args.check else certificate_path(model_path, subject)
@@ -110,4 +114,49 @@ def run(args: argparse.Namespace) -> int:
             f"min eig P={cert.check.get('min_eig_p')}; margin={cert.margin:g}"
         )
         print(f"  {cert.message}")
+    return 0 if cert.feasible else 1
+
+
+def run_pose(args: argparse.Namespace, model: object, model_path: object) -> int:
+    """The certificates of a pose-frame model: invariant block (computed or re-derived) and state filter."""
+    import sys
+    from pathlib import Path
+
+    from ..certify.invariant_block import (
+        certificate_path,
+        certify_invariant_block,
+        load_invariant_certificate,
+        verify_invariant_block,
+        write_invariant_certificate,
+    )
+    from ..certify.state_filter import certificate_path as filter_path
+    from ..certify.state_filter import load_state_filter_certificate
+    from ..core.errors import ConfigError
+
+    if args.subject is not None:
+        raise ConfigError(
+            f"--subject {args.subject}: {model_path} is a pose-frame model; its certificates are the "
+            "invariant block's ISS and the state filter's acceptance (no --subject)"
+        )
+    model_path = Path(model_path)
+    if args.check is not None:
+        cert_file = Path(args.check) if args.check else certificate_path(model_path)
+        cert = load_invariant_certificate(cert_file, model_path)
+        ok, reason = verify_invariant_block(cert, model)  # type: ignore[arg-type]
+        print(f"{cert_file}: subject=invariant-block feasible={cert.feasible} re-derived ok={ok}: {reason}")
+        filter_file = filter_path(model_path)
+        if filter_file.is_file():
+            filter_cert = load_state_filter_certificate(filter_file, model_path)
+            ok = ok and filter_cert.feasible
+            print(
+                f"{filter_file}: subject=state-filter feasible={filter_cert.feasible}: {filter_cert.message}"
+            )
+        return 0 if ok else 1
+    cert = certify_invariant_block(model)  # type: ignore[arg-type]
+    if args.write or args.out:
+        print(f"wrote {write_invariant_certificate(cert, model_path, args.out)}", file=sys.stderr)
+    print(
+        cert.to_json() if args.json else f"{model_path}: subject=invariant-block {cert.message}",
+        end="\n" if not args.json else "",
+    )
     return 0 if cert.feasible else 1

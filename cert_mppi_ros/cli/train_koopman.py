@@ -3,6 +3,11 @@
 Writes ``MODEL.npz`` and ``MODEL.<subject>.cert.json`` beside it. Exit status 0 when the certificate is
 feasible, 1 when it is not after all attempts (the model is written anyway: it is the uncertified
 Koopman predictor), 2 on bad input.
+
+``--frame pose --bilinear`` (bicycle): the translation- and rotation-invariant bilinear model
+(:mod:`cert_mppi_ros.koopman.frame`); it is certified by the ISS certificate of its invariant block
+(:mod:`cert_mppi_ros.certify.invariant_block`, ``MODEL.invariant-block.cert.json``), identified once (the
+graded fit needs no regularization sweep).
 """
 
 from __future__ import annotations
@@ -47,6 +52,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-trajectories", type=int, help="use only the first N training trajectories")
     parser.add_argument("--eval-trajectories", type=int, default=64, help="test trajectories for rollouts")
     parser.add_argument("--seed", type=int, default=0, help="seed of the RBF centre choice (default 0)")
+    parser.add_argument(
+        "--frame",
+        choices=("world", "pose"),
+        default="world",
+        help="lift in world coordinates, or in the frame of the prediction's initial pose (bicycle)",
+    )
+    parser.add_argument(
+        "--bilinear", action="store_true", help="input-state coupling sum_k q_k K_k z, q = [u, w, u (x) w]"
+    )
+    parser.add_argument(
+        "--anchor-steps", type=int, default=100, help="pose frame: samples per anchor pose (100 = 2 s)"
+    )
     parser.add_argument("--force", action="store_true", help="overwrite an existing model file")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
@@ -78,8 +95,13 @@ def run(args: argparse.Namespace) -> int:
         eval_trajectories=args.eval_trajectories,
         measurement_std=tuple(args.measurement_std) if args.measurement_std else None,
         seed=args.seed,
+        frame=args.frame,
+        bilinear=args.bilinear,
+        anchor_steps=args.anchor_steps,
     )
     fitter = KoopmanFitter(args.data, config, test=args.test, progress=not args.quiet)
+    if config.frame == "pose":
+        return run_pose(fitter, out)
     subject = PRIMARY_SUBJECT[fitter.benchmark] if args.subject == "auto" else args.subject
     result = koopman_iss(
         fitter.fit,
@@ -98,6 +120,55 @@ def run(args: argparse.Namespace) -> int:
     cert_path = write_certificate(result.certificate, out)
     print_summary(fitter.dictionary_.size, result, out, cert_path)
     return 0 if result.feasible else 1
+
+
+def run_pose(fitter: object, out: object) -> int:
+    """Fit, evaluate and save a pose-frame model, then certify its invariant block (ISS) and its state
+    filter (acceptance on the held-out data, measurement noise = the model's R)."""
+    import numpy as np
+
+    from ..certify.invariant_block import certify_invariant_block, write_invariant_certificate
+    from ..certify.state_filter import (
+        calibrate_process_noise,
+        certify_state_filter,
+        write_state_filter_certificate,
+    )
+    from ..koopman.state_filter import PROCESS_SCALE_KEY
+
+    model = fitter.fit()  # type: ignore[attr-defined]
+    prediction = fitter.evaluate(model)  # type: ignore[attr-defined]
+    model.metadata["prediction"] = prediction
+    model.metadata["timings"] = fitter.timings_  # type: ignore[attr-defined]
+    if fitter.test_dataset is not None:  # type: ignore[attr-defined]
+        held_out, first = fitter.test_dataset.path, 0  # type: ignore[attr-defined]
+    else:
+        held_out, first = fitter.dataset.path, fitter.train_count_  # type: ignore[attr-defined]
+    std = np.sqrt(np.diag(model.R))
+    factor, table = calibrate_process_noise(model, held_out, std, first=first)
+    model.metadata[PROCESS_SCALE_KEY] = factor
+    model.metadata["state_filter_calibration"] = {"mean_nis_by_scale": table, "target": model.state_dim}
+    model.save(out)
+    cert = certify_invariant_block(model)
+    cert_path = write_invariant_certificate(cert, out)
+    filter_cert = certify_state_filter(model, held_out, std, first=first)
+    filter_path = write_state_filter_certificate(filter_cert, out)
+    one = ", ".join(f"{k}={v:.3g}" for k, v in prediction["one_step"]["rmse"].items())
+    print(
+        f"model {out}: {model.benchmark}, {model.frame.describe()}, "
+        f"{'bilinear' if model.is_bilinear else 'linear'}, lifted dimension N={model.lifted_dim}"
+    )
+    print(f"  one-step RMSE (anchor frame): {one}")
+    print(
+        f"  state filter: Q x {factor:g} (mean NIS closest to n = {model.state_dim} on held-out data: {table})"
+    )
+    for kind, row in prediction["multi_step"].items():
+        at = row["rmse_at_step"][str(row["horizon_steps"])]
+        print(f"  {kind} {row['horizon_steps']} steps: " + ", ".join(f"{k}={v:.3g}" for k, v in at.items()))
+    print(f"certificate {cert_path}: subject=invariant-block feasible={cert.feasible}")
+    print(f"  {cert.message}")
+    print(f"certificate {filter_path}: subject=state-filter feasible={filter_cert.feasible}")
+    print(f"  {filter_cert.message}")
+    return 0 if cert.feasible and filter_cert.feasible else 1
 
 
 def print_summary(size: int, result: object, model_path: object, cert_path: object) -> None:

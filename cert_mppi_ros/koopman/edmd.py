@@ -128,6 +128,43 @@ def fit_edmd(moments: Moments, regularization: float = 1e-8) -> EdmdFit:
     )
 
 
+def fit_edmd_structured(
+    moments: Moments, regularization: float, blocks: Sequence[tuple[Sequence[int], Sequence[int]]]
+) -> EdmdFit:
+    """:func:`fit_edmd` with a sparsity structure: for each ``(rows, columns)`` of ``blocks`` the targets
+    ``rows`` (lifted indices) are regressed on the regressor ``columns`` only (their other coefficients are
+    zero); targets in no block on all regressors. The same relative Tikhonov lambda (``trace(G) / d`` of the
+    full Gram matrix) is used throughout."""
+    full = fit_edmd(moments, regularization)
+    d, n = moments.regressor_dim, moments.lifted_dim
+    g_bar = np.trace(moments.G) / d
+    theta = full.theta.copy()
+    for rows, columns in blocks:
+        rows, columns = list(rows), list(columns)
+        if any(not 0 <= r < n for r in rows) or any(not 0 <= c < d for c in columns) or not columns:
+            raise ConfigError(
+                f"fit_edmd_structured: rows must lie in [0, {n}) and (non-empty) columns in [0, {d})"
+            )
+        sub = moments.G[np.ix_(columns, columns)] + regularization * g_bar * np.eye(len(columns))
+        try:
+            coef = sla.cho_solve(sla.cho_factor(sub, check_finite=False), moments.H[np.ix_(columns, rows)])
+        except np.linalg.LinAlgError:
+            raise ConfigError(
+                f"fit_edmd_structured: the regularized Gram matrix of {len(columns)} structured regressors "
+                f"is singular (lambda={regularization:g}); increase the regularization or the data"
+            ) from None
+        theta[:, rows] = 0.0
+        theta[np.ix_(columns, rows)] = coef
+    at = theta.T
+    m, p = moments.control_dim, moments.disturbance_dim
+    return EdmdFit(
+        A=at[:, :n].copy(),
+        B=at[:, n : n + m].copy(),
+        E=at[:, n + m : n + m + p].copy(),
+        regularization=float(regularization),
+    )
+
+
 def residual_covariance(moments: Moments, fit: EdmdFit) -> np.ndarray:
     """``(1/T) sum r r^T`` (N, N) of the residuals ``r = Y - Theta^T X`` of ``fit`` on ``moments``' pairs."""
     theta = fit.theta

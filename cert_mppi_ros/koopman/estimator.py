@@ -330,6 +330,7 @@ class LiftedKalmanFilter:
         measurement: str = "lifted",
         reference_states: np.ndarray | None = None,
     ) -> None:
+        model.require_linear("the lifted Kalman filter (use koopman.state_filter.StateKalmanFilter)")
         self.model = model
         n_lift, n = model.lifted_dim, model.state_dim
         q = model.Q if process_cov is None else np.asarray(process_cov, dtype=np.float64)

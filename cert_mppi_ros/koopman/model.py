@@ -20,8 +20,23 @@ File format (``.npz``, readable with ``numpy.load(path)`` and ``json.loads``; no
 ``dictionary``            JSON of :class:`~cert_mppi_ros.koopman.dictionary.DictionarySpec`
 ``disturbance``           JSON of :class:`~cert_mppi_ros.koopman.disturbance.DisturbanceMap`
 ``metadata``              JSON: benchmark, dt, names, training data hashes, regularization, RMSEs, command
+``F`` (N, q - m - p)      (format 2) coefficients of the higher input terms ``q[m + p:]``
+``K`` (N, q N)            (format 2) input-state coupling, ``q = [u, w, u (x) w, u^3, u (x) w^2]``; block k
+                          is ``K_k``
+``frame``                 (format 2) JSON of :class:`~cert_mppi_ros.koopman.frame.PoseFrame`
 ``format``, ``digest``    format tag, and sha256 of all the above (detects a modified file)
 ========================  ==============================================================================
+
+Bilinear models in the pose frame (``frame`` 'pose', ``K`` not empty; issue 15) are
+
+.. math::  z^+ = A z + B u + E w + F\, q_{m+p:} + \sum_k q_k K_k z, \qquad
+           q = [u;\ w;\ u \otimes w;\ u^3;\ u \otimes w^2],\quad z = g(x \ominus x_a),
+
+lifted in the frame of an anchor pose ``x_a`` (:mod:`~cert_mppi_ros.koopman.frame`): the steering acts
+through its products with the speed observables, the friction and the wind through their products with the
+state and the controls, as the physics has them. :meth:`KoopmanModel.step` anchors at the current state (one step, then
+back to the world), :meth:`KoopmanModel.predict` at the initial state of the whole rollout. Both are
+exactly invariant to translating and rotating the world. Format 1 files (linear, world frame) still load.
 """
 
 from __future__ import annotations
@@ -40,26 +55,68 @@ from ..core.errors import ArtifactError, ConfigError, ShapeError
 from ..core.files import atomic_write
 from .dictionary import DictionarySpec
 from .disturbance import DisturbanceMap
+from .frame import WORLD, PoseFrame
 
-FORMAT = "cert_mppi_ros.koopman_model/1"
+FORMAT_V1 = "cert_mppi_ros.koopman_model/1"
+FORMAT = "cert_mppi_ros.koopman_model/2"
 _ARRAYS = ("A", "B", "E", "C", "Q", "R", "control_low", "control_high")
 _TEXTS = ("dictionary", "disturbance", "metadata", "format")
+_ARRAYS_V2 = ("F", "K")
+_TEXTS_V2 = ("frame",)
+
+
+def _fields(version: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    if version == FORMAT_V1:
+        return _ARRAYS, _TEXTS
+    return _ARRAYS + _ARRAYS_V2, _TEXTS + _TEXTS_V2
 
 
 def _digest(arrays: dict[str, np.ndarray], texts: dict[str, str]) -> str:
+    array_names, text_names = _fields(texts["format"])
     h = hashlib.sha256()
-    for name in _ARRAYS:
+    for name in array_names:
         a = np.ascontiguousarray(arrays[name], dtype=np.float64)
         h.update(f"{name}|{a.shape}|".encode())
         h.update(a.tobytes())
-    for name in _TEXTS:
+    for name in text_names:
         h.update(f"{name}|".encode())
         h.update(texts[name].encode())
     return h.hexdigest()
 
 
+def input_feature_dim(control_dim: int, disturbance_dim: int) -> int:
+    """Length of :func:`input_features`: ``m + p + m p + m + m p``."""
+    m, p = int(control_dim), int(disturbance_dim)
+    return m + p + m * p + m + m * p
+
+
+def input_features(control: Array, disturbance: Array) -> Array:
+    """``q = [u, w, u (x) w, u^3, u (x) w^2]`` (B, m + p + 2 m p + m) of controls (B, m) and disturbances
+    (B, p); numpy or torch (``(u (x) w)[i p + j] = u_i w_j``, powers elementwise).
+
+    The third-order terms are what a saturation ``tanh(x) ~ x - x^3 / 3`` of an input, scaled by a
+    disturbance (the tyres' ``mu g tanh(a_cmd / (mu g))``), needs to third order."""
+    if isinstance(control, np.ndarray):
+        b = len(control)
+        cross = (control[:, :, None] * disturbance[:, None, :]).reshape(b, -1)
+        cross2 = (control[:, :, None] * disturbance[:, None, :] ** 2).reshape(b, -1)
+        return np.concatenate([control, disturbance, cross, control**3, cross2], 1)
+    import torch
+
+    cross = (control.unsqueeze(-1) * disturbance.unsqueeze(-2)).flatten(-2)
+    cross2 = (control.unsqueeze(-1) * disturbance.unsqueeze(-2).square()).flatten(-2)
+    return torch.cat([control, disturbance, cross, control**3, cross2], -1)
+
+
+def coupling_features(features: Array, lifted: Array) -> Array:
+    """``q (x) z`` (B, q N) of input features (B, q) and lifted states (B, N) (index ``k N + j = q_k z_j``)."""
+    if isinstance(lifted, np.ndarray):
+        return (features[:, :, None] * lifted[:, None, :]).reshape(len(lifted), -1)
+    return (features.unsqueeze(-1) * lifted.unsqueeze(-2)).flatten(-2)
+
+
 class KoopmanModel:
-    """A lifted linear model; see the module docstring.
+    """A lifted linear (or, in the pose frame, bilinear) model; see the module docstring.
 
     Parameters
     ----------
@@ -71,6 +128,10 @@ class KoopmanModel:
     measurement_cov : (n, n) measurement covariance ``R`` [state units^2] (default: identity * 1e-4).
     control_low, control_high : (m,) limits (default: unbounded).
     metadata : JSON-serializable dict (benchmark, names, data hashes, metrics, ...).
+    cross : (N, q - m - p) coefficients ``F`` of the higher input terms (bilinear models; default none).
+    coupling : (N, q N) input-state matrices ``[K_1 ... K_q]``, q = :func:`input_feature_dim` (default: none,
+        a linear model).
+    frame : the frame the state is lifted in (default: the world).
     """
 
     def __init__(
@@ -86,6 +147,9 @@ class KoopmanModel:
         control_low: np.ndarray | None = None,
         control_high: np.ndarray | None = None,
         metadata: dict[str, Any] | None = None,
+        cross: np.ndarray | None = None,
+        coupling: np.ndarray | None = None,
+        frame: PoseFrame = WORLD,
     ) -> None:
         A, B, E = (np.array(a, dtype=np.float64) for a in (A, B, E))
         n_lift = dictionary.size
@@ -98,6 +162,21 @@ class KoopmanModel:
         if not (np.isfinite(dt) and dt > 0):
             raise ConfigError(f"KoopmanModel: dt={dt!r} must be a finite number > 0")
         n = dictionary.state_dim
+        p = disturbance.dim
+        frame.check_state_dim(n)
+        self.frame = frame
+        self.feature_dim = input_feature_dim(m, p)  # q = [u, w, u (x) w, u^3, u (x) w^2]
+        if (cross is None) != (coupling is None):
+            raise ConfigError("KoopmanModel: give both cross (F) and coupling (K), or neither")
+        if coupling is None:
+            cross, coupling = np.zeros((n_lift, 0)), np.zeros((n_lift, 0))
+        else:
+            cross, coupling = np.array(cross, dtype=np.float64), np.array(coupling, dtype=np.float64)
+            check_shape("KoopmanModel cross (F)", cross, (n_lift, self.feature_dim - m - p))
+            check_shape("KoopmanModel coupling (K)", coupling, (n_lift, self.feature_dim * n_lift))
+            check_finite("KoopmanModel cross (F)", cross)
+            check_finite("KoopmanModel coupling (K)", coupling)
+        self.F, self.K = cross, coupling
         self.A, self.B, self.E = A, B, E
         self.dictionary = dictionary
         self.disturbance_map = disturbance
@@ -126,8 +205,9 @@ class KoopmanModel:
         self.extrinsic_dim = disturbance.extrinsic_dim
         self.disturbance_dim = disturbance.dim
         self.lifted_dim = n_lift
-        # rows of the map back: x+ = (C A) z + (C B) u + (C E) w
-        self._out = np.concatenate([self.C @ A, self.C @ B, self.C @ E], 1)
+        # one step in regressor form: z+ = Theta r, r = [z, u, w, q[m+p:], q (x) z] (bilinear) or [z, u, w]
+        self.theta = np.concatenate([A, B, E, self.F, self.K], 1)
+        self._out = self.C @ self.theta  # rows of the map back: x+ = (C Theta) r
         self._torch: dict[tuple[str, str], tuple[Any, ...]] = {}
 
     # ---------------------------------------------------------------------------------------- properties
@@ -135,16 +215,34 @@ class KoopmanModel:
     def benchmark(self) -> str | None:
         return self.metadata.get("benchmark")
 
+    @property
+    def is_bilinear(self) -> bool:
+        """True when the model has input-state coupling ``K`` (then A alone is not the model)."""
+        return self.K.shape[1] > 0
+
+    def require_linear(self, purpose: str) -> None:
+        """Raise ConfigError unless this is a linear world-frame model ``z+ = A z + B u + E w``, the only
+        kind ``purpose`` (a lifted Kalman filter, the ISS LMI on (A, E)) is correct for."""
+        if self.is_bilinear or self.frame.is_pose:
+            raise ConfigError(
+                f"{purpose} needs a linear Koopman model in world coordinates (z+ = A z + B u + E w); this one "
+                f"is {'bilinear' if self.is_bilinear else 'linear'} in {self.frame.describe()}"
+            )
+
     def spectral_radius(self) -> float:
         return float(np.max(np.abs(np.linalg.eigvals(self.A))))
 
     # ---------------------------------------------------------------------------------------- evaluation
-    def lift(self, state: Array) -> Array:
-        """``z = g(x)``: (B, N) for (B, n)."""
+    def lift(self, state: Array, anchor: Array | None = None) -> Array:
+        """``z = g(x)``: (B, N) for (B, n); a pose-frame model lifts ``x`` in the frame of ``anchor``
+        (default: each state's own pose, so only its speed is seen)."""
+        if self.frame.is_pose:
+            state = self.frame.origin(state) if anchor is None else self.frame.to_relative(state, anchor)
         return self.dictionary.lift(state)
 
     def project(self, lifted: Array) -> Array:
-        """``x = C z``: (B, n) for (B, N) (only the first n lifted coordinates are read)."""
+        """``x = C z``: (B, n) for (B, N) (only the first n lifted coordinates are read; a pose-frame model
+        gives the state in its anchor's frame)."""
         n = self.state_dim
         scale = self.C[np.arange(n), np.arange(n)]
         if isinstance(lifted, np.ndarray):
@@ -161,17 +259,33 @@ class KoopmanModel:
         t = self._tensors(control)
         return control.clamp(t[2], t[3])
 
-    def predict_lifted(self, lifted: Array, control: Array, disturbance: Array) -> Array:
-        """One linear step ``A z + B u + E w`` (B, N) in lifted coordinates (controls are clipped)."""
-        control = self.clip_control(control)
+    def regressors(self, lifted: Array, control: Array, disturbance: Array) -> Array:
+        """``r = [z, u, w]`` or, bilinear, ``[z, u, w, q[m+p:], q (x) z]`` (controls as given, not clipped)."""
         if isinstance(lifted, np.ndarray):
-            return lifted @ self.A.T + control @ self.B.T + disturbance @ self.E.T
-        t = self._tensors(lifted)
-        return lifted @ t[5] + control @ t[6] + disturbance @ t[7]
+            parts = [lifted, control, disturbance]
+            if self.is_bilinear:
+                q = input_features(control, disturbance)
+                parts += [q[:, self.control_dim + self.disturbance_dim :], coupling_features(q, lifted)]
+            return np.concatenate(parts, 1)
+        import torch
+
+        parts = [lifted, control, disturbance]
+        if self.is_bilinear:
+            q = input_features(control, disturbance)
+            parts += [q[:, self.control_dim + self.disturbance_dim :], coupling_features(q, lifted)]
+        return torch.cat(parts, -1)
+
+    def predict_lifted(self, lifted: Array, control: Array, disturbance: Array) -> Array:
+        """One step ``Theta r(z, clip(u), w)`` (B, N) in lifted coordinates (``A z + B u + E w`` when linear)."""
+        r = self.regressors(lifted, self.clip_control(control), disturbance)
+        if isinstance(r, np.ndarray):
+            return r @ self.theta.T
+        return r @ self._tensors(r)[5]
 
     def step(self, time: Array | float, state: Array, control: Array, extrinsic: Array, dt: float) -> Array:
-        """``x+ = C (A g(x) + B clip(u) + E w(time, xi))``: (B, n) for state (B, n), control (B, m),
-        extrinsic (B, k); numpy or torch. ``dt`` must equal the model's sample period."""
+        """``x+ = C Theta r(g(x), clip(u), w(time, xi))``: (B, n) for state (B, n), control (B, m),
+        extrinsic (B, k); numpy or torch. A pose-frame model lifts in the frame of ``state`` and maps the
+        step back to the world. ``dt`` must equal the model's sample period."""
         if abs(float(dt) - self.dt) > 1e-9 * self.dt:
             raise ConfigError(
                 f"KoopmanModel.step: dt={dt!r} s, but the model was identified at dt={self.dt} s"
@@ -181,15 +295,57 @@ class KoopmanModel:
                 f"KoopmanModel.step: control expected shape (*, {self.control_dim}), "
                 f"got {tuple(getattr(control, 'shape', ()))}"
             )
-        z = self.dictionary.lift(state)
-        w = self.disturbance_map(time, extrinsic)
-        control = self.clip_control(control)
-        if isinstance(z, np.ndarray):
-            out = self._out
-            n, m = self.lifted_dim, self.control_dim
-            return z @ out[:, :n].T + control @ out[:, n : n + m].T + w @ out[:, n + m :].T
-        t = self._tensors(z)
-        return z @ t[0] + control @ t[1] + w @ t[8]
+        return self.step_disturbance(state, control, self.disturbance_map(time, extrinsic))
+
+    def step_disturbance(self, state: Array, control: Array, disturbance: Array) -> Array:
+        """:meth:`step` given the disturbance ``w`` (B, p) instead of (time, xi)."""
+        z = self.lift(state)
+        r = self.regressors(z, self.clip_control(control), disturbance)
+        nxt = r @ self._out.T if isinstance(r, np.ndarray) else r @ self._tensors(r)[0]
+        return self.frame.to_world(nxt, state) if self.frame.is_pose else nxt
+
+    def predict(self, x0: np.ndarray, controls: np.ndarray, xi: np.ndarray, time0: float = 0.0) -> np.ndarray:
+        """Open-loop prediction by the lifted recursion (lift once, never re-lift), numpy float64.
+
+        Parameters
+        ----------
+        x0 : (B, n) initial states in the plant's coordinates (a pose-frame model anchors at each).
+        controls : (B, T, m) controls, held for one sample period each (clipped to the limits).
+        xi : (B, T, k) extrinsic inputs (bicycle: friction coefficient, wind [m/s]).
+        time0 : time of ``x0`` [s] (the Duffing forcing's phase; the bicycle ignores it).
+
+        Returns
+        -------
+        (B, T+1, n) states, ``[:, 0] = x0``.
+        """
+        x0 = np.asarray(x0, dtype=np.float64)
+        controls = np.asarray(controls, dtype=np.float64)
+        xi = np.asarray(xi, dtype=np.float64)
+        if x0.ndim != 2 or x0.shape[1] != self.state_dim:
+            raise ShapeError(f"KoopmanModel.predict: x0 expected shape (B, {self.state_dim}), got {x0.shape}")
+        batch = len(x0)
+        if controls.ndim != 3 or controls.shape[0] != batch or controls.shape[2] != self.control_dim:
+            raise ShapeError(
+                f"KoopmanModel.predict: controls expected shape ({batch}, T, {self.control_dim}), "
+                f"got {controls.shape}"
+            )
+        horizon = controls.shape[1]
+        if xi.shape != (batch, horizon, self.extrinsic_dim):
+            raise ShapeError(
+                f"KoopmanModel.predict: xi expected shape ({batch}, {horizon}, {self.extrinsic_dim}), "
+                f"got {xi.shape}"
+            )
+        for name, a in (("x0", x0), ("controls", controls), ("xi", xi)):
+            check_finite(f"KoopmanModel.predict {name}", a)
+        out = np.empty((batch, horizon + 1, self.state_dim))
+        out[:, 0] = x0
+        z = self.lift(x0)
+        for k in range(horizon):
+            w = self.disturbance_map(np.full(batch, time0 + k * self.dt), xi[:, k])
+            z = self.predict_lifted(z, controls[:, k], w)
+            x = self.project(z)
+            out[:, k + 1] = self.frame.to_world(x, x0) if self.frame.is_pose else x
+        return out
 
     def _tensors(self, like: Any) -> tuple[Any, ...]:
         key = (str(like.dtype), str(like.device))
@@ -200,19 +356,14 @@ class KoopmanModel:
             def tt(a: np.ndarray) -> Any:
                 return torch.as_tensor(np.ascontiguousarray(a), dtype=like.dtype, device=like.device)
 
-            n, m = self.lifted_dim, self.control_dim
-            out = self._out
             scale = self.C[np.arange(self.state_dim), np.arange(self.state_dim)]
             cached = (
-                tt(out[:, :n].T),  # 0: (N, n)
-                tt(out[:, n : n + m].T),  # 1: (m, n)
+                tt(self._out.T),  # 0: (d, n), d = regressor dim
+                None,
                 tt(self.control_low),  # 2
                 tt(self.control_high),  # 3
                 tt(scale),  # 4
-                tt(self.A.T),  # 5
-                tt(self.B.T),  # 6
-                tt(self.E.T),  # 7
-                tt(out[:, n + m :].T),  # 8: (p, n)
+                tt(self.theta.T),  # 5: (d, N)
             )
             self._torch[key] = cached
         return cached
@@ -228,6 +379,8 @@ class KoopmanModel:
             "R": self.R,
             "control_low": self.control_low,
             "control_high": self.control_high,
+            "F": self.F,
+            "K": self.K,
         }
         meta = dict(self.metadata)
         meta.setdefault("dt", self.dt)
@@ -237,6 +390,7 @@ class KoopmanModel:
             "disturbance": json.dumps(self.disturbance_map.to_dict(), sort_keys=True),
             "metadata": json.dumps(meta, sort_keys=True, default=_json_default),
             "format": FORMAT,
+            "frame": self.frame.to_json(),
         }
         return arrays, texts
 
@@ -254,7 +408,7 @@ class KoopmanModel:
 
     @classmethod
     def load(cls, path: str | Path) -> KoopmanModel:
-        """Read a model written by :meth:`save`.
+        """Read a model written by :meth:`save` (format 2, or a linear world-frame format 1 file).
 
         Raises
         ------
@@ -267,18 +421,22 @@ class KoopmanModel:
             raise ArtifactError(f"Koopman model {str(path)!r} does not exist")
         try:
             with np.load(path, allow_pickle=False) as data:
-                missing = [k for k in (*_ARRAYS, *_TEXTS, "digest") if k not in data.files]
+                if "format" not in data.files:
+                    raise ArtifactError(f"{path}: not a Koopman model, missing field 'format'")
+                version = str(data["format"][()])
+                if version not in (FORMAT, FORMAT_V1):
+                    raise ArtifactError(f"{path}: format={version!r}, expected {FORMAT!r} (or {FORMAT_V1!r})")
+                array_names, text_names = _fields(version)
+                missing = [k for k in (*array_names, *text_names, "digest") if k not in data.files]
                 if missing:
                     raise ArtifactError(f"{path}: not a Koopman model, missing fields {missing}")
-                arrays = {k: np.array(data[k], dtype=np.float64) for k in _ARRAYS}
-                texts = {k: str(data[k][()]) for k in _TEXTS}
+                arrays = {k: np.array(data[k], dtype=np.float64) for k in array_names}
+                texts = {k: str(data[k][()]) for k in text_names}
                 digest = str(data["digest"][()])
         except ArtifactError:
             raise
         except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
             raise ArtifactError(f"{path}: unreadable Koopman model ({type(exc).__name__}: {exc})") from None
-        if texts["format"] != FORMAT:
-            raise ArtifactError(f"{path}: format={texts['format']!r}, expected {FORMAT!r}")
         if _digest(arrays, texts) != digest:
             raise ArtifactError(
                 f"{path}: content digest does not match (the file was modified or is corrupt)"
@@ -287,6 +445,8 @@ class KoopmanModel:
             dictionary = DictionarySpec.from_json(texts["dictionary"])
             disturbance = DisturbanceMap.from_dict(json.loads(texts["disturbance"]))
             metadata = json.loads(texts["metadata"])
+            frame = PoseFrame.from_json(texts["frame"]) if "frame" in texts else WORLD
+            bilinear = "K" in arrays and arrays["K"].shape[1] > 0
             model = cls(
                 arrays["A"],
                 arrays["B"],
@@ -299,6 +459,9 @@ class KoopmanModel:
                 control_low=arrays["control_low"],
                 control_high=arrays["control_high"],
                 metadata=metadata,
+                cross=arrays["F"] if bilinear else None,
+                coupling=arrays["K"] if bilinear else None,
+                frame=frame,
             )
         except (ConfigError, ShapeError, ValueError, KeyError, TypeError) as exc:
             raise ArtifactError(f"{path}: inconsistent Koopman model ({exc})") from None

@@ -16,6 +16,21 @@ Dictionaries (``KoopmanConfig.dictionary``):
     (SINDy) of the base variables' time derivatives on all monomials of degree <= ``sindy_degree`` and the
     inputs, fitted on the first shard; augmented with ``rbf_count`` Gaussian RBFs whose centres are
     farthest-point samples of the nonlinear base variables (seeded), width by the median heuristic.
+
+Frame and structure (``KoopmanConfig.frame``, ``bilinear``; issue 15):
+
+``frame='pose'`` (bicycle)
+    every snapshot pair is lifted in the frame of an anchor pose, the state at the start of its block of
+    ``anchor_steps`` samples (default 100 = 2 s at 50 Hz), so the pairs cover the relative poses a 2 s
+    prediction from its initial state visits (:mod:`~cert_mppi_ros.koopman.frame`). The observables that
+    depend only on the invariant states (the speed) are regressed on invariant observables and the inputs
+    only: the speed does not depend on where the vehicle is, and this block is the subsystem the ISS
+    certificate is about.
+``bilinear=True``
+    the regressors gain ``q (x) z`` and the higher input terms of ``q = [u, w, u (x) w, u^3, u (x) w^2]``
+    (:func:`~cert_mppi_ros.koopman.model.input_features`; controls clipped to the
+    plant's limits, as the model does), so steering enters through its products with the speed
+    observables and friction and wind through theirs.
 """
 
 from __future__ import annotations
@@ -45,12 +60,14 @@ from .dictionary import (
     stlsq,
 )
 from .disturbance import DisturbanceMap, default_disturbance
-from .edmd import EdmdFit, Moments, fit_edmd, residual_covariance, residual_rms
-from .model import KoopmanModel
+from .edmd import EdmdFit, Moments, fit_edmd, fit_edmd_structured, residual_covariance, residual_rms
+from .frame import WORLD, PoseFrame, pose_frame
+from .model import KoopmanModel, coupling_features, input_feature_dim, input_features
 
 REFERENCE_STATES = 500  # states kept in a bag-trained model's metadata for its estimator certificate
 
 DICTIONARIES = ("polynomial", "sindy-rbf")
+FRAMES = ("world", "pose")
 DEFAULT_MEASUREMENT_STD = {"bicycle": (0.1, 0.1, 0.02, 0.1), "duffing": (0.02, 0.05)}
 PRIMARY_SUBJECT = {"bicycle": "estimator", "duffing": "model"}
 EVAL_HORIZONS = (1, 10, 25, 50, 100)
@@ -75,10 +92,22 @@ class KoopmanConfig:
     measurement_std: tuple[float, ...] | None = None
     seed: int = 0
     chunk_pairs: int = 200_000
+    frame: str = "world"
+    bilinear: bool = False
+    anchor_steps: int = 100
 
     def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise ConfigError(f"frame={self.frame!r} is unknown; expected one of {FRAMES}")
+        if not isinstance(self.bilinear, bool):
+            raise ConfigError(f"bilinear={self.bilinear!r} must be true or false")
         if self.dictionary not in DICTIONARIES:
             raise ConfigError(f"dictionary={self.dictionary!r} is unknown; expected one of {DICTIONARIES}")
+        if self.frame == "pose" and self.dictionary != "polynomial":
+            raise ConfigError(
+                f"dictionary={self.dictionary!r} with frame='pose': the pose frame supports the 'polynomial' "
+                "dictionary (its SINDy selection differentiates across anchor changes)"
+            )
         for name in (
             "degree",
             "sindy_degree",
@@ -86,6 +115,7 @@ class KoopmanConfig:
             "eval_horizon",
             "eval_stride",
             "chunk_pairs",
+            "anchor_steps",
         ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
@@ -157,6 +187,7 @@ class KoopmanFitter:
         self.plant = make_plant(self.benchmark, self.dataset.plant_parameters)  # the vehicle's limits
         self.dt = self.dataset.dt
         self.disturbance = default_disturbance(self.benchmark)
+        self.frame: PoseFrame = pose_frame(self.benchmark) if self.config.frame == "pose" else WORLD
         self.progress = progress
         total = self.dataset.trajectories
         if self.config.max_trajectories is not None:
@@ -172,6 +203,8 @@ class KoopmanFitter:
         self.timings_: dict[str, float] = {}
         t0 = time.perf_counter()
         first = next(self._iter_shards(self.dataset, 0, self.train_count_))
+        if self.frame.is_pose:  # the scales and the dictionary are those of the anchored states
+            first = Shard(self._anchored(first.states)[0], first.controls, first.extrinsic)
         self.scale_ = estimate_scale(first.states)
         self.base_ = default_base(self.benchmark, self.scale_)
         self.selection_: dict[str, Any] = {}
@@ -202,23 +235,92 @@ class KoopmanFitter:
             if offset >= stop:
                 break
 
+    def _anchored(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose frame: states (S, T+1, n) -> (x_k, x_{k+1}) (S, T, n) each, in the frame of the anchor
+        ``x_a``, ``a = anchor_steps * floor(k / anchor_steps)``."""
+        t = states.shape[1] - 1
+        anchors = states[:, (np.arange(t) // self.config.anchor_steps) * self.config.anchor_steps]
+        return (
+            self.frame.to_relative(states[:, :-1], anchors),
+            self.frame.to_relative(states[:, 1:], anchors),
+        )
+
     def _lifted_pairs(
         self, dictionary: DictionarySpec, shard: Shard
     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-        """(z, u, w, z_next) chunks of a shard, each about ``chunk_pairs`` pairs."""
+        """(z, u, w, z_next) chunks of a shard, each about ``chunk_pairs`` pairs; for a bilinear fit ``w`` is
+        ``[w, q[m + p:], q (x) z]`` (:meth:`fit` splits its coefficients)."""
         s, t1, n = shard.states.shape
         t = t1 - 1
-        per = max(1, self.config.chunk_pairs // t)
+        chunk = self.config.chunk_pairs // (8 if self.config.bilinear else 1)
+        per = max(1, chunk // t)
         for lo in range(0, s, per):
             states = shard.states[lo : lo + per].astype(np.float64)
             rows = len(states)
-            z = dictionary.lift(states.reshape(-1, n)).reshape(rows, t1, -1)
             u = shard.controls[lo : lo + per].astype(np.float64).reshape(rows * t, -1)
             w = trajectory_disturbance(self.disturbance, shard.extrinsic[lo : lo + per], self.dt).reshape(
                 rows * t, -1
             )
-            big = z.shape[-1]
-            yield z[:, :-1].reshape(-1, big), u, w, z[:, 1:].reshape(-1, big)
+            if self.frame.is_pose:
+                before, after = self._anchored(states)
+                z = dictionary.lift(before.reshape(-1, n))
+                z1 = dictionary.lift(after.reshape(-1, n))
+            else:
+                lifted = dictionary.lift(states.reshape(-1, n)).reshape(rows, t1, -1)
+                big = lifted.shape[-1]
+                z, z1 = lifted[:, :-1].reshape(-1, big), lifted[:, 1:].reshape(-1, big)
+            if self.config.bilinear:
+                u = np.clip(u, self.plant.control_low, self.plant.control_high)
+                q = input_features(u, w)
+                w = np.concatenate([w, q[:, u.shape[1] + w.shape[1] :], coupling_features(q, z)], 1)
+            yield z, u, w, z1
+
+    def _moment_dims(self, spec: DictionarySpec) -> tuple[int, int, int]:
+        m, p = self.plant.control_dim, self.disturbance.dim
+        if not self.config.bilinear:
+            return spec.size, m, p
+        q = input_feature_dim(m, p)
+        return spec.size, m, p + (q - m - p) + q * spec.size  # w, q[m + p:], q (x) z
+
+    def invariant_features(self, spec: DictionarySpec | None = None) -> list[int]:
+        """Pose frame: indices of the observables that depend only on the invariant states (not on the
+        relative position or heading); empty in the world frame."""
+        spec = spec or self.dictionary_
+        if not self.frame.is_pose:
+            return []
+        n = spec.state_dim
+        pose_base = {self.frame.x, self.frame.y, self.frame.heading}
+        pose_base |= {
+            n + 2 * j + k for j, a in enumerate(spec.angles) if a == self.frame.heading for k in (0, 1)
+        }
+        out = [i for i, row in enumerate(spec.monomials) if not any(row[b] for b in pose_base)]
+        if not pose_base & set(spec.rbf_variables):
+            out += [len(spec.monomials) + r for r in range(len(spec.rbf_centers))]
+        return out
+
+    def _structure(self, spec: DictionarySpec) -> list[tuple[list[int], list[int]]] | None:
+        """Pose frame: the (target rows, regressor columns) blocks of the invariant observables, or None
+        (an unstructured fit). The invariant block is graded by monomial degree: the speed's update is affine
+        in the speed (``v+ = alpha v + beta(u, xi)``, drag linear, the inputs' effect independent of v), so
+        ``(v^k)+`` depends on ``v^j`` for ``j <= k`` and the inputs couple only to ``j < k``."""
+        rows = self.invariant_features(spec)
+        if not rows:
+            return None
+        big, m, p = spec.size, self.plant.control_dim, self.disturbance.dim
+        degree = {i: sum(spec.monomials[i]) for i in rows}
+        blocks = []
+        for row in rows:
+            same_or_lower = [j for j in rows if degree[j] <= degree[row]]
+            lower = [j for j in rows if degree[j] < degree[row]]
+            columns = same_or_lower + list(range(big, big + m + p))
+            if self.config.bilinear:
+                start = big + m + p
+                q = input_feature_dim(m, p)
+                columns += list(range(start, start + q - m - p))
+                start += q - m - p
+                columns += [start + k * big + j for k in range(q) for j in lower]
+            blocks.append(([row], columns))
+        return blocks
 
     def _build_dictionary(self, first: Shard) -> DictionarySpec:
         cfg = self.config
@@ -286,7 +388,7 @@ class KoopmanFitter:
 
     def _accumulate(self) -> None:
         spec = self.dictionary_
-        dims = (spec.size, self.plant.control_dim, self.disturbance.dim)
+        dims = self._moment_dims(spec)
         self.train_moments_ = Moments(*dims)
         self.test_moments_ = Moments(*dims)
         eval_parts: list[Shard] = []
@@ -358,21 +460,31 @@ class KoopmanFitter:
         regularization: float | None = None,
         moments: Moments | None = None,
         dictionary: DictionarySpec | None = None,
+        structured: bool = True,
     ) -> KoopmanModel:
         """Fit ``z+ = A z + B u + E w`` with relative Tikhonov ``regularization`` (default: the config's)."""
         lam = self.config.regularization if regularization is None else float(regularization)
         moments = moments or self.train_moments_
         spec = dictionary or self.dictionary_
-        fit = fit_edmd(moments, lam)
+        structure = self._structure(spec) if structured and spec is self.dictionary_ else None
+        if structure is None:
+            fit = fit_edmd(moments, lam)
+        else:
+            fit = fit_edmd_structured(moments, lam, structure)
         q = residual_covariance(moments, fit)
         std = self.config.measurement_std or DEFAULT_MEASUREMENT_STD[self.benchmark]
         if len(std) != self.plant.state_dim:
             raise ConfigError(f"measurement_std has {len(std)} entries, expected {self.plant.state_dim}")
         meta = self._metadata(fit, spec)
+        if structure is not None:
+            meta["invariant_features"] = [rows[0] for rows, _ in structure]
+        p = self.disturbance.dim
+        mp = input_feature_dim(self.plant.control_dim, p) - self.plant.control_dim - p
+        bilinear = self.config.bilinear
         return KoopmanModel(
             fit.A,
             fit.B,
-            fit.E,
+            fit.E[:, :p],
             spec,
             self.disturbance,
             self.dt,
@@ -381,6 +493,9 @@ class KoopmanFitter:
             control_low=self.plant.control_low,
             control_high=self.plant.control_high,
             metadata=meta,
+            cross=fit.E[:, p : p + mp] if bilinear else None,
+            coupling=fit.E[:, p + mp :] if bilinear else None,
+            frame=self.frame,
         )
 
     def _reference_states(self) -> list[list[float]] | None:
@@ -457,7 +572,8 @@ class KoopmanFitter:
         (``relifted``: what :meth:`KoopmanModel.step` does, hence what MPPI sees).
         """
         moments = moments or self.test_moments_
-        fit = EdmdFit(model.A, model.B, model.E, float(model.metadata.get("regularization", 0.0)))
+        extended = np.concatenate([model.E, model.F, model.K], 1)
+        fit = EdmdFit(model.A, model.B, extended, float(model.metadata.get("regularization", 0.0)))
         stats = residual_rms(moments, fit)
         n = model.state_dim
         scale = np.asarray(model.dictionary.scale)
@@ -544,6 +660,7 @@ def _rollout(
     pos: np.ndarray,
 ) -> None:
     s, _, n = states.shape
+    x_start = x
     for h in range(horizon):
         idx = starts + h
         u = data.controls[:, idx].astype(np.float64).reshape(-1, model.control_dim)
@@ -554,6 +671,8 @@ def _rollout(
         else:
             z = model.predict_lifted(z, u, model.disturbance(times, xi))
             x = model.project(z)
+            if model.frame.is_pose:
+                x = model.frame.to_world(x, x_start)
         err = x - states[:, idx + 1].reshape(-1, n)
         sq[h] = np.mean(err**2, axis=0)
         pos[h] = np.mean(np.sum(err[:, :2] ** 2, axis=1)) if model.benchmark == "bicycle" else np.nan

@@ -6,7 +6,9 @@ Inputs, synchronized by stamp (:class:`~cert_mppi_ros.ros.gate.StampSync`): ``/p
 ``w = model.disturbance(t_k-1, xi_k-1)`` of the previous step, then updates with y_k
 (:class:`cert_mppi_ros.koopman.estimator.LiftedKalmanFilter`, with the steady-state gain and the
 measurement kind, lifted ``g(y)`` or the state ``y``, of the model's estimator certificate: the filter
-the monitor's certificate is about); the first step (or one after a gap) initializes the filter at the
+the monitor's certificate is about; a pose-frame bilinear model, ``cert-mppi train koopman --frame pose
+--bilinear``, is filtered by the EKF on the state, :class:`cert_mppi_ros.koopman.state_filter.StateKalmanFilter`,
+the filter of its state-filter certificate); the first step (or one after a gap) initializes the filter at the
 measurement. Stamps (:mod:`cert_mppi_ros.koopman.online`): a stamp within ``period_tolerance`` of n
 periods after the previous one is n model steps (jitter; n = 2 bridges one lost measurement with a
 prediction at the held control), a gap beyond ``max_gap`` re-initializes (WARN), a measurement within half
@@ -235,7 +237,15 @@ class EstimatorNode(ManagedNode):
 
             self.model = KoopmanModel.load(path)
             self.model_hash = sha256_file(path)
-            self.measurement_kind = self.values["measurement"] or certified_measurement(path)
+            pose = self.model.frame.is_pose or self.model.is_bilinear  # filtered by the state EKF
+            if pose and self.values["measurement"] == "lifted":
+                raise CertMppiError(
+                    f"measurement=lifted: {path} is a pose-frame model, filtered by the state EKF (measurement "
+                    "'state'; leave the parameter empty)"
+                )
+            self.measurement_kind = (
+                "state" if pose else (self.values["measurement"] or certified_measurement(path))
+            )
             if self.model.benchmark not in (None, self.benchmark):
                 raise CertMppiError(f"{path} is a {self.model.benchmark} model, not {self.benchmark}")
             self.filter = self._make_filter(None)
@@ -283,6 +293,14 @@ class EstimatorNode(ManagedNode):
     def _make_filter(self, measurement_cov: np.ndarray | None) -> object:
         from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
 
+        if self.model.frame.is_pose or self.model.is_bilinear:  # the EKF on the state (its certificate's)
+            from cert_mppi_ros.koopman.state_filter import StateKalmanFilter, state_process_cov
+
+            return StateKalmanFilter(
+                self.model,
+                process_cov=state_process_cov(self.model) * self.values["process_noise_scale"],
+                measurement_cov=measurement_cov,
+            )
         return LiftedKalmanFilter(
             self.model,
             process_cov=self.model.Q * self.values["process_noise_scale"],
