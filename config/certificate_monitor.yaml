@@ -3,7 +3,7 @@ certificate_monitor:
   ros__parameters:
     use_sim_time: true
     benchmark: bicycle
-    models: []                # empty: the shipped koopman_<benchmark>.npz (gating)
+    models: []                # empty: the model the estimator runs by default (bicycle koopman_bicycle_pose.npz, duffing koopman_duffing.npz; gating)
     info_models: []           # empty: the shipped csode/icode/residual models (informational)
     reverify_period: 1.0      # s wall
     violations: 3             # consecutive residual steps above the ISS bound -> ERROR

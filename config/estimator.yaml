@@ -3,7 +3,7 @@ estimator:
   ros__parameters:
     use_sim_time: true        # time from the plant's /clock
     benchmark: bicycle
-    model_path: ""            # empty: the shipped cert_mppi_ros/models/koopman_<benchmark>.npz
+    model_path: ""            # empty: the shipped model (bicycle koopman_bicycle_pose.npz: pose frame, state EKF; duffing koopman_duffing.npz)
     frame_id: odom
     child_frame_id: base_link
     max_age: 1.0              # s: older measurements (relative to /clock) are dropped as stale

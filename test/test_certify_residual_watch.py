@@ -234,7 +234,11 @@ def test_without_a_bound_only_stamps_are_recorded() -> None:
     assert len(watch.flags) == 0 and watch.resets == 0 and watch.last_residual is None
     assert watch.first_residual_stamp == 0 and watch.last_residual_stamp == 200 * MS
     level, message, values = status(watch, 10_000 * MS)
-    assert (level, message) == ("OK", "certificates hold")
+    # said, not silent: nothing to compare the residual with (before, "certificates hold" alone)
+    assert (level, message) == (
+        "OK",
+        "certificates hold; residual not checked (no gating certificate gives a residual bound)",
+    )
     assert values["estimator_resets"] == 0
 
 

@@ -118,7 +118,7 @@ def test_jittered_wall_clock_stamps_are_filtered_not_reinitialized(ros, trajecto
         launch.check_alive,
     )
     final = status[-1][1]
-    assert status_level(final) == "OK" and "residual within the ISS bound" in final.message, final.message
+    assert status_level(final) == "OK" and "residual within" in final.message, final.message
     print(f"jitter: estimate RMSE {rmse.round(4)} vs measurement {raw.round(4)}; monitor {final.message}")
 
 

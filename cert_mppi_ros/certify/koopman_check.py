@@ -22,7 +22,8 @@ A pose-frame (bilinear) model has no (A, E) certificates; beside it are ``MODEL.
 numpy from the loaded model at every check) and ``MODEL.state-filter.cert.json``
 (:mod:`~cert_mppi_ros.certify.state_filter`: the acceptance of its state EKF on held-out data, bound to the
 model's sha256 and the data's content hash; its verdict is what is checked, since re-running it needs the
-data). Both gate.
+data). Both gate. The state-filter certificate gives the residual bound the monitor then watches: 1.5 times
+the largest windowed RMS of the filter's residual on the held-out data (measured, not proved).
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ class InvariantBlockCheck(CertificateCheck):
         self.model = KoopmanModel.load(self.path)
         self.model_hash = sha256_file(self.path)
         self.certificate = load_invariant_certificate(certificate_path(self.path), self.path)
+        self.gamma = self.certificate.gain_inf  # its ISS gain (max norm, from sup ||q|| to ||z_I||)
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
         from cert_mppi_ros.certify.invariant_block import verify_invariant_block
@@ -112,6 +114,7 @@ class StateFilterCheck(CertificateCheck):
         self.name = f"{self.path.stem}.state-filter"
         self.model_hash = sha256_file(self.path)
         self.certificate = load_state_filter_certificate(certificate_path(self.path), self.path)
+        self.residual_bound = self.certificate.residual()  # measured on its held-out data (see the module)
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
         cert = self.certificate

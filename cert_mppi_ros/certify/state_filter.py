@@ -13,6 +13,11 @@ the model when, on that data,
 2. the mean NIS is at most ``nis_factor`` (2) times its consistent value n (the filter's covariance is not
    over-confident by more than 2x, which the monitor's residual checks and the gates rely on).
 
+It also records the largest RMS of the filter's residual ``||nu / scale||`` over windows of 1 to 200 steps
+on that data; the certificate monitor watches the live residual against 1.5 times it
+(:class:`EmpiricalResidualBound`): a measured bound, not a proved one, so the monitor fires when the
+residual leaves what the held-out data showed.
+
 It is an empirical acceptance test on the named data (content hash recorded), not a proof for other data;
 ``statement`` says so. A model with 1.05 A, or one of another benchmark, fails it (tests). Its numbers are
 covered by the model's sha256 and the data's content hash, and :func:`certify_state_filter` recomputes them
@@ -24,7 +29,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -52,6 +57,7 @@ class StateFilterCertificate:
     mean_nis: float
     nis_limit: float
     message: str
+    residual_rms_max: dict[str, float] | None = None
     model_file: str | None = None
     model_sha256: str | None = None
     content_sha256: str | None = None
@@ -61,6 +67,13 @@ class StateFilterCertificate:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
+
+    def residual(self) -> EmpiricalResidualBound | None:
+        """The monitor's bound on the filter's residual (None for an infeasible certificate or one without
+        the recorded maxima)."""
+        if not self.feasible or not self.residual_rms_max:
+            return None
+        return EmpiricalResidualBound({str(k): float(v) for k, v in self.residual_rms_max.items()})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StateFilterCertificate:
@@ -82,6 +95,7 @@ class FilterStatistics:
     mean_nis: float
     trajectories: int
     steps: int
+    residual_rms_max: dict[str, float]
 
 
 def filter_statistics(
@@ -109,6 +123,7 @@ def filter_statistics(
         raise ConfigError(f"trajectories={trajectories!r} must be >= 1 and first={first!r} >= 0")
     rng = np.random.default_rng(seed)
     sq, nis, count, used, index = np.zeros(n), 0.0, 0, 0, -1
+    window_max = dict.fromkeys(RESIDUAL_WINDOWS, 0.0)
     kf = StateKalmanFilter(model, process_cov=process_cov, measurement_cov=np.diag(std**2))
     angles = list(model.dictionary.angles)
     for shard in dataset.shards():
@@ -121,6 +136,7 @@ def filter_statistics(
             states = states.astype(np.float64)
             noisy = states + std * rng.standard_normal(states.shape)
             kf.reset(noisy[0])
+            residuals = np.empty(len(controls))
             for k in range(len(controls)):
                 w = model.disturbance(k * model.dt, extrinsic[k][None].astype(np.float64))[0]
                 kf.predict(controls[k].astype(np.float64), w)
@@ -130,13 +146,49 @@ def filter_statistics(
                     error[angles] = (error[angles] + np.pi) % (2 * np.pi) - np.pi
                 sq += error**2
                 nis += estimate.nis
+                residuals[k] = estimate.residual_norm
                 count += 1
+            _windowed_maxima(residuals, window_max)
             used += 1
         if used >= trajectories:
             break
     if count == 0:
         raise ConfigError(f"data {str(data)!r} has no trajectories from index {first}")
-    return FilterStatistics(np.sqrt(sq / count), float(nis / count), used, count)
+    maxima = {str(t): v for t, v in window_max.items()}
+    return FilterStatistics(np.sqrt(sq / count), float(nis / count), used, count, maxima)
+
+
+RESIDUAL_WINDOWS = (1, 5, 10, 25, 50, 100, 200)
+RESIDUAL_MARGIN = 1.5
+
+
+def _windowed_maxima(residuals: np.ndarray, maxima: dict[int, float]) -> None:
+    """Update ``maxima[T]`` with the largest RMS of ``residuals`` over any T consecutive steps."""
+    squares = np.concatenate([[0.0], np.cumsum(np.where(np.isfinite(residuals), residuals, np.inf) ** 2)])
+    for t in maxima:
+        if len(residuals) >= t:
+            mean_sq = (squares[t:] - squares[:-t]) / t
+            maxima[t] = max(maxima[t], float(np.sqrt(np.nanmax(mean_sq))))
+
+
+@dataclass(frozen=True)
+class EmpiricalResidualBound:
+    """A bound on the RMS of the state filter's residual ``||nu / scale||`` over T consecutive updates:
+    ``margin`` times the largest such RMS on the certificate's held-out data, for the largest recorded
+    window <= T (the maximum over windows only falls as T grows, so this is the conservative choice).
+    Measured, not proved: it says the live residual is larger than anything seen on the held-out data by
+    ``margin``; the monitor's :class:`~cert_mppi_ros.certify.residual_watch.ResidualWatch` uses it like the
+    lifted certificate's bound."""
+
+    maxima: dict[str, float]
+    margin: float = RESIDUAL_MARGIN
+    label: ClassVar[str] = "1.5 x its held-out maximum"  # how the monitor names it
+
+    def bound(self, window: int) -> float:
+        if int(window) < 1:
+            raise ConfigError(f"window={window!r} must be an integer >= 1")
+        usable = [int(t) for t in self.maxima if int(t) <= int(window)]
+        return float(self.margin * self.maxima[str(max(usable))])
 
 
 CALIBRATION_SCALES = (1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0, 100.0)
@@ -244,6 +296,7 @@ def certify_state_filter(
         mean_nis=float(mean_nis),
         nis_limit=limit,
         message=message,
+        residual_rms_max=stats.residual_rms_max,
     )
 
 

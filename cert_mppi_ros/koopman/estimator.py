@@ -45,6 +45,7 @@ bound and so conservative (docs/koopman.md gives the measured ratio).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import scipy.linalg as sla
@@ -248,6 +249,7 @@ class ResidualBound:
     direct_norm: float
     disturbance_rms: float
     trace_p_sigma: float
+    label: ClassVar[str] = "the ISS bound"  # how the monitor names it
 
     def bound(self, window: int) -> float:
         """Bound on the RMS of ``||nu||`` over ``window`` consecutive updates."""

@@ -470,6 +470,18 @@ class KoopmanModel:
         return model
 
 
+SHIPPED_ESTIMATOR_MODELS = {"bicycle": "koopman_bicycle_pose.npz", "duffing": "koopman_duffing.npz"}
+
+
+def shipped_estimator_model(benchmark: str) -> Path:
+    """The shipped Koopman model the estimator filters with and the monitor certifies, by default:
+    bicycle ``koopman_bicycle_pose.npz`` (pose frame, bilinear: friction and wind in the prediction, the
+    state EKF), Duffing ``koopman_duffing.npz`` (world frame, the lifted Kalman filter)."""
+    if benchmark not in SHIPPED_ESTIMATOR_MODELS:
+        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {sorted(SHIPPED_ESTIMATOR_MODELS)}")
+    return Path(__file__).resolve().parent.parent / "models" / SHIPPED_ESTIMATOR_MODELS[benchmark]
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()

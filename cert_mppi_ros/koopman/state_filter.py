@@ -77,8 +77,12 @@ class StateKalmanFilter:
         check_shape("measurement_cov", r, (n, n))
         check_finite("process_cov", q)
         check_finite("measurement_cov", r)
-        if np.min(np.linalg.eigvalsh(0.5 * (r + r.T))) <= 0:
-            raise ConfigError("measurement_cov must be positive definite")
+        try:
+            definite = np.min(np.linalg.eigvalsh(0.5 * (r + r.T))) > 0
+        except np.linalg.LinAlgError:  # e.g. entries near the float range: not a usable covariance
+            definite = False
+        if not definite:
+            raise ConfigError(f"measurement_cov must be positive definite, got {r.tolist()}")
         self.Q = 0.5 * (q + q.T) + process_floor * max(np.trace(q) / n, 1e-300) * np.eye(n)
         self.R = 0.5 * (r + r.T)
         self.measurement = "state"
@@ -165,9 +169,13 @@ class StateKalmanFilter:
         self._residual = float(np.linalg.norm(nu / self._scale))
         # a diverged prediction (non-finite state or covariance) cannot absorb a measurement: rejected
         self._rejected = not usable or (gate is not None and not self._nis <= float(gate))
+        if not self._rejected:
+            try:
+                gain = np.linalg.solve(s_cov, self._cov).T
+            except np.linalg.LinAlgError:  # a singular innovation covariance cannot absorb it either
+                self._rejected = True
         if self._rejected:
             return self.estimate()
-        gain = np.linalg.solve(s_cov, self._cov).T
         ikc = np.eye(n) - gain
         cov = ikc @ self._cov @ ikc.T + gain @ self.R @ gain.T
         self._cov = 0.5 * (cov + cov.T)

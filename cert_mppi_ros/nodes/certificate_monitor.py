@@ -121,8 +121,10 @@ SPECS = (
 
 def default_models(benchmark: str) -> tuple[list[Path], list[Path]]:
     """(gating, informational) shipped model files of ``benchmark`` that exist in the package."""
+    from cert_mppi_ros.koopman.model import shipped_estimator_model
+
     models = Path(__file__).resolve().parent.parent / "models"
-    gating = [p for p in [models / f"koopman_{benchmark}.npz"] if p.is_file()]
+    gating = [p for p in [shipped_estimator_model(benchmark)] if p.is_file()]  # what the estimator runs
     info = [
         p for p in (models / f"{k}_{benchmark}.json" for k in ("csode", "icode", "residual")) if p.is_file()
     ]

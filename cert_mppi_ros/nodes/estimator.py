@@ -77,7 +77,11 @@ the certificate monitor)."""
 
 SPECS = (
     ParamSpec("benchmark", "bicycle", "plant being estimated", choices=("bicycle", "duffing")),
-    ParamSpec("model_path", "", "Koopman model .npz; empty: the shipped koopman_<benchmark>.npz"),
+    ParamSpec(
+        "model_path",
+        "",
+        "Koopman model .npz; empty: the shipped one (bicycle koopman_bicycle_pose.npz, duffing koopman_duffing.npz)",
+    ),
     ParamSpec(
         "steady_state", True, "constant steady-state gain (the system the estimator certificate is about)"
     ),
@@ -150,7 +154,9 @@ SPECS = (
 
 
 def default_model_path(benchmark: str) -> Path:
-    return Path(__file__).resolve().parent.parent / "models" / f"koopman_{benchmark}.npz"
+    from cert_mppi_ros.koopman.model import shipped_estimator_model
+
+    return shipped_estimator_model(benchmark)
 
 
 def certified_measurement(model_path: Path) -> str:
