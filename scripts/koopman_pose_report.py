@@ -85,9 +85,8 @@ def prediction_table(args: argparse.Namespace) -> list[dict]:
 
 
 def estimator_table(seeds: int) -> list[dict]:
-    from cert_mppi_ros.control.baseline import PurePursuit
     from cert_mppi_ros.core.scenario import double_lane_change_scenario
-    from cert_mppi_ros.core.simulate import PlantSimulation
+    from cert_mppi_ros.experiments.estimation import filter_errors
     from cert_mppi_ros.koopman import KoopmanModel
     from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
     from cert_mppi_ros.koopman.state_filter import StateKalmanFilter
@@ -97,29 +96,14 @@ def estimator_table(seeds: int) -> list[dict]:
     rows = []
     for wind in (0.0, 3.0):
         for seed in range(seeds):
-            scenario = double_lane_change_scenario(wind=wind)
-            sim = PlantSimulation(scenario, 0.02, NOISE, seed)
-            controller = PurePursuit(sim.plant, scenario)
             filters = {
                 "lifted filter, world-frame model (shipped)": LiftedKalmanFilter(lifted),
                 "state EKF, pose-frame model (shipped)": StateKalmanFilter(
                     pose, measurement_cov=np.diag(NOISE**2)
                 ),
             }
-            y = sim.measure()
-            for f in filters.values():
-                f.reset(y)
-            errors = {name: [] for name in filters}
-            while sim.k < sim.steps:
-                t, xi = sim.time, sim.extrinsic
-                command = controller.command(t, sim.state, xi)
-                sim.step(command)
-                y = sim.measure()
-                for name, f in filters.items():
-                    f.predict(command, f.model.disturbance(t, xi[None])[0])
-                    errors[name].append(f.update(y).state - sim.state)
+            errors = filter_errors(filters, double_lane_change_scenario(wind=wind), NOISE, seed)
             for name, e in errors.items():
-                e = np.array(e)
                 rows.append(
                     {
                         "filter": name,

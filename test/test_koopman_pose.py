@@ -16,11 +16,10 @@ from cert_mppi_ros.certify.invariant_block import (
 )
 from cert_mppi_ros.certify.state_filter import certify_state_filter
 from cert_mppi_ros.cli.main import main
-from cert_mppi_ros.control.baseline import PurePursuit
 from cert_mppi_ros.core.errors import ArtifactError, ConfigError, ShapeError
 from cert_mppi_ros.core.scenario import double_lane_change_scenario
-from cert_mppi_ros.core.simulate import PlantSimulation
 from cert_mppi_ros.data.dataset import DatasetSpec, generate_dataset
+from cert_mppi_ros.experiments.estimation import filter_errors
 from cert_mppi_ros.experiments.methods import MODELS_DIR
 from cert_mppi_ros.koopman import KoopmanModel, PoseFrame
 from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
@@ -239,25 +238,13 @@ def test_the_state_filter_sees_the_wind():
     biased by the wind (RMSE > 0.06 m); the pose model's EKF is not (<= 0.03 m, the issue's target)."""
     lifted = KoopmanModel.load(MODELS_DIR / "koopman_bicycle.npz")
     pose = KoopmanModel.load(SHIPPED_POSE)
-    scenario = double_lane_change_scenario(wind=3.0)
-    sim = PlantSimulation(scenario, 0.02, NOISE, seed=0)
-    controller = PurePursuit(sim.plant, scenario)
     filters = {
         "lifted": LiftedKalmanFilter(lifted),
         "state": StateKalmanFilter(pose, measurement_cov=np.diag(NOISE**2)),
     }
-    y = sim.measure()
-    errors = {name: [] for name in filters}
-    for f in filters.values():
-        f.reset(y)
-    while sim.k < sim.steps:
-        t, xi = sim.time, sim.extrinsic
-        command = controller.command(t, sim.state, xi)
-        sim.step(command)
-        y = sim.measure()
-        for name, f in filters.items():
-            f.predict(command, f.model.disturbance(t, xi[None])[0])
-            errors[name].append(f.update(y).state[1] - sim.state[1])
+    errors = {
+        k: e[:, 1] for k, e in filter_errors(filters, double_lane_change_scenario(wind=3.0), NOISE, 0).items()
+    }
     rmse = {name: float(np.sqrt(np.mean(np.square(e)))) for name, e in errors.items()}
     assert rmse["state"] <= 0.03 < 0.06 < rmse["lifted"], rmse
 

@@ -453,15 +453,43 @@ def _model_hashes(model: KoopmanModel) -> dict[str, str | None]:
     }
 
 
-def write_certificate(cert: Certificate, model_path: str | Path, path: str | Path | None = None) -> Path:
-    """Bind ``cert`` to the model file (sha256, file name) and write it (default: beside the model)."""
+def bind_certificate(cert: Any, model_path: str | Path) -> Any:
+    """``cert`` (a frozen dataclass with ``model_file``, ``model_sha256``, ``content_sha256`` and
+    ``to_json``) bound to the model file (name, sha256) and to its own content (sha256 of its canonical
+    JSON). Every certificate kind is written this way."""
     model_path = Path(model_path)
     if not model_path.is_file():
         raise ArtifactError(f"model file {str(model_path)!r} does not exist")
     cert = replace(
         cert, model_file=model_path.name, model_sha256=sha256_file(model_path), content_sha256=None
     )
-    cert = replace(cert, content_sha256=content_hash(json.loads(cert.to_json())))
+    return replace(cert, content_sha256=content_hash(json.loads(cert.to_json())))
+
+
+def read_bound_json(path: str | Path, model_path: str | Path, what: str) -> dict[str, Any]:
+    """The JSON of a certificate written by :func:`bind_certificate` (``what`` names it in errors), after
+    checking its content hash and that its recorded model sha256 is ``model_path``'s (ArtifactError)."""
+    path, model_path = Path(path), Path(model_path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"{path}: unreadable {what} certificate ({exc})") from None
+    if not isinstance(data, dict) or data.get("content_sha256") is None:
+        raise ArtifactError(f"{path}: {what} certificate has no content_sha256")
+    if data["content_sha256"] != content_hash(data):
+        raise ArtifactError(f"{path}: certificate content was modified after it was written (content_sha256)")
+    actual = sha256_file(model_path)
+    if data.get("model_sha256") != actual:
+        raise ArtifactError(
+            f"{path}: certificate is for a model with sha256 {data.get('model_sha256')}, but {model_path} has "
+            f"{actual}"
+        )
+    return data
+
+
+def write_certificate(cert: Certificate, model_path: str | Path, path: str | Path | None = None) -> Path:
+    """Bind ``cert`` to the model file (sha256, file name) and write it (default: beside the model)."""
+    cert = bind_certificate(cert, model_path)
     path = Path(path) if path is not None else certificate_path(model_path, cert.subject)
     return atomic_write(path, lambda handle: handle.write(cert.to_json()))
 

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import ArtifactError, ConfigError
-from ..core.files import atomic_write, sha256_file
+from ..core.files import atomic_write
 from ..koopman.model import KoopmanModel, input_features
 
 FORMAT = "cert_mppi_ros.koopman_invariant_block_certificate/1"
@@ -275,39 +275,18 @@ def write_invariant_certificate(
     cert: InvariantBlockCertificate, model_path: str | Path, path: str | Path | None = None
 ) -> Path:
     """Bind ``cert`` to the model file (name, sha256) and its content (sha256) and write it beside it."""
-    from dataclasses import replace
+    from .certificate import bind_certificate
 
-    from .certificate import content_hash
-
-    model_path = Path(model_path)
-    if not model_path.is_file():
-        raise ArtifactError(f"model file {str(model_path)!r} does not exist")
-    cert = replace(
-        cert, model_file=model_path.name, model_sha256=sha256_file(model_path), content_sha256=None
-    )
-    cert = replace(cert, content_sha256=content_hash(json.loads(cert.to_json())))
+    cert = bind_certificate(cert, model_path)
     target = Path(path) if path is not None else certificate_path(model_path)
     return atomic_write(target, lambda handle: handle.write(cert.to_json()))
 
 
 def load_invariant_certificate(path: str | Path, model_path: str | Path) -> InvariantBlockCertificate:
     """Read a certificate and check its content hash and that it is about ``model_path`` (ArtifactError)."""
-    from .certificate import content_hash
+    from .certificate import read_bound_json
 
-    path, model_path = Path(path), Path(model_path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{path}: unreadable invariant-block certificate ({exc})") from None
-    cert = InvariantBlockCertificate.from_dict(data)
-    if cert.content_sha256 is None or cert.content_sha256 != content_hash(data):
-        raise ArtifactError(f"{path}: certificate content was modified after it was written (content_sha256)")
-    actual = sha256_file(model_path)
-    if cert.model_sha256 != actual:
-        raise ArtifactError(
-            f"{path}: certificate is for a model with sha256 {cert.model_sha256}, but {model_path} has {actual}"
-        )
-    return cert
+    return InvariantBlockCertificate.from_dict(read_bound_json(path, model_path, "invariant-block"))
 
 
 def verify_invariant_block(cert: InvariantBlockCertificate, model: KoopmanModel) -> tuple[bool, str]:

@@ -281,7 +281,11 @@ def roll_up(
             values["residual_silent_s"] = silent
             return "WARN", "certificates hold; no estimator residual", values
     elif watch.settings.watch_residual:  # nothing to compare the residual with: say so
-        return "OK", "certificates hold; residual not checked (no gating certificate gives a residual bound)", values
+        return (
+            "OK",
+            "certificates hold; residual not checked (no gating certificate gives a residual bound)",
+            values,
+        )
     label = getattr(watch.bound, "label", "the ISS bound")
     return (
         "OK",

@@ -27,14 +27,14 @@ bit for bit from the same data and seed.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
 from ..core.errors import ArtifactError, ConfigError
-from ..core.files import atomic_write, sha256_file
+from ..core.files import atomic_write
 from ..data.dataset import Dataset
 from ..koopman.model import KoopmanModel
 from ..koopman.state_filter import StateKalmanFilter
@@ -309,34 +309,15 @@ def write_state_filter_certificate(
     cert: StateFilterCertificate, model_path: str | Path, path: str | Path | None = None
 ) -> Path:
     """Bind ``cert`` to the model file (name, sha256) and its content (sha256) and write it beside it."""
-    from .certificate import content_hash
+    from .certificate import bind_certificate
 
-    model_path = Path(model_path)
-    if not model_path.is_file():
-        raise ArtifactError(f"model file {str(model_path)!r} does not exist")
-    cert = replace(
-        cert, model_file=model_path.name, model_sha256=sha256_file(model_path), content_sha256=None
-    )
-    cert = replace(cert, content_sha256=content_hash(json.loads(cert.to_json())))
+    cert = bind_certificate(cert, model_path)
     target = Path(path) if path is not None else certificate_path(model_path)
     return atomic_write(target, lambda handle: handle.write(cert.to_json()))
 
 
 def load_state_filter_certificate(path: str | Path, model_path: str | Path) -> StateFilterCertificate:
-    """Read a certificate, check its content hash and that it is about ``model_path`` (ArtifactError)."""
-    from .certificate import content_hash
+    """Read a certificate and check its content hash and that it is about ``model_path`` (ArtifactError)."""
+    from .certificate import read_bound_json
 
-    path, model_path = Path(path), Path(model_path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{path}: unreadable state-filter certificate ({exc})") from None
-    cert = StateFilterCertificate.from_dict(data)
-    if cert.content_sha256 is None or cert.content_sha256 != content_hash(data):
-        raise ArtifactError(f"{path}: certificate content was modified after it was written (content_sha256)")
-    actual = sha256_file(model_path)
-    if cert.model_sha256 != actual:
-        raise ArtifactError(
-            f"{path}: certificate is for a model with sha256 {cert.model_sha256}, but {model_path} has {actual}"
-        )
-    return cert
+    return StateFilterCertificate.from_dict(read_bound_json(path, model_path, "state-filter"))

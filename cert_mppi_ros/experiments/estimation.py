@@ -110,3 +110,31 @@ def run_estimation(task: EpisodeTask) -> dict[str, Any]:
     return metrics | {
         f"cert_{k}": v for k, v in certificate_status(params["benchmark"], method, models_dir).items()
     }
+
+
+def filter_errors(
+    filters: dict[str, Any], scenario: Any, noise_std: np.ndarray, seed: int, dt: float = 0.02
+) -> dict[str, np.ndarray]:
+    """Each filter's estimation error (T, n) along one episode of ``scenario``: pure pursuit on the true
+    state (the same trajectory for every filter), measurements ``x + noise_std * N(0, 1)`` drawn from
+    ``seed``; each filter (``reset``/``predict(u, w)``/``update(y)``, e.g. the lifted or the state Kalman
+    filter) is reset at the first measurement, then predicts with the applied command and the model's
+    ``w(t, xi)`` and updates with the next measurement."""
+    from ..control.baseline import PurePursuit
+    from ..core.simulate import PlantSimulation
+
+    sim = PlantSimulation(scenario, dt, noise_std, seed)
+    controller = PurePursuit(sim.plant, scenario)
+    y = sim.measure()
+    for f in filters.values():
+        f.reset(y)
+    errors: dict[str, list[np.ndarray]] = {name: [] for name in filters}
+    while sim.k < sim.steps:
+        t, xi = sim.time, sim.extrinsic
+        command = controller.command(t, sim.state, xi)
+        sim.step(command)
+        y = sim.measure()
+        for name, f in filters.items():
+            f.predict(command, f.model.disturbance(t, xi[None])[0])
+            errors[name].append(f.update(y).state - sim.state)
+    return {name: np.array(e) for name, e in errors.items()}
