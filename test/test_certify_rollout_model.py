@@ -284,3 +284,33 @@ def test_region_and_benchmark_checks() -> None:
     duffing = ResidualNet("duffing", hidden=(4,))
     with pytest.raises(ConfigError, match="only the bicycle"):
         residual_lipschitz(duffing)
+
+
+def test_the_monitor_publishes_the_shipped_rollout_certificate_and_refuses_it_for_other_weights(tmp_path) -> None:
+    """The certificate file beside the shipped residual is re-derived from the loaded weights by the monitor's
+    check (issue 15, item 4); an edited file, or the same file beside other weights, is refused."""
+    import json
+    import shutil
+
+    from cert_mppi_ros.certify.checks import RolloutCheck, load_checks
+    from cert_mppi_ros.certify.rollout_model import certificate_path, load_rollout_certificate
+    from cert_mppi_ros.core.errors import ArtifactError
+    from cert_mppi_ros.neural.residual import default_residual_path, save_residual
+
+    shipped_path = default_residual_path("bicycle")
+    (check,) = load_checks(shipped_path)
+    result = check.verify()
+    assert isinstance(check, RolloutCheck) and result.ok, result.message
+    assert result.gamma == pytest.approx(check.certificate.L_total) and "re-derived" in result.message
+    other = save_residual(tmp_path / "residual_bicycle", random_model())
+    shutil.copy(certificate_path(shipped_path), certificate_path(other))
+    (refused,) = load_checks(other)
+    outcome = refused.verify()
+    assert not outcome.ok and "sha256" in outcome.message, outcome.message
+    data = json.loads(certificate_path(other).read_text())
+    data["L_residual"] = 1.0
+    certificate_path(other).write_text(json.dumps(data))
+    with pytest.raises(ArtifactError, match="modified"):
+        load_rollout_certificate(certificate_path(other))
+    (failed,) = load_checks(other)
+    assert not failed.verify().ok

@@ -15,7 +15,12 @@ LOADED model (so a certificate copied from another model fails even if its own n
     the contraction LMIs of eq. (5) at every vertex of the xi box, with the model's A0, N and a Lipschitz
     bound of g recomputed from its weights.
 
-A model without a certificate (e.g. the MPPI residual network) is reported for its hash only.
+``rollout-model``
+    the MPPI residual (nominal bicycle + ICODE residual, what MPPI rolls out) when its
+    ``MODEL.rollout.cert.json`` is beside it: the Lipschitz bounds and the prediction tube recomputed from
+    the loaded weights (:mod:`cert_mppi_ros.certify.rollout_model`).
+
+A model without a certificate is reported for its hash only.
 """
 
 from __future__ import annotations
@@ -186,6 +191,43 @@ class IcodeCheck(CertificateCheck):
         )
 
 
+class RolloutCheck(CertificateCheck):
+    """The rollout-model certificate of the MPPI residual (``MODEL.rollout.cert.json``,
+    :mod:`cert_mppi_ros.certify.rollout_model`): every number is recomputed from the loaded weights once,
+    at load (about 3 s of numpy); each check reports that verdict. ``gamma`` is ``L_total`` [1/s]."""
+
+    kind = "rollout-model"
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        from cert_mppi_ros.certify.rollout_model import (
+            certificate_path,
+            load_rollout_certificate,
+            verify_rollout_certificate,
+        )
+        from cert_mppi_ros.neural.residual import load_residual
+
+        model = load_residual(path, None)
+        self.model_hash = model.metadata["weights"]["sha256"]
+        self.name = f"{self.path.stem}.rollout"
+        self.certificate = load_rollout_certificate(certificate_path(path))
+        self.verdict = verify_rollout_certificate(self.certificate, model)
+        self.gamma = self.certificate.L_total
+
+    def _verify(self) -> tuple[bool, str, dict[str, float]]:
+        cert = self.certificate
+        tube = cert.tube_euler.get(f"{cert.horizon:g}", float("nan"))
+        if not self.verdict.ok:
+            return False, f"rollout certificate refused: {self.verdict.message}", {}
+        return (
+            True,
+            f"Lipschitz L_total {cert.L_total:.4g} 1/s (residual {cert.L_residual:.4g}) re-derived; Euler "
+            f"tube at {cert.horizon:g} s for delta {cert.delta:g}: {tube:.3g} (a sensitivity bound, vacuous "
+            "over the horizon)",
+            {},
+        )
+
+
 class HashOnly(CertificateCheck):
     """A model without a certificate (the MPPI residual network): its file hash is reported."""
 
@@ -237,6 +279,10 @@ def load_checks(path: str | Path) -> list[CertificateCheck]:
                 return [CsodeCheck(path)]
             if kind == "icode":
                 return [IcodeCheck(path)]
+            from cert_mppi_ros.certify.rollout_model import certificate_path as rollout_path
+
+            if kind == "residual" and rollout_path(path).is_file():
+                return [RolloutCheck(path)]
             return [HashOnly(path)]
         raise ConfigError(f"{path}: expected a Koopman .npz or a neural model .json")
     except (CertMppiError, OSError, KeyError, TypeError, ValueError, ImportError) as exc:

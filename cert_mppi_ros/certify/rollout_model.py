@@ -36,9 +36,11 @@ import dataclasses
 import hashlib
 import heapq
 import itertools
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -50,6 +52,7 @@ if TYPE_CHECKING:
     from cert_mppi_ros.plants import Plant
 
 CREATED_BY = "cert_mppi_ros.certify.rollout_model"
+FORMAT = "cert_mppi_ros.rollout_model_certificate/1"
 TUBE_TIMES = (0.5, 1.0, 2.0)
 RELATIVE_TOLERANCE = 1e-9
 SPEED_PIECES = 50  # speed sub-intervals of the residual bound (0.4 m/s each over [0, 20] m/s)
@@ -542,16 +545,21 @@ class RolloutModelCertificate:
     tube_continuous: dict[str, float]
     statement: str
     created_by: str = CREATED_BY
+    content_sha256: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
+        out["format"] = FORMAT
         out["region"] = self.region.to_dict()
         out["nominal_extrinsic"] = list(self.nominal_extrinsic)
         return out
 
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RolloutModelCertificate:
-        fields = dict(data)
+        fields = {k: v for k, v in data.items() if k != "format"}
         fields["region"] = Region.from_dict(data["region"])
         fields["nominal_extrinsic"] = tuple(float(v) for v in data["nominal_extrinsic"])
         for name in ("layer_norms", "residual_terms", "tube_euler", "tube_continuous"):
@@ -683,3 +691,43 @@ def verify_rollout_certificate(cert: RolloutModelCertificate, model: ResidualDyn
         f"L_residual={fresh.L_residual:.6g}, L_nominal={fresh.L_nominal:.6g}, L_total={fresh.L_total:.6g} 1/s; "
         f"Euler tube at {cert.horizon:g} s: {fresh.tube_euler.get(f'{cert.horizon:g}', float('nan')):.6g}",
     )
+
+
+def certificate_path(model_path: str | Path) -> Path:
+    """``residual_bicycle.json`` -> ``residual_bicycle.rollout.cert.json`` (beside the model)."""
+    model_path = Path(model_path)
+    return model_path.with_name(f"{model_path.stem}.rollout.cert.json")
+
+
+def write_rollout_certificate(cert: RolloutModelCertificate, model_path: str | Path) -> Path:
+    """Write ``cert`` beside the model with its content sha256 (its ``model_sha256`` is the weights')."""
+    from cert_mppi_ros.certify.certificate import content_hash
+    from cert_mppi_ros.core.files import atomic_write
+
+    cert = dataclasses.replace(cert, content_sha256=None)
+    cert = dataclasses.replace(cert, content_sha256=content_hash(json.loads(cert.to_json())))
+    target = certificate_path(model_path)
+    return atomic_write(target, lambda handle: handle.write(cert.to_json()))
+
+
+def load_rollout_certificate(path: str | Path) -> RolloutModelCertificate:
+    """Read a certificate written by :func:`write_rollout_certificate`; ArtifactError if unreadable,
+    of another format, or edited after it was written (content sha256). Whether it is about a model is
+    :func:`verify_rollout_certificate`'s question (the weights' sha256 and every number)."""
+    from cert_mppi_ros.certify.certificate import content_hash
+    from cert_mppi_ros.core.errors import ArtifactError
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"{path}: unreadable rollout-model certificate ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise ArtifactError(f"{path}: format={got!r}, expected {FORMAT!r}")
+    if data.get("content_sha256") is None or data["content_sha256"] != content_hash(data):
+        raise ArtifactError(f"{path}: certificate content was modified after it was written (content_sha256)")
+    try:
+        return RolloutModelCertificate.from_dict(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{path}: malformed rollout-model certificate ({exc})") from None

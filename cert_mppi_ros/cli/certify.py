@@ -20,7 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "A pose-frame (bilinear) model has other certificates: the ISS of its invariant block (re-derived in "
         "numpy) and its state filter's acceptance on held-out data (checked for its binding to the model).",
     )
-    parser.add_argument("model", help="Koopman model .npz")
+    parser.add_argument(
+        "model", help="Koopman model .npz, or an MPPI residual .json (its rollout-model certificate)"
+    )
     parser.add_argument(
         "--subject", choices=("model", "estimator"), help="default: the model's primary subject"
     )
@@ -57,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
     from ..koopman.model import KoopmanModel
 
     model_path = Path(args.model)
+    if model_path.suffix in (".json", ".safetensors"):
+        return run_rollout(args, model_path)
     model = KoopmanModel.load(model_path)
     if model.frame.is_pose or model.is_bilinear:
         return run_pose(args, model, model_path)
@@ -160,3 +164,37 @@ def run_pose(args: argparse.Namespace, model: object, model_path: object) -> int
         end="\n" if not args.json else "",
     )
     return 0 if cert.feasible else 1
+
+
+def run_rollout(args: argparse.Namespace, model_path: object) -> int:
+    """The rollout-model certificate of an MPPI residual (nominal bicycle + ICODE residual): computed
+    (``--write`` writes ``MODEL.rollout.cert.json``) or, with ``--check``, re-derived from the weights."""
+    import sys
+
+    from ..certify.rollout_model import (
+        certificate_path,
+        certify_rollout_model,
+        load_rollout_certificate,
+        verify_rollout_certificate,
+        write_rollout_certificate,
+    )
+    from ..neural.residual import load_residual
+
+    model = load_residual(model_path, None)
+    if args.check is not None:
+        cert_file = args.check or certificate_path(model_path)
+        verdict = verify_rollout_certificate(load_rollout_certificate(cert_file), model)
+        print(f"{cert_file}: subject=rollout-model re-derived ok={verdict.ok}: {verdict.message}")
+        return 0 if verdict.ok else 1
+    cert = certify_rollout_model(model)
+    if args.write:
+        print(f"wrote {write_rollout_certificate(cert, model_path)}", file=sys.stderr)
+    if args.json:
+        print(cert.to_json(), end="")
+    else:
+        tube = cert.tube_euler.get(f"{cert.horizon:g}")
+        print(
+            f"{model_path}: subject=rollout-model L_residual={cert.L_residual:.6g} L_nominal={cert.L_nominal:.6g} "
+            f"L_total={cert.L_total:.6g} 1/s; Euler tube at {cert.horizon:g} s for delta {cert.delta:g}: {tube:.4g}"
+        )
+    return 0
