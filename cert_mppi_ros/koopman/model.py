@@ -208,6 +208,12 @@ class KoopmanModel:
         # one step in regressor form: z+ = Theta r, r = [z, u, w, q[m+p:], q (x) z] (bilinear) or [z, u, w]
         self.theta = np.concatenate([A, B, E, self.F, self.K], 1)
         self._out = self.C @ self.theta  # rows of the map back: x+ = (C Theta) r
+        if self.is_bilinear:  # the same rows, arranged for x+ = Oz z + Oq q + sum_k q_k (OK_k z)
+            q = self.feature_dim
+            self._out_z = self._out[:, :n_lift]
+            self._out_q = self._out[:, n_lift : n_lift + q]  # [u, w, q[m+p:]] = q
+            coupled = self._out[:, n_lift + q :].reshape(n, q, n_lift)  # [i, k, j]
+            self._out_k = coupled.transpose(2, 1, 0).reshape(n_lift, q * n)  # z @ it -> (B, q, n)
         self._torch: dict[tuple[str, str], tuple[Any, ...]] = {}
 
     # ---------------------------------------------------------------------------------------- properties
@@ -298,10 +304,22 @@ class KoopmanModel:
         return self.step_disturbance(state, control, self.disturbance_map(time, extrinsic))
 
     def step_disturbance(self, state: Array, control: Array, disturbance: Array) -> Array:
-        """:meth:`step` given the disturbance ``w`` (B, p) instead of (time, xi)."""
+        """:meth:`step` given the disturbance ``w`` (B, p) instead of (time, xi). A bilinear model never
+        forms ``q (x) z``: ``x+ = Oz z + Oq q + sum_k q_k (OK_k z)`` (the rows of ``C Theta`` rearranged)."""
         z = self.lift(state)
-        r = self.regressors(z, self.clip_control(control), disturbance)
-        nxt = r @ self._out.T if isinstance(r, np.ndarray) else r @ self._tensors(r)[0]
+        control = self.clip_control(control)
+        if not self.is_bilinear:
+            r = self.regressors(z, control, disturbance)
+            nxt = r @ self._out.T if isinstance(r, np.ndarray) else r @ self._tensors(r)[0]
+        else:
+            q = input_features(control, disturbance)
+            n = self.state_dim
+            if isinstance(z, np.ndarray):
+                coupled = (z @ self._out_k).reshape(len(z), -1, n)
+                nxt = z @ self._out_z.T + q @ self._out_q.T + np.einsum("bk,bki->bi", q, coupled)
+            else:  # torch: the regressor form (torch.compile makes it 5x faster than the split one)
+                r = self.regressors(z, control, disturbance)
+                nxt = r @ self._tensors(r)[0]
         return self.frame.to_world(nxt, state) if self.frame.is_pose else nxt
 
     def predict(self, x0: np.ndarray, controls: np.ndarray, xi: np.ndarray, time0: float = 0.0) -> np.ndarray:
@@ -365,6 +383,8 @@ class KoopmanModel:
                 tt(scale),  # 4
                 tt(self.theta.T),  # 5: (d, N)
             )
+            if self.is_bilinear:
+                cached += (tt(self._out_z.T), tt(self._out_k), tt(self._out_q.T))  # 6: (N, n), 7, 8: (q, n)
             self._torch[key] = cached
         return cached
 
