@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
+from cert_mppi_ros.certify.neural_lmi import l2_gain_lmi, l2_gain_matrix, solve_omega
 from cert_mppi_ros.core.errors import ConfigError
-from cert_mppi_ros.neural.lmi import l2_gain_lmi, l2_gain_matrix, solve_omega
 
 
 def _sigma_max(A, B, C, w):

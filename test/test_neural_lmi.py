@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from cert_mppi_ros.core.errors import ConfigError
-from cert_mppi_ros.neural.lmi import (
+from cert_mppi_ros.certify.neural_lmi import (
     box_vertices,
     contraction_residuals,
     omega_matrix,
     solve_contraction,
     solve_omega,
 )
+from cert_mppi_ros.core.errors import ConfigError
 
 
 def test_omega_matrix_matches_eq4_blocks_for_numpy_and_torch():

@@ -200,7 +200,7 @@ def test_config_files_parse_for_every_model_and_unknown_keys_are_refused(tmp_pat
 @pytest.mark.parametrize("benchmark", ["bicycle", "duffing"])
 @pytest.mark.parametrize("kind", ["node", "csode", "icode", "residual"])
 def test_shipped_defaults_load_and_their_recorded_certificates_recheck(kind, benchmark):
-    from cert_mppi_ros.neural.lmi import contraction_residuals, omega_matrix
+    from cert_mppi_ros.certify.neural_lmi import contraction_residuals, omega_matrix
     from cert_mppi_ros.neural.models import load_default
 
     model = load_default(kind, benchmark)

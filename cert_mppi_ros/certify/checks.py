@@ -124,13 +124,13 @@ class CsodeCheck(CertificateCheck):
             if "l2_gain" in cert:  # gamma_nn is the L2 gain w -> z (the S-procedure LMI)
                 self.gamma = float(cert["gamma_nn"])
             else:  # trained when gamma_nn was sqrt(cond P), an overshoot constant: re-derive the L2 gain
-                from cert_mppi_ros.neural.lmi import l2_gain_lmi
+                from cert_mppi_ros.certify.neural_lmi import l2_gain_lmi
 
                 gain = l2_gain_lmi(self.A, np.eye(self.A.shape[0]), self.kappa)
                 self.gamma = float(gain.gamma) if gain.feasible and gain.gamma is not None else None
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
-        from cert_mppi_ros.neural.lmi import omega_matrix
+        from cert_mppi_ros.certify.neural_lmi import omega_matrix
 
         if not self.feasible:
             return False, f"certificate infeasible as trained: {self.message}", {}
@@ -174,7 +174,7 @@ class IcodeCheck(CertificateCheck):
             self.gamma = None if cond is None else float(np.sqrt(cond))
 
     def _verify(self) -> tuple[bool, str, dict[str, float]]:
-        from cert_mppi_ros.neural.lmi import contraction_residuals
+        from cert_mppi_ros.certify.neural_lmi import contraction_residuals
 
         if not self.feasible:
             return False, f"not certified contracting as trained: {self.message}", {}

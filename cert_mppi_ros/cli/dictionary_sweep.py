@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from ..certify.sweep import dictionary_sweep, monotonicity
+    from ..experiments.sweep import dictionary_sweep, monotonicity
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

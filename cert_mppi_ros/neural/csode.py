@@ -14,7 +14,7 @@ the scale-free hinge penalty ``mean(relu(-sigma / (||z||^2 + 1e-3)))`` of the se
 ``sigma = Phi^T (z - Phi / kappa)`` over the predicted latent states and uniform samples of the state/xi box
 (sigma is quadratic in z, so a squared hinge on sigma itself is too weak to remove small violations); after
 training, :func:`sector_check` reports the worst violation on held-out data and on a dense box sample. The LMI Omega of eq. (4) is solved by
-:func:`~cert_mppi_ros.neural.lmi.solve_omega` from ``A_theta`` and ``kappa``.
+:func:`~cert_mppi_ros.certify.neural_lmi.solve_omega` from ``A_theta`` and ``kappa``.
 
 An optional ``omega`` penalty (weight 0 in the shipped configurations unless stated) pushes ``A_theta``
 towards feasibility of eq. (4) with ``P = I``: ``relu(lambda_max(Omega(I, lambda)) + margin)^2`` with a
@@ -91,7 +91,7 @@ class CSODE(LatentODE):
 
     def omega_identity(self) -> torch.Tensor:
         """Omega of eq. (4) at P = I and the trainable lambda (2r, 2r), differentiable."""
-        from .lmi import omega_matrix
+        from ..certify.neural_lmi import omega_matrix
 
         return omega_matrix(self.A, torch.eye(self.latent_dim), torch.exp(self.log_lambda), self.kappa)
 

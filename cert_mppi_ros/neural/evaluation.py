@@ -9,7 +9,7 @@
   (mu > 0.8 and |wind| < 1 throughout). Duffing: ``strong_forcing`` (a_w > 0.6), ``weak_forcing`` (a_w < 0.2);
 * ``certificate``: CSODE -- the sector check (Assumption 1), Omega of eq. (4) (``omega``; its
   ``overshoot_sqrt_cond_p`` is the paper's ``gamma_NN = sqrt(cond P)``, an overshoot constant) and the L2 gains of
-  the S-procedure LMI (:func:`~cert_mppi_ros.neural.lmi.l2_gain_lmi`, sector of Assumption 1, output the latent
+  the S-procedure LMI (:func:`~cert_mppi_ros.certify.neural_lmi.l2_gain_lmi`, sector of Assumption 1, output the latent
   state ``z``): ``gamma_l2`` (= ``omega.gamma_nn``) for Theorem 1's additive disturbance ``w`` (``B = I``) and
   ``gamma_l2_control`` for the control features ``u~`` through ``B_theta``, with the full results under
   ``l2_gain``; ICODE -- the contraction LMIs; latent models also report the bundle loss (Theorem 1's
@@ -22,10 +22,10 @@ from typing import Any
 
 import torch
 
+from ..certify.neural_lmi import l2_gain_lmi, solve_omega
 from .csode import CSODE, sector_check
 from .icode import ICODE, interaction_spectrum
 from .latent import LatentODE
-from .lmi import l2_gain_lmi, solve_omega
 from .residual import ResidualDynamics
 from .rollout import Windows, prediction_errors, rollout_continuous
 

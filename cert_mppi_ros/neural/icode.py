@@ -7,7 +7,7 @@ r"""Input-concomitant neural ODE (ICODE), paper eq. (5), with the common-P contr
 on the bundle latent state ``z``, with ``s`` the extrinsic features in [-1, 1]^q (bicycle: scaled friction
 and wind; Duffing: the forcing ``a_w cos(omega t)``), ``N_j`` learnable interaction matrices and
 ``g_theta`` a small ``tanh`` MLP. ``L = prod_i ||W_i||_2`` (with only the z-columns of the first layer) bounds
-``||dg/dz||_2``, so :func:`~cert_mppi_ros.neural.lmi.solve_contraction` can certify contraction over the
+``||dg/dz||_2``, so :func:`~cert_mppi_ros.certify.neural_lmi.solve_contraction` can certify contraction over the
 whole xi box from ``(A0, {N_j}, L)``.
 
 Caveat (documented in docs/neural.md): the bicycle's control features ``u~`` depend on the decoded speed, so
@@ -27,9 +27,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..certify.neural_lmi import ContractionCertificate, box_vertices, solve_contraction
 from .bundle import mlp
 from .latent import LatentODE
-from .lmi import ContractionCertificate, box_vertices, solve_contraction
 
 
 class ICODE(LatentODE):

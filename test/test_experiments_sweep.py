@@ -5,9 +5,9 @@ import json
 
 import numpy as np
 
-from cert_mppi_ros.certify.sweep import SweepRow, dictionary_sweep, monotonicity
 from cert_mppi_ros.cli.main import main
 from cert_mppi_ros.data.dataset import DatasetSpec, generate_dataset
+from cert_mppi_ros.experiments.sweep import SweepRow, dictionary_sweep, monotonicity
 
 
 def _row(size, eps, gamma):

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from ..certify.certificate import check_subject, subject_system
+from ..certify.hinf import exact_gain
 from ..core.errors import ConfigError
 from ..data.dataset import Dataset
 from ..koopman.dictionary import (
@@ -34,8 +36,6 @@ from ..koopman.dictionary import (
 )
 from ..koopman.edmd import EdmdFit, residual_rms
 from ..koopman.training import KoopmanConfig, KoopmanFitter
-from .certificate import check_subject, subject_system
-from .hinf import exact_gain
 
 
 @dataclass(frozen=True)
