@@ -185,3 +185,17 @@ def test_report_only_runs_nothing_and_says_how_much_is_done(tmp_path, capsys):
     assert "4 of the 12 tasks of this command are done" in capsys.readouterr().out
     assert len(rows(tmp_path / "episodes.csv")) == 4  # nothing ran
     assert "(n=1)" in (tmp_path / "results.md").read_text()
+
+
+@pytest.mark.parametrize("benchmark", ["bicycle", "duffing"])
+def test_table_one_reads_the_certificate_through_the_monitors_check(benchmark):
+    """Koopman+ISS's LMI column is the monitor's own check of the shipped certificate (issue 15, item 7);
+    methods without a certificate say so."""
+    from cert_mppi_ros.certify.certificate import load_certificate
+    from cert_mppi_ros.experiments.methods import MODELS_DIR, certificate_status, get_method, method_file
+
+    method = get_method(benchmark, "koopman_iss")
+    status = certificate_status(benchmark, method)
+    cert = load_certificate(MODELS_DIR / method.certificate, method_file(method))
+    assert status == {"lmi": "feasible", "gamma": pytest.approx(cert.gamma)}
+    assert certificate_status(benchmark, get_method(benchmark, "koopman")) == {"lmi": "none"}

@@ -111,16 +111,19 @@ def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS
     """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
 
     Only the Koopman+ISS method carries a certificate (an ISS certificate JSON beside its model); it is
-    re-verified in numpy against the model (``verify_certificate``) at every episode.
+    re-verified at every episode by the certificate monitor's own check (:func:`~..certify.checks.load_checks`,
+    numpy against the loaded model), so Table I and the monitor cannot disagree about it.
     """
     if method.certificate is None:
         return {"lmi": "none"}
-    from ..certify.certificate import load_certificate, verify_certificate
-    from ..koopman.model import KoopmanModel
+    from ..certify.certificate import certificate_path
+    from ..certify.checks import load_checks
 
     model_path = method_file(method, models_dir)
-    cert = load_certificate(Path(models_dir) / method.certificate, model_path)
-    if not cert.feasible:
-        return {"lmi": "infeasible", "gamma": float("nan")}
-    check = verify_certificate(cert, KoopmanModel.load(model_path))
-    return {"lmi": "feasible" if check.ok else "infeasible", "gamma": float(cert.gamma)}
+    for check in load_checks(model_path):
+        subject = getattr(check, "subject", None)
+        if subject is not None and certificate_path(model_path, subject).name == method.certificate:
+            result = check.verify()
+            gamma = float(check.gamma) if result.ok and check.gamma is not None else float("nan")
+            return {"lmi": "feasible" if result.ok else "infeasible", "gamma": gamma}
+    raise ArtifactError(f"method {method.name!r}: no check of {method.certificate} beside {model_path}")
