@@ -282,3 +282,22 @@ def test_the_tracked_path_distance_decides_like_the_global_projection():
         assert local >= exact - 1e-9
         if max(local, exact) > 1.0:
             assert local == pytest.approx(exact, abs=1e-9), (k, local, exact)
+
+
+def test_a_wall_clock_reaction_is_charged_only_for_the_time_the_machine_ran(monkeypatch):
+    """``_stall_s``: the plant's late ticks (more than 1.5 periods apart) inside the reaction window are the
+    machine's stall, taken off a wall-clock reaction; on-time ticks and lockstep runs take off nothing."""
+    from types import SimpleNamespace
+
+    import cert_mppi_ros.data.bag as bag_module
+    from cert_mppi_ros.rostools.faults import _stall_s
+
+    ms = 1_000_000
+    ticks = [0, 20, 40, 60, 1310, 1330, 1350, 1400, 1420]  # [ms]: a 1.25 s gap and a 50 ms one
+    monkeypatch.setattr(
+        bag_module, "read_bag", lambda path, topics: [SimpleNamespace(log_time=t * ms) for t in ticks]
+    )
+    realtime = {"mode": "realtime", "rate": 50.0}
+    assert _stall_s(None, 0, 1420 * ms, realtime) == pytest.approx(1.23 + 0.03)
+    assert _stall_s(None, 1310 * ms, 1350 * ms, realtime) == 0.0  # on time inside the window
+    assert _stall_s(None, 0, 1420 * ms, {"mode": "lockstep"}) == 0.0

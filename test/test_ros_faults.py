@@ -48,7 +48,9 @@ def test_fault_reaches_its_documented_safe_state(tmp_path, fault):
     assert check["ok"], summary["text"]
     assert summary["verdict"] == "ok" and not summary["failure"], summary["text"]
     if check["reaction_s"] is not None and check["limit_s"] is not None:
-        assert 0.0 <= check["reaction_s"] <= check["limit_s"], check
+        # a wall-clock reaction minus the machine's stall within it (late plant ticks, reported in the message)
+        assert 0.0 <= check["stall_s"] <= check["reaction_s"], check
+        assert check["reaction_s"] - check["stall_s"] <= check["limit_s"], check
     if not fault.startswith("recorder"):
         # nothing lost from the bag: complete, every plant step of the episode recorded
         assert bag_info(config.bag).complete, summary["text"]

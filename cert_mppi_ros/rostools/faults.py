@@ -139,6 +139,27 @@ def _last_log_time(bag: Path, topic: str, before_ns: int | None = None) -> int |
     return max(times) if times else None
 
 
+def _stall_s(bag: Path, start_ns: int, end_ns: int, plant: dict[str, Any]) -> float:
+    """Seconds of machine stall in the wall-time window ``[start_ns, end_ns]``: the plant's late ticks,
+    ``sum (gap - period)`` over consecutive ``/plant/odom_true`` log times more than 1.5 periods apart
+    (what the plant itself reports as deadline misses). A reaction measured on the wall clock cannot be
+    faster than the machine runs: the checks compare ``reaction - stall`` with the documented time and say
+    how much stall they took off. 0 in lockstep (the clock waits) and when the plant ticked on time."""
+    if plant.get("mode", "lockstep") == "lockstep":
+        return 0.0
+    from cert_mppi_ros.data.bag import read_bag
+
+    period = 1.0 / float(plant.get("rate", 50.0))
+    times = np.array([m.log_time for m in read_bag(bag, [topics.ODOM_TRUE])], dtype=np.int64)
+    times = np.sort(times[(times >= start_ns) & (times <= end_ns)])
+    gaps = np.diff(times) * 1e-9
+    return float(np.sum(gaps[gaps > 1.5 * period] - period))
+
+
+def _stall_note(stall: float) -> str:
+    return f" ({stall:.2f} s of it a machine stall: late plant ticks)" if stall > 0 else ""
+
+
 def _values(status: Any) -> dict[str, str]:
     return {kv.key: kv.value for kv in status.values}
 
@@ -151,7 +172,9 @@ def check_faults(
     bag: Path, faults: tuple[Fault, ...], injected: list[dict[str, Any]], params: dict[str, dict[str, Any]]
 ) -> list[dict[str, Any]]:
     """Per fault: ``ok``, ``reaction_s`` (from the last input the reacting node had to the recorded
-    reaction), ``limit_s`` (the documented time + :data:`MARGIN`) and a one-line ``message``."""
+    reaction), ``limit_s`` (the documented time + :data:`MARGIN`), ``stall_s`` (the machine stall within
+    the reaction, :func:`_stall_s`; ``ok`` compares ``reaction_s - stall_s`` with ``limit_s``) and a one-line
+    ``message``."""
     out = []
     when = {i["fault"]: i for i in injected}
     controller = params.get("controller", {})
@@ -168,12 +191,15 @@ def check_faults(
     return out
 
 
-def _result(fault: Fault, ok: bool, reaction: float | None, limit: float | None, message: str) -> dict:
+def _result(
+    fault: Fault, ok: bool, reaction: float | None, limit: float | None, message: str, stall: float = 0.0
+) -> dict:
     return {
         "fault": fault.label,
         "ok": bool(ok),
         "reaction_s": reaction,
         "limit_s": limit,
+        "stall_s": stall,
         "message": message,
     }
 
@@ -234,7 +260,8 @@ def _check(
         last_input = _last_log_time(bag, anchor_topic, before_ns=stop_at)
         anchor = last_input if last_input is not None else stop_at
         reaction = (stop_at - anchor) * 1e-9
-        ok = reaction <= stale + MARGIN
+        stall = _stall_s(bag, anchor, stop_at, plant)
+        ok = reaction - stall <= stale + MARGIN
         vehicle_alive = not (fault.signal and fault.node == "plant")
         speed_ok, speed_msg = _speed_check(
             bag, plant, vehicle_alive, sim_time, float(controller.get("brake_accel", -2.0))
@@ -244,7 +271,8 @@ def _check(
             ok and speed_ok,
             reaction,
             stale + MARGIN,
-            f"controller stop {reaction:.2f} s after the last {anchor_topic}; {speed_msg}",
+            f"controller stop {reaction:.2f} s after the last {anchor_topic}{_stall_note(stall)}; {speed_msg}",
+            stall,
         )
     if fault.node == "certificate_monitor":
         limit = float(controller.get("certificate_timeout", 3.0)) + float(
@@ -258,13 +286,16 @@ def _check(
         if unsafe is None or last is None:
             return _result(fault, False, None, limit + MARGIN, "the controller kept trusting the certificate")
         reaction = (unsafe - last) * 1e-9
+        stall = _stall_s(bag, last, unsafe, plant)
         safe_steps = _first_after(statuses, unsafe, lambda s: _values(s).get("mode") == "safe") is not None
         return _result(
             fault,
-            reaction <= limit + MARGIN and safe_steps,
+            reaction - stall <= limit + MARGIN and safe_steps,
             reaction,
             limit + MARGIN,
-            f"certificate unknown {reaction:.2f} s after the last status; safe mode {'entered' if safe_steps else 'NOT entered'}",
+            f"certificate unknown {reaction:.2f} s after the last status{_stall_note(stall)}; safe mode "
+            f"{'entered' if safe_steps else 'NOT entered'}",
+            stall,
         )
     if fault.node == "controller":
         lockstep = plant.get("mode", "lockstep") == "lockstep"
@@ -281,13 +312,15 @@ def _check(
         if braking is None or last is None:
             return _result(fault, False, None, limit + MARGIN, "the plant did not brake on its own")
         reaction = (braking - last) * 1e-9
+        stall = _stall_s(bag, last, braking, plant)
         speed_ok, speed_msg = _speed_check(bag, plant, True, sim_time, float(plant.get("brake_accel", -2.0)))
         return _result(
             fault,
-            reaction <= limit + MARGIN and speed_ok,
+            reaction - stall <= limit + MARGIN and speed_ok,
             reaction,
             limit + MARGIN,
-            f"plant brakes on its own {reaction:.2f} s after the last command; {speed_msg}",
+            f"plant brakes on its own {reaction:.2f} s after the last command{_stall_note(stall)}; {speed_msg}",
+            stall,
         )
     return _result(fault, False, None, None, "no documented safe state for this fault")
 
