@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -54,6 +55,14 @@ EXCITATION = {"max_lateral_accel": 6.0, "steer_dither": 0.08, "resume_after_stal
 SPEED = 10.0
 DROP_TIME, MU_BEFORE, MU_AFTER = 5.0, 0.9, 0.3
 CLI = [sys.executable, "-m", "cert_mppi_ros.cli.main"]
+# the filter MPPI plans from offline (condition 'filtered'): the world-frame lifted filter the measured tables
+# of docs/your_vehicle.md used; CERT_MPPI_ESTIMATOR_MODEL=cert_mppi_ros/models/koopman_bicycle_pose.npz runs
+# the estimator node's default since issue 15, the pose-frame model's state EKF (Q x 3, its NIS choice on
+# this vehicle). Measured, 10 seeds (0-9), filtered: nominal 0.245 m (median 0.162), learned 0.382 m (0.431),
+# pure pursuit 0.058 m: the learned residual still loses.
+ESTIMATOR_MODEL = Path(
+    os.environ.get("CERT_MPPI_ESTIMATOR_MODEL", ROOT / "cert_mppi_ros" / "models" / "koopman_bicycle.npz")
+)
 
 
 def friction_schedule(seed: int, seconds: float):
@@ -226,6 +235,7 @@ def closed_loop(task: tuple[str, str, int, str]) -> dict:
     from cert_mppi_ros.core.scenario import double_lane_change_scenario
     from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
     from cert_mppi_ros.koopman.model import KoopmanModel
+    from cert_mppi_ros.koopman.state_filter import StateKalmanFilter, state_process_cov
     from cert_mppi_ros.plants import make_plant
 
     predictor, model_path, seed, condition = task
@@ -257,8 +267,13 @@ def closed_loop(task: tuple[str, str, int, str]) -> dict:
     car.state[:4] = [0.0, 0.0, 0.0, SPEED]
     noise = np.array([0.02, 0.02, 0.005, 0.02])  # the vehicle node's odometry noise
     rng = np.random.default_rng(seed)
-    koopman = KoopmanModel.load(ROOT / "cert_mppi_ros" / "models" / "koopman_bicycle.npz")
-    kf = LiftedKalmanFilter(koopman, process_cov=koopman.Q * 10.0, measurement_cov=np.diag(noise**2))
+    koopman = KoopmanModel.load(ESTIMATOR_MODEL)
+    if koopman.frame.is_pose:  # the estimator node's default: the pose model's state EKF, Q x 3 here
+        kf = StateKalmanFilter(
+            koopman, process_cov=state_process_cov(koopman) * 3.0, measurement_cov=np.diag(noise**2)
+        )
+    else:  # the world-frame lifted filter, Q x 10 here (issue 13)
+        kf = LiftedKalmanFilter(koopman, process_cov=koopman.Q * 10.0, measurement_cov=np.diag(noise**2))
     kf.reset(car.state[:4].copy())
     command, lateral, compute = np.zeros(2), [], []
     for k in range(round(seconds / 0.02)):
