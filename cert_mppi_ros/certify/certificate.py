@@ -72,6 +72,11 @@ SUBJECT_TEXT = {
 def certificate_path(model_path: str | Path, subject: str) -> Path:
     """``MODEL.npz`` -> ``MODEL.<subject>.cert.json`` (beside the model)."""
     check_subject(subject)
+    return sidecar_path(model_path, subject)
+
+
+def sidecar_path(model_path: str | Path, subject: str) -> Path:
+    """``MODEL.<ext>`` -> ``MODEL.<subject>.cert.json``: where every certificate kind lives, beside its model."""
     model_path = Path(model_path)
     return model_path.with_name(f"{model_path.stem}.{subject}.cert.json")
 
@@ -487,11 +492,18 @@ def read_bound_json(path: str | Path, model_path: str | Path, what: str) -> dict
     return data
 
 
+def write_bound_certificate(
+    cert: Any, model_path: str | Path, subject: str, path: str | Path | None = None
+) -> Path:
+    """:func:`bind_certificate`, then write it atomically to ``path`` (default :func:`sidecar_path`)."""
+    cert = bind_certificate(cert, model_path)
+    target = Path(path) if path is not None else sidecar_path(model_path, subject)
+    return atomic_write(target, lambda handle: handle.write(cert.to_json()))
+
+
 def write_certificate(cert: Certificate, model_path: str | Path, path: str | Path | None = None) -> Path:
     """Bind ``cert`` to the model file (sha256, file name) and write it (default: beside the model)."""
-    cert = bind_certificate(cert, model_path)
-    path = Path(path) if path is not None else certificate_path(model_path, cert.subject)
-    return atomic_write(path, lambda handle: handle.write(cert.to_json()))
+    return write_bound_certificate(cert, model_path, check_subject(cert.subject), path)
 
 
 def load_certificate(path: str | Path, model_path: str | Path) -> Certificate:

@@ -45,7 +45,6 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import ArtifactError, ConfigError
-from ..core.files import atomic_write
 from ..koopman.model import KoopmanModel, input_features
 
 FORMAT = "cert_mppi_ros.koopman_invariant_block_certificate/1"
@@ -267,19 +266,18 @@ def _weighted_inf_norm(matrix: np.ndarray, d: np.ndarray) -> float:
 
 
 def certificate_path(model_path: str | Path) -> Path:
-    model_path = Path(model_path)
-    return model_path.with_name(f"{model_path.stem}.{SUBJECT}.cert.json")
+    from .certificate import sidecar_path
+
+    return sidecar_path(model_path, SUBJECT)
 
 
 def write_invariant_certificate(
     cert: InvariantBlockCertificate, model_path: str | Path, path: str | Path | None = None
 ) -> Path:
     """Bind ``cert`` to the model file (name, sha256) and its content (sha256) and write it beside it."""
-    from .certificate import bind_certificate
+    from .certificate import write_bound_certificate
 
-    cert = bind_certificate(cert, model_path)
-    target = Path(path) if path is not None else certificate_path(model_path)
-    return atomic_write(target, lambda handle: handle.write(cert.to_json()))
+    return write_bound_certificate(cert, model_path, SUBJECT, path)
 
 
 def load_invariant_certificate(path: str | Path, model_path: str | Path) -> InvariantBlockCertificate:

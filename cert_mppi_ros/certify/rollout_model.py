@@ -695,8 +695,9 @@ def verify_rollout_certificate(cert: RolloutModelCertificate, model: ResidualDyn
 
 def certificate_path(model_path: str | Path) -> Path:
     """``residual_bicycle.json`` -> ``residual_bicycle.rollout.cert.json`` (beside the model)."""
-    model_path = Path(model_path)
-    return model_path.with_name(f"{model_path.stem}.rollout.cert.json")
+    from cert_mppi_ros.certify.certificate import sidecar_path
+
+    return sidecar_path(model_path, "rollout")
 
 
 def write_rollout_certificate(cert: RolloutModelCertificate, model_path: str | Path) -> Path:

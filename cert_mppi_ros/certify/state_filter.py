@@ -34,7 +34,6 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..core.errors import ArtifactError, ConfigError
-from ..core.files import atomic_write
 from ..data.dataset import Dataset
 from ..koopman.model import KoopmanModel
 from ..koopman.state_filter import StateKalmanFilter
@@ -208,28 +207,14 @@ def calibrate_process_noise(
     ``(c, {scale: mean NIS})``. Uses another noise seed than the certificate (default 1 vs 0)."""
     from ..koopman.state_filter import PROCESS_SCALE_KEY, state_process_cov
 
-    base = dict(model.metadata)
-    base.pop(PROCESS_SCALE_KEY, None)
-    plain = replace_metadata(model, base)
-    q = state_process_cov(plain)
+    q = state_process_cov(model) / float(model.metadata.get(PROCESS_SCALE_KEY, 1.0))  # the factor-1 Q
     table = {}
     for c in scales:
-        stats = filter_statistics(plain, data, measurement_std, trajectories, seed, first, process_cov=c * q)
+        stats = filter_statistics(model, data, measurement_std, trajectories, seed, first, process_cov=c * q)
         table[f"{c:g}"] = stats.mean_nis
     n = model.state_dim
     best = min(scales, key=lambda c: abs(table[f"{c:g}"] - n))
     return float(best), table
-
-
-def replace_metadata(model: KoopmanModel, metadata: dict[str, Any]) -> KoopmanModel:
-    """The same model with other metadata (nothing is copied but the dict)."""
-    return KoopmanModel(
-        model.A, model.B, model.E, model.dictionary, model.disturbance_map, model.dt,
-        process_cov=model.Q, measurement_cov=model.R, control_low=model.control_low,
-        control_high=model.control_high, metadata=metadata,
-        cross=model.F if model.is_bilinear else None, coupling=model.K if model.is_bilinear else None,
-        frame=model.frame,
-    )  # fmt: skip
 
 
 def certify_state_filter(
@@ -301,19 +286,18 @@ def certify_state_filter(
 
 
 def certificate_path(model_path: str | Path) -> Path:
-    model_path = Path(model_path)
-    return model_path.with_name(f"{model_path.stem}.{SUBJECT}.cert.json")
+    from .certificate import sidecar_path
+
+    return sidecar_path(model_path, SUBJECT)
 
 
 def write_state_filter_certificate(
     cert: StateFilterCertificate, model_path: str | Path, path: str | Path | None = None
 ) -> Path:
     """Bind ``cert`` to the model file (name, sha256) and its content (sha256) and write it beside it."""
-    from .certificate import bind_certificate
+    from .certificate import write_bound_certificate
 
-    cert = bind_certificate(cert, model_path)
-    target = Path(path) if path is not None else certificate_path(model_path)
-    return atomic_write(target, lambda handle: handle.write(cert.to_json()))
+    return write_bound_certificate(cert, model_path, SUBJECT, path)
 
 
 def load_state_filter_certificate(path: str | Path, model_path: str | Path) -> StateFilterCertificate:
