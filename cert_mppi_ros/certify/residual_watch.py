@@ -30,6 +30,7 @@ from cert_mppi_ros.core.errors import CertMppiError, ConfigError
 
 if TYPE_CHECKING:
     from cert_mppi_ros.certify.checks import CheckResult
+    from cert_mppi_ros.certify.prediction_test import PredictionWatch
     from cert_mppi_ros.koopman.estimator import ResidualBound
 
 UPDATE, RESET, REJECTED = 0, 1, 2  # step kinds z of the estimator residual
@@ -209,13 +210,19 @@ class ResidualWatch:
 
 
 def roll_up(
-    results: Sequence[tuple[CheckResult, str]], watch: ResidualWatch, now_ns: int, wall_s: float
+    results: Sequence[tuple[CheckResult, str]],
+    watch: ResidualWatch,
+    now_ns: int,
+    wall_s: float,
+    prediction: PredictionWatch | None = None,
 ) -> tuple[str, str, dict[str, object]]:
     """The overall status (level "OK"/"WARN"/"ERROR", message, key-values) of the monitor.
 
     ``results``: (re-verified certificate, role) pairs, role "gating" (ERROR on failure), "info" (WARN) or
     "report" (never rolls up); ``watch``: the residual state; ``now_ns``: the current time of the stamps'
-    clock [ns]; ``wall_s``: the current monotonic wall time [s] (the same clock as ``watch.started_s``).
+    clock [ns]; ``wall_s``: the current monotonic wall time [s] (the same clock as ``watch.started_s``);
+    ``prediction``: the rollout model's prediction test (ERROR on its alarm, WARN on its warning level, an
+    input outside the certified region or an odometry noise it was not calibrated for), or None.
     """
     failed_gating = [r for r, role in results if role == "gating" and not r.ok]
     failed_info = [r for r, role in results if role == "info" and not r.ok]
@@ -245,6 +252,8 @@ def roll_up(
         values["dropped_residuals"] = watch.drops
     if watch.first_residual_stamp is not None:
         values.update(estimator_resets=watch.resets, gated_measurements=watch.gated)
+    if prediction is not None:
+        values.update(prediction.values())
     if not gating:
         return "ERROR", "no gating certificate configured or shipped", values
     if failed_gating:
@@ -253,9 +262,13 @@ def roll_up(
     for error in watch.errors:
         if error:
             return "ERROR", error, values
+    if prediction is not None and prediction.error:
+        return "ERROR", prediction.error, values
     if failed_info:
         r = failed_info[0]
         return "WARN", f"informational certificate {r.name} failed: {r.message}", values
+    if prediction is not None and prediction.warning:
+        return "WARN", prediction.warning, values
     if watch.watching:
         timeout = watch.settings.residual_timeout
         rejected = list(watch.flags).count(REJECTED)

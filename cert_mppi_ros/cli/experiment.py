@@ -17,9 +17,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "names",
         nargs="+",
-        choices=("tracking", "duffing", "table", "ablation", "all"),
-        metavar="{tracking,duffing,table,ablation,all}",
-        help="one or more experiments, run in the order given into one report (all: the four)",
+        choices=("tracking", "duffing", "table", "ablation", "all", "monitor"),
+        metavar="{tracking,duffing,table,ablation,all,monitor}",
+        help="one or more experiments, run in the order given into one report (all: the four); monitor (alone): "
+        "the certificate monitor's false alarms and detection delays (--episodes nominal episodes, "
+        "--fault-episodes per fault)",
     )
     parser.add_argument("--episodes", type=int, default=10, help="seeded episodes per method (paper: 500)")
     parser.add_argument("--out", default="out/experiments", help="output directory (default out/experiments)")
@@ -30,6 +32,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "trains one at paper scale)",
     )
     add_run_options(parser)
+    parser.add_argument(
+        "--fault-episodes", type=int, default=None, help="monitor: episodes per fault (default: --episodes)"
+    )
+    parser.add_argument(
+        "--calibration",
+        default=None,
+        help="monitor: calibration file (default: the one beside the rollout model)",
+    )
+    parser.add_argument("--json", action="store_true", help="monitor: print the summary as JSON")
     parser.add_argument(
         "--report-only",
         action="store_true",
@@ -93,6 +104,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ConfigError(f"episodes={args.episodes!r} must be >= 1")
+    if "monitor" in args.names:
+        if len(args.names) > 1:
+            raise ConfigError("experiment monitor runs alone (not with the Table I experiments)")
+        from ..experiments.monitor_report import run_monitor_experiment
+
+        return run_monitor_experiment(args)
     if args.sweep_episodes is not None and args.sweep_episodes < 1:
         raise ConfigError(f"sweep-episodes={args.sweep_episodes!r} must be >= 1")
     if args.samples < 1:

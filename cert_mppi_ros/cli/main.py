@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "replay": "cert_mppi_ros.cli.replay",
     "demo": "cert_mppi_ros.cli.demo",
     "certify": "cert_mppi_ros.cli.certify",
+    "calibrate": "cert_mppi_ros.cli.calibrate",
     "dictionary-sweep": "cert_mppi_ros.cli.dictionary_sweep",
     "experiment": "cert_mppi_ros.cli.experiment",
     "paper": "cert_mppi_ros.cli.paper",

@@ -10,6 +10,7 @@ from typing import Protocol
 import numpy as np
 
 from ..plants import Plant, make_plant
+from ..plants.faults import PlantFault
 from .arrays import check_finite, check_shape
 from .dynamics import rk4_step
 from .errors import ConfigError
@@ -115,6 +116,9 @@ class PlantSimulation:
     ``step(control)`` applies the (clipped) control over one ``dt`` with RK4 and zero-order hold on
     control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`. ``plant_parameters``: the
     simulated vehicle's (:func:`~cert_mppi_ros.plants.make_plant`), None for the benchmark's default.
+    ``fault`` (:class:`~cert_mppi_ros.plants.faults.PlantFault`): what it injects; ``extrinsic`` is then
+    the xi its physics uses, ``reported_extrinsic`` the one it publishes, ``applied`` what its actuators
+    delivered (after the fault and the limits).
     """
 
     def __init__(
@@ -124,8 +128,19 @@ class PlantSimulation:
         noise_std: np.ndarray,
         seed: int,
         plant_parameters: Mapping[str, float] | None = None,
+        fault: PlantFault | None = None,
     ) -> None:
         self.plant = make_plant(scenario.benchmark, plant_parameters)
+        self.fault = fault or PlantFault.none(self.plant.control_dim, self.plant.extrinsic_dim)
+        if (self.fault.control_dim, self.fault.extrinsic_dim) != (
+            self.plant.control_dim,
+            self.plant.extrinsic_dim,
+        ):
+            raise ConfigError(
+                f"fault is for {self.fault.control_dim} controls and {self.fault.extrinsic_dim} extrinsic "
+                f"inputs; the {scenario.benchmark} plant has {self.plant.control_dim} and "
+                f"{self.plant.extrinsic_dim}"
+            )
         self.scenario = scenario
         self.dt = float(dt)
         self.noise_std = np.asarray(noise_std, dtype=float)
@@ -146,13 +161,20 @@ class PlantSimulation:
 
     @property
     def extrinsic(self) -> np.ndarray:
-        return self.scenario.extrinsic.at(self.time)
+        """The xi (k,) the physics uses over the current step."""
+        return self.fault.true(self.time, self.scenario.extrinsic.at(self.time))
+
+    @property
+    def reported_extrinsic(self) -> np.ndarray:
+        """The xi (k,) the plant reports for the current step (the truth unless a fault says otherwise)."""
+        return self.fault.reported(self.time, self.extrinsic)
 
     def measure(self) -> np.ndarray:
         return self.state + self.noise_std * self.rng.standard_normal(self.state.shape)
 
     def step(self, control: np.ndarray) -> None:
-        control = self.plant.clip_control(np.asarray(control, dtype=float).reshape(-1))
+        command = np.asarray(control, dtype=float).reshape(-1)
+        control = self.plant.clip_control(self.fault.actuate(self.time, command))
         self.state = rk4_step(
             self.plant, self.time, self.state[None], control[None], self.extrinsic[None], self.dt
         )[0]

@@ -62,7 +62,7 @@ def episode_scenario(benchmark: str, seed: int, params: dict[str, Any]) -> Track
 _CONTROLLERS: dict[tuple[Any, ...], Any] = {}  # this process's built controllers (see the module docstring)
 
 
-def _controller(task: EpisodeTask) -> Any:
+def controller_for(task: EpisodeTask) -> Any:
     """The controller of ``task``'s benchmark, method and MPPI budget, reseeded with the task's seed."""
     from ..mppi import MppiController, default_config, default_cost
 
@@ -97,7 +97,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     method = get_method(benchmark, task.method)
     scenario = episode_scenario(benchmark, task.seed, params)
     plant = make_plant(benchmark)
-    controller = _controller(task)
+    controller = controller_for(task)
     controller.reference = scenario_reference(scenario)
     variances: list[float] = []
     statuses: dict[str, int] = {}

@@ -498,7 +498,9 @@ def shipped_estimator_model(benchmark: str) -> Path:
     bicycle ``koopman_bicycle_pose.npz`` (pose frame, bilinear: friction and wind in the prediction, the
     state EKF), Duffing ``koopman_duffing.npz`` (world frame, the lifted Kalman filter)."""
     if benchmark not in SHIPPED_ESTIMATOR_MODELS:
-        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {sorted(SHIPPED_ESTIMATOR_MODELS)}")
+        raise ConfigError(
+            f"benchmark={benchmark!r} is unknown; expected one of {sorted(SHIPPED_ESTIMATOR_MODELS)}"
+        )
     return Path(__file__).resolve().parent.parent / "models" / SHIPPED_ESTIMATOR_MODELS[benchmark]
 
 

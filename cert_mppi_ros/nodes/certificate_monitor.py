@@ -51,13 +51,21 @@ from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
+from nav_msgs.msg import Odometry
 from rclpy.publisher import Publisher
 
 from cert_mppi_ros.certify.checks import CheckResult, FailedLoad, load_checks
+from cert_mppi_ros.certify.prediction_test import PredictionWatch, StampedInputs, load_prediction_watch
 from cert_mppi_ros.certify.residual_watch import ResidualWatch, WatchSettings, roll_up, step_kind
 from cert_mppi_ros.core.errors import CertMppiError
 from cert_mppi_ros.ros import qos, topics
-from cert_mppi_ros.ros.conversions import array_from_vector, make_status, stamp_to_ns
+from cert_mppi_ros.ros.conversions import (
+    array_from_vector,
+    covariance_from_odometry,
+    make_status,
+    stamp_to_ns,
+    state_from_odometry,
+)
 from cert_mppi_ros.ros.diagnostics import TASKS, hardware_id, status_name
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
@@ -108,6 +116,28 @@ SPECS = (
     ),
     ParamSpec("reset_window", 5.0, "window for max_resets [s of stamps]", low=0.01),
     ParamSpec("watch_residual", True, "compare the estimator residual with the ISS bound"),
+    ParamSpec(
+        "watch_prediction",
+        True,
+        "run the sequential prediction test of the rollout model (needs its calibration; module docstring)",
+    ),
+    ParamSpec(
+        "rollout_model",
+        "",
+        "the model the controller rolls out (its model_path); empty: the shipped residual of the benchmark",
+    ),
+    ParamSpec(
+        "calibration",
+        "",
+        "the prediction test's calibration; empty: MODEL.monitor.cert.json beside rollout_model",
+    ),
+    ParamSpec(
+        "alpha",
+        0.0,
+        "false-alarm rate per episode of the prediction test (0: the calibration's default)",
+        low=0.0,
+        high=0.5,
+    ),
     ParamSpec("latch_error", True, "once ERROR from a residual violation, stay ERROR until restarted"),
     ParamSpec(
         "status_period",
@@ -152,6 +182,15 @@ class CertificateMonitorNode(ManagedNode):
             Vector3Stamped, topics.MONITOR.RESIDUAL, self.on_residual, qos.STREAM
         )
         self.residual_topic = residual.topic_name  # resolved (remaps, namespace), for messages
+        # the prediction test's inputs: raw odometry, the command as sent, the reported xi
+        self.prediction: PredictionWatch | None = None
+        self.prediction_note = ""  # why there is no prediction test ("" when there is one)
+        self.inputs = StampedInputs()
+        self.pending: list[tuple[int, object, object]] = []  # odometry one step behind (see on_odom)
+        self.prediction_drops = 0
+        self.create_subscription(Odometry, topics.MONITOR.ODOM, self.on_odom, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.MONITOR.CMD, self.on_cmd, qos.STREAM)
+        self.create_subscription(Vector3Stamped, topics.MONITOR.EXTRINSIC, self.on_extrinsic, qos.STREAM)
         self._reverify_timer = None  # made by activate()
         wall_timer(self, v["status_period"], self.publish)  # in every state: /diagnostics says which
 
@@ -191,9 +230,19 @@ class CertificateMonitorNode(ManagedNode):
         if unloadable or not any(role == "gating" for _, role in self.checks):
             self.configure_error = self.overall()[1]
             raise CertMppiError(self.configure_error)
+        self.prediction, self.prediction_note = None, "prediction test off (watch_prediction: false)"
+        if v["watch_prediction"]:
+            try:
+                self.prediction, self.prediction_note = load_prediction_watch(
+                    v["benchmark"], v["rollout_model"], v["calibration"], v["alpha"] or None, v["latch_error"]
+                )
+            except CertMppiError as exc:  # a calibration that exists but cannot be trusted: fail safe
+                self.configure_error = f"prediction test: {exc}"
+                raise CertMppiError(self.configure_error) from None
 
     def activate(self) -> None:
         self._reset_watch()  # the residual window starts afresh; its timeout counts from activation
+        self._reset_prediction()
         self._reverify_timer = wall_timer(self, self.values["reverify_period"], self.reverify)
 
     def deactivate(self) -> None:
@@ -203,7 +252,14 @@ class CertificateMonitorNode(ManagedNode):
 
     def cleanup(self) -> None:
         self.checks, self.results, self.bound = [], [], None
+        self.prediction = None
         self._reset_watch()
+
+    def _reset_prediction(self) -> None:
+        if self.prediction is not None:
+            self.prediction = self.prediction.fresh()
+        self.inputs = StampedInputs()
+        self.pending = []
 
     def lifecycle_changed(self, state: str) -> None:
         self.publish()  # at once: /certificate/status on activation, "inactive" on /diagnostics
@@ -235,10 +291,61 @@ class CertificateMonitorNode(ManagedNode):
         if self.overall()[0] != before:
             self.publish()
 
+    # -- prediction test ------------------------------------------------------------------------
+    def on_cmd(self, msg: Vector3Stamped) -> None:
+        self._store(msg, "command", self.inputs.add_command)
+
+    def on_extrinsic(self, msg: Vector3Stamped) -> None:
+        self._store(msg, "extrinsic", self.inputs.add_extrinsic)
+
+    def _store(self, msg: Vector3Stamped, what: str, add) -> None:
+        if not self.is_active or self.prediction is None:
+            return
+        plant = self.prediction.test.plant
+        width = plant.control_dim if what == "command" else plant.extrinsic_dim
+        try:
+            add(stamp_to_ns(msg.header.stamp), array_from_vector(msg, width))
+        except CertMppiError as exc:
+            self.prediction_drops += 1
+            self.get_logger().warning(f"dropped {what}: {exc}", throttle_duration_sec=1.0)
+
+    def on_odom(self, msg: Odometry) -> None:
+        """One odometry message. It is checked one message late: when the next one arrives, the command
+        and xi of its interval have surely arrived too (in lockstep the plant waits for that command before
+        it steps), whatever order the topics are delivered in."""
+        if not self.is_active or self.prediction is None:
+            return
+        benchmark = self.values["benchmark"]
+        try:
+            state = state_from_odometry(msg, benchmark)
+            covariance = covariance_from_odometry(msg, benchmark)
+        except CertMppiError as exc:
+            self.prediction_drops += 1
+            self.get_logger().warning(f"dropped odometry: {exc}", throttle_duration_sec=1.0)
+            return
+        self.pending.append((stamp_to_ns(msg.header.stamp), state, covariance))
+        while len(self.pending) >= 2:
+            stamp, state, covariance = self.pending.pop(0)
+            before = self.overall()[0]
+            self.prediction.measurement_ns(stamp, state, self.inputs, covariance)
+            if self.overall()[0] != before:
+                self.publish()
+
     # -- status -----------------------------------------------------------------------------------
     def overall(self) -> tuple[str, str, dict]:
         """(level, message, values) of :func:`~cert_mppi_ros.certify.residual_watch.roll_up` now."""
-        return roll_up(self.results, self.watch, self.get_clock().now().nanoseconds, wallclock.monotonic())
+        level, message, values = roll_up(
+            self.results,
+            self.watch,
+            self.get_clock().now().nanoseconds,
+            wallclock.monotonic(),
+            self.prediction,
+        )
+        if self.prediction is None and self.results:
+            values["prediction_test"] = self.prediction_note
+        if self.prediction_drops:
+            values["dropped_prediction_inputs"] = self.prediction_drops
+        return level, message, values
 
     def publish(self) -> None:
         """/diagnostics, and /certificate/status when active (or, as ERROR, after a failed configure)."""

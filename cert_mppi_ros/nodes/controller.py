@@ -294,6 +294,7 @@ class ControllerNode(ManagedNode):
         self.events = DegradationLog(v["degraded_window"])
         self.mode = ""
         self.mode_reason = ""
+        self.mode_since: float | None = None
         C = topics.CONTROLLER
         self.pub_command = self.create_lifecycle_publisher(Vector3Stamped, C.CMD, qos.STREAM)
         self.pub_cmd_vel = self.create_lifecycle_publisher(TwistStamped, C.CMD_VEL, qos.STREAM)
@@ -614,6 +615,8 @@ class ControllerNode(ManagedNode):
             self.publish_visuals(stamp)
         self.busy_until = wallclock.monotonic()
         if decision.mode != self.mode or decision.reason != self.mode_reason:
+            if decision.mode != self.mode:
+                self.mode_since = time  # the stamp [s] of the first command in this mode
             self.mode = decision.mode
             self.mode_reason = decision.reason
             self.report()
@@ -712,6 +715,8 @@ class ControllerNode(ManagedNode):
             decision = self.supervisor.stop(time, reason)
             self.publish_command(stamp, decision.command, stopping=True)
             if self.mode != STOP or self.mode_reason != reason:
+                if self.mode != STOP:
+                    self.mode_since = time
                 self.mode, self.mode_reason = STOP, reason
                 self.report()
 
@@ -766,6 +771,8 @@ class ControllerNode(ManagedNode):
         sup = self.supervisor
         level, parts = self.level()
         extra = {}
+        if self.mode_since is not None:
+            extra["mode_since_s"] = round(self.mode_since, 3)
         if sup.nominal is not None and getattr(sup.nominal, "model_hash", ""):
             extra["model_hash"] = sup.nominal.model_hash[:16]
             extra["predictor"] = self.values["predictor"]

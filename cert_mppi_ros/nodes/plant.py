@@ -20,7 +20,11 @@ newest command is older than ``command_timeout`` (simulated seconds), in lockste
 call step has not come for ``lockstep_timeout`` wall seconds, it applies
 :class:`~cert_mppi_ros.control.stop.BrakeToHold` on its true speed (brake at up to ``brake_accel`` to
 zero speed and hold; never reverse) and reports WARN until commands return. ``mute`` silences chosen
-output topics from a simulated time on (fault injection: ``'/plant/extrinsic@8'``).
+output topics from a simulated time on (fault injection: ``'/plant/extrinsic@8'``). The ``fault_*``
+parameters inject the faults of :mod:`cert_mppi_ros.plants.faults` from ``fault_start`` on: a reported xi
+that differs from the truth (``fault_reported_extrinsic: [0.9, .nan]``, a stuck friction estimate), a true
+xi outside the trained range, an actuator gain or offset; ``/plant/control_applied`` then carries what the
+actuators delivered, ``/plant/extrinsic`` what is reported. ``/diagnostics`` names the fault.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ from cert_mppi_ros.control.stop import BrakeToHold
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError
 from cert_mppi_ros.core.scenario import scenario_from_parameters
 from cert_mppi_ros.core.simulate import PlantSimulation
+from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.faults import PlantFault
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,
@@ -128,6 +134,32 @@ SPECS = (
         "fault injection: stop publishing 'topic@t' from simulated time t [s] on",
         array_of="string",
     ),
+    ParamSpec(
+        "fault_start", 0.0, "fault injection: the fault_* parameters act from this time on [s sim]", low=0.0
+    ),
+    ParamSpec(
+        "fault_reported_extrinsic",
+        [],
+        "fault injection: xi published on /plant/extrinsic per entry (NaN: the truth), e.g. [0.9, NaN] "
+        "(a stuck friction estimate); empty: the truth",
+        array_of="double",
+    ),
+    ParamSpec(
+        "fault_true_extrinsic",
+        [],
+        "fault injection: xi the physics uses per entry (NaN: the scenario's), e.g. [0.15, NaN] (friction "
+        "below the trained range); empty: the scenario's",
+        array_of="double",
+    ),
+    ParamSpec(
+        "fault_control_gain",
+        [],
+        "fault injection: actuators deliver gain * command + offset (bicycle [steering, accel]); empty: 1",
+        array_of="double",
+    ),
+    ParamSpec(
+        "fault_control_offset", [], "fault injection: see fault_control_gain; empty: 0", array_of="double"
+    ),
 )
 
 
@@ -142,7 +174,12 @@ class PlantNode(Node):
         benchmark = v["benchmark"]
         noise = v["noise_std"] or default_noise(benchmark)
         self.sim = PlantSimulation(
-            self.scenario, 1.0 / v["rate"], np.asarray(noise), v["seed"], vehicle_parameters(v)
+            self.scenario,
+            1.0 / v["rate"],
+            np.asarray(noise),
+            v["seed"],
+            vehicle_parameters(v),
+            fault_from_parameters(v, benchmark),
         )
         self.noise_cov = np.diag(np.asarray(noise, dtype=float) ** 2)
         self.lockstep = v["mode"] == "lockstep"
@@ -188,7 +225,14 @@ class PlantNode(Node):
         }
         self.create_subscription(Vector3Stamped, topics.COMMAND, self.on_command, qos.STREAM)
         self.diag = DiagnosticsReporter(self, TASKS["plant"])
-        self.diag.report("OK", "waiting to start", mode=v["mode"], benchmark=benchmark, steps=self.sim.steps)
+        self.diag.report(
+            "OK",
+            "waiting to start",
+            mode=v["mode"],
+            benchmark=benchmark,
+            steps=self.sim.steps,
+            fault=self.sim.fault.describe(),
+        )
         if self.scenario.path is not None:
             path = self.scenario.path
             points = np.stack([path.x, path.y], -1)
@@ -249,7 +293,7 @@ class PlantNode(Node):
                 )
             )
         if topics.EXTRINSIC not in muted:
-            self.pub_extrinsic.publish(vector_from_array(sim.extrinsic, stamp, "extrinsic"))
+            self.pub_extrinsic.publish(vector_from_array(sim.reported_extrinsic, stamp, "extrinsic"))
         if topics.CONTROL_APPLIED not in muted:
             self.pub_applied.publish(vector_from_array(sim.applied, stamp, v["command_frame_id"]))
         self.diag.update(time=f"{sim.time:.2f}", step=sim.k)
@@ -414,6 +458,20 @@ class PlantNode(Node):
                 )
         elif self.diag.level == "WARN" and self.diag.message.startswith("lockstep"):
             self.diag.report("OK", "running")
+
+
+def fault_from_parameters(values: dict, benchmark: str) -> PlantFault:
+    """The :class:`~cert_mppi_ros.plants.faults.PlantFault` of the ``fault_*`` parameters."""
+    plant = make_plant(benchmark)
+    return PlantFault(
+        plant.control_dim,
+        plant.extrinsic_dim,
+        start=float(values["fault_start"]),
+        reported_extrinsic=tuple(values["fault_reported_extrinsic"]),
+        true_extrinsic=tuple(values["fault_true_extrinsic"]),
+        control_gain=tuple(values["fault_control_gain"]),
+        control_offset=tuple(values["fault_control_offset"]),
+    )
 
 
 def _parse_mute(item: str) -> tuple[str, float]:

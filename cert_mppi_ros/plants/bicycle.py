@@ -92,6 +92,33 @@ class KinematicBicycle:
         accel = xp.clip(control[..., 1], p.accel_min, p.accel_max)
         return xp.stack([delta, accel], -1)
 
+    error_names = ("longitudinal", "lateral", "psi", "v")
+
+    def state_error(self, state: Array, predicted: Array) -> Array:
+        """``state - predicted`` (..., 4) in the predicted vehicle's frame: [longitudinal, lateral] position
+        error [m] (rotated by the predicted heading), the heading error wrapped to [-pi, pi) [rad], and the
+        speed error [m/s]: independent of where the world's origin is and how it is rotated."""
+        xp = namespace(state)
+        dx, dy = state[..., 0] - predicted[..., 0], state[..., 1] - predicted[..., 1]
+        cos_psi, sin_psi = xp.cos(predicted[..., 2]), xp.sin(predicted[..., 2])
+        dpsi = (state[..., 2] - predicted[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        return xp.stack(
+            [
+                cos_psi * dx + sin_psi * dy,
+                -sin_psi * dx + cos_psi * dy,
+                dpsi,
+                state[..., 3] - predicted[..., 3],
+            ],
+            -1,
+        )
+
+    def error_std(self, measurement_std: Array) -> np.ndarray:
+        """The odometry noise std (4,) of [p_x, p_y, psi, v] in :meth:`state_error`'s coordinates: the larger
+        position std for both position entries (a rotation keeps an isotropic std; a bound otherwise)."""
+        std = np.asarray(measurement_std, dtype=float).reshape(-1)
+        position = max(std[0], std[1])
+        return np.array([position, position, std[2], std[3]])
+
     def derivative(self, time: Array | float, state: Array, control: Array, extrinsic: Array) -> Array:
         """``dx/dt`` (B, 4) for state (B, 4), control (B, 2), extrinsic (B, 2); ``time`` is unused."""
         del time

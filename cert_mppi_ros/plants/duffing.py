@@ -66,6 +66,16 @@ class Duffing:
             return extrinsic[..., 0] * float(np.cos(self.params.omega * time))
         return extrinsic[..., 0] * xp.cos(self.params.omega * time)
 
+    error_names = ("q", "q_dot")
+
+    def state_error(self, state: Array, predicted: Array) -> Array:
+        """``state - predicted`` (..., 2): the Duffing state has no frame to remove."""
+        return state - predicted
+
+    def error_std(self, measurement_std: Array) -> np.ndarray:
+        """The odometry noise std (2,) in :meth:`state_error`'s coordinates: the same."""
+        return np.asarray(measurement_std, dtype=float).reshape(-1)
+
     def energy(self, state: Array) -> Array:
         """Mechanical energy ``q'^2/2 + q^4/4``, shape (B,)."""
         return 0.5 * state[..., 1] ** 2 + 0.25 * state[..., 0] ** 4

@@ -104,6 +104,9 @@ class ESTIMATOR:
 
 class MONITOR:
     RESIDUAL = "residual"  # Vector3Stamped: the estimator's [residual norm, innovation norm, flag]
+    ODOM = "odom"  # nav_msgs/Odometry: the raw odometry (with its covariance) the prediction test checks
+    CMD = "cmd"  # Vector3Stamped: the command as sent, held until the next
+    EXTRINSIC = "extrinsic"  # Vector3Stamped xi as reported
     STATUS = "certificate/status"  # diagnostic_msgs/DiagnosticStatus, transient-local: the verdict
 
 
@@ -136,7 +139,13 @@ WIRING: dict[str, dict[str, str]] = {
         CONTROLLER.OPTIMAL_PATH: OPTIMAL_PATH,
         CONTROLLER.ROLLOUTS: ROLLOUTS,
     },
-    "certificate_monitor": {MONITOR.RESIDUAL: RESIDUAL, MONITOR.STATUS: CERTIFICATE_STATUS},
+    "certificate_monitor": {
+        MONITOR.RESIDUAL: RESIDUAL,
+        MONITOR.STATUS: CERTIFICATE_STATUS,
+        MONITOR.ODOM: ODOM_MEASURED,
+        MONITOR.CMD: COMMAND,
+        MONITOR.EXTRINSIC: EXTRINSIC,
+    },
 }
 
 

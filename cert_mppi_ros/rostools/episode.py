@@ -151,6 +151,16 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     params["controller"].setdefault("mode", "lockstep" if config.mode == "lockstep" else "timer")
     for node, values in config.overrides.items():
         params[node].update(values)
+    # the monitor's prediction test checks the model the controller rolls out: the residual (calibrated
+    # beside it); for another predictor there is no calibration and the test is off (said on /diagnostics)
+    monitor, controller = params["certificate_monitor"], params["controller"]
+    if (
+        controller.get("predictor", "residual") == "residual"
+        and controller.get("algorithm", "mppi") == "mppi"
+    ):
+        monitor.setdefault("rollout_model", controller.get("model_path", ""))
+    else:
+        monitor.setdefault("watch_prediction", False)
     # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;
     # /clock: the three use_sim_time nodes and the recorder), plus start_delay for the remaining edges to be discovered
     params["plant"]["wait_for"] = [

@@ -418,10 +418,17 @@ def replay_bag(
         for key in ("model_hash", "code_hash")
     }
     hashes = {k: v for k, v in hashes.items() if v[0] or v[1]}
+    comparisons = [cmp_state, cmp_cov, cmp_res, cmp_cmd]
+    if max_steps is None:  # the monitor's prediction test, replayed offline over the whole bag
+        from cert_mppi_ros.rostools.monitor_replay import replay_monitor_alarm
+
+        alarm = replay_monitor_alarm(bag, params)
+        if alarm is not None:
+            comparisons.append(alarm)
     return ReplayReport(
         str(bag),
         len(steps),
-        [cmp_state, cmp_cov, cmp_res, cmp_cmd],
+        comparisons,
         hashes,
         wallclock.monotonic() - start,
         note,

@@ -1,0 +1,245 @@
+"""The certificate monitor's prediction test (issue 16): statistic, calibration artifact, faults, watch."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cert_mppi_ros.certify.prediction_test import (
+    MonitorCalibration,
+    OneStepPredictor,
+    PredictionTest,
+    PredictionWatch,
+    StampedInputs,
+    calibration_data_hash,
+    conformal_threshold,
+    load_calibration,
+    load_prediction_watch,
+    window_drifts,
+)
+from cert_mppi_ros.certify.rollout_model import Region
+from cert_mppi_ros.core.errors import ArtifactError, ConfigError
+from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.faults import PlantFault
+
+DT = 0.02
+
+
+def test_conformal_threshold_is_the_order_statistic_and_refuses_too_few_episodes():
+    maxima = np.arange(1.0, 100.0)  # 99 episodes
+    assert conformal_threshold(maxima, 0.01) == 99.0  # rank ceil(100 * 0.99) = 99
+    assert conformal_threshold(maxima, 0.1) == 90.0  # rank ceil(100 * 0.9) = 90
+    assert conformal_threshold(maxima[::-1], 0.1) == 90.0  # order does not matter
+    with pytest.raises(ConfigError, match="at least 199"):
+        conformal_threshold(maxima, 0.005)
+    with pytest.raises(ConfigError, match="alpha"):
+        conformal_threshold(maxima, 0.0)
+
+
+def test_window_drift_is_the_slope_of_a_bias_and_ignores_differenced_noise():
+    stamps = np.arange(1, 101) * DT
+    bias = np.tile([0.0, 0.0, 0.001, 0.0], (100, 1))  # 1 mrad per step: 0.05 rad/s
+    drift = window_drifts(stamps, bias, stamps[-1], (0.5, 1.0))
+    np.testing.assert_allclose(drift[:, 2], 0.001 / DT, rtol=1e-9)
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, 0.02, (101, 4))
+    differenced = np.diff(noise, axis=0)  # what measurement noise does to one-step errors
+    slope = window_drifts(stamps, differenced, stamps[-1], (1.0,))[0]
+    assert np.all(np.abs(slope) < 0.1)  # sigma sqrt(12 / (N tau^2)) = 0.01 rad/s; a 0.05 bias is far above
+    assert np.all(window_drifts(stamps[:2], bias[:2], stamps[1], (0.5,)) == 0)  # a window still filling
+
+
+def test_state_error_is_in_the_vehicle_frame_and_wraps_the_heading():
+    plant = make_plant("bicycle")
+    predicted = np.array([10.0, 5.0, math.pi / 2, 8.0])
+    measured = np.array(
+        [10.0, 6.0, -math.pi + 0.01 + math.pi / 2 + math.pi, 8.5]
+    )  # 1 m ahead, heading + 0.01
+    error = plant.state_error(measured, predicted)
+    np.testing.assert_allclose(error, [1.0, 0.0, 0.01, 0.5], atol=1e-12)
+    theta, shift = 0.7, np.array([200.0, -50.0])
+    rot = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+
+    def moved(x):
+        return np.r_[rot @ x[:2] + shift, x[2] + theta, x[3]]
+
+    np.testing.assert_allclose(plant.state_error(moved(measured), moved(predicted)), error, atol=1e-9)
+
+
+def _calibration(scales, maxima, alpha=0.1, windows=(0.5, 1.0)):
+    plant = make_plant("bicycle")
+    thresholds = {f"{alpha:g}": conformal_threshold(maxima, alpha)}
+    return MonitorCalibration(
+        benchmark="bicycle",
+        model="plant",
+        error_names=plant.error_names,
+        windows_s=windows,
+        scales=tuple(tuple(r) for r in scales),
+        measurement_std=(0.1, 0.1, 0.02, 0.1),
+        thresholds=thresholds,
+        maxima=tuple(maxima),
+        alpha=alpha,
+        warn_fraction=0.5,
+        episode_duration=6.0,
+        region=Region.for_plant(plant),
+        scale_episodes=1,
+        seed=0,
+        data_sha256=calibration_data_hash(scales, maxima),
+    )
+
+
+def _drive(test_or_watch, plant, steps, fault, noise=0.0, seed=0, steer=0.1):
+    """A straight-then-turning drive of ``plant`` (with ``fault``) fed to the test; returns the values."""
+    from cert_mppi_ros.core.dynamics import rk4_step
+
+    rng = np.random.default_rng(seed)
+    x = np.array([0.0, 0.0, 0.0, 10.0])
+    xi = np.array([0.9, 0.0])
+    feed = test_or_watch.update if isinstance(test_or_watch, PredictionTest) else test_or_watch.measurement
+    values = [feed(0.0, x, None, None)]
+    for k in range(steps):
+        t = k * DT
+        u = np.array([steer * math.sin(0.5 * t), 0.0])
+        x = rk4_step(
+            plant, t, x[None], plant.clip_control(fault.actuate(t, u))[None], fault.true(t, xi)[None], DT
+        )[0]
+        y = x + noise * rng.standard_normal(4)
+        values.append(feed((k + 1) * DT, y, u, fault.reported(t, fault.true(t, xi))))
+    return [v for v in values if v is not None]
+
+
+def test_a_perfect_model_stays_quiet_and_a_steering_fault_alarms():
+    plant = make_plant("bicycle")
+    calibration = _calibration(np.full((2, 4), 0.01), np.linspace(1.0, 10.0, 19))
+    test = PredictionTest(plant, OneStepPredictor(plant), calibration)
+    quiet = _drive(test, plant, 300, PlantFault.none(2, 2))
+    assert max(v.statistic for v in quiet) < 1e-6  # the model is the plant: errors are round-off
+    test.reset()
+    faulty = _drive(test, plant, 300, PlantFault(2, 2, start=2.0, control_gain=(0.5, 1.0)))
+    alarms = [v for v in faulty if v.level == "ERROR"]
+    assert alarms and alarms[0].stamp_s >= 2.0 and alarms[0].channel == "psi"
+
+
+def test_the_watch_latches_reports_regions_and_refuses_another_noise():
+    plant = make_plant("bicycle")
+    calibration = _calibration(np.full((2, 4), 0.01), np.linspace(1.0, 10.0, 19))
+    test = PredictionTest(plant, OneStepPredictor(plant), calibration)
+    watch = PredictionWatch(test, calibration.region, latch=True)
+    _drive(watch, plant, 250, PlantFault(2, 2, start=2.0, control_gain=(0.5, 1.0)))
+    assert watch.error.startswith("model prediction test") and "psi" in watch.error
+    watch2 = PredictionWatch(PredictionTest(plant, OneStepPredictor(plant), calibration), calibration.region)
+    watch2.measurement(
+        0.0, np.array([0, 0, 0, 10.0]), None, None, measurement_std=np.array([0.1, 0.1, 0.02, 0.1])
+    )
+    assert watch2.warning == "" and watch2.error == ""
+    watch2.measurement(DT, np.array([0.2, 0, 0, 10.0]), np.zeros(2), np.array([0.15, 0.0]))
+    assert "mu=0.15 < 0.3" in watch2.warning
+    watch2.measurement(
+        2 * DT, np.array([0.4, 0, 0, 10.0]), np.zeros(2), np.array([0.9, 0.0]), np.full(4, 0.5)
+    )
+    assert "not calibrated for this odometry" in watch2.warning
+    fresh = watch.fresh()
+    assert fresh.error == "" and fresh.test.threshold == watch.test.threshold
+
+
+def test_stamped_inputs_hold_the_newest_at_or_before_a_stamp_in_any_arrival_order():
+    inputs = StampedInputs()
+    inputs.add_command(60_000_000, np.array([3.0, 0.0]))
+    inputs.add_command(0, np.array([1.0, 0.0]))  # arrives late
+    inputs.add_command(20_000_000, np.array([2.0, 0.0]))
+    assert inputs.in_force(40_000_000)[0][0] == 2.0
+    assert inputs.in_force(60_000_000)[0][0] == 3.0
+    assert inputs.in_force(-2_000)[0] is None and inputs.in_force(0)[1] is None
+
+
+def test_plant_faults_report_act_and_refuse_bad_fields():
+    fault = PlantFault(2, 2, start=5.0, reported_extrinsic=(0.9, math.nan), true_extrinsic=(0.15, math.nan))
+    truth = fault.true(6.0, np.array([0.4, 3.0]))
+    np.testing.assert_allclose(truth, [0.15, 3.0])
+    np.testing.assert_allclose(fault.reported(6.0, truth), [0.9, 3.0])
+    np.testing.assert_allclose(fault.true(4.0, np.array([0.4, 3.0])), [0.4, 3.0])  # before the start
+    gain = PlantFault(2, 2, control_gain=(0.6, 1.0), control_offset=(0.05, 0.0))
+    np.testing.assert_allclose(gain.actuate(0.0, np.array([0.1, 1.0])), [0.11, 1.0])
+    assert "control_gain" in gain.describe() and PlantFault.none(2, 2).describe() == "none"
+    with pytest.raises(ConfigError, match="control_gain"):
+        PlantFault(2, 2, control_gain=(0.5,))
+    with pytest.raises(ConfigError, match="reported_extrinsic"):
+        PlantFault(2, 2, reported_extrinsic=(math.inf, 0.0))
+    with pytest.raises(ConfigError, match="start"):
+        PlantFault(2, 2, start=-1.0)
+
+
+def test_the_plant_simulation_reports_what_the_fault_says():
+    from cert_mppi_ros.core.scenario import double_lane_change_scenario
+    from cert_mppi_ros.core.simulate import PlantSimulation
+
+    scenario = double_lane_change_scenario(mu_before=0.9, mu_after=0.4, drop_time=1.0, wind=2.0, duration=3.0)
+    fault = PlantFault(2, 2, reported_extrinsic=(0.9, math.nan), control_gain=(0.5, 1.0))
+    sim = PlantSimulation(scenario, DT, np.zeros(4), 0, fault=fault)
+    for _ in range(60):
+        sim.step(np.array([0.2, 0.0]))
+    np.testing.assert_allclose(sim.extrinsic, [0.4, 2.0])
+    np.testing.assert_allclose(sim.reported_extrinsic, [0.9, 2.0])
+    np.testing.assert_allclose(sim.applied, [0.1, 0.0])
+    with pytest.raises(ConfigError, match="fault is for"):
+        PlantSimulation(scenario, DT, np.zeros(4), 0, fault=PlantFault(1, 1))
+
+
+def test_a_calibration_file_is_bound_to_its_model_and_its_data(tmp_path):
+    from cert_mppi_ros.certify.certificate import bind_certificate
+
+    model = tmp_path / "model.json"
+    model.write_text("{}")
+    calibration = bind_certificate(_calibration(np.full((2, 4), 0.01), np.linspace(1, 10, 19)), model)
+    path = tmp_path / "model.monitor.cert.json"
+    path.write_text(calibration.to_json())
+    loaded = load_calibration(path, model)
+    assert loaded.threshold() == calibration.threshold() and loaded.region == calibration.region
+    data = json.loads(path.read_text())
+    data["maxima"][0] = 0.5  # an edited calibration
+    path.write_text(json.dumps(data))
+    with pytest.raises(ArtifactError, match="modified"):
+        load_calibration(path, model)
+    path.write_text(calibration.to_json())
+    model.write_text('{"retrained": true}')
+    with pytest.raises(ArtifactError, match="sha256"):
+        load_calibration(path, model)
+    with pytest.raises(ArtifactError, match="data_sha256"):
+        MonitorCalibration.from_dict({**json.loads(calibration.to_json()), "data_sha256": "0" * 64})
+
+
+def test_the_shipped_calibration_is_bound_to_the_shipped_residual():
+    watch, note = load_prediction_watch("bicycle", "", "", None, True)
+    assert watch is not None, note
+    calibration = watch.test.calibration
+    assert calibration.alpha == 0.01 and len(calibration.maxima) >= 199  # enough for alpha = 0.01
+    assert "split conformal" in calibration.statement and calibration.command[:3] == (
+        "cert-mppi",
+        "calibrate",
+        "monitor",
+    )
+    assert watch.test.threshold == conformal_threshold(calibration.maxima, 0.01)
+    none, why = load_prediction_watch("duffing", "", "", None, True)
+    assert none is None and "not calibrated" in why
+
+
+def test_the_calibration_is_reproducible_from_its_seeds(tmp_path):
+    from cert_mppi_ros.experiments import monitor
+    from cert_mppi_ros.experiments.methods import MODELS_DIR
+
+    model = MODELS_DIR / "residual_bicycle.json"
+    results = []
+    for run, seeds in (("a", [5, 6, 7, 8]), ("b", [5, 6, 7, 8]), ("c", [9, 10, 11, 12])):
+        out = tmp_path / run
+        params = monitor.episode_params(out, samples=32, horizon=0.5, duration=2.0, compile_=False, models=None)
+        rows = monitor.run_episodes({"nominal": seeds}, out, params, workers=1)
+        assert len(rows) == 4 and all(r["kind"] == "nominal" for r in rows)
+        results.append(monitor.calibrate(out / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5))
+    a, b, c = results
+    assert a.data_sha256 == b.data_sha256 and a.maxima == b.maxima and a.scales == b.scales
+    assert c.data_sha256 != a.data_sha256  # other episodes, other data
+    assert a.model_sha256 and a.model_file == "residual_bicycle.json"
+    assert a.thresholds["0.5"] == conformal_threshold(a.maxima, 0.5)
