@@ -41,7 +41,8 @@ def test_experiment_smoke_run_writes_table_and_figures(tmp_path, name, figures, 
     args = ["experiment", name, *SMOKE, "--amplitudes", "0", "1", "--out", str(tmp_path)]
     assert main(args) == 0
     report = (tmp_path / "results.md").read_text()
-    assert "| Vanilla NODE |" in report and "paper B1" in report
+    assert "| Vanilla NODE (unconstrained) |" in report and "paper B1" in report
+    assert "Nominal bicycle + ICODE residual (paper: CSODE-ICODE-MPPI)" in report
     for figure in figures:
         assert (tmp_path / figure).read_bytes()[:4] == b"\x89PNG"
         assert f"]({figure})" in report

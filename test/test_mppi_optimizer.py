@@ -366,3 +366,44 @@ def test_smoothing_keeps_the_limits() -> None:
         assert np.all(np.abs(np.diff(sequence, axis=0)) <= np.array([0.5, 4.0]) * 0.02 + 1e-6)
         assert np.all(np.abs(result.optimal_controls[:, 0].numpy()) <= 0.5 + 1e-6)
         previous = result.command
+
+
+def test_effective_sample_size_against_a_hand_example():
+    import math
+
+    from cert_mppi_ros.mppi.optimizer import effective_sample_size
+
+    # costs 0, 0, ln 2 at temperature 1: weights proportional to 1, 1, 1/2 -> (2.5)^2 / 2.25 = 2.777...
+    assert math.isclose(effective_sample_size(np.array([0.0, 0.0, math.log(2.0)]), 1.0), 25 / 9)
+    assert effective_sample_size(np.array([1.0, 1.0, 1.0, 1.0]), 0.05) == pytest.approx(4.0)
+    assert effective_sample_size(np.array([0.0, 1e3, np.inf]), 0.05) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("target", [0.01, 0.1, 0.5])
+def test_the_target_ess_temperature_reaches_its_target(target):
+    from cert_mppi_ros.mppi.optimizer import effective_sample_size, temperature_for_ess
+
+    rng = np.random.default_rng(3)
+    costs = np.concatenate([rng.gamma(2.0, 40.0, 1499), [np.inf]])  # one diverged rollout
+    temperature = temperature_for_ess(costs, target)
+    assert effective_sample_size(costs, temperature) == pytest.approx(target * 1499, rel=1e-6)
+    with pytest.raises(ConfigError, match="target"):
+        temperature_for_ess(costs, 1.0)
+
+
+def test_a_controller_with_a_target_ess_reports_it():
+    from cert_mppi_ros.core.paths import double_lane_change
+    from cert_mppi_ros.mppi import MppiController, default_config, default_cost
+    from cert_mppi_ros.mppi.models import load_named_model
+    from cert_mppi_ros.mppi.reference import PathReference
+
+    model = load_named_model("plant", "bicycle")
+    config = default_config("bicycle", samples=200, horizon=0.5, target_ess=0.2)
+    controller = MppiController(
+        model, default_cost("bicycle"), config, PathReference(double_lane_change(), 10.0)
+    )
+    controller.command(0.0, np.array([0.0, 1.2, 0.0, 10.0]), np.array([0.9, 0.0]))
+    result = controller.last_result
+    assert result.effective_samples == pytest.approx(0.2 * 200, rel=1e-3) and result.temperature > 0
+    with pytest.raises(ConfigError, match="target_ess"):
+        default_config("bicycle", target_ess=1.5)

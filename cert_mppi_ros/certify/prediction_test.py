@@ -252,8 +252,8 @@ class PredictionTest:
     """The sequential test of the module docstring over a stream of measurements.
 
     ``plant`` gives ``state_error``; ``predictor`` a :class:`OneStepPredictor` of the rollout model;
-    ``calibration`` the scales and threshold (None: uncalibrated, statistic with unit scales and no
-    threshold, what :func:`calibrate` runs); ``alpha`` overrides the calibration's false-alarm rate.
+    ``calibration`` the scales and threshold (None: uncalibrated: ``scales`` (W, d), default ones, and no
+    threshold, what the calibration runs); ``alpha`` overrides the calibration's false-alarm rate.
     """
 
     def __init__(
@@ -263,6 +263,7 @@ class PredictionTest:
         calibration: MonitorCalibration | None = None,
         alpha: float | None = None,
         windows_s: Sequence[float] = DEFAULT_WINDOWS_S,
+        scales: np.ndarray | None = None,
     ) -> None:
         self.plant = plant
         self.predictor = predictor
@@ -271,10 +272,12 @@ class PredictionTest:
         if not self.windows_s or min(self.windows_s) <= 0:
             raise ConfigError(f"windows_s={list(self.windows_s)} must be positive durations [s]")
         d = len(plant.error_names)
-        self.base_scales = (
-            np.asarray(calibration.scales) if calibration else np.ones((len(self.windows_s), d))
-        )
-        self.scales = self.base_scales
+        if calibration is not None:
+            self.scales = np.asarray(calibration.scales, dtype=float)
+        else:
+            self.scales = np.ones((len(self.windows_s), d)) if scales is None else np.asarray(scales, float)
+        if self.scales.shape != (len(self.windows_s), d):
+            raise ConfigError(f"scales: expected shape ({len(self.windows_s)}, {d}), got {self.scales.shape}")
         self.alpha = (calibration.alpha if alpha is None else float(alpha)) if calibration else math.nan
         if calibration is not None:
             self.threshold = calibration.threshold(alpha)

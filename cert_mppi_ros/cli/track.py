@@ -34,6 +34,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--samples", type=int, default=1500, help="rollouts M (default 1500)")
     parser.add_argument("--horizon", type=float, default=2.0, help="horizon T [s] (default 2)")
     parser.add_argument("--temperature", type=float, help="lambda_T (default per benchmark)")
+    parser.add_argument(
+        "--target-ess",
+        type=float,
+        default=None,
+        help="adapt the weights' temperature each step to this effective-sample fraction of M (default: off)",
+    )
     parser.add_argument("--integrator", help="euler, midpoint, split-midpoint, rk4 or discrete")
     parser.add_argument("--rate", type=float, default=20.0, help="controller rate [Hz] (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the MPPI perturbations (default 0)")
@@ -121,6 +127,7 @@ class _Recorder:
     def __init__(self, controller, bar) -> None:
         self.controller, self.bar = controller, bar
         self.statuses: dict[str, int] = {}
+        self.effective_samples: list[float] = []  # 1 / sum w^2 of every step
 
     def reset(self) -> None:
         self.controller.reset()
@@ -129,6 +136,7 @@ class _Recorder:
         out = self.controller.command(time, state, extrinsic)
         status = self.controller.last_result.status
         self.statuses[status] = self.statuses.get(status, 0) + 1
+        self.effective_samples.append(self.controller.last_result.effective_samples)
         self.bar.update(1)
         return out
 
@@ -142,7 +150,7 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
 
     from ..core.simulate import run_closed_loop
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
-    from ..mppi.metrics import tracking_metrics
+    from ..mppi.metrics import ess_summary, tracking_metrics
     from ..mppi.models import load_named_model
     from ..plants import make_plant
 
@@ -159,6 +167,8 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
     )
     if args.temperature is not None:
         overrides["temperature"] = args.temperature
+    if args.target_ess is not None:
+        overrides["target_ess"] = args.target_ess
     if args.integrator is not None:
         overrides["integrator"] = args.integrator
     config = default_config(args.benchmark, **overrides)
@@ -186,6 +196,8 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
         workers=config.workers,
         statuses=recorder.statuses,
         threads=torch.get_num_threads(),
+        target_ess=config.target_ess,
+        **ess_summary(recorder.effective_samples, config.samples),
     )
     return result, metrics
 

@@ -128,7 +128,8 @@ class NodeMppi:
     """ICODE-MPPI tracking ``scenario`` for the controller node (a ``Controller``).
 
     After each :meth:`command`: ``last_flag`` ('' or the MPPI status when it fell back), ``last_rollouts``
-    (K, H+1, n) sampled state trajectories, :meth:`optimal_trajectory` (H+1, n), ``cost_variance``.
+    (K, H+1, n) sampled state trajectories, :meth:`optimal_trajectory` (H+1, n), ``cost_variance``,
+    ``effective_samples`` and ``temperature``.
     """
 
     def __init__(self, values: dict, plant: Any, scenario: TrackingScenario) -> None:
@@ -149,6 +150,7 @@ class NodeMppi:
             threads=int(values["threads"]) if values["threads"] > 0 else None,
             compile=bool(values["compile"]),
             workers=int(values["workers"]),
+            target_ess=float(values.get("target_ess", 0.0)),
             # the vehicle's own limits (the controller's plant; a model for other ones was refused)
             control_low=tuple(float(v) for v in plant.control_low),
             control_high=tuple(float(v) for v in plant.control_high),
@@ -162,6 +164,8 @@ class NodeMppi:
         self.last_flag = ""
         self.last_rollouts: np.ndarray | None = None
         self.cost_variance = float("nan")
+        self.effective_samples = float("nan")  # 1 / sum w^2 of the last step
+        self.temperature = float("nan")  # the weights' lambda_T of the last step
         self.label = (
             f"{values['predictor']}:{self.model_hash[:12]}" if self.model_hash else values["predictor"]
         )
@@ -182,6 +186,7 @@ class NodeMppi:
         self.last_flag = "" if result is None or result.ok else result.status
         if result is not None:
             self.cost_variance = result.cost_variance
+            self.effective_samples, self.temperature = result.effective_samples, result.temperature
             keep = result.sampled_states.shape[0]
             self.last_rollouts = result.sampled_states.numpy().copy() if keep else None
         return command

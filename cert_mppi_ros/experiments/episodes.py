@@ -2,7 +2,7 @@
 
 ``task.params`` (all JSON): ``benchmark``; ``samples`` (M) and ``horizon`` (T [s]) of MPPI; ``duration``
 [s]; for Duffing ``amplitude`` (a_w, or omitted to draw it); ``models`` (a models directory, default the
-shipped models); ``trace`` (bool: also save the time series
+shipped models); ``target_ess`` (MPPI's effective-sample target, 0: the fixed temperature); ``trace`` (bool: also save the time series
 under ``trace_dir``). The episode's randomization is drawn from ``numpy.random.default_rng([seed, 17])``:
 
 * bicycle: friction ``mu`` U(0.8, 0.9) dropping at t = 5 s to U(0.3, 0.4), lateral wind U(0, 6) m/s,
@@ -70,12 +70,19 @@ def controller_for(task: EpisodeTask) -> Any:
     benchmark = params["benchmark"]
     samples, horizon = int(params.get("samples", 1500)), float(params.get("horizon", 2.0))
     compiled = bool(params.get("compile", False))
+    target_ess = float(params.get("target_ess", 0.0))  # 0: the fixed temperature
     models_dir = models_dir_of(params)
-    key = (benchmark, task.method, samples, horizon, compiled, str(models_dir))
+    key = (benchmark, task.method, samples, horizon, compiled, str(models_dir), target_ess)
     if key not in _CONTROLLERS:
         model = load_method_model(benchmark, get_method(benchmark, task.method), models_dir)
         config = default_config(
-            benchmark, samples=samples, horizon=horizon, seed=int(task.seed), compile=compiled, threads=1
+            benchmark,
+            samples=samples,
+            horizon=horizon,
+            seed=int(task.seed),
+            compile=compiled,
+            threads=1,
+            target_ess=target_ess,
         )
         _CONTROLLERS[key] = MppiController(model, default_cost(benchmark), config)
     controller = _CONTROLLERS[key]
@@ -89,7 +96,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
 
     from ..core.simulate import run_closed_loop
     from ..mppi import scenario_reference
-    from ..mppi.metrics import tracking_metrics
+    from ..mppi.metrics import ess_summary, tracking_metrics
     from ..plants import make_plant
 
     params = task.params
@@ -100,6 +107,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     controller = controller_for(task)
     controller.reference = scenario_reference(scenario)
     variances: list[float] = []
+    effective: list[float] = []
     statuses: dict[str, int] = {}
 
     class Recording:
@@ -113,6 +121,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
             statuses[result.status] = statuses.get(result.status, 0) + 1
             if np.isfinite(result.cost_variance):
                 variances.append(float(result.cost_variance))
+            effective.append(float(result.effective_samples))
             return out
 
     start = wallclock.perf_counter()
@@ -122,6 +131,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     metrics["wall_s"] = wallclock.perf_counter() - start
     metrics["cost_variance_mean"] = float(np.mean(variances)) if variances else float("nan")
     metrics["cost_variance_median"] = float(np.median(variances)) if variances else float("nan")
+    metrics |= ess_summary(effective, controller.config.samples)
     metrics["steps_ok_fraction"] = statuses.get("ok", 0) / max(sum(statuses.values()), 1)
     metrics["diverged"] = bool(not np.isfinite(result.states).all() or np.abs(result.states).max() > 1e6)
     metrics |= {

@@ -49,14 +49,26 @@ class Method:
 def _methods(benchmark: str) -> dict[str, Method]:
     iss = "koopman_bicycle_iss.npz" if benchmark == "bicycle" else f"koopman_{benchmark}.npz"
     return {
-        "vanilla_node": Method("vanilla_node", "Vanilla NODE", "file", f"node_{benchmark}.json", None),
-        "koopman": Method("koopman", "Koopman (uncert.)", "koopman", f"koopman_{benchmark}.npz", None),
+        "vanilla_node": Method(
+            "vanilla_node", "Vanilla NODE (unconstrained)", "file", f"node_{benchmark}.json", None
+        ),
+        "koopman": Method(
+            "koopman", "Koopman EDMD, world frame (uncertified)", "koopman", f"koopman_{benchmark}.npz", None
+        ),
         "koopman_iss": Method(
-            "koopman_iss", "Koopman+ISS", "koopman", iss, iss.replace(".npz", ".model.cert.json")
+            "koopman_iss",
+            "Koopman EDMD + ISS (ridge until feasible)",
+            "koopman",
+            iss,
+            iss.replace(".npz", ".model.cert.json"),
         ),
         # the rollout model (nominal plant + residual) carries no LMI certificate of its own
         "csode_icode_mppi": Method(
-            "csode_icode_mppi", "CSODE-ICODE-MPPI", "residual", f"residual_{benchmark}.json", None
+            "csode_icode_mppi",
+            f"Nominal {benchmark} + ICODE residual (paper: CSODE-ICODE-MPPI)",
+            "residual",
+            f"residual_{benchmark}.json",
+            None,
         ),
     }
 

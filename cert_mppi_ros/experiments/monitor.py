@@ -273,7 +273,7 @@ def calibrate(
         sums, steps = window_drift_squares(load_trace(trace_dir, "nominal", seed), windows_s)
         total, count = total + sums, count + steps
     scales = np.sqrt(total / max(count, 1))
-    unit = MonitorCalibration(
+    draft = MonitorCalibration(
         benchmark="bicycle",
         model=get_loader(),
         error_names=tuple(plant.error_names),
@@ -290,7 +290,7 @@ def calibrate(
         seed=int(seeds[0]),
         data_sha256="",
     )
-    test = PredictionTest(plant, OneStepPredictor(plant), unit)
+    test = PredictionTest(plant, OneStepPredictor(plant), windows_s=windows_s, scales=scales)
     maxima = tuple(
         float(statistic_series(test, load_trace(trace_dir, "nominal", s)).max())
         for s in seeds[scale_episodes:]
@@ -309,13 +309,13 @@ def calibrate(
         f"{list(measurement_std())} (p_x, p_y, psi, v). Test: window-limited GLR on the one-step prediction "
         "errors of the rollout model (nominal bicycle + ICODE residual), S_k = max_tau mean_c (D_tau,c / "
         f"s_tau,c)^2 over windows {list(windows_s)} s. Claim (split conformal, exchangeable episodes): a nominal "
-        f"episode of {unit.episode_duration:g} s (the randomization of cert_mppi_ros.experiments.monitor, xi "
+        f"episode of {draft.episode_duration:g} s (the randomization of cert_mppi_ros.experiments.monitor, xi "
         f"reported truthfully, inside the region) exceeds h_alpha with probability <= alpha; calibrated on {n} "
         f"episodes (scales from {scale_episodes} others). It says nothing about longer episodes or other "
         "conditions; outside the region the monitor WARNs."
     )
     calibration = replace(
-        unit,
+        draft,
         thresholds=thresholds,
         maxima=maxima,
         data_sha256=calibration_data_hash(scales, maxima),

@@ -45,7 +45,12 @@ class MppiConfig:
     samples : M >= 1, rollouts per control step.
     horizon : T > 0 [s]; must be a whole number of ``dt`` steps (H = T / dt).
     dt : rollout step [s] (zero-order hold of the sampled controls).
-    temperature : lambda_T > 0 of the weights ``exp(-(J - min J) / lambda_T)`` (eq. 9).
+    temperature : lambda_T > 0 of the weights ``exp(-(J - min J) / lambda_T)`` (eq. 9); with ``target_ess``
+        it is only the scale of the perturbation cost (the information-theoretic term), not of the weights.
+    target_ess : 0 (off: the weights use ``temperature``) or the fraction in (0, 1) of the M samples the
+        effective sample size ``1 / sum w^2`` should be: each step the weights' temperature is the one that
+        gives it (:func:`~cert_mppi_ros.mppi.optimizer.temperature_for_ess`), so the update never collapses
+        onto one sample whatever the cost's scale.
     rate_limit : (m,) maximum |du/dt| [control unit / s] or None; a sampled sequence obeys
         ``|u_k - u_{k-1}| <= rate_limit * dt`` with ``u_{-1}`` the previous command.
     smoothing_window : 0 (off) or an odd window >= 5 of the Savitzky-Golay filter (quadratic) applied to
@@ -77,6 +82,7 @@ class MppiConfig:
     horizon: float = 2.0
     dt: float = 0.02
     temperature: float = 1.0
+    target_ess: float = 0.0
     rate_limit: tuple[float, ...] | None = None
     smoothing_window: int = 0
     include_nominal: bool = True
@@ -100,6 +106,9 @@ class MppiConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name}={value!r} must be a finite number > 0")
+        ess = self.target_ess
+        if not (isinstance(ess, int | float) and not isinstance(ess, bool) and 0.0 <= ess < 1.0):
+            raise ConfigError(f"target_ess={ess!r} must be 0 (off) or a fraction in (0, 1) of the samples")
         steps = round(self.horizon / self.dt)
         if steps < 1 or abs(steps * self.dt - self.horizon) > 1e-9 * max(1.0, self.horizon):
             raise ConfigError(

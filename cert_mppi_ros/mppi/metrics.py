@@ -8,6 +8,7 @@ likewise for ``u``; ``control_power`` is ``mean(u^2)``. Both: the controller's c
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,21 @@ def lateral_deviation(scenario: TrackingScenario, result: EpisodeResult) -> np.n
         raise ValueError("lateral_deviation needs a bicycle scenario with a path")
     _, lateral = scenario.path.project(result.states[:, :2])
     return lateral
+
+
+def ess_summary(effective_samples: list[float] | np.ndarray, samples: int) -> dict[str, float]:
+    """Median, 10th percentile and minimum of the per-step effective sample size ``1 / sum w^2``, and the
+    median as a fraction of M (``samples``); NaN without steps."""
+    ess = np.asarray(effective_samples, dtype=float)
+    if ess.size == 0:
+        return {"ess_median": math.nan, "ess_p10": math.nan, "ess_min": math.nan, "ess_fraction": math.nan}
+    median = float(np.median(ess))
+    return {
+        "ess_median": median,
+        "ess_p10": float(np.percentile(ess, 10)),
+        "ess_min": float(ess.min()),
+        "ess_fraction": median / samples,
+    }
 
 
 def tracking_metrics(scenario: TrackingScenario, result: EpisodeResult) -> dict[str, Any]:

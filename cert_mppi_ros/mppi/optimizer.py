@@ -10,7 +10,8 @@ One control step at time ``t`` with state ``x_0``, measured extrinsic input ``xi
    and rate limits sequentially (``|u_k - u_{k-1}| <= rate dt``, ``u_{-1}`` = last command), and
    accumulate the cost (8) in the same loop (:func:`evaluate_rollouts`);
 4. weights ``w_m = exp(-(J_m - min J) / lambda_T) / sum(...)`` (eq. 9 with the usual shift by min J, which
-   leaves the ratio unchanged and keeps the exponentials finite) and
+   leaves the ratio unchanged and keeps the exponentials finite; with ``target_ess`` the weights'
+   lambda_T is chosen each step so that ``1 / sum w^2`` is that fraction of M) and
    ``U* = U_nom + sum_m w_m (u^(m) - U_nom) = sum_m w_m u^(m)`` (:func:`mppi_weights`, :func:`mppi_update`);
    every ``u^(m)`` satisfies the limits, so their convex combination does too;
 5. optionally smooth ``U*`` (Savitzky-Golay), keep it as the next warm start, apply ``U*_0``.
@@ -76,7 +77,8 @@ class MppiResult:
     """One control step.
 
     ``command`` (m,) is what to apply; ``status`` is 'ok', 'nonfinite_input' or 'diverged'.
-    ``cost_variance`` is sigma_J^2 over the finite costs, ``effective_samples`` is ``1 / sum w^2``.
+    ``cost_variance`` is sigma_J^2 over the finite costs, ``effective_samples`` is ``1 / sum w^2``,
+    ``temperature`` the lambda_T of the weights (the configured one, or the one of ``target_ess``).
     ``optimal_controls`` (H, m) is a copy; ``costs`` (M,), ``weights`` (M,), ``sampled_controls``
     (M, H, m) and ``sampled_states`` (K, H+1, n) are views of the controller's buffers, overwritten by the
     next call (copy them to keep them). ``reference`` is the (H+1, n) reference used.
@@ -88,6 +90,7 @@ class MppiResult:
     cost_variance: float
     min_cost: float
     effective_samples: float
+    temperature: float
     optimal_controls: torch.Tensor
     costs: torch.Tensor
     weights: torch.Tensor
@@ -117,6 +120,46 @@ def mppi_weights(costs: torch.Tensor, temperature: float) -> tuple[torch.Tensor,
     finite_costs = costs[finite] if count < costs.numel() else costs
     variance = float(finite_costs.double().var(unbiased=False)) if count > 1 else 0.0
     return weights, variance, float(beta), float(1.0 / (weights.double() ** 2).sum())
+
+
+def effective_sample_size(costs: np.ndarray, temperature: float) -> float:
+    """``1 / sum w^2`` of the weights ``exp(-(J - min J) / temperature)`` over the finite costs (M,)."""
+    finite = np.asarray(costs, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        return 0.0
+    w = np.exp((finite.min() - finite) / temperature)
+    w /= w.sum()
+    return float(1.0 / np.dot(w, w))
+
+
+def temperature_for_ess(
+    costs: np.ndarray, target: float, low: float = 1e-8, high: float = 1e8, iterations: int = 40
+) -> float:
+    """The temperature lambda_T whose weights have ``effective_sample_size = target * M_finite``.
+
+    ESS grows monotonically with lambda_T from 1 (lambda_T -> 0: the best sample) to the number of finite
+    costs (lambda_T -> inf), so a bisection on log lambda_T in [low, high] finds it (to a factor
+    ``(high / low) ** 2**-iterations``); the bracket's end when the target lies beyond it (all costs equal:
+    ``high``). ``target`` in (0, 1)."""
+    if not 0.0 < target < 1.0:
+        raise ConfigError(f"target={target!r} must be in (0, 1)")
+    finite = np.asarray(costs, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    if finite.size <= 1:
+        return high
+    relative = finite - finite.min()
+    goal = target * finite.size
+    lo, hi = math.log(low), math.log(high)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        w = np.exp(-relative / math.exp(mid))
+        ess = w.sum() ** 2 / np.dot(w, w)
+        if ess < goal:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(hi)
 
 
 def mppi_update(weights: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
@@ -360,7 +403,10 @@ class MppiController:
                     self.worker_error = error
                     return self._fallback(time, STATUS_WORKER_FAILED, reference)
             costs = b.costs.reshape(-1)
-            weights, variance, best, effective = mppi_weights(costs, self.config.temperature)
+            temperature = self.config.temperature
+            if self.config.target_ess > 0:
+                temperature = temperature_for_ess(costs.double().numpy(), self.config.target_ess)
+            weights, variance, best, effective = mppi_weights(costs, temperature)
             if effective == 0.0:
                 self.last_state, self.last_extrinsic = state, extrinsic
                 return self._fallback(time, STATUS_DIVERGED, reference, costs, weights)
@@ -384,6 +430,7 @@ class MppiController:
             cost_variance=variance,
             min_cost=best,
             effective_samples=effective,
+            temperature=temperature,
             optimal_controls=self.nominal.clone(),
             costs=costs,
             weights=weights,
@@ -443,6 +490,7 @@ class MppiController:
             cost_variance=math.nan,
             min_cost=math.inf,
             effective_samples=0.0,
+            temperature=math.nan,
             optimal_controls=self.nominal.clone(),
             costs=costs if costs is not None else torch.full((M,), math.inf, dtype=self.dtype),
             weights=weights if weights is not None else torch.zeros(M, dtype=self.dtype),

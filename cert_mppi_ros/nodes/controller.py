@@ -124,6 +124,14 @@ SPECS = (
         high=1.0,
     ),
     ParamSpec("seed", 0, "seed of the MPPI noise", low=0),
+    ParamSpec(
+        "target_ess",
+        0.0,
+        "MPPI: the weights' temperature makes the effective sample size this fraction of M (0: the fixed "
+        "temperature lambda_T = 0.05)",
+        low=0.0,
+        high=0.99,
+    ),
     # the vehicle (bicycle): the nominal model's, pure pursuit's and the stop's parameters; a model trained
     # for other values is refused (its artifact records them)
     *VEHICLE_SPECS,
@@ -744,6 +752,10 @@ class ControllerNode(ManagedNode):
         tracker = self.supervisor.speed
         if tracker is not None and tracker.value is not None:
             out["speed_estimate"] = round(tracker.value, 3)
+        ess = getattr(self.supervisor.nominal, "effective_samples", float("nan"))
+        if np.isfinite(ess):  # MPPI's last step: 1 / sum w^2 of M samples, and the weights' temperature
+            out["effective_samples"] = round(float(ess), 1)
+            out["temperature"] = float(f"{self.supervisor.nominal.temperature:.4g}")
         return out
 
     def refresh(self) -> None:
