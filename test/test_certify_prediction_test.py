@@ -82,7 +82,7 @@ def _calibration(scales, maxima, alpha=0.1, windows=(0.5, 1.0)):
         thresholds=thresholds,
         maxima=tuple(maxima),
         alpha=alpha,
-        warn_fraction=0.5,
+        warn_factor=2.0,
         episode_duration=6.0,
         region=Region.for_plant(plant),
         scale_episodes=1,
@@ -234,7 +234,9 @@ def test_the_calibration_is_reproducible_from_its_seeds(tmp_path):
     results = []
     for run, seeds in (("a", [5, 6, 7, 8]), ("b", [5, 6, 7, 8]), ("c", [9, 10, 11, 12])):
         out = tmp_path / run
-        params = monitor.episode_params(out, samples=32, horizon=0.5, duration=2.0, compile_=False, models=None)
+        params = monitor.episode_params(
+            out, samples=32, horizon=0.5, duration=2.0, compile_=False, models=None
+        )
         rows = monitor.run_episodes({"nominal": seeds}, out, params, workers=1)
         assert len(rows) == 4 and all(r["kind"] == "nominal" for r in rows)
         results.append(monitor.calibrate(out / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5))

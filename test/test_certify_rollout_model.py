@@ -286,7 +286,9 @@ def test_region_and_benchmark_checks() -> None:
         residual_lipschitz(duffing)
 
 
-def test_the_monitor_publishes_the_shipped_rollout_certificate_and_refuses_it_for_other_weights(tmp_path) -> None:
+def test_the_monitor_publishes_the_shipped_rollout_certificate_and_refuses_it_for_other_weights(
+    tmp_path,
+) -> None:
     """The certificate file beside the shipped residual is re-derived from the loaded weights by the monitor's
     check (issue 15, item 4); an edited file, or the same file beside other weights, is refused."""
     import json

@@ -124,3 +124,7 @@ def test_bench_mppi_reports_ours_and_pytorch_mppi(capsys) -> None:
         report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]
     )
     assert report["threads"] >= 1 and report["problem"]["rollout_steps"] == 10
+    compiled = report["pytorch_mppi_compiled"]  # the peer with torch.compile on its dynamics
+    assert compiled["steps"] == 2 and compiled["mode"] == "torch.compile(dynamics)"
+    assert report["speedup_compiled"] == pytest.approx(compiled["median_ms"] / report["ours"]["median_ms"])
+    assert {"median_le_4ms", "max_le_10ms"} <= set(report["goals"])

@@ -48,7 +48,10 @@ def _values(status) -> dict[str, str]:
 def test_a_nominal_short_episode_stays_ok(tmp_path):
     summary, monitor, controller = _episode(tmp_path, "nominal", {})
     assert summary["verdict"] == "ok", summary["text"]
-    assert monitor and {_level(s) for s in monitor} == {"OK"}, [s.message for s in monitor]
+    messages = [(_level(s), s.message) for s in monitor]
+    # OK throughout, but for the start-up WARN "no estimator residual" before the plant's first step
+    assert messages and messages[-1][0] == "OK", messages
+    assert all(level == "OK" or message.endswith("no estimator residual") for level, message in messages)
     last = _values(monitor[-1])
     assert int(last["prediction_steps"]) > 200  # the test ran: 6 s at 50 Hz, minus the start
     assert float(last["prediction_max"]) < float(last["prediction_threshold"])

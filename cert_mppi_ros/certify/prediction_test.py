@@ -90,8 +90,9 @@ class MonitorCalibration:
     ``scales`` (W, d): RMS of the drift per window and error channel on the scale episodes;
     ``measurement_std`` (d,): the odometry noise std of the calibration episodes (per error channel);
     ``thresholds``: alpha (as text) -> h_alpha; ``maxima``: the per-episode maxima of S on the threshold
-    episodes; ``alpha``: the default false-alarm rate per episode of ``episode_duration`` seconds.
-    ``data_sha256`` hashes the calibration data (scales inputs and maxima), ``command`` recomputes it.
+    episodes; ``alpha``: the default false-alarm rate per episode of ``episode_duration`` seconds;
+    ``warn_factor``: the WARN level is the threshold of ``warn_factor * alpha`` (so a nominal episode
+    reaches WARN with probability <= that, e.g. 0.1 for alpha = 0.01). ``data_sha256`` hashes the calibration data (scales inputs and maxima), ``command`` recomputes it.
     """
 
     benchmark: str
@@ -103,7 +104,7 @@ class MonitorCalibration:
     thresholds: dict[str, float]
     maxima: tuple[float, ...]
     alpha: float
-    warn_fraction: float
+    warn_factor: float
     episode_duration: float
     region: Region
     scale_episodes: int
@@ -116,6 +117,10 @@ class MonitorCalibration:
     model_sha256: str | None = None
     content_sha256: str | None = None
     format: str = FORMAT
+
+    def warn_alpha(self, alpha: float | None = None) -> float:
+        """The false-alarm rate of the WARN level: ``warn_factor`` times ``alpha`` (at most 0.5)."""
+        return min(0.5, self.warn_factor * (self.alpha if alpha is None else alpha))
 
     def threshold(self, alpha: float | None = None) -> float:
         """h_alpha for ``alpha`` (default: the calibration's): recomputed from the stored maxima."""
@@ -161,9 +166,9 @@ class MonitorCalibration:
             raise ArtifactError(
                 f"{path}: measurement_std={list(self.measurement_std)} must be {d} numbers >= 0"
             )
-        if not (0 < self.alpha < 1) or not (0 < self.warn_fraction <= 1):
+        if not (0 < self.alpha < 1) or not (self.warn_factor >= 1):
             raise ArtifactError(
-                f"{path}: alpha={self.alpha} and warn_fraction={self.warn_fraction} must be in (0, 1)"
+                f"{path}: alpha={self.alpha} must be in (0, 1) and warn_factor={self.warn_factor} >= 1"
             )
         data_hash = calibration_data_hash(self.scales, self.maxima)
         if data_hash != self.data_sha256:
@@ -281,7 +286,7 @@ class PredictionTest:
         self.alpha = (calibration.alpha if alpha is None else float(alpha)) if calibration else math.nan
         if calibration is not None:
             self.threshold = calibration.threshold(alpha)
-            self.warn_threshold = calibration.warn_fraction * self.threshold
+            self.warn_threshold = calibration.threshold(calibration.warn_alpha(self.alpha))
         else:
             self.threshold = self.warn_threshold = math.inf
         self.reset()
@@ -376,7 +381,7 @@ class PredictionWatch:
     """The monitor's online prediction check: a :class:`PredictionTest`, the region and noise checks, and
     the levels they give (ROS-free; the node feeds it measurements).
 
-    ERROR: ``S_k > h_alpha`` (latched when ``latch``). WARN: ``S_k`` above ``warn_fraction h_alpha``, the
+    ERROR: ``S_k > h_alpha`` (latched when ``latch``). WARN: ``S_k`` above ``h`` at ``warn_factor alpha``, the
     state or the reported xi outside the certified region, or an odometry noise other than the
     calibration's. ``level``/``message``/``values`` summarize it.
     """

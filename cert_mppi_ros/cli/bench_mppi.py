@@ -36,6 +36,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--no-compile", action="store_true", help="time the eager rollout instead")
     parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
+    parser.add_argument(
+        "--no-peer-compiled",
+        action="store_true",
+        help="skip the pytorch_mppi run with its dynamics compiled by torch.compile",
+    )
     parser.add_argument("--peer-steps", type=int, default=8, help="timed pytorch_mppi steps (default 8)")
     parser.add_argument(
         "--peer-threads",
@@ -93,9 +98,11 @@ def _drive(command, scenario, steps: int, workers_cpu=None):
     return wall, cpu
 
 
-def _peer(controller, scenario, samples: int, steps: int, warmup: int, threads: int):
+def _peer(controller, scenario, samples: int, steps: int, warmup: int, threads: int, compiled: bool = False):
     """pytorch_mppi on the same predictor and cost with ``threads`` torch threads (restored afterwards);
-    returns (wall ms, CPU ms per call, version)."""
+    ``compiled``: its dynamics function (our predictor's step) compiled with ``torch.compile``, the peer
+    at its best (the first calls, which compile, are in the warm-up). Returns (wall ms, CPU ms per call,
+    version)."""
     import math
     from importlib.metadata import version
 
@@ -116,8 +123,10 @@ def _peer(controller, scenario, samples: int, steps: int, warmup: int, threads: 
     def wrap(error: torch.Tensor) -> torch.Tensor:
         return error - mask * (2 * math.pi * torch.round(error / (2 * math.pi)))
 
+    step = torch.compile(predictor.step) if compiled else predictor.step
+
     def dynamics(state, u, t):
-        return predictor.step(ctx["times"][t], state, u, ctx["xi"])
+        return step(ctx["times"][t], state, u, ctx["xi"])
 
     def running_cost(state, u, t):
         error = wrap(state - ctx["reference"][t + 1])
@@ -226,11 +235,29 @@ def run(args: argparse.Namespace) -> int:
         report["pytorch_mppi_cpu"] = _stats(peer_cpu)
         report["speedup"] = report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]  # type: ignore[index]
         report["speedup_cpu"] = report["pytorch_mppi_cpu"]["median_ms"] / report["ours_cpu"]["median_ms"]  # type: ignore[index]
+        if not args.no_peer_compiled:
+            peer_ms_c, peer_cpu_c, _ = _peer(
+                controller, scenario, config.samples, args.peer_steps, 3, peer_threads, compiled=True
+            )
+            report["pytorch_mppi_compiled"] = {
+                **_stats(peer_ms_c),
+                "version": peer_version,
+                "mode": "torch.compile(dynamics)",
+                "threads": peer_threads,
+            }
+            report["pytorch_mppi_compiled_cpu"] = _stats(peer_cpu_c)
+            # the ratio to report: the peer at its best
+            report["speedup_compiled"] = (
+                report["pytorch_mppi_compiled"]["median_ms"] / report["ours"]["median_ms"]
+            )  # type: ignore[index]
     ours_stats = report["ours"]
     report["goals"] = {
         "median_le_8.3ms": ours_stats["median_ms"] <= 8.3,  # type: ignore[index]
         "max_le_20ms": ours_stats["max_ms"] <= 20.0,  # type: ignore[index]
         "speedup_ge_3x": (report["speedup"] >= 3.0) if "speedup" in report else None,  # type: ignore[operator]
+        # issue 17's goals (M = 1500, T = 2 s, 2 cores, the shipped residual)
+        "median_le_4ms": ours_stats["median_ms"] <= 4.0,  # type: ignore[index]
+        "max_le_10ms": ours_stats["max_ms"] <= 10.0,  # type: ignore[index]
     }
     if args.plot:
         from ..viz.tracking import plot_bench
@@ -275,9 +302,17 @@ def run(args: argparse.Namespace) -> int:
             f"  CPU time: median {report['pytorch_mppi_cpu']['median_ms']:.2f} ms; "  # type: ignore[index]
             f"CPU-time ratio {report['speedup_cpu']:.2f}x"
         )
+    if "pytorch_mppi_compiled" in report:
+        p = report["pytorch_mppi_compiled"]
+        print(
+            f"pytorch_mppi {p['version']} with torch.compile(dynamics): median {p['median_ms']:.2f} ms, "  # type: ignore[index]
+            f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup_compiled']:.2f}x "  # type: ignore[index]
+            "(the ratio to report)"
+        )
     goals = report["goals"]
     print(
-        "goals: median <= 8.3 ms: {}; never > 20 ms: {}; >= 3x pytorch_mppi: {}".format(
+        "goals: median <= 8.3 ms: {}; never > 20 ms: {}; >= 3x pytorch_mppi: {}; median <= 4 ms: {}; "
+        "never > 10 ms: {}".format(
             *("met" if g else ("n/a" if g is None else "NOT met") for g in goals.values())  # type: ignore[union-attr]
         )
     )

@@ -58,7 +58,7 @@ FAULTS = KINDS[1:]
 CALIBRATION_SEED0 = 1_000_000
 METHOD = "csode_icode_mppi"  # the rollout model MPPI runs (experiments.methods)
 DEFAULT_ALPHA = 0.01
-WARN_FRACTION = 0.5
+WARN_FACTOR = 10.0  # WARN at the threshold of 10 alpha
 
 
 def monitor_scenario(
@@ -283,7 +283,7 @@ def calibrate(
         thresholds={},
         maxima=(1.0,),
         alpha=alpha,
-        warn_fraction=WARN_FRACTION,
+        warn_factor=WARN_FACTOR,
         episode_duration=float((scenario or {}).get("duration", 12.0)),
         region=rollout_region(models_dir),
         scale_episodes=scale_episodes,
@@ -368,7 +368,7 @@ def evaluate(
 ) -> dict[str, Any]:
     """Per kind and alpha: false-alarm rate (any alarm in a nominal episode, or before the onset of a fault),
     detection rate (an alarm at or after the onset), median delay [s], with 95 % intervals; and the WARN
-    (region or statistic above warn_fraction h) delays."""
+    (region, or the statistic above the WARN level of that alpha) delays."""
     plant = make_plant("bicycle")
     summary: dict[str, Any] = {}
     series = {
@@ -380,6 +380,7 @@ def evaluate(
     stats = {key: statistic_series(test, trace) for key, (trace, _) in series.items()}
     for alpha in alphas:
         h = calibration.threshold(alpha)
+        h_warn = calibration.threshold(calibration.warn_alpha(alpha))
         per_alpha: dict[str, Any] = {"threshold": h}
         for kind, seeds in episodes.items():
             false_alarms, detected, delays, warn_delays = 0, 0, [], []
@@ -394,7 +395,7 @@ def evaluate(
                 if after.size:
                     detected += 1
                     delays.append(float(after[0] - onset))
-                warn = (s > calibration.warn_fraction * h) | trace["outside"].astype(bool)
+                warn = (s > h_warn) | trace["outside"].astype(bool)
                 warns = stamps[warn & (stamps >= onset - 1e-9)]
                 if kind != "nominal" and warns.size:
                     warn_delays.append(float(warns[0] - onset))
@@ -411,7 +412,7 @@ def evaluate(
                 warned = sum(
                     bool(
                         np.any(
-                            (stats[("nominal", sd)] > calibration.warn_fraction * h)
+                            (stats[("nominal", sd)] > h_warn)
                             | series[("nominal", sd)][0]["outside"].astype(bool)
                         )
                     )
