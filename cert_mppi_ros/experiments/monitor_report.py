@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -47,7 +48,7 @@ def run_monitor_experiment(args: argparse.Namespace) -> int:
     monitor.run_episodes(episodes, out, params, args.workers)
     alphas = sorted(float(a) for a in calibration.thresholds)
     summary = {
-        "calibration": str(calibration_file),
+        "calibration": os.path.relpath(calibration_file),
         "calibration_data_sha256": calibration.data_sha256,
         "calibration_episodes": len(calibration.maxima),
         "alpha": calibration.alpha,

@@ -21,6 +21,16 @@ Faults in the estimator's data (each ERROR is latched like a residual violation 
 * residuals arriving but none checked (all resets or rejections) for ``residual_timeout`` seconds of
   stamps: WARN "no residual checked" (never OK "certificates hold" while checking nothing).
 
+The prediction test (docs/monitor.md, :mod:`cert_mppi_ros.certify.prediction_test`): the raw odometry
+``odom`` (with its covariance), the command as sent ``cmd`` and the reported xi ``extrinsic`` feed a
+sequential test of the model the controller rolls out (``rollout_model``; its calibration beside it, or
+``calibration``). Each odometry message is checked when the next one arrives (one step late: by then its
+interval's command has arrived whatever the delivery order). Its alarm (statistic above the split-conformal
+threshold of ``alpha`` per episode) is an ERROR, latched with ``latch_error``; above the threshold of ten
+times alpha, xi or the speed outside the certified region, or an odometry noise other than the
+calibration's: WARN. No calibration for the model: the test is off and ``/diagnostics`` says why; a
+calibration that exists but is corrupt, edited or of another model fails the configure (ERROR).
+
 Published: ``/diagnostics`` (one status per model with gamma, margins and model hash, plus the overall
 status) and the overall status on the latched ``certificate/status`` (relative: ``/certificate/status``
 in the root namespace) (diagnostic_msgs/DiagnosticStatus;
@@ -132,6 +142,12 @@ SPECS = (
         "the prediction test's calibration; empty: MODEL.monitor.cert.json beside rollout_model",
     ),
     ParamSpec(
+        "sensor_qos",
+        False,
+        "subscribe odom, cmd and extrinsic best effort (a vehicle's sensor-data publishers); default "
+        "reliable, as this project's lockstep system publishes",
+    ),
+    ParamSpec(
         "alpha",
         0.0,
         "false-alarm rate per episode of the prediction test (0: the calibration's default)",
@@ -188,9 +204,10 @@ class CertificateMonitorNode(ManagedNode):
         self.inputs = StampedInputs()
         self.pending: list[tuple[int, object, object]] = []  # odometry one step behind (see on_odom)
         self.prediction_drops = 0
-        self.create_subscription(Odometry, topics.MONITOR.ODOM, self.on_odom, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.MONITOR.CMD, self.on_cmd, qos.STREAM)
-        self.create_subscription(Vector3Stamped, topics.MONITOR.EXTRINSIC, self.on_extrinsic, qos.STREAM)
+        stream = qos.SENSOR if v["sensor_qos"] else qos.STREAM
+        self.create_subscription(Odometry, topics.MONITOR.ODOM, self.on_odom, stream)
+        self.create_subscription(Vector3Stamped, topics.MONITOR.CMD, self.on_cmd, stream)
+        self.create_subscription(Vector3Stamped, topics.MONITOR.EXTRINSIC, self.on_extrinsic, stream)
         self._reverify_timer = None  # made by activate()
         wall_timer(self, v["status_period"], self.publish)  # in every state: /diagnostics says which
 
