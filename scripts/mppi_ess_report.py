@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cert_mppi_ros.experiments.episodes import run_episode
+from cert_mppi_ros.experiments.methods import get_method
 from cert_mppi_ros.experiments.runner import EpisodeTask, run_sweep
 
 METRICS = ("lateral_rmse_m", "steering_rate_mean_rad_s", "ess_median", "ess_p10", "compute_ms_median")
@@ -29,27 +30,37 @@ def main() -> int:
     parser.add_argument("--out", default="docs/results/mppi_ess")
     parser.add_argument("--work", default="out/mppi_ess", help="episodes CSV (resumable)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=["csode_icode_mppi"],
+        help="Table I methods (default: the full pipeline; koopman_iss: the predictor whose weights collapse)",
+    )
     args = parser.parse_args()
     tasks = [
         EpisodeTask(
             "ess",
-            "csode_icode_mppi",
+            method,
             seed,
             {"benchmark": "bicycle", "samples": 1500, "horizon": 2.0, "compile": True, "target_ess": target},
         )
+        for method in args.methods
         for target in args.targets
         for seed in range(args.seeds)
     ]
     rows = run_sweep(tasks, run_episode, Path(args.work) / "episodes.csv", workers=args.workers, desc="ess")
     keys = {task.key for task in tasks}
     table: dict[str, dict[str, tuple[float, float]]] = {}
-    for target in args.targets:
+    for method, target in [(m, t) for m in args.methods for t in args.targets]:
         mine = [
             r
             for r in rows
-            if r["key"] in keys and float(json.loads(r["key"])[3].get("target_ess", 0)) == target
+            if r["key"] in keys
+            and r["method"] == method
+            and float(json.loads(r["key"])[3].get("target_ess", 0)) == target
         ]
         label = "fixed lambda_T = 0.05" if target == 0 else f"target ESS {target:g} M"
+        label = f"{get_method('bicycle', method).label}: {label}" if len(args.methods) > 1 else label
         table[label] = {
             m: (float(np.mean([float(r[m]) for r in mine])), float(np.std([float(r[m]) for r in mine])))
             for m in METRICS
@@ -68,7 +79,8 @@ def main() -> int:
     text = "\n".join(lines) + "\n"
     (out / "results.md").write_text(
         "# MPPI effective sample size (Table I B1 setting)\n\nCommand: `python scripts/mppi_ess_report.py "
-        f"--seeds {args.seeds} --targets {' '.join(f'{t:g}' for t in args.targets)}`; mean ± std over the "
+        f"--seeds {args.seeds} --targets {' '.join(f'{t:g}' for t in args.targets)} --methods "
+        f"{' '.join(args.methods)} --out {args.out}`; mean ± std over the "
         "episodes' values (each an episode's median or RMSE).\n\n" + text + "\n![ESS](mppi_ess.png)\n"
     )
     (out / "results.json").write_text(json.dumps(table, indent=1) + "\n")
