@@ -198,5 +198,10 @@ def test_table_one_reads_the_certificate_through_the_monitors_check(benchmark):
     method = get_method(benchmark, "koopman_iss")
     status = certificate_status(benchmark, method)
     cert = load_certificate(MODELS_DIR / method.certificate, method_file(method))
-    assert status == {"lmi": "feasible", "gamma": pytest.approx(cert.gamma)}
+    assert status == {"lmi": "feasible", "kind": "ISS LMI", "gamma": pytest.approx(cert.gamma)}
     assert certificate_status(benchmark, get_method(benchmark, "koopman")) == {"lmi": "none"}
+    full = certificate_status(benchmark, get_method(benchmark, "csode_icode_mppi"))
+    if benchmark == "bicycle":  # the residual's rollout-model certificate, re-derived from its weights
+        assert full["lmi"] == "feasible" and full["kind"] == "rollout" and full["gamma"] > 0
+    else:
+        assert full == {"lmi": "none"}  # no rollout certificate is shipped for the Duffing residual

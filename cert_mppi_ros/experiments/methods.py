@@ -62,13 +62,14 @@ def _methods(benchmark: str) -> dict[str, Method]:
             iss,
             iss.replace(".npz", ".model.cert.json"),
         ),
-        # the rollout model (nominal plant + residual) carries no LMI certificate of its own
+        # the rollout model (nominal plant + residual) carries the rollout-model certificate (Lipschitz
+        # bounds and the prediction tube, certify/rollout_model.py) where one exists (bicycle), no LMI
         "csode_icode_mppi": Method(
             "csode_icode_mppi",
             f"Nominal {benchmark} + ICODE residual (paper: CSODE-ICODE-MPPI)",
             "residual",
             f"residual_{benchmark}.json",
-            None,
+            f"residual_{benchmark}.rollout.cert.json",
         ),
     }
 
@@ -119,23 +120,35 @@ def load_method_model(benchmark: str, method: Method, models_dir: Path = MODELS_
     return load_named_model(method.loader, benchmark, None if path is None else str(path))
 
 
+_CHECKS: dict[tuple[str, int, int], list[Any]] = {}  # this process's loaded checks, by model file
+
+
 def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS_DIR) -> dict[str, Any]:
     """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
 
-    Only the Koopman+ISS method carries a certificate (an ISS certificate JSON beside its model); it is
+    The Koopman+ISS method carries an ISS certificate (``"kind": "ISS LMI"``, gamma the L2 gain), the full
+    pipeline the rollout-model certificate of its residual where one is shipped (``"kind": "rollout"``,
+    gamma = L_total [1/s], a Lipschitz bound and the prediction tube it implies, no LMI). Each is
     re-verified at every episode by the certificate monitor's own check (:func:`~..certify.checks.load_checks`,
     numpy against the loaded model), so Table I and the monitor cannot disagree about it.
     """
-    if method.certificate is None:
+    if method.certificate is None or not (Path(models_dir) / method.certificate).is_file():
         return {"lmi": "none"}
     from ..certify.certificate import certificate_path
     from ..certify.checks import load_checks
 
     model_path = method_file(method, models_dir)
-    for check in load_checks(model_path):
+    key = (str(model_path), model_path.stat().st_mtime_ns, model_path.stat().st_size)
+    if key not in _CHECKS:  # loaded once per process (the rollout check re-derives its bounds at load, ~3 s)
+        _CHECKS[key] = load_checks(model_path)
+    for check in _CHECKS[key]:
+        if getattr(check, "kind", "") == "rollout-model":
+            result = check.verify()
+            gamma = float(check.gamma) if result.ok else float("nan")
+            return {"lmi": "feasible" if result.ok else "infeasible", "kind": "rollout", "gamma": gamma}
         subject = getattr(check, "subject", None)
         if subject is not None and certificate_path(model_path, subject).name == method.certificate:
             result = check.verify()
             gamma = float(check.gamma) if result.ok and check.gamma is not None else float("nan")
-            return {"lmi": "feasible" if result.ok else "infeasible", "gamma": gamma}
+            return {"lmi": "feasible" if result.ok else "infeasible", "kind": "ISS LMI", "gamma": gamma}
     raise ArtifactError(f"method {method.name!r}: no check of {method.certificate} beside {model_path}")

@@ -57,6 +57,21 @@ def _mean_std(values: list[float]) -> str:
     return f"{arr.mean():.3f} ± {arr.std(ddof=1) if arr.size > 1 else 0.0:.3f} (n={arr.size})"
 
 
+def _certificate_cell(b1: list[dict[str, str]], b2: list[dict[str, str]]) -> str:
+    """The certificate column: the share of episodes whose certificate re-verified, what kind it is, and on
+    which benchmarks (e.g. "100% ISS LMI", "100% rollout tube (B1 only)")."""
+    certified = [
+        (b, r) for b, group in (("B1", b1), ("B2", b2)) for r in group if r.get("cert_lmi", "none") != "none"
+    ]
+    share = 100.0 * np.mean([r.get("cert_lmi") == "feasible" for _, r in certified])
+    kinds = sorted({r.get("cert_kind") or "ISS LMI" for _, r in certified})
+    text = f"{share:.0f}% {'/'.join('rollout tube' if k == 'rollout' else k for k in kinds)}"
+    covered = sorted({b for b, _ in certified})
+    if len(covered) == 1 and b1 and b2:
+        text += f" ({covered[0]} only)"
+    return text
+
+
 def table_one(rows: list[dict[str, str]]) -> list[dict[str, Any]]:
     """Table I rows: B1 lateral RMSE, B2 position RMSE, LMI feasibility rate, median ms per control step."""
     b1, b2 = _group(rows, "b1"), _group(rows, "b2")
@@ -69,7 +84,7 @@ def table_one(rows: list[dict[str, str]]) -> list[dict[str, Any]]:
         elif all(c == "none" for c in certs):
             lmi = "N/A (no certificate)"
         else:
-            lmi = f"{100.0 * np.mean([c == 'feasible' for c in certs]):.0f}%"
+            lmi = _certificate_cell(b1.get(name, []), b2.get(name, []))
         ms = [_float(r, "compute_ms_median") for r in episodes]
         table.append(
             {
