@@ -104,3 +104,29 @@ def test_bad_spec_is_named(kwargs, message):
     args = {"benchmark": "bicycle", "trajectories": 4, "duration": 1.0} | kwargs
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
         DatasetSpec(**args)
+
+
+@pytest.mark.parametrize(
+    ("benchmark", "ranges"),
+    [("bicycle", {"mu_range": (0.4, 0.7), "wind_max": 2.5}), ("duffing", {"amplitude_range": (0.2, 0.6)})],
+)
+def test_a_models_metadata_regenerates_a_non_default_dataset_bit_for_bit(tmp_path, benchmark, ranges):
+    """Issue 18: one provenance function; the Koopman model's record names every option of its dataset."""
+    import shlex
+
+    from cert_mppi_ros.cli.main import main
+    from cert_mppi_ros.koopman.training import KoopmanConfig, KoopmanFitter
+
+    spec = DatasetSpec(benchmark, 6, 1.0, seed=3, shard_size=4, **ranges)
+    generate_dataset(spec, tmp_path / "data", progress=False)
+    fitter = KoopmanFitter(
+        tmp_path / "data",
+        KoopmanConfig(dictionary="polynomial", degree=1, eval_trajectories=2),
+        progress=False,
+    )
+    model = fitter.fit(regularization=1e-6)
+    command = model.metadata["data"]["generated_by"]
+    argv = shlex.split(command.replace("DIR", str(tmp_path / "again")))
+    assert argv[:2] == ["cert-mppi", "dataset"]
+    assert main([*argv[1:], "--quiet"]) == 0
+    assert Dataset(tmp_path / "again").content_hash == Dataset(tmp_path / "data").content_hash

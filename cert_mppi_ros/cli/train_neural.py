@@ -101,55 +101,6 @@ def parse_assignments(items: list[str], option: str, expected: str = "KEY=VALUE"
     return values
 
 
-def dataset_command(manifest: dict, out: str) -> list[str]:
-    """The ``cert-mppi dataset`` command that regenerates a dataset with ``manifest``'s spec (for one
-    converted from bags: the ``--from-bag`` conversion of the bags it names)."""
-    from ..plants import make_plant, plant_parameters
-
-    spec = manifest["spec"]
-    if spec.get("source") == "bags":
-        conversion = spec["conversion"]
-        argv = ["cert-mppi", "dataset", "--from-bag", *(s["bag"] for s in manifest["source_bags"])]
-        argv += ["--odom", conversion["odom"], "--cmd", conversion["cmd"]]
-        if conversion.get("extrinsic"):
-            argv += ["--extrinsic", conversion["extrinsic"]]
-        argv += ["--benchmark", spec["benchmark"], "--window", f"{conversion['window']:g}"]
-        argv += [
-            "--max-gap",
-            f"{conversion['max_gap']:g}",
-            "--command-timeout",
-            f"{conversion['command_timeout']:g}",
-        ]
-        if conversion.get("command_delay"):
-            argv += ["--command-delay", f"{conversion['command_delay']:g}"]
-        defaults = plant_parameters(make_plant(spec["benchmark"]))
-        for name, value in (manifest.get("plant_parameters") or {}).items():
-            if defaults.get(name) != value:
-                argv += ["--vehicle", f"{name}={value:g}"]
-        return [*argv, "--out", out]
-    argv = [
-        "cert-mppi",
-        "dataset",
-        "--benchmark",
-        spec["benchmark"],
-        "--trajectories",
-        str(spec["trajectories"]),
-    ]
-    argv += [
-        "--duration",
-        f"{spec['duration']:g}",
-        "--seed",
-        str(spec["seed"]),
-        "--shard-size",
-        str(spec["shard_size"]),
-    ]
-    if spec["benchmark"] == "bicycle":
-        argv += ["--mu-range", *(f"{v:g}" for v in spec["mu_range"]), "--wind-max", f"{spec['wind_max']:g}"]
-    else:
-        argv += ["--amplitude-range", *(f"{v:g}" for v in spec["amplitude_range"])]
-    return [*argv, "--out", out]
-
-
 def run(args: argparse.Namespace) -> int:
     import platform
     import time
@@ -158,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..core.errors import ArtifactError
-    from ..data.dataset import Dataset
+    from ..data.dataset import Dataset, dataset_command
     from ..neural.evaluation import evaluate_model
     from ..neural.io import artifact_paths
     from ..neural.models import build_model, save_model

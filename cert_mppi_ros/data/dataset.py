@@ -31,7 +31,7 @@ from ..core.dynamics import rk4_step
 from ..core.errors import ConfigError, DatasetError
 from ..core.files import sha256_file
 from ..core.scenario import DT
-from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant
+from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant, plant_parameters
 from ..plants.bicycle import FRICTION_RANGE, WIND_LIMIT
 from ..plants.duffing import AMPLITUDE_RANGE
 
@@ -323,3 +323,52 @@ class Dataset:
     def times(self) -> np.ndarray:
         """Sample times (T+1,) [s]; every trajectory starts at t = 0."""
         return np.arange(self.steps + 1) * self.dt
+
+
+def dataset_command(manifest: dict, out: str) -> list[str]:
+    """The ``cert-mppi dataset`` command (argv) that regenerates a dataset bit for bit from its ``manifest``
+    into ``out``: every option of its spec (ranges included), or, for one converted from bags, the
+    ``--from-bag`` conversion of the bags it names. The one provenance function of every artifact (neural
+    and Koopman models record it)."""
+    spec = manifest["spec"]
+    if spec.get("source") == "bags":
+        conversion = spec["conversion"]
+        argv = ["cert-mppi", "dataset", "--from-bag", *(s["bag"] for s in manifest["source_bags"])]
+        argv += ["--odom", conversion["odom"], "--cmd", conversion["cmd"]]
+        if conversion.get("extrinsic"):
+            argv += ["--extrinsic", conversion["extrinsic"]]
+        argv += ["--benchmark", spec["benchmark"], "--window", f"{conversion['window']:g}"]
+        argv += [
+            "--max-gap",
+            f"{conversion['max_gap']:g}",
+            "--command-timeout",
+            f"{conversion['command_timeout']:g}",
+        ]
+        if conversion.get("command_delay"):
+            argv += ["--command-delay", f"{conversion['command_delay']:g}"]
+        defaults = plant_parameters(make_plant(spec["benchmark"]))
+        for name, value in (manifest.get("plant_parameters") or {}).items():
+            if defaults.get(name) != value:
+                argv += ["--vehicle", f"{name}={value:g}"]
+        return [*argv, "--out", out]
+    argv = [
+        "cert-mppi",
+        "dataset",
+        "--benchmark",
+        spec["benchmark"],
+        "--trajectories",
+        str(spec["trajectories"]),
+    ]
+    argv += [
+        "--duration",
+        f"{spec['duration']:g}",
+        "--seed",
+        str(spec["seed"]),
+        "--shard-size",
+        str(spec["shard_size"]),
+    ]
+    if spec["benchmark"] == "bicycle":
+        argv += ["--mu-range", *(f"{v:g}" for v in spec["mu_range"]), "--wind-max", f"{spec['wind_max']:g}"]
+    else:
+        argv += ["--amplitude-range", *(f"{v:g}" for v in spec["amplitude_range"])]
+    return [*argv, "--out", out]

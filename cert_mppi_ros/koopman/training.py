@@ -605,11 +605,11 @@ class KoopmanFitter:
 
 def _dataset_command(dataset: Dataset) -> str:
     """The ``cert-mppi dataset`` command that regenerates ``dataset`` bit for bit (from its manifest)."""
-    spec = dataset.manifest.get("spec", {})
-    return (
-        f"cert-mppi dataset --benchmark {spec.get('benchmark')} --trajectories {spec.get('trajectories')} "
-        f"--duration {spec.get('duration')} --seed {spec.get('seed')} --shard-size {spec.get('shard_size')} --out DIR"
-    )
+    import shlex
+
+    from ..data.dataset import dataset_command
+
+    return shlex.join(dataset_command(dataset.manifest, "DIR"))
 
 
 def multistep_rmse(
