@@ -72,9 +72,24 @@ def test_help_everywhere():
         assert result.returncode == 0 and "usage" in result.stdout, args
 
 
+# the packages of pure computation: none of their modules may import rclpy (the nodes are thin adapters)
+NON_ROS_PACKAGES = (
+    "core", "plants", "data", "koopman", "neural", "certify", "mppi", "control", "experiments", "viz",
+)  # fmt: skip
+
+
 def test_core_imports_no_rclpy():
+    root = Path(__file__).parents[1] / "cert_mppi_ros"
+    modules = sorted(
+        f"cert_mppi_ros.{package}.{file.stem}" if file.stem != "__init__" else f"cert_mppi_ros.{package}"
+        for package in NON_ROS_PACKAGES
+        for file in (root / package).glob("*.py")
+    )
+    assert len(modules) > 60
     code = (
-        "import sys, cert_mppi_ros.core.simulate, cert_mppi_ros.data.dataset, cert_mppi_ros.plants, "
-        "cert_mppi_ros.control.baseline; assert 'rclpy' not in sys.modules"
+        "import importlib, sys\n"
+        f"for name in {modules!r}:\n"
+        "    importlib.import_module(name)\n"
+        "    assert 'rclpy' not in sys.modules, name\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
