@@ -5,4 +5,4 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 scripts/setup.sh
 .venv/bin/ruff check cert_mppi_ros test scripts
-exec .venv/bin/python -m pytest -q "$@" test
+exec .venv/bin/python -m pytest -q --durations=15 "$@" test

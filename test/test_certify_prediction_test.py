@@ -226,6 +226,7 @@ def test_the_shipped_calibration_is_bound_to_the_shipped_residual():
     assert none is None and "not calibrated" in why
 
 
+@pytest.mark.slow
 def test_the_calibration_is_reproducible_from_its_seeds(tmp_path):
     from cert_mppi_ros.experiments import monitor
     from cert_mppi_ros.experiments.methods import MODELS_DIR

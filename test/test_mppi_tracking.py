@@ -110,6 +110,7 @@ def test_track_command_rejects_bad_schedules(capsys) -> None:
     assert code == 2 and "bicycle" in err
 
 
+@pytest.mark.slow  # torch.compile of the peer's dynamics: ~30 s
 def test_bench_mppi_reports_ours_and_pytorch_mppi(capsys) -> None:
     code, out, err = _run_cli(
         capsys,
