@@ -246,3 +246,12 @@ def test_the_calibration_is_reproducible_from_its_seeds(tmp_path):
     assert c.data_sha256 != a.data_sha256  # other episodes, other data
     assert a.model_sha256 and a.model_file == "residual_bicycle.json"
     assert a.thresholds["0.5"] == conformal_threshold(a.maxima, 0.5)
+
+
+def test_a_non_finite_prediction_is_an_alarm():
+    plant = make_plant("bicycle")
+    calibration = _calibration(np.full((2, 4), 0.01), np.linspace(1.0, 10.0, 19))
+    test = PredictionTest(plant, OneStepPredictor(plant), calibration)
+    value = test.push_error(1.0, np.array([0.0, np.nan, 0.0, 0.0]))
+    assert value.level == "ERROR" and value.channel == "non-finite"
+    assert test.push_error(1.02, np.zeros(4)).statistic < 1.0  # the NaN is not in the window

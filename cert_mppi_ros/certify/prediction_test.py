@@ -338,6 +338,9 @@ class PredictionTest:
         """Add the one-step error (d,) of the interval ending at ``stamp_s`` and return the test value
         (what :meth:`update` does after its prediction; the offline calibration replays recorded errors)."""
         error = np.asarray(error, dtype=float)
+        if not np.isfinite(error).all():  # the model predicted inf/NaN: nothing it says can be trusted
+            self.steps += 1
+            return TestValue(stamp_s, math.inf, self.threshold, self.warn_threshold, 0.0, "non-finite", error)
         self.errors.append((stamp_s, error))
         longest = max(self.windows_s)
         while self.errors and self.errors[0][0] <= stamp_s - longest - 1e-9:
@@ -383,7 +386,8 @@ class PredictionWatch:
 
     ERROR: ``S_k > h_alpha`` (latched when ``latch``). WARN: ``S_k`` above ``h`` at ``warn_factor alpha``, the
     state or the reported xi outside the certified region, or an odometry noise other than the
-    calibration's. ``level``/``message``/``values`` summarize it.
+    calibration's. ``error`` and ``warning`` are the messages ("" when none), ``values()`` the key-values for
+    ``/diagnostics``.
     """
 
     def __init__(self, test: PredictionTest, region: Region | None, latch: bool = True) -> None:
