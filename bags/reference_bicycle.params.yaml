@@ -10,6 +10,7 @@ certificate_monitor:
     reset_window: 5.0
     residual_timeout: 2.0
     reverify_period: 1.0
+    rollout_model: ''
     status_period: 1.0
     use_sim_time: true
     violations: 3

@@ -1,24 +1,37 @@
 certificate_monitor:
   ros__parameters:
+    autostart: false
     benchmark: duffing
     info_models: []
     latch_error: true
+    max_gated: 5
+    max_resets: 3
     models: []
+    reset_window: 5.0
     residual_timeout: 2.0
     reverify_period: 1.0
+    rollout_model: ''
+    status_period: 1.0
     use_sim_time: true
     violations: 3
     watch_residual: true
+    window: 50
 controller:
   ros__parameters:
+    accel_max: 3.0
+    accel_min: -4.0
     algorithm: mppi
+    autostart: false
     benchmark: duffing
     brake_accel: -2.0
     command_frame_id: base_link
+    compile: true
     control_rate: 20.0
     frame_id: odom
     horizon: 2.0
     max_age: 1.0
+    max_tracking_error: 2.0
+    mode: lockstep
     model_path: ''
     plant_rate: 50.0
     predictor: residual
@@ -28,19 +41,29 @@ controller:
     safe_speed_scale: 0.5
     samples: 1500
     seed: 0
-    stale_timeout: 0.5
+    stale_timeout: 0.4
     startup_grace: 30.0
+    steer_limit: 0.5
     use_sim_time: true
+    wheelbase: 2.5
 estimator:
   ros__parameters:
+    autostart: false
     benchmark: duffing
     child_frame_id: base_link
     frame_id: odom
     max_age: 1.0
+    max_gap: 0.05
     model_path: ''
+    nis_gate: 100.0
+    period_tolerance: 0.5
+    plant_rate: 50.0
+    reinit_after: 25
     use_sim_time: true
 plant:
   ros__parameters:
+    accel_max: 3.0
+    accel_min: -4.0
     benchmark: duffing
     child_frame_id: base_link
     command_frame_id: base_link
@@ -55,13 +78,15 @@ plant:
     seed: 0
     speed: 10.0
     start_delay: 1.5
+    steer_limit: 0.5
     wait_for:
     - /plant/odom_measured:2
     - /plant/extrinsic:3
     - /plant/control_applied:2
     - /plant/odom_true:1
-    - /clock:3
+    - /clock:4
     - /reference/path:2
+    wheelbase: 2.5
     wind: 3.0
 recorder:
   ros__parameters:

@@ -48,7 +48,7 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     log = json.loads((out / "pipeline.json").read_text())
     assert len(log) == 14 and all(r["status"] == "done" for r in log)
     report = (out / "experiments" / "results.md").read_text()
-    assert f"--models {models}" in report and "| Koopman+ISS |" in report
+    assert f"--models {models}" in report and "| Koopman EDMD + ISS (ridge until feasible) |" in report
     with np.load(models / "koopman_bicycle.npz") as data:
         assert json.loads(str(data["metadata"]))["train_pairs"] == 16 * 200
     # a second run skips every stage that has its artifact; the experiment resumes from its CSV
