@@ -165,6 +165,9 @@ SPECS = (
 )
 
 
+PREDICTION_BUDGET = 0.3  # [s of CPU per s]: the prediction test's share of one core (14 % at 50 Hz)
+
+
 def default_models(benchmark: str) -> tuple[list[Path], list[Path]]:
     """(gating, informational) shipped model files of ``benchmark`` that exist in the package."""
     from cert_mppi_ros.koopman.model import shipped_estimator_model
@@ -204,6 +207,8 @@ class CertificateMonitorNode(ManagedNode):
         self.inputs = StampedInputs()
         self.pending: list[tuple[int, object, object]] = []  # odometry one step behind (see on_odom)
         self.prediction_drops = 0
+        # CPU budget of the prediction test: a flood of odometry must not starve the other nodes
+        self._budget_start, self._budget_used, self.prediction_overloads = 0.0, 0.0, 0
         stream = qos.SENSOR if v["sensor_qos"] else qos.STREAM
         self.create_subscription(Odometry, topics.MONITOR.ODOM, self.on_odom, stream)
         self.create_subscription(Vector3Stamped, topics.MONITOR.CMD, self.on_cmd, stream)
@@ -343,8 +348,16 @@ class CertificateMonitorNode(ManagedNode):
         self.pending.append((stamp_to_ns(msg.header.stamp), state, covariance))
         while len(self.pending) >= 2:
             stamp, state, covariance = self.pending.pop(0)
+            now = wallclock.monotonic()
+            if now - self._budget_start > 1.0:
+                self._budget_start, self._budget_used = now, 0.0
+            if self._budget_used > PREDICTION_BUDGET:  # more than this share of a core in the last second
+                self.prediction.test.reset()  # the skipped interval is not checked; the window restarts
+                self.prediction_overloads += 1
+                continue
             before = self.overall()[0]
             self.prediction.measurement_ns(stamp, state, self.inputs, covariance)
+            self._budget_used += wallclock.monotonic() - now
             if self.overall()[0] != before:
                 self.publish()
 
@@ -362,6 +375,8 @@ class CertificateMonitorNode(ManagedNode):
             values["prediction_test"] = self.prediction_note
         if self.prediction_drops:
             values["dropped_prediction_inputs"] = self.prediction_drops
+        if self.prediction_overloads:  # odometry faster than the test's CPU budget: those steps unchecked
+            values["prediction_overloads"] = self.prediction_overloads
         return level, message, values
 
     def publish(self) -> None:
