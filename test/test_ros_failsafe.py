@@ -294,17 +294,18 @@ def test_a_stalled_controller_resumes_without_a_false_stop(ros):
     )
     x = [0.0]
 
-    def feed(seconds: float) -> None:
+    def feed(seconds: float, until=lambda: False) -> None:
         end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        while time.monotonic() < end and not until():
             x[0] += 0.2
             probe.publisher(topics.ESTIMATE).publish(
                 odometry_from_state(np.array([x[0], 0.0, 0.0, 10.0]), time.time_ns(), "bicycle")
             )
             probe.spin(0.02)
 
-    feed(3.0)
-    assert len(commands) > 5, "no commands before the stall"
+    # the controller's start (imports, discovery) takes seconds on a loaded machine: feed until it commands
+    feed(60.0, until=lambda: len(commands) > 25)
+    assert len(commands) > 25, "no commands before the stall"
     launch.nodes["controller"].signal(signal.SIGSTOP)
     feed(1.0)
     launch.nodes["controller"].signal(signal.SIGCONT)
