@@ -53,6 +53,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "mute:TOPIC@T (the plant stops publishing TOPIC); checked against its documented safe state "
         "(docs/ros.md, 'Faults and what each node does'). Repeatable.",
     )
+    parser.add_argument(
+        "--cpu-hog",
+        action="store_true",
+        help="real time under load: a busy loop pinned to the last CPU from the plant's start to the end "
+        "of the episode (bounded by --timeout); its CPU time is in the printout",
+    )
     parser.set_defaults(func=run)
 
 
@@ -88,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         plot=not args.no_plot,
         faults=tuple(Fault.parse(text) for text in args.fault),
         announce=True,
+        cpu_hog=args.cpu_hog,
     )
     summary = run_demo(config)
     print(summary["text"])

@@ -137,7 +137,7 @@ class Supervisor:
 
 
 class ComputeStats:
-    """Compute time per control step [ms]: count, and median / p95 / max over the last ``keep`` steps
+    """Compute time per control step [ms]: count, and median / p95 / p99 / max over the last ``keep`` steps
     (bounded memory for runs of any length; the max is over the whole run)."""
 
     def __init__(self, keep: int = 20_000) -> None:
@@ -157,6 +157,7 @@ class ComputeStats:
         return {
             "compute_ms_median": float(np.median(ms)),
             "compute_ms_p95": float(np.percentile(ms, 95)),
+            "compute_ms_p99": float(np.percentile(ms, 99)),
             "compute_ms_max": self.max,
         }
 

@@ -69,6 +69,7 @@ class DemoConfig:
     plot: bool = True
     faults: tuple[Fault, ...] = ()
     announce: bool = False  # print the ROS_DOMAIN_ID at the start (the CLI does)
+    cpu_hog: bool = False  # a busy loop on the last CPU from the plant's start to the end (rostools.load)
 
     def __post_init__(self) -> None:
         if self.benchmark not in ("bicycle", "duffing"):
@@ -224,7 +225,12 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
     failure = ""
     codes: dict[str, int] = {}
     injected: list[dict[str, Any]] = []
-    with Launch(domain, logs) as launch, Probe(domain, name="demo_driver") as probe:
+    hog: dict[str, Any] = {}
+    with (
+        contextlib.ExitStack() as load,
+        Launch(domain, logs) as launch,
+        Probe(domain, name="demo_driver") as probe,
+    ):
         diags = probe.subscribe(topics.DIAGNOSTICS)
         clock = probe.subscribe(topics.CLOCK) if config.faults else []
         for node in START_ORDER:
@@ -239,6 +245,12 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
                 # (the plant's own edges are in its wait_for): an unmatched edge would lose messages
                 if not probe.spin_until(lambda: _recorder_matched(diags), 60, launch.check_alive):
                     failure = f"the recorder did not match {', '.join(NODE_OUTPUTS)} within 60 s"
+                if config.cpu_hog:  # the load starts with the episode; it ends with it or at the timeout
+                    from cert_mppi_ros.rostools.load import cpu_hog
+
+                    hog = load.enter_context(
+                        cpu_hog(max(1.0, start + config.timeout - wallclock.monotonic()))
+                    )
             launch.start(node, params[node])
             if node == "recorder":  # the recorder must be up before anything it records is published
                 probe.spin_until(lambda: _recording(diags), 30, launch.check_alive)
@@ -284,6 +296,7 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
         for fault in signals:  # a stalled node must run again to shut down cleanly
             if fault.node in launch.nodes:
                 launch.nodes[fault.node].signal(__import__("signal").SIGCONT)
+        load.close()  # the hog stops before the nodes are shut down
         codes = launch.stop_all()
     faulted_nodes = {i["node"] for i in injected}
     bad = {name: code for name, code in codes.items() if code != 0 and name not in faulted_nodes}
@@ -292,6 +305,8 @@ def _run(config: DemoConfig, start: float, bag: Path, params: dict, domain: int)
     summary = summarize_bag(bag)
     summary["wall_s"] = wallclock.monotonic() - start
     summary["failure"] = failure
+    if hog:
+        summary["cpu_hog"] = hog
     if config.faults:
         summary["faults"] = check_faults(bag, config.faults, injected, params)
         summary["injected"] = injected
@@ -487,6 +502,7 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
             "calls",
             "compute_ms_median",
             "compute_ms_p95",
+            "compute_ms_p99",
             "compute_ms_max",
             "deadline_misses",
             "steps_nominal",
@@ -545,7 +561,7 @@ def format_summary(summary: dict[str, Any]) -> str:
     if "compute_ms_median" in c:
         lines.append(
             f"controller ({c.get('algorithm')}): compute per control step median {float(c['compute_ms_median']):.2f} ms, "
-            f"p95 {float(c['compute_ms_p95']):.2f} ms, max {float(c['compute_ms_max']):.2f} ms over {c.get('calls')} "
+            f"p95 {float(c['compute_ms_p95']):.2f} ms, p99 {float(c.get('compute_ms_p99', 'nan')):.2f} ms, max {float(c['compute_ms_max']):.2f} ms over {c.get('calls')} "
             f"steps; modes nominal/safe/stop {c.get('steps_nominal')}/{c.get('steps_safe')}/{c.get('steps_stop')}; "
             f"stale estimates dropped {c.get('stale_drops', 0)}, control steps skipped {c.get('skipped_steps', 0)}"
             + (f"; deadline misses {c.get('deadline_misses')}" if summary.get("mode") == "realtime" else "")
@@ -556,6 +572,12 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"plant (real time): deadline misses {p.get('deadline_misses')} of {p.get('ticks')} ticks "
             f"(> 1.5 periods apart), longest tick interval {float(p.get('max_interval_ms', 0)):.1f} ms, "
             f"real-time factor {float(p.get('realtime_factor', 'nan')):.3f}"
+        )
+    if "cpu_hog" in summary:
+        h = summary["cpu_hog"]
+        lines.append(
+            f"load: a busy loop on CPU {h['cpu']} burned {float(h.get('busy_s', 0)):.1f} s of CPU over "
+            f"{float(h.get('wall_s', 0)):.1f} s"
         )
     m = summary.get("monitor")
     if m:
