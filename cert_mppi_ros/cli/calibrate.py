@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -38,8 +40,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
     """Options of the monitor episodes, shared with ``cert-mppi experiment monitor``."""
-    parser.add_argument("--samples", type=int, default=1500, help="MPPI rollouts M (default 1500)")
-    parser.add_argument("--horizon", type=float, default=2.0, help="MPPI horizon T [s] (default 2)")
+    parser.add_argument(
+        "--samples", type=int, default=DEFAULT_SAMPLES, help=f"MPPI rollouts M (default {DEFAULT_SAMPLES})"
+    )
+    parser.add_argument(
+        "--horizon",
+        type=float,
+        default=DEFAULT_HORIZON,
+        help=f"MPPI horizon T [s] (default {DEFAULT_HORIZON:g})",
+    )
     parser.add_argument("--duration", type=float, default=12.0, help="episode length [s] (default 12)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     parser.add_argument(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -31,8 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(one run each, one plot)",
     )
     parser.add_argument("--model-file", help="artifact for --model residual or file")
-    parser.add_argument("--samples", type=int, default=1500, help="rollouts M (default 1500)")
-    parser.add_argument("--horizon", type=float, default=2.0, help="horizon T [s] (default 2)")
+    parser.add_argument(
+        "--samples", type=int, default=DEFAULT_SAMPLES, help=f"rollouts M (default {DEFAULT_SAMPLES})"
+    )
+    parser.add_argument(
+        "--horizon", type=float, default=DEFAULT_HORIZON, help=f"horizon T [s] (default {DEFAULT_HORIZON:g})"
+    )
     parser.add_argument("--temperature", type=float, help="lambda_T (default per benchmark)")
     parser.add_argument(
         "--target-ess",

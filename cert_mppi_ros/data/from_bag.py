@@ -38,7 +38,7 @@ from ..core.errors import ConfigError, DatasetError, NonFiniteError
 from ..core.files import sha256_file
 from ..core.messages import array_from_vector, stamp_to_ns, state_from_odometry
 from ..core.scenario import DT
-from ..plants import BENCHMARKS, NOMINAL_EXTRINSIC, make_plant, plant_parameters
+from ..plants import BENCHMARKS, NOMINAL_EXTRINSIC, get_benchmark, make_plant, plant_parameters
 from .bag import BagError, _mcap_file, bag_info, deserialize, read_bag
 from .dataset import FORMAT, publish
 
@@ -198,8 +198,8 @@ def convert_bag(bag: str | Path, config: BagConversion) -> tuple[dict[str, np.nd
     )
     if len(odom.times) < 2:
         raise DatasetError(f"{bag}: {len(odom.times)} finite message(s) on {config.odom}; need a trajectory")
-    if config.benchmark == "bicycle":
-        odom.values[:, 2] = np.unwrap(odom.values[:, 2])
+    for angle in get_benchmark(config.benchmark).angle_states:  # the heading, continuous
+        odom.values[:, angle] = np.unwrap(odom.values[:, angle])
     dt_ns = round(config.dt * 1e9)
     gap_ns = round(config.max_gap * 1e9)
     timeout_ns = round(config.command_timeout * 1e9)

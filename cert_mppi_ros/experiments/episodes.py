@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
+from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
 from .methods import certificate_status, get_method, load_method_model, models_dir_of
 from .runner import EpisodeTask
 
@@ -68,7 +69,10 @@ def controller_for(task: EpisodeTask) -> Any:
 
     params = task.params
     benchmark = params["benchmark"]
-    samples, horizon = int(params.get("samples", 1500)), float(params.get("horizon", 2.0))
+    samples, horizon = (
+        int(params.get("samples", DEFAULT_SAMPLES)),
+        float(params.get("horizon", DEFAULT_HORIZON)),
+    )
     compiled = bool(params.get("compile", False))
     target_ess = float(params.get("target_ess", 0.0))  # 0: the fixed temperature
     models_dir = models_dir_of(params)

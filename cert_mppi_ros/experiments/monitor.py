@@ -104,10 +104,10 @@ def monitor_scenario(
 
 
 def measurement_std() -> np.ndarray:
-    """The odometry noise std the plant node uses by default (the shipped estimator's R)."""
-    from ..koopman.training import DEFAULT_MEASUREMENT_STD
+    """The odometry noise std the plant node uses by default (the bicycle record's; the estimator's R)."""
+    from ..plants import get_benchmark
 
-    return np.asarray(DEFAULT_MEASUREMENT_STD["bicycle"], dtype=float)
+    return np.asarray(get_benchmark("bicycle").measurement_std, dtype=float)
 
 
 def trace_path(trace_dir: Path, kind: str, seed: int) -> Path:

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from ..core.errors import ConfigError, DatasetError
 from ..data.dataset import Dataset, Shard
-from ..plants import make_plant, plant_parameters
+from ..plants import REGISTRY, make_plant, plant_parameters
 from .dictionary import (
     DictionarySpec,
     candidate_monomials,
@@ -68,7 +68,8 @@ REFERENCE_STATES = 500  # states kept in a bag-trained model's metadata for its 
 
 DICTIONARIES = ("polynomial", "sindy-rbf")
 FRAMES = ("world", "pose")
-DEFAULT_MEASUREMENT_STD = {"bicycle": (0.1, 0.1, 0.02, 0.1), "duffing": (0.02, 0.05)}
+# the odometry noise std of each benchmark (its record's measurement_std): the estimator's R by default
+DEFAULT_MEASUREMENT_STD = {name: record.measurement_std for name, record in REGISTRY.items()}
 PRIMARY_SUBJECT = {"bicycle": "estimator", "duffing": "model"}
 EVAL_HORIZONS = (1, 10, 25, 50, 100)
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.errors import ConfigError
+from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
 
 INTEGRATORS = ("euler", "midpoint", "split-midpoint", "rk4", "discrete")
 DTYPES = ("float32", "float64")
@@ -78,8 +79,8 @@ class MppiConfig:
     noise_covariance: tuple[tuple[float, ...], ...]
     control_low: tuple[float, ...]
     control_high: tuple[float, ...]
-    samples: int = 1500
-    horizon: float = 2.0
+    samples: int = DEFAULT_SAMPLES
+    horizon: float = DEFAULT_HORIZON
     dt: float = 0.02
     temperature: float = 1.0
     target_ess: float = 0.0
@@ -253,23 +254,23 @@ class CostConfig:
 def default_config(benchmark: str, **overrides: object) -> MppiConfig:
     """The controller settings used by ``cert-mppi track`` and ``bench mppi`` for ``benchmark``.
 
-    Bicycle: Sigma_u = diag(0.05 rad, 1.0 m/s^2)^2, steering within +-0.5 rad at <= 0.8 rad/s, acceleration
-    within [-4, 3] m/s^2 at <= 8 m/s^3, lambda_T = 0.05. Duffing: Sigma_u = 1.0^2, |u| <= 3, lambda_T = 0.05.
-    Both: M = 1500, T = 2 s, dt = 0.02 s, Euler rollouts, float32, eager. ``overrides`` replace any field
-    (``noise_std=(...)`` for a diagonal Sigma_u, or ``noise_covariance``).
+    Sigma_u and the rate limit from the benchmark's record (``plants.benchmark``; bicycle: Sigma_u =
+    diag(0.05 rad, 1.0 m/s^2)^2 at <= 0.8 rad/s and 8 m/s^3; Duffing: Sigma_u = 1.0^2), the control box
+    from its plant, M and T from the record (the paper's 1500 and 2 s), lambda_T = 0.05, dt = 0.02 s, Euler
+    rollouts, float32, eager. ``overrides`` replace any field (``noise_std=(...)`` for a diagonal Sigma_u,
+    or ``noise_covariance``).
     """
-    from ..plants import make_plant
+    from ..plants import get_benchmark, make_plant
 
-    plant = make_plant(benchmark)
-    if benchmark == "bicycle":
-        base: dict[str, object] = dict(
-            noise_std=(0.05, 1.0),
-            rate_limit=(0.8, 8.0),
-            temperature=0.05,
-            integrator="euler",
-        )
-    else:
-        base = dict(noise_std=(1.0,), rate_limit=None, temperature=0.05, integrator="euler")
+    record, plant = get_benchmark(benchmark), make_plant(benchmark)
+    base: dict[str, object] = dict(
+        noise_std=record.mppi_noise_std,
+        rate_limit=record.mppi_rate_limit,
+        samples=record.mppi_samples,
+        horizon=record.mppi_horizon,
+        temperature=0.05,
+        integrator="euler",
+    )
     base.update(
         control_low=tuple(plant.control_low.tolist()), control_high=tuple(plant.control_high.tolist())
     )
@@ -281,18 +282,15 @@ def default_config(benchmark: str, **overrides: object) -> MppiConfig:
 
 
 def default_cost(benchmark: str) -> CostConfig:
-    """The tracking cost of ``benchmark``.
+    """The tracking cost of ``benchmark``: Q, R, Q_f and the wrapped states of its record
+    (``plants.benchmark``; bicycle: Q = diag(4, 4, 2, 0.5), R = diag(2, 0.05), Q_f = diag(8, 8, 4, 1),
+    heading wrapped; Duffing: Q = diag(20, 1), R = 0.02, Q_f = diag(20, 1))."""
+    from ..plants import get_benchmark
 
-    Bicycle (state [p_x, p_y, psi, v]): Q = diag(4, 4, 2, 0.5), R = diag(2, 0.05), Q_f = diag(8, 8, 4, 1),
-    heading wrapped. Duffing (state [q, q']): Q = diag(20, 1), R = 0.02, Q_f = diag(20, 1).
-    """
-    if benchmark == "bicycle":
-        return CostConfig(
-            state_weights=(4.0, 4.0, 2.0, 0.5),
-            control_weights=(2.0, 0.05),
-            terminal_weights=(8.0, 8.0, 4.0, 1.0),
-            angle_states=(2,),
-        )
-    if benchmark == "duffing":
-        return CostConfig(state_weights=(20.0, 1.0), control_weights=(0.02,), terminal_weights=(20.0, 1.0))
-    raise ConfigError(f"benchmark={benchmark!r} is unknown; expected 'bicycle' or 'duffing'")
+    record = get_benchmark(benchmark)
+    return CostConfig(
+        state_weights=record.state_weights,
+        control_weights=record.control_weights,
+        terminal_weights=record.terminal_weights,
+        angle_states=record.angle_states,
+    )

@@ -17,6 +17,7 @@ from ..core.arrays import check_positive
 from ..core.errors import ConfigError
 from ..core.paths import ReferencePath
 from ..core.scenario import TrackingScenario
+from ..plants import get_benchmark
 
 
 class PathReference:
@@ -45,9 +46,10 @@ class TimedReference:
 
 
 def scenario_reference(scenario: TrackingScenario) -> PathReference | TimedReference:
-    """The reference provider of ``scenario``: path following for the bicycle, timed for Duffing."""
-    if scenario.benchmark == "bicycle":
+    """The reference provider of ``scenario``: path following for a benchmark that tracks a path (the
+    bicycle), timed for the others (Duffing)."""
+    if get_benchmark(scenario.benchmark).tracks_path:
         if scenario.path is None:
-            raise ConfigError("bicycle scenario has no path")
+            raise ConfigError(f"{scenario.benchmark} scenario has no path")
         return PathReference(scenario.path, scenario.speed)
     return TimedReference(scenario)

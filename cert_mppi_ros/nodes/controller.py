@@ -56,6 +56,7 @@ from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
 from cert_mppi_ros.core.paths import PathDistance, ReferencePath
 from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
 from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
+from cert_mppi_ros.plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     MAX_SPEED,
@@ -113,8 +114,10 @@ SPECS = (
     ParamSpec("algorithm", "mppi", "nominal controller", choices=("mppi", "pure_pursuit")),
     ParamSpec("predictor", "residual", "MPPI rollout model (see cert_mppi_ros.mppi)"),
     ParamSpec("model_path", "", "model file for the predictor; empty: the shipped default"),
-    ParamSpec("samples", 1500, "MPPI rollouts per step M", low=1),
-    ParamSpec("horizon", 2.0, "MPPI horizon T [s] (rounded to whole rollout steps)", low=0.02, high=10.0),
+    ParamSpec("samples", DEFAULT_SAMPLES, "MPPI rollouts per step M", low=1),
+    ParamSpec(
+        "horizon", DEFAULT_HORIZON, "MPPI horizon T [s] (rounded to whole rollout steps)", low=0.02, high=10.0
+    ),
     ParamSpec(
         "rollout_dt",
         0.0,

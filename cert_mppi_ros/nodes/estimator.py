@@ -47,7 +47,7 @@ from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
 
 from cert_mppi_ros.core.errors import CertMppiError
-from cert_mppi_ros.plants import NOMINAL_EXTRINSIC
+from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, get_benchmark
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,
@@ -205,7 +205,8 @@ class EstimatorNode(ManagedNode):
         # is unchanged); inputs are used only while active and counted as ignored otherwise
         self.ignored_inactive = 0
         self.held = v["inputs"] == "held"
-        dim_u, dim_xi = (2, 2) if self.benchmark == "bicycle" else (1, 1)
+        record = get_benchmark(self.benchmark)
+        dim_u, dim_xi = record.control_dim, record.extrinsic_dim
         self.held_control = np.zeros(dim_u)  # held mode: the newest command (zeros before any)
         self.held_xi: tuple[float, np.ndarray] | None = None  # held mode: (wall time, xi)
         self.default_xi = np.asarray(v["extrinsic_default"] or NOMINAL_EXTRINSIC[self.benchmark], float)
@@ -366,7 +367,7 @@ class EstimatorNode(ManagedNode):
             self.diag.drop("non_finite", f"{self.names[topics.COMMAND]}: {exc}")
 
     def on_control(self, msg: Vector3Stamped) -> None:
-        self._vector(topics.CONTROL_APPLIED, msg, 2 if self.benchmark == "bicycle" else 1)
+        self._vector(topics.CONTROL_APPLIED, msg, self.held_control.size)
 
     def on_extrinsic(self, msg: Vector3Stamped) -> None:
         if self.held:
@@ -375,7 +376,7 @@ class EstimatorNode(ManagedNode):
             except CertMppiError as exc:
                 self.diag.drop("non_finite", f"{self.names[topics.EXTRINSIC]}: {exc}")
             return
-        self._vector(topics.EXTRINSIC, msg, 2 if self.benchmark == "bicycle" else 1)
+        self._vector(topics.EXTRINSIC, msg, self.default_xi.size)
 
     def _vector(self, topic: str, msg: Vector3Stamped, dim: int) -> None:
         if self._ignored():

@@ -42,7 +42,7 @@ from cert_mppi_ros.control.stop import BrakeToHold
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError
 from cert_mppi_ros.core.scenario import scenario_from_parameters
 from cert_mppi_ros.core.simulate import PlantSimulation
-from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants import get_benchmark, make_plant
 from cert_mppi_ros.plants.faults import PlantFault
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
@@ -67,10 +67,9 @@ realtime: wall-clock timer)."""
 
 
 def default_noise(benchmark: str) -> list[float]:
-    """The measurement noise std the shipped Koopman estimator assumes (its R), so filter and sensor agree."""
-    from cert_mppi_ros.koopman.training import DEFAULT_MEASUREMENT_STD
-
-    return list(DEFAULT_MEASUREMENT_STD[benchmark])
+    """The benchmark's odometry noise std (its record's ``measurement_std``): the R the shipped Koopman
+    estimator assumes, so filter and sensor agree."""
+    return list(get_benchmark(benchmark).measurement_std)
 
 
 SPECS = (

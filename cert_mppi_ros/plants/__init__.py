@@ -7,17 +7,16 @@ import math
 from collections.abc import Mapping
 
 from ..core.errors import ConfigError
+from .benchmark import BENCHMARKS, REGISTRY, Benchmark, get_benchmark
 from .bicycle import BicycleParams, KinematicBicycle
 from .duffing import Duffing, DuffingParams
 
-BENCHMARKS = ("bicycle", "duffing")
-
-# the nominal extrinsic input xi of each benchmark: bicycle a dry, calm road (mu, wind [m/s]); Duffing no
-# forcing (a_w). The residual models' nominal plant, and the nodes' xi when none is published.
-NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {"bicycle": (0.9, 0.0), "duffing": (0.0,)}
+# the nominal extrinsic input xi of each benchmark (Benchmark.nominal_extrinsic): the residual models'
+# nominal plant, and the nodes' xi when none is published
+NOMINAL_EXTRINSIC: dict[str, tuple[float, ...]] = {name: b.nominal_extrinsic for name, b in REGISTRY.items()}
 
 Plant = KinematicBicycle | Duffing
-PARAMETER_TYPES: dict[str, type] = {"bicycle": BicycleParams, "duffing": DuffingParams}
+PARAMETER_TYPES: dict[str, type] = {name: b.parameter_type for name, b in REGISTRY.items()}
 
 
 def make_plant(benchmark: str, parameters: Mapping[str, float] | None = None) -> Plant:
@@ -27,9 +26,8 @@ def make_plant(benchmark: str, parameters: Mapping[str, float] | None = None) ->
 
     Raises :class:`ConfigError` naming an unknown benchmark, an unknown field, or a bad value.
     """
-    if benchmark not in PARAMETER_TYPES:
-        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {BENCHMARKS}")
-    kind = PARAMETER_TYPES[benchmark]
+    record = get_benchmark(benchmark)
+    kind = record.parameter_type
     fields = [f.name for f in dataclasses.fields(kind)]
     values = dict(parameters or {})
     for name, value in values.items():
@@ -38,7 +36,7 @@ def make_plant(benchmark: str, parameters: Mapping[str, float] | None = None) ->
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
             raise ConfigError(f"{benchmark} parameter {name}={value!r} must be a finite number")
     params = kind(**{k: float(v) for k, v in values.items()})
-    return KinematicBicycle(params) if benchmark == "bicycle" else Duffing(params)
+    return record.plant_type(params)
 
 
 def plant_parameters(plant: Plant) -> dict[str, float]:
@@ -63,11 +61,14 @@ __all__ = [
     "BENCHMARKS",
     "NOMINAL_EXTRINSIC",
     "PARAMETER_TYPES",
+    "REGISTRY",
+    "Benchmark",
     "BicycleParams",
     "Duffing",
     "DuffingParams",
     "KinematicBicycle",
     "Plant",
+    "get_benchmark",
     "make_plant",
     "parameter_mismatch",
     "plant_parameters",

@@ -31,6 +31,7 @@ import numpy as np
 
 from cert_mppi_ros.core.errors import ConfigError
 from cert_mppi_ros.data.bag import BagError, bag_info, deserialize, read_bag
+from cert_mppi_ros.plants import get_benchmark
 from cert_mppi_ros.ros import topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,
@@ -257,7 +258,7 @@ def replay_bag(
     if max_steps is not None:
         steps = steps[: int(max_steps)]
     benchmark = params["estimator"].get("benchmark", "bicycle")
-    control_dim = 2 if benchmark == "bicycle" else 1
+    control_dim = get_benchmark(benchmark).control_dim
     plant_rate = float(params["controller"].get("plant_rate", 50.0))
     control_rate = float(params["controller"].get("control_rate", 20.0))
     # autostart: the demo records autostart false (it drives the transitions); the replay's nodes start

@@ -1,0 +1,114 @@
+"""One record per benchmark: what the rest of the package looks up instead of branching on its name.
+
+A :class:`Benchmark` holds the plant (class and parameter type), its nominal extrinsic input xi, the
+measurement noise its odometry carries, and the MPPI settings and tracking cost it is controlled with.
+:func:`get_benchmark` returns the record of a name and refuses an unknown one naming it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..core.errors import ConfigError
+from .bicycle import BicycleParams, KinematicBicycle
+from .duffing import Duffing, DuffingParams
+
+DEFAULT_SAMPLES = 1500  # MPPI rollouts M (the paper's), every benchmark's default
+DEFAULT_HORIZON = 2.0  # MPPI horizon T [s] (the paper's)
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """A benchmark plant and the defaults everything else takes from it.
+
+    ``nominal_extrinsic`` (extrinsic_dim,): xi of the residual models' nominal plant and the nodes' xi when
+    none is published. ``measurement_std`` (state_dim,): the odometry noise std the simulator adds and the
+    shipped Koopman estimator assumes (its R). ``mppi_noise_std`` (control_dim,) and ``mppi_rate_limit``
+    (control_dim,) or None: MPPI's exploration std Sigma_u^(1/2) and its per-second rate limit.
+    ``state_weights`` / ``control_weights`` / ``terminal_weights``: the diagonal tracking cost Q, R, Q_f;
+    ``angle_states``: the state indices wrapped to (-pi, pi] in the cost. ``tracks_path``: the reference is a
+    path in the plane (a vehicle) rather than a time-indexed state reference. ``mppi_samples`` M and
+    ``mppi_horizon`` T [s]: MPPI's defaults.
+    """
+
+    name: str
+    plant_type: type
+    parameter_type: type
+    nominal_extrinsic: tuple[float, ...]
+    measurement_std: tuple[float, ...]
+    mppi_noise_std: tuple[float, ...]
+    mppi_rate_limit: tuple[float, ...] | None
+    state_weights: tuple[float, ...]
+    control_weights: tuple[float, ...]
+    terminal_weights: tuple[float, ...]
+    angle_states: tuple[int, ...]
+    tracks_path: bool
+    mppi_samples: int = DEFAULT_SAMPLES
+    mppi_horizon: float = DEFAULT_HORIZON
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.plant_type.state_dim)
+
+    @property
+    def control_dim(self) -> int:
+        return int(self.plant_type.control_dim)
+
+    @property
+    def extrinsic_dim(self) -> int:
+        return int(self.plant_type.extrinsic_dim)
+
+    def __post_init__(self) -> None:
+        for field, value, dim in (
+            ("nominal_extrinsic", self.nominal_extrinsic, self.extrinsic_dim),
+            ("measurement_std", self.measurement_std, self.state_dim),
+            ("mppi_noise_std", self.mppi_noise_std, self.control_dim),
+            ("mppi_rate_limit", self.mppi_rate_limit, self.control_dim),
+            ("state_weights", self.state_weights, self.state_dim),
+            ("control_weights", self.control_weights, self.control_dim),
+            ("terminal_weights", self.terminal_weights, self.state_dim),
+        ):
+            if value is not None and len(value) != dim:
+                raise ConfigError(f"benchmark {self.name}: {field}={value!r} must have {dim} entries")
+
+
+_RECORDS = (
+    Benchmark(
+        name="bicycle",  # state [p_x, p_y, psi, v], control [delta rad, a m/s^2], xi [mu, wind m/s]
+        plant_type=KinematicBicycle,
+        parameter_type=BicycleParams,
+        nominal_extrinsic=(0.9, 0.0),  # a dry, calm road
+        measurement_std=(0.1, 0.1, 0.02, 0.1),
+        mppi_noise_std=(0.05, 1.0),
+        mppi_rate_limit=(0.8, 8.0),
+        state_weights=(4.0, 4.0, 2.0, 0.5),
+        control_weights=(2.0, 0.05),
+        terminal_weights=(8.0, 8.0, 4.0, 1.0),
+        angle_states=(2,),
+        tracks_path=True,
+    ),
+    Benchmark(
+        name="duffing",  # state [q, q'], control [u], xi [a_w]
+        plant_type=Duffing,
+        parameter_type=DuffingParams,
+        nominal_extrinsic=(0.0,),  # no forcing
+        measurement_std=(0.02, 0.05),
+        mppi_noise_std=(1.0,),
+        mppi_rate_limit=None,
+        state_weights=(20.0, 1.0),
+        control_weights=(0.02,),
+        terminal_weights=(20.0, 1.0),
+        angle_states=(),
+        tracks_path=False,
+    ),
+)
+REGISTRY: dict[str, Benchmark] = {record.name: record for record in _RECORDS}
+BENCHMARKS: tuple[str, ...] = tuple(REGISTRY)
+
+
+def get_benchmark(name: str) -> Benchmark:
+    """The record of benchmark ``name``; :class:`ConfigError` naming it when there is none."""
+    try:
+        return REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ConfigError(f"benchmark={name!r} is unknown; expected one of {BENCHMARKS}") from None

@@ -1,0 +1,49 @@
+"""The benchmark records (plants.benchmark): one place for what differs between the benchmarks."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.mppi.config import default_config, default_cost
+from cert_mppi_ros.plants import BENCHMARKS, NOMINAL_EXTRINSIC, get_benchmark, make_plant
+from cert_mppi_ros.plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_each_record_matches_its_plant_and_feeds_the_defaults(name):
+    record = get_benchmark(name)
+    plant = make_plant(name)
+    assert isinstance(plant, record.plant_type) and plant.name == name
+    assert (record.state_dim, record.control_dim, record.extrinsic_dim) == (
+        plant.state_dim,
+        plant.control_dim,
+        plant.extrinsic_dim,
+    )
+    assert NOMINAL_EXTRINSIC[name] == record.nominal_extrinsic
+    config = default_config(name)
+    np.testing.assert_allclose(np.sqrt(np.diag(config.noise_covariance)), record.mppi_noise_std)
+    assert (
+        (config.samples, config.horizon)
+        == (DEFAULT_SAMPLES, DEFAULT_HORIZON)
+        == (
+            record.mppi_samples,
+            record.mppi_horizon,
+        )
+    )
+    np.testing.assert_array_equal(config.control_low, plant.control_low)
+    cost = default_cost(name)
+    assert cost.state_weights == record.state_weights and cost.angle_states == record.angle_states
+
+
+def test_an_unknown_benchmark_is_refused_naming_it():
+    with pytest.raises(ConfigError, match="benchmark='rover' is unknown"):
+        get_benchmark("rover")
+    with pytest.raises(ConfigError, match="benchmark='rover' is unknown"):
+        make_plant("rover")
+
+
+def test_a_record_whose_shapes_disagree_with_its_plant_is_refused_naming_the_field():
+    with pytest.raises(ConfigError, match=r"measurement_std=\(0.1,\) must have 4 entries"):
+        dataclasses.replace(get_benchmark("bicycle"), measurement_std=(0.1,))
