@@ -80,14 +80,10 @@ def check_command_delay(model: Any, actuation_delay: float, source: str) -> None
 
 def _load_learned(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
     if predictor == "koopman":
-        from cert_mppi_ros.core.files import sha256_file
+        from cert_mppi_ros.core.files import sha256_file, shipped_model
         from cert_mppi_ros.koopman.model import KoopmanModel
 
-        path = (
-            Path(model_path)
-            if model_path
-            else Path(__file__).resolve().parent.parent / "models" / f"koopman_{benchmark}.npz"
-        )
+        path = Path(model_path) if model_path else shipped_model(f"koopman_{benchmark}.npz")
         model = KoopmanModel.load(path)
         return model, "discrete", sha256_file(path)
     if predictor == "residual":

@@ -9,6 +9,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+
+
+def shipped_model(filename: str) -> Path:
+    """The path of a model file shipped with the package (``cert_mppi_ros/models/<filename>``)."""
+    return SHIPPED_MODELS_DIR / filename
+
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
     """Hex sha256 of a file's bytes (read in 1 MiB blocks)."""

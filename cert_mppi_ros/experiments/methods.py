@@ -29,8 +29,9 @@ from pathlib import Path
 from typing import Any
 
 from ..core.errors import ArtifactError, ConfigError
+from ..core.files import SHIPPED_MODELS_DIR
 
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+MODELS_DIR = SHIPPED_MODELS_DIR
 
 
 @dataclass(frozen=True)

@@ -52,7 +52,7 @@ import numpy as np
 from ..core.arrays import check_finite, check_shape
 from ..core.dynamics import Array
 from ..core.errors import ArtifactError, ConfigError, ShapeError
-from ..core.files import atomic_write
+from ..core.files import atomic_write, shipped_model
 from .dictionary import DictionarySpec
 from .disturbance import DisturbanceMap
 from .frame import WORLD, PoseFrame
@@ -501,7 +501,7 @@ def shipped_estimator_model(benchmark: str) -> Path:
         raise ConfigError(
             f"benchmark={benchmark!r} is unknown; expected one of {sorted(SHIPPED_ESTIMATOR_MODELS)}"
         )
-    return Path(__file__).resolve().parent.parent / "models" / SHIPPED_ESTIMATOR_MODELS[benchmark]
+    return shipped_model(SHIPPED_ESTIMATOR_MODELS[benchmark])
 
 
 def _json_default(obj: Any) -> Any:

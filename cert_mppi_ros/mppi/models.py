@@ -74,13 +74,10 @@ def load_koopman(benchmark: str, path: str | None) -> Any:
     """A Koopman EDMD model (``--model-file`` or the shipped ``models/koopman_<benchmark>.npz``)."""
     from pathlib import Path
 
+    from ..core.files import shipped_model
     from ..koopman.model import KoopmanModel
 
-    file = (
-        Path(path)
-        if path is not None
-        else Path(__file__).resolve().parents[1] / "models" / f"koopman_{benchmark}.npz"
-    )
+    file = Path(path) if path is not None else shipped_model(f"koopman_{benchmark}.npz")
     model = KoopmanModel.load(file)
     if getattr(model, "benchmark", benchmark) != benchmark:
         raise ConfigError(f"{file} holds a {model.benchmark!r} model, expected {benchmark!r}")

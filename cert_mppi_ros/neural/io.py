@@ -24,12 +24,12 @@ from typing import Any
 import torch
 
 from ..core.errors import ArtifactError, ConfigError
-from ..core.files import sha256_file
+from ..core.files import SHIPPED_MODELS_DIR, sha256_file
 
 FORMAT = "cert_mppi_ros.neural"
 FORMAT_VERSION = 1
 MODEL_KINDS = ("node", "csode", "icode", "residual")
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR = SHIPPED_MODELS_DIR
 _FILE_MODE = 0o644
 
 

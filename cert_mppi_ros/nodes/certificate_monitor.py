@@ -170,9 +170,9 @@ PREDICTION_BUDGET = 0.3  # [s of CPU per s]: the prediction test's share of one 
 
 def default_models(benchmark: str) -> tuple[list[Path], list[Path]]:
     """(gating, informational) shipped model files of ``benchmark`` that exist in the package."""
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR as models
     from cert_mppi_ros.koopman.model import shipped_estimator_model
 
-    models = Path(__file__).resolve().parent.parent / "models"
     gating = [p for p in [shipped_estimator_model(benchmark)] if p.is_file()]  # what the estimator runs
     info = [
         p for p in (models / f"{k}_{benchmark}.json" for k in ("csode", "icode", "residual")) if p.is_file()
