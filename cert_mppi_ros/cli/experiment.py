@@ -81,7 +81,9 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         help="a_w levels of the Duffing sweep (default 0, 0.1, ..., 1)",
     )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the rollouts in each worker")
+    parser.add_argument(
+        "--compile", action="store_true", help="compile the rollouts (make_fx + Inductor) in each worker"
+    )
 
 
 def run_options_argv(args: argparse.Namespace) -> list[str]:

@@ -50,7 +50,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--rate", type=float, default=20.0, help="controller rate [Hz] (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the MPPI perturbations (default 0)")
     parser.add_argument(
-        "--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)"
+        "--no-compile",
+        action="store_true",
+        help="run the rollouts eagerly (no make_fx + Inductor compilation)",
     )
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: leave torch's setting)")
     parser.add_argument(

@@ -64,7 +64,8 @@ class MppiConfig:
         midpoint rule and its ``residual`` with Euler (one network call per step; see docs/mppi.md).
     seed : seed of the perturbation generator (the same seed gives the same commands).
     dtype : 'float32' (fast) or 'float64' of the rollouts.
-    compile : fuse the rollout step with ``torch.compile`` (needs a C++ compiler; seconds at construction).
+    compile : fuse the rollout step: traced with ``make_fx``, columnized, compiled by Inductor (needs a C++
+        compiler; seconds at construction).
     threads : torch intra-op threads to set at construction (process-wide), or None to leave them; must
         be None or 1 with ``workers > 1``.
     workers : rollout processes W >= 1; M must be a multiple of W. W = 1 rolls out in the calling process;

@@ -139,7 +139,11 @@ SPECS = (
     # for other values is refused (its artifact records them)
     *VEHICLE_SPECS,
     ParamSpec("threads", 1, "torch threads of the MPPI rollouts (0: leave torch's default)", low=0, high=64),
-    ParamSpec("compile", False, "fuse the rollout step with torch.compile (seconds at start-up)"),
+    ParamSpec(
+        "compile",
+        False,
+        "fuse the rollout step: traced (make_fx), columnized, compiled by Inductor (seconds at start-up)",
+    ),
     ParamSpec(
         "workers",
         1,
