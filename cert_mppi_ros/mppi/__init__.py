@@ -2,9 +2,10 @@
 
 One concern per module, after Nav2's MPPI controller: :mod:`.config` (settings), :mod:`.noise`
 (perturbations), :mod:`.predictors` (motion models), :mod:`.critics` (cost terms), :mod:`.rollouts` (the
-fused rollout step, compiled or not, in-process or in worker processes), :mod:`.optimizer` (the MPPI step
-and the controller), :mod:`.reference` (horizon references), :mod:`.models` (named rollout models for the
-command line), :mod:`.metrics` (tracking metrics). Pure torch/numpy, no rclpy.
+fused rollout step and a block of rollouts), :mod:`.compile` (its compiled form), :mod:`.workers` (blocks
+in worker processes), :mod:`.optimizer` (the MPPI step and the controller), :mod:`.reference` (horizon
+references), :mod:`.models` (named rollout models for the command line), :mod:`.metrics` (tracking
+metrics). Pure torch/numpy, no rclpy.
 """
 
 from __future__ import annotations

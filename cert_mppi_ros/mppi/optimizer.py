@@ -42,7 +42,8 @@ from ..core.arrays import check_shape
 from ..core.errors import ConfigError, ShapeError
 from .config import CostConfig, MppiConfig
 from .predictors import make_predictor, rollout
-from .rollouts import RolloutBlock, SharedBuffers, WorkerPool, evaluate_rollouts, make_chunk, make_step
+from .rollouts import RolloutBlock, SharedBuffers, evaluate_rollouts, make_chunk, make_step
+from .workers import WorkerPool
 
 STATUS_OK = "ok"
 STATUS_NONFINITE_INPUT = "nonfinite_input"

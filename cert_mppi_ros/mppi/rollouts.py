@@ -1,4 +1,4 @@
-r"""The rollout engine of the MPPI step: the fused step, a block of rollouts, and worker processes.
+r"""The rollout engine of the MPPI step: the fused step and a block of rollouts.
 
 The M rollouts are split into W equal blocks of columns (``MppiConfig.workers``). Every buffer is laid out
 (W, ..., M/W) so each block is contiguous, and column-wise inside a block (states (n, M/W), controls
@@ -10,16 +10,13 @@ The M rollouts are split into W equal blocks of columns (``MppiConfig.workers``)
 * :func:`evaluate_rollouts` runs the chunks over the horizon, on the buffer views of :func:`chunk_views`.
 * :class:`RolloutBlock` owns one block: its predictor, its noise generator, its (optionally compiled)
   step and its private buffers; it draws its perturbations and adds the terminal and perturbation costs.
-* :class:`WorkerPool` runs blocks 1..W-1 in worker processes on shared-memory buffers while the calling
-  process runs block 0: one message per control step and worker, instead of an OpenMP fork/join per
-  kernel (which stalls whenever another process holds a core), and no more processes than blocks.
+
+Next to it: :mod:`.compile` (the step chunk traced and compiled with Inductor) and :mod:`.workers`
+(:class:`~.workers.WorkerPool`: blocks 1..W-1 in worker processes on the shared-memory buffers).
 """
 
 from __future__ import annotations
 
-import multiprocessing.connection
-import time
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
@@ -28,15 +25,13 @@ import numpy as np
 import torch
 
 from ..core.errors import ConfigError
-from .columnize import columnize
+from .compile import compile_chunk
 from .config import CostConfig, MppiConfig
 from .critics import ControlCritic, PerturbationCritic, TerminalCritic, TrackingCritic
 from .noise import GaussianNoise, block_seed
 from .predictors import Predictor, make_predictor
 
 StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
-
-WORKER_START_TIMEOUT_S = 600.0  # spawning, importing torch and compiling can take minutes on a busy machine
 CHUNK_STEPS = 2  # rollout steps per call of the (compiled) chunk: fewer calls, a longer compilation
 
 
@@ -334,63 +329,8 @@ class RolloutBlock:
         ]
 
     def _compile(self) -> None:
-        """Trace the chunk of steps to one ATen graph and compile it with Inductor (weights frozen).
-
-        ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the chunk is always called
-        with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call) buy nothing;
-        a chunk of up to ``CHUNK_STEPS`` steps per call divides the remaining per-call cost (~25 us) by as
-        much. :func:`~.columnize.columnize` expands the small dense layers into per-column arithmetic, so
-        the network, the plant and the cost fuse into a few vectorized loops (no GEMM calls, activations
-        in registers: 9.2 -> 5.5 ms per block of 750 rollouts with the 2 x 16 residual); freezing folds
-        the remaining weights into constants; the exp-based tanh is several times faster than Inductor's
-        vectorized one; the C++ wrapper calls the kernels without a Python statement per kernel and
-        buffer (~18 us a step). The compiled chunk is checked against the eager
-        one, and fed its own outputs, before it is used.
-        """
-        try:
-            import torch._inductor.config as inductor_config
-            from torch._inductor import compile as inductor_compile
-            from torch._subclasses.fake_tensor import FakeTensorMode
-            from torch.fx.experimental.proxy_tensor import make_fx
-            from torch.fx.passes.fake_tensor_prop import FakeTensorProp
-
-            args = self._dummy_chunk_args()
-
-            def fresh() -> list[torch.Tensor]:
-                return [a.clone() for a in args]
-
-            with torch.no_grad():
-                self._chunk(*fresh())  # eager first: lets models fill lazy caches outside the graph
-                graph = make_fx(self._chunk)(*fresh())
-                columnize(graph)
-                # One fake mode for every node's metadata: the C++ wrapper requires it.
-                FakeTensorProp(graph, mode=FakeTensorMode(allow_non_fake_inputs=True)).propagate(*fresh())
-                options = {"cpp.use_decompose_tanh": True, "freezing": True, "cpp_wrapper": True}
-                with inductor_config.patch(options):
-                    compiled = inductor_compile(graph, fresh())
-                eager_args, compiled_args = fresh(), fresh()
-                expected = self._chunk(*eager_args)
-                got = compiled(*compiled_args)
-                compiled(args[0], got[0], got[1], *fresh()[3:])  # outputs must be valid next inputs
-        except Exception as exc:
-            first_line = str(exc).splitlines()[0] if str(exc) else ""
-            raise ConfigError(
-                f"compile=True failed ({type(exc).__name__}: {first_line}); the model must be traceable by "
-                "make_fx and torch._inductor needs a C++ compiler; use compile=False"
-            ) from exc
-        tolerance = 1e-3 if self.dtype == torch.float32 else 1e-8
-        pairs = [
-            *zip(expected, got, strict=True),
-            (eager_args[5], compiled_args[5]),
-            (eager_args[7], compiled_args[7]),
-        ]
-        for want, have in pairs:
-            if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
-                raise ConfigError(
-                    f"compile=True: the compiled rollout chunk differs from the eager one by "
-                    f"{float((want - have).abs().max()):.3g}; use compile=False"
-                )
-        self._chunk = compiled
+        """Replace the eager chunk by its compiled form (:func:`~.compile.compile_chunk`)."""
+        self._chunk = compile_chunk(self._chunk, self._dummy_chunk_args(), self.dtype)
         self.compiled = True
 
 
@@ -402,140 +342,3 @@ def _midpoint_extrinsic(predictor: Predictor, k: int) -> np.ndarray:
         if low is not None and high is not None:
             return 0.5 * (np.asarray(low, dtype=float) + np.asarray(high, dtype=float))
     return np.zeros(k)
-
-
-def _worker_main(
-    conn: multiprocessing.connection.Connection,
-    model: Any,
-    cost: CostConfig,
-    config: MppiConfig,
-    buffers: SharedBuffers,
-    index: int,
-) -> None:
-    """Worker process: build block ``index``, then run it on every message until ``None``.
-
-    A message is the ``reseed`` argument of :meth:`RolloutBlock.run` (an int or ``False``: no reseed); the
-    reply is ``("ok", CPU seconds)`` or ``("error", traceback)``."""
-    try:
-        torch.set_num_threads(1)
-        block = RolloutBlock(model, cost, config, buffers, index)
-        conn.send(("ready", block.compiled))
-    except BaseException as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
-    while True:
-        try:
-            message = conn.recv()
-        except (EOFError, OSError):
-            return
-        if message is None:
-            return
-        try:
-            start = time.thread_time()
-            block.run(reseed=None if message is False else int(message))
-            conn.send(("ok", time.thread_time() - start))  # CPU seconds of this block's rollouts
-        except BaseException:
-            conn.send(("error", traceback.format_exc(limit=3)))
-
-
-class WorkerPool:
-    """Worker processes running blocks 1..W-1 (one :class:`RolloutBlock` each) on the shared ``buffers``;
-    the calling process runs block 0 between :meth:`start` and :meth:`wait`.
-
-    Started with the 'spawn' method (safe with torch threads); each worker uses one torch thread. The model
-    must be picklable.
-    """
-
-    def __init__(self, model: Any, cost: CostConfig, config: MppiConfig, buffers: SharedBuffers) -> None:
-        import torch.multiprocessing as mp
-
-        context = mp.get_context("spawn")
-        self.connections: list[multiprocessing.connection.Connection] = []
-        self.processes: list[Any] = []
-        self.last_cpu_s: list[float] = []
-        self.indices = list(range(1, config.workers))
-        try:
-            for index in self.indices:
-                parent, child = context.Pipe()
-                process = context.Process(
-                    target=_worker_main,
-                    args=(child, model, cost, config, buffers, index),
-                    name=f"mppi-rollouts-{index}",
-                    daemon=True,
-                )
-                process.start()
-                child.close()
-                self.connections.append(parent)
-                self.processes.append(process)
-            for index, conn in zip(self.indices, self.connections, strict=True):
-                if not conn.poll(WORKER_START_TIMEOUT_S):
-                    raise ConfigError(
-                        f"MPPI worker {index} did not start within {WORKER_START_TIMEOUT_S:.0f} s"
-                    )
-                status, detail = conn.recv()
-                if status != "ready":
-                    raise ConfigError(f"MPPI worker {index} failed to start: {detail}")
-        except Exception as exc:
-            self.close()
-            if isinstance(exc, ConfigError):
-                raise
-            hint = ""
-            if "bootstrapping phase" in str(exc) or isinstance(exc, EOFError):
-                hint = (
-                    "; worker processes are spawned, so a script that builds the controller must guard its "
-                    "entry point with `if __name__ == '__main__':`"
-                )
-            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            raise ConfigError(
-                f"MPPI workers could not start ({type(exc).__name__}: {first_line}){hint}"
-            ) from exc
-
-    def _exit_code(self, position: int) -> object:
-        return self.processes[position].exitcode
-
-    def start(self, reseed: int | None = None) -> str | None:
-        """Signal every worker to run its block once (``reseed``: restart their generators first for that
-        controller seed); returns None, or the first error text (a worker that is gone)."""
-        for position, conn in enumerate(self.connections):
-            try:
-                conn.send(False if reseed is None else int(reseed))
-            except (OSError, ValueError):
-                return f"worker {self.indices[position]} is gone (exit code {self._exit_code(position)})"
-        return None
-
-    def wait(self, timeout: float) -> str | None:
-        """Wait for every worker's reply (``timeout`` seconds at most each); returns None, or the first
-        error text. The CPU seconds each worker spent are left in :attr:`last_cpu_s`."""
-        error = None
-        self.last_cpu_s = [float("nan")] * len(self.connections)
-        for position, conn in enumerate(self.connections):
-            index = self.indices[position]
-            try:
-                if not conn.poll(timeout):
-                    error = error or f"worker {index} did not answer within {timeout:g} s"
-                    continue
-                status, detail = conn.recv()
-            except (EOFError, OSError):
-                error = error or f"worker {index} exited (exit code {self._exit_code(position)})"
-                continue
-            if status != "ok":
-                error = error or f"worker {index}: {detail}"
-            else:
-                self.last_cpu_s[position] = float(detail)
-        return error
-
-    def close(self) -> None:
-        """Stop the workers (idempotent)."""
-        for conn in self.connections:
-            try:
-                conn.send(None)
-            except (OSError, ValueError):
-                pass
-        for process in self.processes:
-            process.join(timeout=5.0)
-            if process.is_alive():
-                process.terminate()
-                process.join(timeout=5.0)
-        for conn in self.connections:
-            conn.close()
-        self.connections, self.processes = [], []

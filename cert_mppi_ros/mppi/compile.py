@@ -1,0 +1,69 @@
+"""The compiled rollout chunk: ``make_fx`` tracing, :func:`~.columnize.columnize` and Inductor."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from ..core.errors import ConfigError
+from .columnize import columnize
+
+
+def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype) -> Callable:
+    """Trace ``chunk`` (called on tensors like ``args``) to one ATen graph, compile it with Inductor (weights
+    frozen) and return the compiled function, checked against ``chunk`` at ``dtype``'s tolerance.
+
+    ``make_fx`` + ``torch._inductor.compile`` instead of ``torch.compile``: the chunk is always called
+    with the same preallocated buffers, so Dynamo's guards and frame hooks (~50 us a call) buy nothing;
+    a chunk of up to ``rollouts.CHUNK_STEPS`` steps per call divides the remaining per-call cost (~25 us) by as
+    much. :func:`~.columnize.columnize` expands the small dense layers into per-column arithmetic, so
+    the network, the plant and the cost fuse into a few vectorized loops (no GEMM calls, activations
+    in registers: 9.2 -> 5.5 ms per block of 750 rollouts with the 2 x 16 residual); freezing folds
+    the remaining weights into constants; the exp-based tanh is several times faster than Inductor's
+    vectorized one; the C++ wrapper calls the kernels without a Python statement per kernel and
+    buffer (~18 us a step). The compiled chunk is checked against the eager
+    one, and fed its own outputs, before it is used.
+    """
+    try:
+        import torch._inductor.config as inductor_config
+        from torch._inductor import compile as inductor_compile
+        from torch._subclasses.fake_tensor import FakeTensorMode
+        from torch.fx.experimental.proxy_tensor import make_fx
+        from torch.fx.passes.fake_tensor_prop import FakeTensorProp
+
+        def fresh() -> list[torch.Tensor]:
+            return [a.clone() for a in args]
+
+        with torch.no_grad():
+            chunk(*fresh())  # eager first: lets models fill lazy caches outside the graph
+            graph = make_fx(chunk)(*fresh())
+            columnize(graph)
+            # One fake mode for every node's metadata: the C++ wrapper requires it.
+            FakeTensorProp(graph, mode=FakeTensorMode(allow_non_fake_inputs=True)).propagate(*fresh())
+            options = {"cpp.use_decompose_tanh": True, "freezing": True, "cpp_wrapper": True}
+            with inductor_config.patch(options):
+                compiled = inductor_compile(graph, fresh())
+            eager_args, compiled_args = fresh(), fresh()
+            expected = chunk(*eager_args)
+            got = compiled(*compiled_args)
+            compiled(args[0], got[0], got[1], *fresh()[3:])  # outputs must be valid next inputs
+    except Exception as exc:
+        first_line = str(exc).splitlines()[0] if str(exc) else ""
+        raise ConfigError(
+            f"compile=True failed ({type(exc).__name__}: {first_line}); the model must be traceable by "
+            "make_fx and torch._inductor needs a C++ compiler; use compile=False"
+        ) from exc
+    tolerance = 1e-3 if dtype == torch.float32 else 1e-8
+    pairs = [
+        *zip(expected, got, strict=True),
+        (eager_args[5], compiled_args[5]),
+        (eager_args[7], compiled_args[7]),
+    ]
+    for want, have in pairs:
+        if not torch.allclose(want, have, rtol=tolerance, atol=tolerance, equal_nan=True):
+            raise ConfigError(
+                f"compile=True: the compiled rollout chunk differs from the eager one by "
+                f"{float((want - have).abs().max()):.3g}; use compile=False"
+            )
+    return compiled
