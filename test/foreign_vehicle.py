@@ -186,6 +186,17 @@ class ForeignVehicleNode:
 
 
 SPEED = 10.0  # the double lane change's speed [m/s]
+# The estimator on a vehicle its model was not identified on: R from the odometry's covariance (the
+# vehicle says how noisy it is) and Q = 3 x the model's (the pose-frame model's calibrated Q): of 1, 3, 10,
+# 30 the scale whose median NIS (offline, 3 seeds of this manoeuvre on SlipBicycle) came closest to
+# chi-square's 3.36 for n = 4 (3.7-3.9, 3.4-3.5, 3.1-3.2, 2.7-2.8). The world-frame lifted filter needed
+# x 10 here (10.9, 6.0, 3.7, 2.4); with Q x 1 it lagged the heading by up to 0.08 rad in the lane changes
+# and MPPI oscillated. docs/ros.md, "A foreign vehicle".
+FOREIGN_FILTER = {"use_message_covariance": True, "process_noise_scale": 3.0}
+# MPPI plans from the state its command meets: actuation_delay = the servo's time constant (the vehicle's
+# spec, SlipBicycle.servo_lag), so the rollouts' instant steering does not chase a lagging yaw response.
+# Pure pursuit runs without it (it has its own look-ahead; with it, it tracks worse: 0.09 vs 0.065 m offline).
+FOREIGN_MPPI = {"compile": True, "actuation_delay": 0.08}
 REMAPS = {"odom": "/vehicle/odom", "plan": "/vehicle/plan", "cmd": "/vehicle/cmd"}
 
 

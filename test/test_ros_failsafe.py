@@ -320,3 +320,41 @@ def test_a_stalled_controller_resumes_without_a_false_stop(ros):
     # inputs that really stop: the stop comes (within stale_timeout plus a watchdog period or two)
     probe.spin(1.0)
     assert int(status_values(_status(diags)[-1]).get("steps_stop", 0)) > 0
+
+
+@pytest.mark.parametrize("durability", ["volatile", "transient_local"])
+def test_a_path_publisher_that_appears_after_the_controller_is_heard(ros, durability):
+    """A vehicle's planner that starts after the controller: its path arrives whatever its durability.
+    (A BEST_AVAILABLE reader created before any publisher exists decides 'transient local' and never
+    matches a volatile publisher that comes later.) A latched path published before the reader appears is
+    heard too (the transient-local case publishes once, and only after the controller is up)."""
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from cert_mppi_ros.ros.conversions import path_from_points
+
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    launch.start("controller", {**PURE_PURSUIT, "use_sim_time": False, "diagnostics_period": 0.2})
+    assert probe.spin_until(lambda: bool(_status(diags)), 60, launch.check_alive), "no controller status"
+    probe.spin(1.0)  # the controller's readers exist and have looked for publishers: there were none
+    profile = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE
+        if durability == "volatile"
+        else DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+    publisher = probe.node.create_publisher(PathMsg, topics.REFERENCE_PATH, profile)
+    path = double_lane_change(140.0)
+    message = path_from_points(np.stack([path.x, path.y], -1), time.time_ns(), "odom")
+    heard = lambda: any(status_values(s).get("reference") == "True" for s in _status(diags))  # noqa: E731
+    end = time.monotonic() + 15.0
+    published = False
+    while time.monotonic() < end and not heard():
+        if durability == "volatile" or not published:  # a volatile planner republishes; a latched one once
+            publisher.publish(message)
+            published = True
+        probe.spin(0.5)
+    assert heard(), f"the controller never took the {durability} path: {_status(diags)[-1].message}"

@@ -658,7 +658,9 @@ def _recover(run: FuzzRun, probe: Probe, launch: Launch, phase: str, timeout: fl
         )
         return all(ok for ok, _ in checks.values())
 
-    probe.spin_until(evaluate, timeout + RECOVERY_SPAN)
+    # evaluate() scans everything recorded so far: four times a second, not after every message, or the
+    # test process takes the CPU the recovering nodes need
+    probe.spin_until(evaluate, timeout + RECOVERY_SPAN, period=0.25)
     run.recovery[phase] = dict(checks)
     run.wall[f"recovery_{phase}"] = time.monotonic() - start
     run.alive[phase] = {name: launch.nodes[name].alive() for name in NODES}

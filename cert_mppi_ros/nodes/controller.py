@@ -352,6 +352,7 @@ class ControllerNode(ManagedNode):
         self.latest, self.latest_xi, self.last_input, self.first_input = None, None, None, None
         self.last_seen.clear()
         self.certificate_seen = None
+        self.last_path_key: tuple | None = None  # the last path taken (both path readers may deliver it)
         self.supervisor.reset()
         self.started = wallclock.monotonic()
         overrides = QoSOverridingOptions.with_default_policies()
@@ -360,8 +361,11 @@ class ControllerNode(ManagedNode):
         stream = qos.STREAM if self.lockstep else qos.SENSOR
         C = topics.CONTROLLER
         subs = [
+            # the path: a latched reader hears a path published before it existed, a volatile best-effort
+            # one every publisher, also one that appears later (on_path skips the second copy)
+            self.create_subscription(PathMsg, C.PLAN, self.on_path, qos.LATCHED),
             self.create_subscription(
-                PathMsg, C.PLAN, self.on_path, qos.ANY_LATCHED, qos_overriding_options=overrides
+                PathMsg, C.PLAN, self.on_path, qos.PATH_ANY, qos_overriding_options=overrides
             ),
             self.create_subscription(DiagnosticStatus, C.CERTIFICATE, self.on_certificate, qos.LATCHED),
             self.create_subscription(
@@ -461,6 +465,12 @@ class ControllerNode(ManagedNode):
     def on_path(self, msg: PathMsg) -> None:
         if self.benchmark != "bicycle":
             return
+        stamp, poses = msg.header.stamp, msg.poses
+        probes = [poses[i].pose.position for i in sorted({0, len(poses) // 2, len(poses) - 1})] if poses else []
+        key = (stamp.sec, stamp.nanosec, msg.header.frame_id, len(poses), *((p.x, p.y) for p in probes))
+        if key == self.last_path_key:  # the same message through the other reader
+            return
+        self.last_path_key = key
         if msg.header.frame_id != self.values["frame_id"]:
             self.diag.drop(
                 "frame_id",

@@ -1,9 +1,9 @@
 """QoS profiles of the topics (reliable everywhere: lockstep runs must not lose a message).
 
 Subscriptions to what a foreign vehicle publishes: streams (odometry, xi) as sensor data
-(:data:`SENSOR`, best effort: it matches reliable and best-effort publishers), the path with Jazzy's
-BEST_AVAILABLE policies (:data:`ANY_LATCHED`: transient local when the publisher is, so a latched path
-arrives; volatile otherwise). Nodes also accept ``qos_overrides`` parameters (``QoSOverridingOptions``).
+(:data:`SENSOR`, best effort: it matches reliable and best-effort publishers), the path twice: a
+:data:`LATCHED` reader (a latched path published earlier arrives) and a :data:`PATH_ANY` reader (volatile,
+best effort: any publisher, also one that appears later). Nodes also accept ``qos_overrides`` parameters (``QoSOverridingOptions``).
 """
 
 from __future__ import annotations
@@ -28,12 +28,15 @@ SENSOR = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
-# a path from a transient-local (latched) or a volatile publisher
-ANY_LATCHED = QoSProfile(
+# a path from any publisher, whenever it appears: volatile and best effort match every publisher (a
+# BEST_AVAILABLE reader decides once, at creation: before any publisher exists it takes "transient local"
+# and never matches a volatile planner that starts later). The controller pairs it with a LATCHED reader,
+# which hears a latched path published before the controller existed.
+PATH_ANY = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
-    reliability=ReliabilityPolicy.BEST_AVAILABLE,
-    durability=DurabilityPolicy.BEST_AVAILABLE,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
 )
 
 # reference path, certificate status: the last message is kept for late joiners ("latched")

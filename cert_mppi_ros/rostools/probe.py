@@ -54,13 +54,24 @@ class Probe:
             self.executor.spin_once(timeout_sec=min(0.02, max(0.0, end - time.monotonic())))
 
     def spin_until(
-        self, condition: Callable[[], bool], timeout: float, check: Callable[[], None] | None = None
+        self,
+        condition: Callable[[], bool],
+        timeout: float,
+        check: Callable[[], None] | None = None,
+        period: float = 0.0,
     ) -> bool:
-        """Spin until ``condition()`` holds (True) or ``timeout`` seconds pass (False); ``check()`` may raise."""
+        """Spin until ``condition()`` holds (True) or ``timeout`` seconds pass (False); ``check()`` may raise.
+
+        ``condition`` runs after every callback, or at most every ``period`` seconds when that is > 0 (an
+        expensive condition evaluated per message would take the CPU the nodes under test need), and once
+        more at the end."""
         end = time.monotonic() + timeout
+        due = time.monotonic()
         while time.monotonic() < end:
-            if condition():
-                return True
+            if time.monotonic() >= due:
+                if condition():
+                    return True
+                due = time.monotonic() + period
             self.executor.spin_once(timeout_sec=0.02)
             if check is not None:
                 check()
