@@ -26,12 +26,14 @@ of 2000); about 25 s per run on a quiet machine, 60-100 s for the file on this l
 
 from __future__ import annotations
 
+import gc
 import itertools
 import math
 import os
 import re
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -879,7 +881,7 @@ def _fuzz(run: FuzzRun, probe: Probe, launch: Launch, fz: Fuzzer, seconds: float
 
 
 @pytest.fixture(scope="module", params=["pure_pursuit", pytest.param("mppi", marks=pytest.mark.slow)])
-def fuzz(request, tmp_path_factory) -> FuzzRun:
+def fuzz(request, tmp_path_factory) -> Iterator[FuzzRun]:
     controller = request.param
     log_dir = tmp_path_factory.mktemp(f"fuzz_{controller}") / "logs"
     domain = _quiet_domain()
@@ -930,7 +932,12 @@ def fuzz(request, tmp_path_factory) -> FuzzRun:
     (log_dir / "summary.txt").write_text(summary, "utf8")
     _write_timeline(run, log_dir / "diagnostics.txt")
     print(summary)
-    return run
+    yield run
+    # tens of thousands of recorded messages: dropped with the run, so that the later tests' probes (in
+    # this process) do not pay for them in garbage-collection pauses
+    for box in (run.commands, run.cmd_vel, run.estimates, run.true_states, run.diagnostics):
+        box.clear()
+    gc.collect()
 
 
 def _write_timeline(run: FuzzRun, file: Path) -> None:

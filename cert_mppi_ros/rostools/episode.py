@@ -153,15 +153,22 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     for node, values in config.overrides.items():
         params[node].update(values)
     # the monitor's prediction test checks the model the controller rolls out: the residual (calibrated
-    # beside it); for another predictor there is no calibration and the test is off (said on /diagnostics)
+    # beside it); for another predictor there is no calibration and the test is off (said on /diagnostics).
+    # Its calibration is of the call-grid loop (commands in force from their stamps) over 12 s episodes: in
+    # real time (a command acts from the plant tick after it arrives; runs of minutes) it is off unless
+    # set, because its false-alarm rate there is not the calibrated one (a 5-minute real-time run under
+    # load alarmed at t = 15.6 s, S = 26.1 > h = 25.9; docs/monitor.md)
     monitor, controller = params["certificate_monitor"], params["controller"]
     if (
         controller.get("predictor", "residual") == "residual"
         and controller.get("algorithm", "mppi") == "mppi"
+        and config.mode == "lockstep"
     ):
         monitor.setdefault("rollout_model", controller.get("model_path", ""))
     else:
         monitor.setdefault("watch_prediction", False)
+        if monitor["watch_prediction"]:
+            monitor.setdefault("rollout_model", controller.get("model_path", ""))
     # lockstep start: every edge from the plant is matched before step 0 (recorder, estimator, controller;
     # /clock: the three use_sim_time nodes and the recorder), plus start_delay for the remaining edges to be discovered
     params["plant"]["wait_for"] = [
