@@ -28,6 +28,7 @@ def rows(path):
         return list(csv.DictReader(handle))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "figures", "families"),
     [

@@ -29,6 +29,7 @@ def test_every_stage_is_a_valid_cert_mppi_command(tmp_path):
     assert all("train_paper.yaml" in c for c in commands if c.startswith(("train node", "train residual")))
 
 
+@pytest.mark.slow
 def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     out = tmp_path / "paper"
     args = ["paper", "--out", str(out), *TINY, *TINY_EXPERIMENT, "--jobs", "2"]
@@ -62,6 +63,7 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     assert "stage 'dataset bicycle train'" in err and "--trajectories 32" in err
 
 
+@pytest.mark.slow
 def test_a_failing_stage_stops_the_pipeline_and_names_its_log(tmp_path, capsys):
     # 8 trajectories cannot be split 1/16 for validation: the training stages fail, the data stays
     out = tmp_path / "paper"
