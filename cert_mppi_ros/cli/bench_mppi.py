@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+from .options import add_mppi_size_options
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,12 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(--model), then the same problem through pytorch_mppi (benchmark-only dependency). Prints median and "
         "p95 ms per control step, the pytorch_mppi figure, the ratio and the torch thread count.",
     )
-    parser.add_argument(
-        "--samples", type=int, default=DEFAULT_SAMPLES, help=f"rollouts M (default {DEFAULT_SAMPLES})"
-    )
-    parser.add_argument(
-        "--horizon", type=float, default=DEFAULT_HORIZON, help=f"horizon T [s] (default {DEFAULT_HORIZON:g})"
-    )
+    add_mppi_size_options(parser)
     parser.add_argument("--dt", type=float, default=0.02, help="rollout step [s] (default 0.02)")
     parser.add_argument("--steps", type=int, default=40, help="timed control steps (default 40)")
     parser.add_argument("--warmup", type=int, default=5, help="untimed control steps first (default 5)")

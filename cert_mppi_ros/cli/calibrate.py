@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+from .options import add_mppi_size_options
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,15 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
     """Options of the monitor episodes, shared with ``cert-mppi experiment monitor``."""
-    parser.add_argument(
-        "--samples", type=int, default=DEFAULT_SAMPLES, help=f"MPPI rollouts M (default {DEFAULT_SAMPLES})"
-    )
-    parser.add_argument(
-        "--horizon",
-        type=float,
-        default=DEFAULT_HORIZON,
-        help=f"MPPI horizon T [s] (default {DEFAULT_HORIZON:g})",
-    )
+    add_mppi_size_options(parser)
     parser.add_argument("--duration", type=float, default=12.0, help="episode length [s] (default 12)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     parser.add_argument(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+from .options import add_mppi_size_options
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -62,15 +62,7 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         help="closed-loop episodes per method and amplitude of the Duffing tracking sweep (Fig. 3b; "
         "default: none; Fig. 3 itself is the prediction error on --episodes held-out trajectories)",
     )
-    parser.add_argument(
-        "--samples", type=int, default=DEFAULT_SAMPLES, help=f"MPPI rollouts M (default {DEFAULT_SAMPLES})"
-    )
-    parser.add_argument(
-        "--horizon",
-        type=float,
-        default=DEFAULT_HORIZON,
-        help=f"MPPI horizon T [s] (default {DEFAULT_HORIZON:g})",
-    )
+    add_mppi_size_options(parser)
     parser.add_argument("--bicycle-duration", type=float, default=12.0, help="seconds (default 12)")
     parser.add_argument("--duffing-duration", type=float, default=15.0, help="seconds (default 15)")
     parser.add_argument(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+from .options import add_mppi_size_options
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,12 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(one run each, one plot)",
     )
     parser.add_argument("--model-file", help="artifact for --model residual or file")
-    parser.add_argument(
-        "--samples", type=int, default=DEFAULT_SAMPLES, help=f"rollouts M (default {DEFAULT_SAMPLES})"
-    )
-    parser.add_argument(
-        "--horizon", type=float, default=DEFAULT_HORIZON, help=f"horizon T [s] (default {DEFAULT_HORIZON:g})"
-    )
+    add_mppi_size_options(parser)
     parser.add_argument("--temperature", type=float, help="lambda_T (default per benchmark)")
     parser.add_argument(
         "--target-ess",
