@@ -127,7 +127,9 @@ def test_missing_extrinsic_stream_stops_and_says_which_input(ros):
     assert stop, "no stop while /plant/extrinsic is missing"
     assert topics.EXTRINSIC in stop[0].message, stop[0].message
     assert time.monotonic() - first < 0.4 + 0.5, "the stop came later than stale_timeout plus slack"
-    assert commands and launch.nodes["controller"].alive()
+    # the stop commands: the status that says so may reach the probe before the first of them
+    assert probe.spin_until(lambda: bool(commands), 2.0), "stop mode, but no (stop) command published"
+    assert launch.nodes["controller"].alive()
 
 
 def test_silent_certificate_monitor_is_a_certificate_nobody_checks(ros):

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..plants.benchmark import BENCHMARKS
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -25,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "steps, safe/stop mode, deadline misses or late ticks in real time, a monitor not OK; listed in the "
         "printout); 1: the episode did not finish, a node died or a fault check failed; 2: bad input.",
     )
-    parser.add_argument("--benchmark", choices=("bicycle", "duffing"), default="bicycle")
+    parser.add_argument("--benchmark", choices=BENCHMARKS, default="bicycle")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--duration", type=float, default=12.0, help="episode length [s] (default 12)")
     parser.add_argument("--algorithm", choices=("mppi", "pure_pursuit"), default="mppi")

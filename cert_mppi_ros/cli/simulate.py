@@ -26,12 +26,12 @@ def run(args: argparse.Namespace) -> int:
     from ..control.baseline import baseline_controller
     from ..core.scenario import default_scenario
     from ..core.simulate import run_closed_loop
-    from ..plants import make_plant
+    from ..plants import BENCHMARKS, make_plant
     from ..viz.plots import plot_episodes
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    benchmarks = ("bicycle", "duffing") if args.benchmark == "both" else (args.benchmark,)
+    benchmarks = BENCHMARKS if args.benchmark == "both" else (args.benchmark,)
     episodes = {}
     for name in benchmarks:
         plant, scenario = make_plant(name), default_scenario(name)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..plants.benchmark import BENCHMARKS
 from .options import add_mppi_size_options
 
 
@@ -16,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "0.9 dropping to 0.3 at t=5 s, 3 m/s lateral wind. Prints lateral-deviation RMSE and maximum, mean "
         "|steering rate| and per-step compute time (Duffing: position RMSE, control rate and power).",
     )
-    parser.add_argument("--benchmark", choices=("bicycle", "duffing"), default="bicycle")
+    parser.add_argument("--benchmark", choices=BENCHMARKS, default="bicycle")
     parser.add_argument("--path", help="waypoint CSV (columns x,y in m) instead of the double lane change")
     parser.add_argument("--speed", type=float, default=10.0, help="reference speed [m/s] (default 10)")
     parser.add_argument(

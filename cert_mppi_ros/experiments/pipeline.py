@@ -32,9 +32,9 @@ from typing import Any
 
 from ..core.errors import CertMppiError, ConfigError
 from ..core.files import atomic_write, config_dirs
+from ..plants.benchmark import BENCHMARKS
 
 PHASES = ("data", "fit", "experiment")
-BENCHMARKS = ("bicycle", "duffing")
 
 
 @dataclass(frozen=True)

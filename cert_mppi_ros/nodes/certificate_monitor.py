@@ -68,6 +68,7 @@ from cert_mppi_ros.certify.checks import CheckResult, FailedLoad, load_checks
 from cert_mppi_ros.certify.prediction_test import PredictionWatch, StampedInputs, load_prediction_watch
 from cert_mppi_ros.certify.residual_watch import ResidualWatch, WatchSettings, roll_up, step_kind
 from cert_mppi_ros.core.errors import CertMppiError
+from cert_mppi_ros.plants.benchmark import BENCHMARKS
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,
@@ -92,7 +93,7 @@ SPECS = (
         "benchmark",
         "bicycle",
         "benchmark whose shipped models are checked by default",
-        choices=("bicycle", "duffing"),
+        choices=BENCHMARKS,
     ),
     ParamSpec(
         "models",

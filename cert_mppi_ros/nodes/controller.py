@@ -56,7 +56,7 @@ from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
 from cert_mppi_ros.core.paths import PathDistance, ReferencePath
 from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
 from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
-from cert_mppi_ros.plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+from cert_mppi_ros.plants.benchmark import BENCHMARKS, DEFAULT_HORIZON, DEFAULT_SAMPLES
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     MAX_SPEED,
@@ -110,7 +110,7 @@ when the certificate monitor reports ERROR, stops republishing its status, or th
 and to a stop command (brake to zero speed and hold, never reverse) when its inputs are stale."""
 
 SPECS = (
-    ParamSpec("benchmark", "bicycle", "plant being controlled", choices=("bicycle", "duffing")),
+    ParamSpec("benchmark", "bicycle", "plant being controlled", choices=BENCHMARKS),
     ParamSpec("algorithm", "mppi", "nominal controller", choices=("mppi", "pure_pursuit")),
     ParamSpec("predictor", "residual", "MPPI rollout model (see cert_mppi_ros.mppi)"),
     ParamSpec("model_path", "", "model file for the predictor; empty: the shipped default"),
@@ -466,7 +466,9 @@ class ControllerNode(ManagedNode):
         if self.benchmark != "bicycle":
             return
         stamp, poses = msg.header.stamp, msg.poses
-        probes = [poses[i].pose.position for i in sorted({0, len(poses) // 2, len(poses) - 1})] if poses else []
+        probes = (
+            [poses[i].pose.position for i in sorted({0, len(poses) // 2, len(poses) - 1})] if poses else []
+        )
         key = (stamp.sec, stamp.nanosec, msg.header.frame_id, len(poses), *((p.x, p.y) for p in probes))
         if key == self.last_path_key:  # the same message through the other reader
             return

@@ -48,6 +48,7 @@ from nav_msgs.msg import Odometry
 
 from cert_mppi_ros.core.errors import CertMppiError
 from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, get_benchmark
+from cert_mppi_ros.plants.benchmark import BENCHMARKS
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,
@@ -76,7 +77,7 @@ covariance on /estimator/odom and the one-step prediction residual on /estimator
 the certificate monitor)."""
 
 SPECS = (
-    ParamSpec("benchmark", "bicycle", "plant being estimated", choices=("bicycle", "duffing")),
+    ParamSpec("benchmark", "bicycle", "plant being estimated", choices=BENCHMARKS),
     ParamSpec(
         "model_path",
         "",

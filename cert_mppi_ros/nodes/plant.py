@@ -43,6 +43,7 @@ from cert_mppi_ros.core.errors import CertMppiError, ConfigError
 from cert_mppi_ros.core.scenario import scenario_from_parameters
 from cert_mppi_ros.core.simulate import PlantSimulation
 from cert_mppi_ros.plants import get_benchmark, make_plant
+from cert_mppi_ros.plants.benchmark import BENCHMARKS
 from cert_mppi_ros.plants.faults import PlantFault
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
@@ -73,7 +74,7 @@ def default_noise(benchmark: str) -> list[float]:
 
 
 SPECS = (
-    ParamSpec("benchmark", "bicycle", "plant to simulate", choices=("bicycle", "duffing")),
+    ParamSpec("benchmark", "bicycle", "plant to simulate", choices=BENCHMARKS),
     *VEHICLE_SPECS,  # the simulated vehicle (bicycle): the same parameters the controller takes
     ParamSpec("mode", "lockstep", "lockstep (deterministic) or realtime", choices=("lockstep", "realtime")),
     ParamSpec("rate", 50.0, "plant rate [Hz] (dt = 1/rate)", low=1.0, high=1000.0),

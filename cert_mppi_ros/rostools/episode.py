@@ -30,6 +30,7 @@ import yaml
 from cert_mppi_ros.core.errors import ConfigError
 from cert_mppi_ros.core.files import config_dirs
 from cert_mppi_ros.data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
+from cert_mppi_ros.plants.benchmark import BENCHMARKS
 from cert_mppi_ros.ros import topics
 from cert_mppi_ros.ros.diagnostics import is_node_status
 from cert_mppi_ros.ros.lifecycle import LifecycleError, bring_up
@@ -72,8 +73,8 @@ class DemoConfig:
     cpu_hog: bool = False  # a busy loop on the last CPU from the plant's start to the end (rostools.load)
 
     def __post_init__(self) -> None:
-        if self.benchmark not in ("bicycle", "duffing"):
-            raise ConfigError(f"benchmark={self.benchmark!r}: expected bicycle or duffing")
+        if self.benchmark not in BENCHMARKS:
+            raise ConfigError(f"benchmark={self.benchmark!r}: expected one of {BENCHMARKS}")
         if self.mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode={self.mode!r}: expected lockstep or realtime")
         if not (np.isfinite(self.duration) and self.duration > 0):
