@@ -3,7 +3,8 @@
 Subscriptions to what a foreign vehicle publishes: streams (odometry, xi) as sensor data
 (:data:`SENSOR`, best effort: it matches reliable and best-effort publishers), the path twice: a
 :data:`LATCHED` reader (a latched path published earlier arrives) and a :data:`PATH_ANY` reader (volatile,
-best effort: any publisher, also one that appears later). Nodes also accept ``qos_overrides`` parameters (``QoSOverridingOptions``).
+best effort: any publisher, also one that appears later). Nodes also accept ``qos_overrides``
+parameters (``QoSOverridingOptions``).
 """
 
 from __future__ import annotations
