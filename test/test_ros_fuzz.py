@@ -42,6 +42,7 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.core.paths import double_lane_change
+from cert_mppi_ros.plants import get_benchmark
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     odometry_from_state,
@@ -76,7 +77,7 @@ FUZZ_CHILD = "fuzz"  # /estimator/odom: child_frame_id (the controller does not 
 NONFINITE = (math.nan, math.inf, -math.inf)
 EXTREME = (1e300, -1e300, 1e-300, -1e-300, 5e-324, 1.7976931348623157e308, -1.7976931348623157e308, -0.0)
 # the plant's measurement covariance, computed as the plant does (nodes/plant.py: noise_cov)
-PLANT_COV = np.diag(np.asarray([0.1, 0.1, 0.02, 0.1], dtype=float) ** 2)
+PLANT_COV = np.diag(np.asarray(get_benchmark("bicycle").measurement_std, dtype=float) ** 2)
 FRAMES = ("", "map", "base_link", "odom ", "ODOM", "/odom", "odom\u00e9", "\u2603" * 300, "x" * 65536)
 
 PATH_KINDS = ("valid", "empty", "one_pose", "duplicate", "far", "nonfinite", "zigzag", "wrong_frame", "long")

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from ..core.errors import ConfigError, DatasetError
 from ..data.dataset import Dataset, Shard
-from ..plants import REGISTRY, make_plant, plant_parameters
+from ..plants import get_benchmark, make_plant, plant_parameters
 from .dictionary import (
     DictionarySpec,
     candidate_monomials,
@@ -68,8 +68,6 @@ REFERENCE_STATES = 500  # states kept in a bag-trained model's metadata for its 
 
 DICTIONARIES = ("polynomial", "sindy-rbf")
 FRAMES = ("world", "pose")
-# the odometry noise std of each benchmark (its record's measurement_std): the estimator's R by default
-DEFAULT_MEASUREMENT_STD = {name: record.measurement_std for name, record in REGISTRY.items()}
 PRIMARY_SUBJECT = {"bicycle": "estimator", "duffing": "model"}
 EVAL_HORIZONS = (1, 10, 25, 50, 100)
 
@@ -473,7 +471,7 @@ class KoopmanFitter:
         else:
             fit = fit_edmd_structured(moments, lam, structure)
         q = residual_covariance(moments, fit)
-        std = self.config.measurement_std or DEFAULT_MEASUREMENT_STD[self.benchmark]
+        std = self.config.measurement_std or get_benchmark(self.benchmark).measurement_std
         if len(std) != self.plant.state_dim:
             raise ConfigError(f"measurement_std has {len(std)} entries, expected {self.plant.state_dim}")
         meta = self._metadata(fit, spec)
