@@ -2,9 +2,11 @@
 
 import csv
 
+import numpy as np
 import pytest
 
 from cert_mppi_ros.cli.main import main
+from cert_mppi_ros.core.errors import ConfigError
 from cert_mppi_ros.experiments import episodes
 from cert_mppi_ros.experiments.episodes import episode_scenario, run_episode
 from cert_mppi_ros.experiments.runner import EpisodeTask
@@ -184,8 +186,8 @@ def test_report_only_runs_nothing_and_says_how_much_is_done(tmp_path, capsys):
     tiny = ["--samples", "16", "--bicycle-duration", "1", "--workers", "1", "--out", str(tmp_path)]
     assert main(["experiment", "tracking", "--episodes", "1", *tiny]) == 0
     assert main(["experiment", "tracking", "--episodes", "3", *tiny, "--report-only"]) == 0
-    assert "4 of the 12 tasks of this command are done" in capsys.readouterr().out
-    assert len(rows(tmp_path / "episodes.csv")) == 4  # nothing ran
+    assert "5 of the 15 tasks of this command are done" in capsys.readouterr().out  # 5 bicycle methods
+    assert len(rows(tmp_path / "episodes.csv")) == 5  # nothing ran
     assert "(n=1)" in (tmp_path / "results.md").read_text()
 
 
@@ -206,3 +208,34 @@ def test_table_one_reads_the_certificate_through_the_monitors_check(benchmark):
         assert full["lmi"] == "feasible" and full["kind"] == "rollout" and full["gamma"] > 0
     else:
         assert full == {"lmi": "none"}  # no rollout certificate is shipped for the Duffing residual
+    if benchmark == "bicycle":  # the pose-frame model: the ISS certificate of its speed block, re-derived
+        pose = certificate_status(benchmark, get_method(benchmark, "koopman_pose"))
+        assert pose["lmi"] == "feasible" and pose["kind"] == "ISS speed block" and pose["gamma"] > 0
+    else:
+        with pytest.raises(ConfigError, match="not defined for benchmark='duffing'"):
+            get_method(benchmark, "koopman_pose")
+
+
+def test_a_wrong_pose_model_fails_its_table_one_certificate(tmp_path):
+    """The certificate column is about the model that runs: a pose model with a faster-growing speed block
+    (its self-coupling scaled by 1.05) beside the shipped certificate is reported infeasible (the certificate
+    is bound to the shipped model's sha256; test_koopman_pose shows the re-derivation fails as well)."""
+    import shutil
+
+    from cert_mppi_ros.experiments.methods import MODELS_DIR, certificate_status, get_method
+    from cert_mppi_ros.koopman import KoopmanModel
+
+    method = get_method("bicycle", "koopman_pose")
+    model = KoopmanModel.load(MODELS_DIR / method.file)
+    arrays = {"A": model.A.copy()}
+    speed = model.metadata["invariant_features"]
+    arrays["A"][np.ix_(speed, speed)] *= 1.05
+    wrong = KoopmanModel(
+        arrays["A"], model.B, model.E, model.dictionary, model.disturbance_map, model.dt,
+        process_cov=model.Q, measurement_cov=model.R, control_low=model.control_low,
+        control_high=model.control_high, metadata=model.metadata, cross=model.F, coupling=model.K,
+        frame=model.frame,
+    )  # fmt: skip
+    wrong.save(tmp_path / method.file)
+    shutil.copy(MODELS_DIR / method.certificate, tmp_path / method.certificate)
+    assert certificate_status("bicycle", method, tmp_path)["lmi"] == "infeasible"

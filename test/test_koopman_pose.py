@@ -97,6 +97,38 @@ def test_public_api_and_shapes(fitted):
         model.predict(x0[:, :3], controls, xi)
 
 
+@pytest.mark.parametrize("source", ["fitted", "shipped"])
+def test_the_torch_step_on_the_reduced_regressors_is_the_full_step(fitted, source):
+    torch = pytest.importorskip("torch")
+    model = fitted[1] if source == "fitted" else KoopmanModel.load(SHIPPED_POSE)
+    keep, coupled, out = model.origin_reduction()
+    # at its own pose a state's pose monomials vanish: far fewer regressors than the full form
+    assert len(coupled) <= len(keep) < model.lifted_dim and out.shape[1] < model.theta.shape[1] / 2
+    x0, controls, xi = random_inputs(5, batch=64, steps=1)
+    w = model.disturbance_map(0.0, xi[:, 0])
+    full = model.regressors(model.lift(x0), model.clip_control(controls[:, 0]), w) @ model._out.T
+    expected = model.frame.to_world(full, x0)
+    tensors = [torch.as_tensor(a) for a in (x0, controls[:, 0], w)]
+    got = model.step_disturbance(*tensors).numpy()
+    assert np.allclose(got, expected, rtol=1e-12, atol=1e-9)
+    assert np.allclose(model.step_disturbance(x0, controls[:, 0], w), expected, rtol=1e-12, atol=1e-9)
+
+
+def test_a_reduction_its_probes_do_not_describe_is_refused(fitted, monkeypatch):
+    model = with_matrices(fitted[1])
+    lift = model.lift
+    calls = []
+
+    def lift_that_changes(state, anchor=None):  # the second probe set sees another lifting
+        calls.append(1)
+        z = lift(state, anchor)
+        return z if len(calls) == 1 else z + (np.arange(z.shape[1]) % 3 == 0)
+
+    monkeypatch.setattr(model, "lift", lift_that_changes)
+    with pytest.raises(ArtifactError, match="not described by its probes"):
+        model.origin_reduction()
+
+
 @pytest.mark.parametrize("angle, shift", [(0.0, (200.0, 0.0)), (0.7, (-1e3, 350.0)), (-2.9, (0.0, -40.0))])
 def test_predictions_shift_and_rotate_with_the_world(fitted, angle, shift):
     _, model = fitted

@@ -8,7 +8,7 @@ import pytest
 
 from cert_mppi_ros.cli.main import build_parser, main
 from cert_mppi_ros.core.errors import ConfigError
-from cert_mppi_ros.experiments.methods import ABLATIONS, METHOD_ORDER, get_method, is_available
+from cert_mppi_ros.experiments.methods import ABLATIONS, get_method, is_available, methods_of
 from cert_mppi_ros.experiments.pipeline import PaperScale, build_stages, find_train_config
 
 # 16 trajectories: the paper configuration holds out 1/16 of them for validation
@@ -36,8 +36,8 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     assert main(args) == 0
     models = out / "models"
     # every method of the experiments, and every ablation variant, finds its artifact in OUT/models
-    for name in METHOD_ORDER:
-        for benchmark in ("bicycle", "duffing"):
+    for benchmark in ("bicycle", "duffing"):
+        for name in methods_of(benchmark):
             assert is_available(get_method(benchmark, name), models)
     assert all(is_available(method, models) for method in ABLATIONS.values())
     no_bundle = json.loads((models / "ablation" / "icode_bicycle.json").read_text())
@@ -47,7 +47,7 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     bundle = json.loads((models / "icode_bicycle.json").read_text())
     assert bundle["config"]["bundle_weight"] > 0.0
     log = json.loads((out / "pipeline.json").read_text())
-    assert len(log) == 14 and all(r["status"] == "done" for r in log)
+    assert len(log) == 15 and all(r["status"] == "done" for r in log)
     report = (out / "experiments" / "results.md").read_text()
     assert f"--models {models}" in report and "| Koopman EDMD + ISS (ridge until feasible) |" in report
     with np.load(models / "koopman_bicycle.npz") as data:
@@ -56,7 +56,7 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert main(args) == 0
     log = json.loads((out / "pipeline.json").read_text())
-    assert [r["status"] for r in log[14:-1]] == ["skipped"] * 13 and log[-1]["status"] == "done"
+    assert [r["status"] for r in log[15:-1]] == ["skipped"] * 14 and log[-1]["status"] == "done"
     # other sizes into the same directory are refused, naming the stage and both commands
     assert main(["paper", "--out", str(out), *TINY[:-2], "--trajectories", "32", "--phases", "data"]) == 2
     err = capsys.readouterr().err

@@ -159,6 +159,7 @@ class Fuzzer:
         self.huge: Any = None  # the 10^5-pose path, built once
         self.now = 0
         self.future = False
+        self.forced: str | None = None  # the top-up's "frame_wrong" or "nonfinite_all" (else seeded choice)
         self.last_stamp: dict[str, Any] = {}
         self.Odometry, self.Vector3Stamped, self.PathMsg, self.Clock = (
             Odometry,
@@ -225,7 +226,9 @@ class Fuzzer:
         return msg, kind
 
     def frame(self, valid: str) -> tuple[str, str]:
-        if self.chance(0.85):
+        if self.forced == "frame_wrong":
+            return self.pick(FRAMES), "frame_wrong"
+        if self.forced is not None or self.chance(0.85):
             return valid, "frame_ok"
         return self.pick(FRAMES), "frame_wrong"
 
@@ -242,6 +245,7 @@ class Fuzzer:
             FUZZ_CHILD if topic == topics.ESTIMATE else self.pick(("base_link", "", "x" * 1000))
         )
         mode = self.pick(("valid", "valid", "valid", "random", "extreme", "nonfinite_one", "nonfinite_all"))
+        mode = {"frame_wrong": "valid", "nonfinite_all": "nonfinite_all"}.get(self.forced or "", mode)
         base = "valid" if mode.startswith("nonfinite_one") else mode
         base = "nonfinite" if mode == "nonfinite_all" else base
         pose, twist = msg.pose.pose, msg.twist.twist
@@ -332,6 +336,7 @@ class Fuzzer:
         }[topic]
         msg.header.frame_id, kind_frame = self.frame(valid_frame)
         mode = self.pick(("valid", "valid", "random", "extreme", "nonfinite_one", "nonfinite_all"))
+        mode = {"frame_wrong": "valid", "nonfinite_all": "nonfinite_all"}.get(self.forced or "", mode)
         base = {"nonfinite_one": "valid", "nonfinite_all": "nonfinite"}.get(mode, mode)
         valid = {
             topics.CONTROL_APPLIED: (0.0, 0.5, 0.0),
@@ -718,6 +723,8 @@ ACTION_OF = {  # the action that publishes on a topic (for the top-up)
     topics.COMMAND: "command",
 }
 MIN_PER_TOPIC = 20
+FORCED_KINDS = ("frame_wrong", "nonfinite_all")  # test_drops_are_reported_on_diagnostics asserts these
+FORCED_PER_TOPIC = 5
 BURST = 2000
 
 
@@ -871,6 +878,13 @@ def _fuzz(run: FuzzRun, probe: Probe, launch: Launch, fz: Fuzzer, seconds: float
     for topic, action in ACTION_OF.items():
         while run.sent[topic] < MIN_PER_TOPIC:
             _act(run, probe, fz, action, log)
+    # and the drop kinds every node must report, however few messages the seeded choice gave a topic
+    for forced in FORCED_KINDS:
+        fz.forced = forced
+        for action in ("odom_measured", "estimate", "control_applied", "extrinsic", "command"):
+            for _ in range(FORCED_PER_TOPIC):
+                _act(run, probe, fz, action, log)
+    fz.forced = None
     if not fz.future and not run.rss_mid:
         run.rss_mid = {name: _rss_mb(pid) for name, pid in pids.items()}
     run.wall[f"overtime_{'future' if fz.future else 'malformed'}"] = max(0.0, time.monotonic() - end)

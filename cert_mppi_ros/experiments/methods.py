@@ -8,6 +8,9 @@ Every method runs the same MPPI (same M, T, cost, noise, seed); only the rollout
 ``koopman_iss``        EDMD re-identified until the ISS LMI is feasible (bicycle: ``koopman_bicycle_iss.npz``
                        at lambda = 1e-3; Duffing: the plain fit is already feasible, so it is the same model
                        as ``koopman``)
+``koopman_pose``       bicycle only: the pose-frame bilinear EDMD model the estimator filters with
+                       (``koopman_bicycle_pose.npz``, docs/koopman.md), exactly invariant to moving the world,
+                       friction and wind in its prediction; its speed block certified ISS over the input box
 ``csode_icode_mppi``   the full pipeline: nominal plant + the ICODE residual (``models/residual_<benchmark>``)
 =====================  ====================================================================================
 
@@ -49,6 +52,15 @@ class Method:
 
 def _methods(benchmark: str) -> dict[str, Method]:
     iss = "koopman_bicycle_iss.npz" if benchmark == "bicycle" else f"koopman_{benchmark}.npz"
+    pose = {  # a pose frame needs a pose: the bicycle's
+        "koopman_pose": Method(
+            "koopman_pose",
+            "Koopman EDMD, pose frame, bilinear (speed block ISS)",
+            "koopman",
+            "koopman_bicycle_pose.npz",
+            "koopman_bicycle_pose.invariant-block.cert.json",
+        )
+    }
     return {
         "vanilla_node": Method(
             "vanilla_node", "Vanilla NODE (unconstrained)", "file", f"node_{benchmark}.json", None
@@ -63,6 +75,7 @@ def _methods(benchmark: str) -> dict[str, Method]:
             iss,
             iss.replace(".npz", ".model.cert.json"),
         ),
+        **(pose if benchmark == "bicycle" else {}),
         # the rollout model (nominal plant + residual) carries the rollout-model certificate (Lipschitz
         # bounds and the prediction tube, certify/rollout_model.py) where one exists (bicycle), no LMI
         "csode_icode_mppi": Method(
@@ -83,12 +96,22 @@ ABLATIONS: dict[str, Method] = {
     "no_iss": Method("no_iss", "w/o ISS", "koopman", "koopman_bicycle.npz", None),
 }
 
-METHOD_ORDER = ("vanilla_node", "koopman", "koopman_iss", "csode_icode_mppi")
+METHOD_ORDER = ("vanilla_node", "koopman", "koopman_iss", "koopman_pose", "csode_icode_mppi")
+
+
+def methods_of(benchmark: str) -> tuple[str, ...]:
+    """The names of :data:`METHOD_ORDER` defined for ``benchmark`` (``koopman_pose`` is the bicycle's only)."""
+    defined = _methods(benchmark)
+    return tuple(name for name in METHOD_ORDER if name in defined)
 
 
 def get_method(benchmark: str, name: str) -> Method:
     table = ABLATIONS if name in ABLATIONS and name not in _methods(benchmark) else _methods(benchmark)
     if name not in table:
+        if name in METHOD_ORDER:
+            raise ConfigError(
+                f"method={name!r} is not defined for benchmark={benchmark!r}; it has {methods_of(benchmark)}"
+            )
         raise ConfigError(f"method={name!r} is unknown; expected one of {(*METHOD_ORDER, *ABLATIONS)}")
     return table[name]
 
@@ -127,7 +150,9 @@ _CHECKS: dict[tuple[str, int, int], list[Any]] = {}  # this process's loaded che
 def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS_DIR) -> dict[str, Any]:
     """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
 
-    The Koopman+ISS method carries an ISS certificate (``"kind": "ISS LMI"``, gamma the L2 gain), the full
+    The Koopman+ISS method carries an ISS certificate (``"kind": "ISS LMI"``, gamma the L2 gain), the
+    pose-frame model the ISS certificate of its speed block (``"kind": "ISS speed block"``, gamma its max-norm
+    ISS gain ``gain_inf``, :mod:`~..certify.invariant_block`), the full
     pipeline the rollout-model certificate of its residual where one is shipped (``"kind": "rollout"``,
     gamma = L_total [1/s], a Lipschitz bound and the prediction tube it implies, no LMI). Each is
     re-verified at every episode by the certificate monitor's own check (:func:`~..certify.checks.load_checks`,
@@ -147,6 +172,16 @@ def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS
             result = check.verify()
             gamma = float(check.gamma) if result.ok else float("nan")
             return {"lmi": "feasible" if result.ok else "infeasible", "kind": "rollout", "gamma": gamma}
+        if getattr(check, "kind", "") == "koopman-invariant-block" and method.certificate.endswith(
+            ".invariant-block.cert.json"
+        ):
+            result = check.verify()
+            gamma = float(check.gamma) if result.ok and check.gamma is not None else float("nan")
+            return {
+                "lmi": "feasible" if result.ok else "infeasible",
+                "kind": "ISS speed block",
+                "gamma": gamma,
+            }
         subject = getattr(check, "subject", None)
         if subject is not None and certificate_path(model_path, subject).name == method.certificate:
             result = check.verify()

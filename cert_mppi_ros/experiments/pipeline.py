@@ -100,6 +100,7 @@ def build_stages(out: Path, scale: PaperScale, train_config: Path) -> list[Stage
     stages += [
         koopman("koopman_bicycle", "bicycle", "--no-reidentify", ok_codes=(0, 1)),
         koopman("koopman_bicycle_iss", "bicycle", "--subject", "model"),
+        koopman("koopman_bicycle_pose", "bicycle", "--frame", "pose", "--bilinear"),
         koopman("koopman_duffing", "duffing"),
     ]
 

@@ -15,13 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from .methods import ABLATIONS, METHOD_ORDER, MODELS_DIR, get_method, is_available
+from .methods import ABLATIONS, METHOD_ORDER, MODELS_DIR, get_method, is_available, methods_of
 
 # Table I and the text of the paper (claims, quoted verbatim for comparison).
 PAPER_CLAIMS: dict[str, dict[str, str]] = {
     "vanilla_node": {"b1": "0.198 ± 0.031", "b2": "0.214 ± 0.038", "lmi": "---", "ms": "2.1"},
     "koopman": {"b1": "0.185 ± 0.028", "b2": "0.241 ± 0.040", "lmi": "N/A", "ms": "1.4"},
     "koopman_iss": {"b1": "0.114 ± 0.019", "b2": "0.148 ± 0.026", "lmi": "100%", "ms": "1.6"},
+    "koopman_pose": {"b1": "—", "b2": "—", "lmi": "—", "ms": "—"},  # ours: not a method of the paper
     "csode_icode_mppi": {"b1": "0.077 ± 0.013", "b2": "0.098 ± 0.017", "lmi": "100%", "ms": "8.3"},
 }
 PAPER_ABLATION = {"full": 0.077, "no_bundle": 0.091, "no_icode": 0.100, "no_iss": 0.131}
@@ -64,7 +65,7 @@ def _certificate_cell(b1: list[dict[str, str]], b2: list[dict[str, str]]) -> str
         (b, r) for b, group in (("B1", b1), ("B2", b2)) for r in group if r.get("cert_lmi", "none") != "none"
     ]
     share = 100.0 * np.mean([r.get("cert_lmi") == "feasible" for _, r in certified])
-    kinds = sorted({r.get("cert_kind") or "ISS LMI" for _, r in certified})
+    kinds = sorted({r.get("cert_kind") or "ISS LMI" for _, r in certified})  # rows of older runs: ISS LMI
     text = f"{share:.0f}% {'/'.join('rollout tube' if k == 'rollout' else k for k in kinds)}"
     covered = sorted({b for b, _ in certified})
     if len(covered) == 1 and b1 and b2:
@@ -91,7 +92,9 @@ def table_one(rows: list[dict[str, str]]) -> list[dict[str, Any]]:
                 "method": name,
                 "label": get_method("bicycle", name).label,
                 "b1": _mean_std([_float(r, "lateral_rmse_m") for r in b1.get(name, [])]),
-                "b2": _mean_std([_float(r, "position_rmse_m") for r in b2.get(name, [])]),
+                "b2": _mean_std([_float(r, "position_rmse_m") for r in b2.get(name, [])])
+                if name in methods_of("duffing")
+                else "— (bicycle only)",
                 "lmi": lmi,
                 "ms": f"{np.nanmedian(ms):.1f}" if ms else "n/a",
             }
@@ -152,7 +155,7 @@ def plot_duffing(
     ]
     gamma = float(np.nanmedian(gammas)) if gammas else math.nan
     curves = {}
-    for name in METHOD_ORDER:
+    for name in methods_of("duffing"):
         if name in sweep:
             amps = sorted(sweep[name])
             curves[get_method("duffing", name).label] = (amps, [float(np.mean(sweep[name][a])) for a in amps])
@@ -162,14 +165,13 @@ def plot_duffing(
 
 def _sweep_table(rows: list[dict[str, str]], family: str, integrator: str = "rk4") -> list[str]:
     sweep = duffing_sweep(rows, family, integrator)
+    names = methods_of("duffing")
     lines = [
-        "| a_w | " + " | ".join(get_method("duffing", m).label for m in METHOD_ORDER) + " |",
-        "|---|" + "---|" * len(METHOD_ORDER),
+        "| a_w | " + " | ".join(get_method("duffing", m).label for m in names) + " |",
+        "|---|" + "---|" * len(names),
     ]
     for amp in sorted({a for m in sweep.values() for a in m}):
-        cells = [
-            f"{np.mean(sweep[m][amp]):.4f}" if sweep.get(m, {}).get(amp) else "n/a" for m in METHOD_ORDER
-        ]
+        cells = [f"{np.mean(sweep[m][amp]):.4f}" if sweep.get(m, {}).get(amp) else "n/a" for m in names]
         lines.append(f"| {amp:.1f} | " + " | ".join(cells) + " |")
     return [*lines, ""]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .methods import ABLATIONS, METHOD_ORDER, is_available, models_dir_of
+from .methods import ABLATIONS, is_available, methods_of, models_dir_of
 from .runner import EpisodeTask, run_sweep
 
 EXPERIMENTS = ("tracking", "duffing", "table", "ablation")
@@ -50,8 +50,9 @@ def build_tasks(
         return EpisodeTask("b2_sweep", method, seed, params | {"amplitude": amplitude})
 
     seeds = range(episodes)
+    bicycle_methods, duffing_methods = methods_of("bicycle"), methods_of("duffing")
     if experiment == "tracking":
-        return [bicycle(m, s) for m in METHOD_ORDER for s in seeds]
+        return [bicycle(m, s) for m in bicycle_methods for s in seeds]
     if experiment == "duffing":
         # Fig. 3: the prediction error on `episodes` held-out trajectories (test seed 1) per amplitude, and
         # the closed-loop tracking sweep only when asked for (sweep_episodes)
@@ -62,13 +63,13 @@ def build_tasks(
             EpisodeTask("b2_estimation", m, 1, estimation | {"amplitude": a, "integrator": rule})
             for rule in ESTIMATION_INTEGRATORS
             for a in amplitudes
-            for m in METHOD_ORDER
+            for m in duffing_methods
         ]
         sweep_seeds = range(sweep_episodes or 0)
-        return tasks + [duffing(m, s, a) for a in amplitudes for m in METHOD_ORDER for s in sweep_seeds]
+        return tasks + [duffing(m, s, a) for a in amplitudes for m in duffing_methods for s in sweep_seeds]
     if experiment == "table":
-        return [bicycle(m, s) for m in METHOD_ORDER for s in seeds] + [
-            duffing(m, s) for m in METHOD_ORDER for s in seeds
+        return [bicycle(m, s) for m in bicycle_methods for s in seeds] + [
+            duffing(m, s) for m in duffing_methods for s in seeds
         ]
     if experiment == "ablation":
         # "full" and "no_iss" are the b1 episodes of csode_icode_mppi and koopman (shared keys), so a

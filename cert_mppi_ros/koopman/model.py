@@ -214,7 +214,8 @@ class KoopmanModel:
             self._out_q = self._out[:, n_lift : n_lift + q]  # [u, w, q[m+p:]] = q
             coupled = self._out[:, n_lift + q :].reshape(n, q, n_lift)  # [i, k, j]
             self._out_k = coupled.transpose(2, 1, 0).reshape(n_lift, q * n)  # z @ it -> (B, q, n)
-        self._torch: dict[tuple[str, str], tuple[Any, ...]] = {}
+        self._torch: dict[tuple[str, ...], tuple[Any, ...]] = {}
+        self._reduction: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ---------------------------------------------------------------------------------------- properties
     @property
@@ -317,10 +318,91 @@ class KoopmanModel:
             if isinstance(z, np.ndarray):
                 coupled = (z @ self._out_k).reshape(len(z), -1, n)
                 nxt = z @ self._out_z.T + q @ self._out_q.T + np.einsum("bk,bki->bi", q, coupled)
+            elif self.frame.is_pose:  # torch, lifted at the state's own pose: the reduced regressors
+                import torch
+
+                keep, coupled, out = self._origin_tensors(z)
+                zk = z.index_select(1, keep)
+                nxt = torch.cat([zk, q, coupling_features(q, zk.index_select(1, coupled))], -1) @ out
             else:  # torch: the regressor form (torch.compile makes it 5x faster than the split one)
                 r = self.regressors(z, control, disturbance)
                 nxt = r @ self._tensors(r)[0]
         return self.frame.to_world(nxt, state) if self.frame.is_pose else nxt
+
+    def origin_reduction(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The step's regressors at the state's own pose, without the ones that vanish or repeat there.
+
+        Lifted at its own pose (:meth:`step`), a state has zero relative position and heading, so many
+        observables are identically zero (monomials of the pose), some equal each other (those that differ
+        only in pose factors) and some are constant (``q (x) c = c q`` joins the ``q`` columns). Returns
+        ``keep`` (K,), the observables kept (the first of each group of equal ones, zero ones dropped),
+        ``coupled`` (K2,), the positions in ``keep`` of the non-constant ones, and ``out``
+        (n, K + q + q K2), the rows of ``C Theta`` summed accordingly, for the regressors
+        ``[z[keep], q, q (x) z[keep][coupled]]`` (``q`` as :func:`input_features`). The groups are found by
+        evaluating the lifting at seeded probe states and checked on fresh probes against the full regressor
+        form (to 1e-10 relative); a lifting they do not describe raises ArtifactError."""
+        if self._reduction is not None:
+            return self._reduction
+        if not (self.frame.is_pose and self.is_bilinear):
+            raise ConfigError("origin_reduction is for a bilinear pose-frame model")
+        n, big_n, q = self.state_dim, self.lifted_dim, self.feature_dim
+        scale = np.asarray(self.dictionary.scale, dtype=np.float64)
+        rng = np.random.default_rng(0)
+        probes = self.lift(3.0 * scale * rng.standard_normal((256, n)))
+        group = np.full(big_n, -1)
+        keep: list[int] = []
+        for j in np.flatnonzero(~np.all(probes == 0.0, axis=0)):
+            same = [g for g, k in enumerate(keep) if np.array_equal(probes[:, k], probes[:, j])]
+            group[j] = same[0] if same else len(keep)
+            if not same:
+                keep.append(int(j))
+        constant = [bool(np.all(probes[:, k] == probes[0, k])) for k in keep]
+        coupled = [g for g, c in enumerate(constant) if not c]
+        size, size2 = len(keep), len(coupled)
+        out = np.zeros((n, size + q + q * size2))
+        couplings = self._out[:, big_n + q :].reshape(n, q, big_n)  # [i, k, j]: q_k z_j
+        out[:, size : size + q] = self._out[:, big_n : big_n + q]
+        for j in np.flatnonzero(group >= 0):
+            g = int(group[j])
+            out[:, g] += self._out[:, j]
+            if constant[g]:
+                out[:, size : size + q] += probes[0, j] * couplings[:, :, j]
+            else:
+                out[:, size + q + coupled.index(g) :: size2] += couplings[:, :, j]
+        # checked against the full regressor form on fresh probes
+        states = 3.0 * scale * rng.standard_normal((256, n))
+        low = np.where(np.isfinite(self.control_low), self.control_low, -3.0)
+        high = np.where(np.isfinite(self.control_high), self.control_high, 3.0)
+        controls = rng.uniform(low, high, (256, self.control_dim))
+        disturbances = rng.standard_normal((256, self.disturbance_dim))
+        z = self.lift(states)
+        full = self.regressors(z, controls, disturbances) @ self._out.T
+        features = input_features(controls, disturbances)
+        zk = z[:, keep]
+        reduced = np.concatenate([zk, features, coupling_features(features, zk[:, coupled])], 1) @ out.T
+        if not np.allclose(reduced, full, rtol=1e-10, atol=1e-10 * float(np.abs(full).max())):
+            raise ArtifactError(
+                "KoopmanModel: the lifting at a state's own pose is not described by its probes (reduced step "
+                f"differs by {float(np.abs(reduced - full).max()):.3g})"
+            )
+        self._reduction = (np.asarray(keep), np.asarray(coupled, dtype=int), out)
+        return self._reduction
+
+    def _origin_tensors(self, like: Any) -> tuple[Any, Any, Any]:
+        """:meth:`origin_reduction` as tensors of ``like``'s dtype and device: (keep, coupled, out.T)."""
+        key = ("origin", str(like.dtype), str(like.device))
+        cached = self._torch.get(key)
+        if cached is None:
+            import torch
+
+            keep, coupled, out = self.origin_reduction()
+            cached = (
+                torch.as_tensor(keep, dtype=torch.long, device=like.device),
+                torch.as_tensor(coupled, dtype=torch.long, device=like.device),
+                torch.as_tensor(np.ascontiguousarray(out.T), dtype=like.dtype, device=like.device),
+            )
+            self._torch[key] = cached
+        return cached
 
     def predict(self, x0: np.ndarray, controls: np.ndarray, xi: np.ndarray, time0: float = 0.0) -> np.ndarray:
         """Open-loop prediction by the lifted recursion (lift once, never re-lift), numpy float64.
