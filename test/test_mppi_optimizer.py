@@ -287,6 +287,39 @@ def test_compiled_step_matches_the_eager_one(model: object) -> None:
     np.testing.assert_allclose(commands(True), commands(False), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit internals used by Inductor
+def test_a_second_compile_of_the_same_chunk_is_served_by_the_cache(tmp_path, monkeypatch) -> None:
+    """CERT_MPPI_COMPILE_CACHE: the same graph compiled again loads from Inductor's FX graph cache (a hit)
+    and computes the same commands bit for bit; 0 bypasses the cache; another value is refused."""
+    from torch._dynamo.utils import counters
+
+    from cert_mppi_ros.core.errors import ConfigError
+    from cert_mppi_ros.mppi.compile import COMPILE_CACHE_ENV, compile_cache_enabled
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    config = default_config("duffing", samples=32, horizon=0.1, compile=True, seed=5, integrator="discrete")
+    reference = np.stack([np.sin(0.5 * 0.02 * np.arange(6)), np.zeros(6)], -1)
+
+    def command() -> np.ndarray:
+        controller = MppiController(LinearDuffing(), default_cost("duffing"), config)
+        return controller.solve(0.0, np.array([0.5, 0.0]), np.array([0.5]), reference).command
+
+    counters.clear()
+    monkeypatch.setenv(COMPILE_CACHE_ENV, "1")
+    first = command()
+    assert counters["inductor"]["fxgraph_cache_miss"] >= 1 and counters["inductor"]["fxgraph_cache_hit"] == 0
+    second = command()
+    assert counters["inductor"]["fxgraph_cache_hit"] >= 1
+    np.testing.assert_array_equal(first, second)
+    monkeypatch.setenv(COMPILE_CACHE_ENV, "0")
+    counters.clear()
+    np.testing.assert_array_equal(command(), first)
+    assert counters["inductor"]["fxgraph_cache_hit"] == 0 and counters["inductor"]["fxgraph_cache_bypass"] >= 1
+    monkeypatch.setenv(COMPILE_CACHE_ENV, "yes")
+    with pytest.raises(ConfigError, match="CERT_MPPI_COMPILE_CACHE='yes' must be 0 or 1"):
+        compile_cache_enabled()
+
+
 def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
     """W = 2 (block 0 here, block 1 in a worker process): every sampled rollout's cost equals the cost of
     its controls rolled out in this process; the same seed reproduces the commands, after reset() and in a

@@ -2,12 +2,32 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from contextlib import nullcontext
 
 import torch
 
 from ..core.errors import ConfigError
 from .columnize import columnize
+
+COMPILE_CACHE_ENV = "CERT_MPPI_COMPILE_CACHE"
+
+
+def compile_cache_enabled() -> bool:
+    """Whether compiled chunks go through Inductor's on-disk FX graph cache (``CERT_MPPI_COMPILE_CACHE``, 1 by
+    default, 0 to compile every time).
+
+    A hit loads the generated code of an earlier compile of the same graph and constants (the same output
+    file: checked with ``TORCH_LOGS=output_code``) in 10-15 s instead of compiling it in 20-45 s on these 2
+    cores; the chunk is then checked against the eager one like a fresh compile. Per-step timings of hits
+    and fresh compiles, interleaved A/B with ``cert-mppi bench mppi``, overlapped within this machine's noise
+    (8.9-19.7 ms for the same configuration).
+    """
+    value = os.environ.get(COMPILE_CACHE_ENV, "1")
+    if value not in ("0", "1"):
+        raise ConfigError(f"{COMPILE_CACHE_ENV}={value!r} must be 0 or 1")
+    return value == "1"
 
 
 def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype) -> Callable:
@@ -27,9 +47,11 @@ def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype)
     """
     try:
         import torch._inductor.config as inductor_config
+        from torch._guards import TracingContext, tracing
         from torch._inductor import compile as inductor_compile
         from torch._subclasses.fake_tensor import FakeTensorMode
         from torch.fx.experimental.proxy_tensor import make_fx
+        from torch.fx.experimental.symbolic_shapes import ShapeEnv
         from torch.fx.passes.fake_tensor_prop import FakeTensorProp
 
         def fresh() -> list[torch.Tensor]:
@@ -39,10 +61,15 @@ def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype)
             chunk(*fresh())  # eager first: lets models fill lazy caches outside the graph
             graph = make_fx(chunk)(*fresh())
             columnize(graph)
-            # One fake mode for every node's metadata: the C++ wrapper requires it.
-            FakeTensorProp(graph, mode=FakeTensorMode(allow_non_fake_inputs=True)).propagate(*fresh())
+            # One fake mode for every node's metadata: the C++ wrapper requires it. With a shape env, in a
+            # tracing context, Inductor's FX graph cache (on disk) serves the same graph to the next
+            # process instead of compiling it again (see compile_cache_enabled).
+            cache = compile_cache_enabled()
+            fake_mode = FakeTensorMode(allow_non_fake_inputs=True, shape_env=ShapeEnv() if cache else None)
+            FakeTensorProp(graph, mode=fake_mode).propagate(*fresh())
             options = {"cpp.use_decompose_tanh": True, "freezing": True, "cpp_wrapper": True}
-            with inductor_config.patch(options):
+            context = tracing(TracingContext(fake_mode)) if cache else nullcontext()
+            with inductor_config.patch(options), context:
                 compiled = inductor_compile(graph, fresh())
             eager_args, compiled_args = fresh(), fresh()
             expected = chunk(*eager_args)
