@@ -314,7 +314,9 @@ def test_a_second_compile_of_the_same_chunk_is_served_by_the_cache(tmp_path, mon
     monkeypatch.setenv(COMPILE_CACHE_ENV, "0")
     counters.clear()
     np.testing.assert_array_equal(command(), first)
-    assert counters["inductor"]["fxgraph_cache_hit"] == 0 and counters["inductor"]["fxgraph_cache_bypass"] >= 1
+    assert (
+        counters["inductor"]["fxgraph_cache_hit"] == 0 and counters["inductor"]["fxgraph_cache_bypass"] >= 1
+    )
     monkeypatch.setenv(COMPILE_CACHE_ENV, "yes")
     with pytest.raises(ConfigError, match="CERT_MPPI_COMPILE_CACHE='yes' must be 0 or 1"):
         compile_cache_enabled()
