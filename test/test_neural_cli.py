@@ -127,3 +127,26 @@ def test_an_interrupted_fit_resumes_from_its_checkpoint_to_the_same_weights(kind
     checkpoint.write_bytes(b"not a checkpoint")
     with pytest.raises(ArtifactError, match="unreadable"):
         fitted(checkpoint, {"run": 1})
+
+
+def test_the_training_pipeline_is_a_library_call(tiny_duffing, tmp_path):
+    """neural.pipeline.train_neural without the CLI: the same artifact, its dataset's regeneration command,
+    the recorded command as given, and no overwrite without force."""
+    from cert_mppi_ros.core.errors import ArtifactError
+    from cert_mppi_ros.data.dataset import dataset_command
+    from cert_mppi_ros.neural.pipeline import train_neural
+    from cert_mppi_ros.neural.training import load_config
+
+    config = load_config(None, "residual", {"epochs": 1, "batch_size": 16, "horizon": 5, "stride": 5,
+                                            "eval_horizon": 20, "val_fraction": 0.34, "hidden": [8]})  # fmt: skip
+    trained = train_neural("residual", "duffing", tiny_duffing, tmp_path, config, name="r", command=["x"],
+                           progress=False)  # fmt: skip
+    meta = json.loads(trained.path.read_text())
+    assert trained.path == tmp_path / "r.json" and meta["training"]["command"] == ["x"]
+    assert meta["training"]["data"]["command"] == dataset_command(
+        Dataset(tiny_duffing).manifest, str(tiny_duffing)
+    )
+    assert trained.metrics["source"] == {"split": "validation trajectories of --data"}
+    assert trained.eval_horizon == 20 and trained.fit.epochs_run == 1
+    with pytest.raises(ArtifactError, match="already exists"):
+        train_neural("residual", "duffing", tiny_duffing, tmp_path, config, name="r", progress=False)

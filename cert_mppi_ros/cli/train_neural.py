@@ -102,115 +102,30 @@ def parse_assignments(items: list[str], option: str, expected: str = "KEY=VALUE"
 
 
 def run(args: argparse.Namespace) -> int:
-    import platform
-    import time
-    from pathlib import Path
+    from ..neural.pipeline import train_neural
+    from ..neural.training import load_config
 
-    import torch
-
-    from ..core.errors import ArtifactError
-    from ..data.dataset import Dataset, dataset_command
-    from ..neural.evaluation import evaluate_model
-    from ..neural.io import artifact_paths
-    from ..neural.models import build_model, save_model
-    from ..neural.rollout import cut_windows, load_shard, split_trajectories
-    from ..neural.training import fit, load_config
-    from ..plants import make_plant
-
-    make_plant(args.benchmark)  # validates the name
     overrides = parse_overrides(args.overrides)
     overrides |= {k: v for k, v in (("seed", args.seed), ("epochs", args.epochs)) if v is not None}
     config = load_config(args.config, args.model, overrides)
-    stem = args.name or f"{args.model}_{args.benchmark}"
-    meta_path, _ = artifact_paths(Path(args.out) / stem)
-    if meta_path.exists() and not args.force:
-        raise ArtifactError(f"{meta_path} already exists (pass --force to replace it)")
-    torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    started = time.perf_counter()
-    dataset = Dataset(args.data)
-    shard = load_shard(dataset, args.benchmark, config.max_trajectories)
-    train_shard, val_shard = split_trajectories(shard, config.val_fraction, config.seed)
-    dt = dataset.dt
-    train = cut_windows(train_shard, config.horizon, config.stride, dt)
-    val = cut_windows(val_shard, config.horizon, config.stride, dt)
-    # the vehicle the data came from (a bag dataset's manifest; None: the benchmark's default plant)
-    model = build_model(args.model, args.benchmark, config, dataset.plant_parameters)
-    module = model.net if args.model == "residual" else model
-    checkpoint = None if args.no_checkpoint else Path(args.out) / f".{stem}.checkpoint.pt"
-    resumed = checkpoint is not None and checkpoint.is_file()
-    if resumed:
-        print(f"resuming from {checkpoint}")
-    elif checkpoint is not None:
-        checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    result = fit(
-        model,
-        train,
-        val,
+    trained = train_neural(
+        args.model,
+        args.benchmark,
+        args.data,
+        args.out,
         config,
-        dt,
-        module=module,
+        name=args.name,
+        test_data=args.test_data,
+        checkpoint=not args.no_checkpoint,
+        force=args.force,
+        command=_command(args),
         progress=not args.quiet,
-        description=f"{args.model} {args.benchmark}",
-        checkpoint=checkpoint,
-        fingerprint={
-            "model": args.model,
-            "benchmark": args.benchmark,
-            "config": config.to_dict(),
-            "data": dataset.content_hash,
-        },
+        on_resume=lambda path: print(f"resuming from {path}"),
     )
-    if args.test_data is not None:
-        test_set = Dataset(args.test_data)
-        eval_shard, eval_source = (
-            load_shard(test_set, args.benchmark),
-            {
-                "path": str(args.test_data),
-                "manifest_hash": test_set.manifest_hash,
-                "content_hash": test_set.content_hash,
-                "spec": test_set.manifest["spec"],
-                "command": dataset_command(test_set.manifest, str(args.test_data)),
-            },
-        )
-    else:
-        eval_shard, eval_source = val_shard, {"split": "validation trajectories of --data"}
-    eval_horizon = min(config.eval_horizon, eval_shard.controls.shape[1])
-    eval_windows = cut_windows(eval_shard, eval_horizon, max(1, eval_horizon // 2), dt)
-    metrics = evaluate_model(model, args.benchmark, eval_windows, dt, seed=config.seed)
-    metrics["source"] = eval_source
-    seconds = time.perf_counter() - started
-    extra = {
-        "config": config.to_dict(),
-        "training": {
-            "command": _command(args),
-            "seed": config.seed,
-            "data": {
-                "path": str(args.data),
-                "manifest_hash": dataset.manifest_hash,
-                "content_hash": dataset.content_hash,
-                "spec": dataset.manifest["spec"],
-                "command": dataset_command(dataset.manifest, str(args.data)),
-                "train_trajectories": int(train_shard.states.shape[0]),
-                "val_trajectories": int(val_shard.states.shape[0]),
-                "train_windows": len(train),
-                "val_windows": len(val),
-            },
-            "fit": result.to_dict(),
-            "total_seconds": seconds,
-            "resumed_from_checkpoint": resumed,
-            "threads": config.threads,
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
-        "validation": {"initial_loss": result.initial_val_loss, "best_loss": result.best_val_loss},
-        "metrics": metrics,
-    }
-    path = save_model(Path(args.out) / stem, model, extra)
-    if checkpoint is not None:
-        checkpoint.unlink(missing_ok=True)
+    result, metrics, eval_horizon, path = trained.fit, trained.metrics, trained.eval_horizon, trained.path
     print(
         f"{args.model} {args.benchmark}: val rollout loss {result.initial_val_loss:.4g} -> {result.best_val_loss:.4g} "
-        f"(epoch {result.best_epoch}/{result.epochs_run}, {result.seconds:.1f} s fit, {seconds:.1f} s total)"
+        f"(epoch {result.best_epoch}/{result.epochs_run}, {result.seconds:.1f} s fit, {trained.seconds:.1f} s total)"
     )
     pred = metrics["prediction"]
     print(f"  RMSE one-step {_fmt(pred['one_step'])}  after {eval_horizon} steps {_fmt(pred['final'])}")
