@@ -232,3 +232,20 @@ def test_shipped_defaults_load_and_their_recorded_certificates_recheck(kind, ben
             assert max(contraction_residuals(A0, N, lip, cert["rate"], np.asarray(cert["P"]))) < 0
     else:
         assert cert is None
+
+
+@pytest.mark.parametrize("kind", ["node", "csode", "icode"])
+def test_an_architecture_record_without_a_constructor_argument_is_refused(kind, tmp_path):
+    """build_model and load_model share one constructor table: every argument it names is recorded, and a
+    record without one is refused by name."""
+    from cert_mppi_ros.neural.models import CONSTRUCTORS
+
+    model = build_model(kind, "duffing", TrainConfig(hidden=(8,), latent_dim=3, lift_hidden=(4,), seed=1))
+    path = save_model(tmp_path / kind, model)
+    meta = json.loads(path.read_text())
+    _, names = CONSTRUCTORS[kind]
+    assert set(names) <= set(meta["architecture"])
+    del meta["architecture"][names[-1]]
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match=f"metadata is incomplete or invalid.*{names[-1]}"):
+        load_model(path)

@@ -23,34 +23,24 @@ from .training import TrainConfig
 NeuralModel = NeuralODE | CSODE | ICODE | ResidualDynamics
 
 
+# The constructor of each kind but the residual, and its keyword arguments: the TrainConfig fields a new
+# model is built from (build_model) and the architecture record it is loaded from (load_model).
+CONSTRUCTORS: dict[str, tuple[type, tuple[str, ...]]] = {
+    "node": (NeuralODE, ("hidden", "seed")),
+    "csode": (CSODE, ("latent_dim", "hidden", "lift_hidden", "kappa", "seed", "omega_margin")),
+    "icode": (ICODE, ("latent_dim", "hidden", "lift_hidden", "seed", "contraction_target")),
+}
+
+
 def build_model(
     kind: str, benchmark: str, config: TrainConfig, plant_parameters: Mapping[str, float] | None = None
 ) -> NeuralModel:
     """A freshly (seeded) initialized model of ``kind`` for ``benchmark`` from ``config``'s model fields;
     ``plant_parameters`` (the vehicle's wheelbase and limits, e.g. from the dataset's manifest) set the
     residual's nominal plant (the other kinds have none)."""
-
-    if kind == "node":
-        return NeuralODE(benchmark, hidden=config.hidden, seed=config.seed)
-    if kind == "csode":
-        return CSODE(
-            benchmark,
-            latent_dim=config.latent_dim,
-            hidden=config.hidden,
-            lift_hidden=config.lift_hidden,
-            kappa=config.kappa,
-            seed=config.seed,
-            omega_margin=config.omega_margin,
-        )
-    if kind == "icode":
-        return ICODE(
-            benchmark,
-            latent_dim=config.latent_dim,
-            hidden=config.hidden,
-            lift_hidden=config.lift_hidden,
-            seed=config.seed,
-            contraction_target=config.contraction_target,
-        )
+    if kind in CONSTRUCTORS:
+        cls, names = CONSTRUCTORS[kind]
+        return cls(benchmark, **{name: getattr(config, name) for name in names})
     if kind == "residual":
         net = ResidualNet(
             benchmark,
@@ -87,29 +77,10 @@ def load_model(path: str | os.PathLike[str], kind: str | None = None) -> NeuralM
     tensors, meta = read_artifact(path, kind=meta["model"])
     try:
         arch = meta["architecture"]
-        if meta["model"] == "node":
-            model = NeuralODE(meta["benchmark"], hidden=arch["hidden"], seed=arch["seed"])
-        elif meta["model"] == "csode":
-            model = CSODE(
-                meta["benchmark"],
-                latent_dim=arch["latent_dim"],
-                hidden=arch["hidden"],
-                lift_hidden=arch["lift_hidden"],
-                kappa=arch["kappa"],
-                seed=arch["seed"],
-                omega_margin=arch["omega_margin"],
-            )
-        elif meta["model"] == "icode":
-            model = ICODE(
-                meta["benchmark"],
-                latent_dim=arch["latent_dim"],
-                hidden=arch["hidden"],
-                lift_hidden=arch["lift_hidden"],
-                seed=arch["seed"],
-                contraction_target=arch["contraction_target"],
-            )
-        else:
+        if meta["model"] not in CONSTRUCTORS:
             raise ArtifactError(f"{path}: model kind {meta['model']!r} is unknown")
+        cls, names = CONSTRUCTORS[meta["model"]]
+        model = cls(meta["benchmark"], **{name: arch[name] for name in names})
     except (KeyError, TypeError, ConfigError) as exc:
         raise ArtifactError(
             f"{path}: the {meta.get('model')!r} metadata is incomplete or invalid ({exc})"
