@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 import operator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,6 +123,263 @@ def _expandable(gm: fx.GraphModule, node: fx.Node, max_features: int, max_weight
     return int(weight.numel())
 
 
+class _Rewrite:
+    """The state of one :func:`columnize` pass: the new graph, the old-to-new values and the limits."""
+
+    def __init__(self, gm: fx.GraphModule, max_features: int, max_weights: int) -> None:
+        self.gm, self.max_features, self.max_weights = gm, max_features, max_weights
+        self.new = fx.Graph()
+        self.env: dict[fx.Node, Any] = {}
+        self.expanded = 0
+        self._stacked: dict[int, fx.Node] = {}
+
+    def call(self, target: Any, *args: Any) -> fx.Node:
+        return self.new.call_function(target, tuple(args))
+
+    def plain(self, value: Any) -> Any:
+        """A graph value for an ordinary consumer: columns are re-stacked (once per value)."""
+        if isinstance(value, Columns):
+            if id(value) not in self._stacked:
+                if value.rows:
+                    self._stacked[id(value)] = self.call(aten.stack.default, value.items, 0)
+                else:
+                    node = self.call(aten.stack.default, value.items, -1)
+                    if len(value.shape) > 1:
+                        node = self.call(aten.view.default, node, [value.batch, *value.shape])
+                    self._stacked[id(value)] = node
+            return self._stacked[id(value)]
+        if isinstance(value, list):
+            return [self.plain(v) for v in value]
+        if isinstance(value, tuple):
+            return tuple(self.plain(v) for v in value)
+        return value
+
+    def as_columns(self, original: Any, value: Any, batch: int | None = None) -> Columns | None:
+        """Columns of a value: itself, or the selects of a small (B, F) node (B = ``batch`` if given)."""
+        if isinstance(value, Columns):
+            return None if value.rows or (batch is not None and value.batch != batch) else value
+        shape = _shape(original)
+        if (
+            isinstance(value, fx.Node)
+            and shape is not None
+            and len(shape) == 2
+            and shape[1] <= self.max_features
+            and (batch is None or shape[0] == batch)
+        ):
+            return Columns(
+                [self.call(aten.select.int, value, 1, i) for i in range(shape[1])], (shape[1],), shape[0]
+            )
+        return None
+
+    def broadcast(self, a: Columns, b: Columns, fn: Any) -> Columns | None:
+        if len(a.shape) != len(b.shape):
+            return None
+        shape = []
+        for x, y in zip(a.shape, b.shape, strict=True):
+            if x != y and 1 not in (x, y):
+                return None
+            shape.append(max(x, y))
+        items = [fn(a.at(i), b.at(i)) for i in itertools.product(*(range(s) for s in shape))]
+        return Columns(items, tuple(shape), a.batch)
+
+
+# One handler per ATen target: (rewrite, node, its args, their new values) -> the node's new value (Columns,
+# a list of columns, a column) or None to copy the node with its inputs re-stacked.
+Handler = Callable[[_Rewrite, fx.Node, tuple[Any, ...], list[Any]], Any]
+
+
+def _stack(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    if len(args) < 2 or args[1] not in (-1, 1):
+        return None
+    parts = values[0]
+    shapes = [_shape(a) for a in args[0]]
+    batches = {s[0] for s in shapes if s is not None and len(s) == 1}
+    if (
+        all(isinstance(p, fx.Node) for p in parts)
+        and all(s is not None and len(s) == 1 for s in shapes)
+        and len(batches) == 1
+        and len(parts) <= rw.max_features
+    ):
+        return Columns(list(parts), (len(parts),), batches.pop())
+    return None
+
+
+def _cat(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    if not (len(args) < 2 or args[1] in (-1, 1)):
+        return None
+    pieces = [rw.as_columns(a, v) for a, v in zip(args[0], values[0], strict=True)]
+    if all(p is not None and len(p.shape) == 1 for p in pieces) and len({p.batch for p in pieces}) == 1:
+        return Columns(
+            [i for p in pieces for i in p.items], (sum(p.shape[0] for p in pieces),), pieces[0].batch
+        )
+    return None
+
+
+def _dense(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    """``addmm`` / ``mm`` with a constant small weight: ``y_j = b_j + sum_i W_ij x_i`` per column."""
+    bias_node, x_node, w_node = (
+        (args[0], args[1], args[2]) if node.target is aten.addmm.default else (None, *args[:2])
+    )
+    weight = _constant_value(rw.gm, w_node)
+    bias = None if bias_node is None else _constant_value(rw.gm, bias_node)
+    if not (
+        weight is not None
+        and _expandable(rw.gm, node, rw.max_features, rw.max_weights)
+        and (bias_node is None or (bias is not None and bias.numel() == weight.shape[1]))
+        and len(node.args) <= 3
+        and not node.kwargs
+    ):
+        return None
+    x = rw.as_columns(x_node, rw.env[x_node])
+    if x is None or x.shape != (weight.shape[0],):
+        return None
+    items = []
+    for j in range(weight.shape[1]):
+        acc = None
+        for i, column in enumerate(x.items):
+            w = float(weight[i, j])
+            if w == 0.0:
+                continue
+            term = rw.call(aten.mul.Tensor, column, w)
+            acc = term if acc is None else rw.call(aten.add.Tensor, acc, term)
+        b = 0.0 if bias is None else float(bias.reshape(-1)[j])
+        if acc is None:
+            acc = rw.call(aten.mul.Tensor, x.items[0], 0.0)
+        items.append(rw.call(aten.add.Tensor, acc, b) if b != 0.0 else acc)
+    rw.expanded += 1
+    return Columns(items, (weight.shape[1],), x.batch)
+
+
+def _unary(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    if not isinstance(values[0], Columns) or node.kwargs:
+        return None
+    extra = values[1:]
+    if any(isinstance(e, fx.Node | Columns | list) for e in extra):
+        return None
+    c = values[0]
+    return Columns([rw.call(node.target, item, *extra) for item in c.items], c.shape, c.batch, c.rows)
+
+
+def _binary(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    if len(args) != 2 or node.kwargs:
+        return None
+    target = node.target
+    x, y = values
+    if not (isinstance(x, Columns) or isinstance(y, Columns)):
+        return None
+    if not isinstance(y, fx.Node | Columns):  # Python scalar
+        return Columns([rw.call(target, i, y) for i in x.items], x.shape, x.batch, x.rows)
+    if not isinstance(x, fx.Node | Columns):
+        return Columns([rw.call(target, x, i) for i in y.items], y.shape, y.batch, y.rows)
+    constant = _constant_value(rw.gm, args[1] if isinstance(x, Columns) else args[0])
+    cols = x if isinstance(x, Columns) else y
+    while constant is not None and constant.dim() > len(cols.shape) and constant.shape[0] == 1:
+        constant = constant[0]
+    if constant is None:
+        a, b = rw.as_columns(args[0], x, cols.batch), rw.as_columns(args[1], y, cols.batch)
+        if a is None or b is None:
+            return None
+        return rw.broadcast(a, b, lambda p, q: rw.call(target, p, q))
+    if cols.rows or constant.numel() > rw.max_features or constant.dim() > len(cols.shape):
+        return None
+    try:
+        full = torch.broadcast_to(constant, cols.shape)
+    except RuntimeError:
+        return None
+    index = list(itertools.product(*(range(s) for s in cols.shape)))
+    if isinstance(x, Columns):
+        items = [rw.call(target, cols.at(i), float(full[i])) for i in index]
+    else:
+        items = [rw.call(target, float(full[i]), cols.at(i)) for i in index]
+    return Columns(items, cols.shape, cols.batch)
+
+
+def _columns_in_order(values: list[Any]) -> Columns | None:
+    """The first value if it is column-major Columns (not the transposed rows form), else None."""
+    c = values[0]
+    return c if isinstance(c, Columns) and not c.rows else None
+
+
+def _view(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    c = _columns_in_order(values)
+    if c is None:
+        return None
+    size = list(args[1])
+    if size[0] in (c.batch, -1) and math.prod(size[1:]) == len(c.items) and all(s > 0 for s in size[1:]):
+        return Columns(c.items, tuple(int(s) for s in size[1:]), c.batch)
+    return None
+
+
+def _unsqueeze(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    c = _columns_in_order(values)
+    if c is not None and args[1] in (-1, len(c.shape) + 1):
+        return Columns(c.items, (*c.shape, 1), c.batch)
+    return None
+
+
+def _sum(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    c = _columns_in_order(values)
+    if c is None:
+        return None
+    dims = [d % (len(c.shape) + 1) for d in args[1]]
+    if not (len(dims) == 1 and dims[0] >= 1 and len(node.args) == 2 and not node.kwargs):
+        return None
+    axis = dims[0] - 1
+    rest = [s for k, s in enumerate(c.shape) if k != axis]
+    items = []
+    for index in itertools.product(*(range(s) for s in rest)):
+        acc = None
+        for a in range(c.shape[axis]):
+            full = (*index[:axis], a, *index[axis:])
+            acc = c.at(full) if acc is None else rw.call(aten.add.Tensor, acc, c.at(full))
+        items.append(acc)
+    return Columns(items, tuple(rest), c.batch) if rest else items[0]
+
+
+def _unbind(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    c = values[0]
+    if not isinstance(c, Columns):
+        return None
+    if len(c.shape) == 1 and (args[1] if len(args) > 1 else 0) in ((0,) if c.rows else (-1, 1)):
+        return list(c.items)
+    return None
+
+
+def _getitem(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    return values[0][args[1]] if isinstance(values[0], list) else None
+
+
+def _select(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    c = values[0]
+    if isinstance(c, Columns) and len(c.shape) == 1 and args[1] in ((0,) if c.rows else (-1, 1)):
+        return c.items[args[2]]
+    return None
+
+
+def _permute(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    c = values[0]
+    if isinstance(c, Columns) and len(c.shape) == 1 and list(args[1]) == [1, 0]:
+        return Columns(c.items, c.shape, c.batch, not c.rows)
+    return None
+
+
+HANDLERS: dict[Any, Handler] = {
+    aten.stack.default: _stack,
+    aten.cat.default: _cat,
+    aten.addmm.default: _dense,
+    aten.mm.default: _dense,
+    **dict.fromkeys(_UNARY, _unary),
+    **dict.fromkeys(_BINARY, _binary),
+    aten.view.default: _view,
+    aten.unsqueeze.default: _unsqueeze,
+    aten.sum.dim_IntList: _sum,
+    aten.unbind.int: _unbind,
+    operator.getitem: _getitem,
+    aten.select.int: _select,
+    aten.permute.default: _permute,
+}
+
+
 def columnize(
     gm: fx.GraphModule, max_features: int = 32, max_weights: int = 1024, max_total: int = 4096
 ) -> int:
@@ -133,68 +391,14 @@ def columnize(
     latent model integrated with RK4: several copies of its networks per step) is left unchanged. Wider
     networks stay GEMMs: measured on the 2 x 64 vanilla NODE (RK4), expanding its 5 -> 64 and 64 -> 4
     layers around the 64 x 64 GEMM doubled the rollout time (79.5 vs 39.8 ms per control step) and
-    compiled 3x longer.
+    compiled 3x longer. Each ATen target is rewritten by its entry of :data:`HANDLERS`.
     """
     total = sum(_expandable(gm, node, max_features, max_weights) for node in gm.graph.nodes)
     if total > max_total:
         return 0
-    old = gm.graph
-    new = fx.Graph()
-    env: dict[fx.Node, Any] = {}
-    expanded = 0
-
-    def call(target: Any, *args: Any) -> fx.Node:
-        return new.call_function(target, tuple(args))
-
-    stacked: dict[int, fx.Node] = {}
-
-    def plain(value: Any) -> Any:
-        """A graph value for an ordinary consumer: columns are re-stacked (once per value)."""
-        if isinstance(value, Columns):
-            if id(value) not in stacked:
-                if value.rows:
-                    stacked[id(value)] = call(aten.stack.default, value.items, 0)
-                else:
-                    node = call(aten.stack.default, value.items, -1)
-                    if len(value.shape) > 1:
-                        node = call(aten.view.default, node, [value.batch, *value.shape])
-                    stacked[id(value)] = node
-            return stacked[id(value)]
-        if isinstance(value, list):
-            return [plain(v) for v in value]
-        if isinstance(value, tuple):
-            return tuple(plain(v) for v in value)
-        return value
-
-    def as_columns(original: Any, value: Any, batch: int | None = None) -> Columns | None:
-        """Columns of a value: itself, or the selects of a small (B, F) node (B = ``batch`` if given)."""
-        if isinstance(value, Columns):
-            return None if value.rows or (batch is not None and value.batch != batch) else value
-        shape = _shape(original)
-        if (
-            isinstance(value, fx.Node)
-            and shape is not None
-            and len(shape) == 2
-            and shape[1] <= max_features
-            and (batch is None or shape[0] == batch)
-        ):
-            return Columns(
-                [call(aten.select.int, value, 1, i) for i in range(shape[1])], (shape[1],), shape[0]
-            )
-        return None
-
-    def broadcast(a: Columns, b: Columns, fn: Any) -> Columns | None:
-        if len(a.shape) != len(b.shape):
-            return None
-        shape = []
-        for x, y in zip(a.shape, b.shape, strict=True):
-            if x != y and 1 not in (x, y):
-                return None
-            shape.append(max(x, y))
-        items = [fn(a.at(i), b.at(i)) for i in itertools.product(*(range(s) for s in shape))]
-        return Columns(items, tuple(shape), a.batch)
-
-    for node in old.nodes:
+    rw = _Rewrite(gm, max_features, max_weights)
+    new, env = rw.new, rw.env
+    for node in gm.graph.nodes:
         if node.op == "placeholder":
             env[node] = new.placeholder(node.name)
             env[node].meta = dict(node.meta)
@@ -203,151 +407,16 @@ def columnize(
             env[node] = new.get_attr(str(node.target))
             continue
         if node.op == "output":
-            new.output(plain(fx.node.map_arg(node.args[0], lambda n: env[n])))
+            new.output(rw.plain(fx.node.map_arg(node.args[0], lambda n: env[n])))
             continue
-        target, args = node.target, node.args
-        values = [_lookup(env, a) for a in args]
-        result: Any = None
-
-        if target is aten.stack.default and args[1] in (-1, 1):
-            parts = values[0]
-            shapes = [_shape(a) for a in args[0]]
-            batches = {s[0] for s in shapes if s is not None and len(s) == 1}
-            if (
-                all(isinstance(p, fx.Node) for p in parts)
-                and all(s is not None and len(s) == 1 for s in shapes)
-                and len(batches) == 1
-                and len(parts) <= max_features
-            ):
-                result = Columns(list(parts), (len(parts),), batches.pop())
-        elif target is aten.cat.default and (len(args) < 2 or args[1] in (-1, 1)):
-            pieces = [as_columns(a, v) for a, v in zip(args[0], values[0], strict=True)]
-            if (
-                all(p is not None and len(p.shape) == 1 for p in pieces)
-                and len({p.batch for p in pieces}) == 1
-            ):
-                result = Columns(
-                    [i for p in pieces for i in p.items], (sum(p.shape[0] for p in pieces),), pieces[0].batch
-                )
-        elif target in (aten.addmm.default, aten.mm.default):
-            bias_node, x_node, w_node = (
-                (args[0], args[1], args[2]) if target is aten.addmm.default else (None, *args[:2])
-            )
-            weight = _constant_value(gm, w_node)
-            bias = None if bias_node is None else _constant_value(gm, bias_node)
-            if (
-                weight is not None
-                and _expandable(gm, node, max_features, max_weights)
-                and (bias_node is None or (bias is not None and bias.numel() == weight.shape[1]))
-                and len(node.args) <= 3
-                and not node.kwargs
-            ):
-                x = as_columns(x_node, env[x_node])
-                if x is not None and x.shape == (weight.shape[0],):
-                    items = []
-                    for j in range(weight.shape[1]):
-                        acc = None
-                        for i, column in enumerate(x.items):
-                            w = float(weight[i, j])
-                            if w == 0.0:
-                                continue
-                            term = call(aten.mul.Tensor, column, w)
-                            acc = term if acc is None else call(aten.add.Tensor, acc, term)
-                        b = 0.0 if bias is None else float(bias.reshape(-1)[j])
-                        if acc is None:
-                            acc = call(aten.mul.Tensor, x.items[0], 0.0)
-                        items.append(call(aten.add.Tensor, acc, b) if b != 0.0 else acc)
-                    result = Columns(items, (weight.shape[1],), x.batch)
-                    expanded += 1
-        elif target in _UNARY and isinstance(values[0], Columns) and not node.kwargs:
-            extra = values[1:]
-            if all(not isinstance(e, fx.Node | Columns | list) for e in extra):
-                c = values[0]
-                result = Columns([call(target, item, *extra) for item in c.items], c.shape, c.batch, c.rows)
-        elif target in _BINARY and len(args) == 2 and not node.kwargs:
-            x, y = values
-            if isinstance(x, Columns) or isinstance(y, Columns):
-                if not isinstance(y, fx.Node | Columns):  # Python scalar
-                    result = Columns([call(target, i, y) for i in x.items], x.shape, x.batch, x.rows)
-                elif not isinstance(x, fx.Node | Columns):
-                    result = Columns([call(target, x, i) for i in y.items], y.shape, y.batch, y.rows)
-                else:
-                    constant = _constant_value(gm, args[1] if isinstance(x, Columns) else args[0])
-                    cols = x if isinstance(x, Columns) else y
-                    while (
-                        constant is not None and constant.dim() > len(cols.shape) and constant.shape[0] == 1
-                    ):
-                        constant = constant[0]
-                    if (
-                        constant is not None
-                        and not cols.rows
-                        and constant.numel() <= max_features
-                        and constant.dim() <= len(cols.shape)
-                    ):
-                        try:
-                            full = torch.broadcast_to(constant, cols.shape)
-                        except RuntimeError:
-                            full = None
-                        if full is not None:
-                            index = list(itertools.product(*(range(s) for s in cols.shape)))
-                            if isinstance(x, Columns):
-                                items = [call(target, cols.at(i), float(full[i])) for i in index]
-                            else:
-                                items = [call(target, float(full[i]), cols.at(i)) for i in index]
-                            result = Columns(items, cols.shape, cols.batch)
-                    elif constant is None:
-                        batch = (x if isinstance(x, Columns) else y).batch
-                        a, b = as_columns(args[0], x, batch), as_columns(args[1], y, batch)
-                        if a is not None and b is not None:
-                            result = broadcast(a, b, lambda p, q, op=target: call(op, p, q))
-        elif target is aten.view.default and isinstance(values[0], Columns) and not values[0].rows:
-            c = values[0]
-            size = list(args[1])
-            if (
-                size[0] in (c.batch, -1)
-                and math.prod(size[1:]) == len(c.items)
-                and all(s > 0 for s in size[1:])
-            ):
-                result = Columns(c.items, tuple(int(s) for s in size[1:]), c.batch)
-        elif target is aten.unsqueeze.default and isinstance(values[0], Columns) and not values[0].rows:
-            c = values[0]
-            if args[1] in (-1, len(c.shape) + 1):
-                result = Columns(c.items, (*c.shape, 1), c.batch)
-        elif target is aten.sum.dim_IntList and isinstance(values[0], Columns) and not values[0].rows:
-            c = values[0]
-            dims = [d % (len(c.shape) + 1) for d in args[1]]
-            if len(dims) == 1 and dims[0] >= 1 and len(node.args) == 2 and not node.kwargs:
-                axis = dims[0] - 1
-                rest = [s for k, s in enumerate(c.shape) if k != axis]
-                items = []
-                for index in itertools.product(*(range(s) for s in rest)):
-                    acc = None
-                    for a in range(c.shape[axis]):
-                        full = (*index[:axis], a, *index[axis:])
-                        acc = c.at(full) if acc is None else call(aten.add.Tensor, acc, c.at(full))
-                    items.append(acc)
-                result = Columns(items, tuple(rest), c.batch) if rest else items[0]
-        elif target is aten.unbind.int and isinstance(values[0], Columns):
-            c = values[0]
-            if len(c.shape) == 1 and (args[1] if len(args) > 1 else 0) in ((0,) if c.rows else (-1, 1)):
-                result = list(c.items)
-        elif target is operator.getitem and isinstance(values[0], list):
-            result = values[0][args[1]]
-        elif target is aten.select.int and isinstance(values[0], Columns) and len(values[0].shape) == 1:
-            c = values[0]
-            if args[1] in ((0,) if c.rows else (-1, 1)):
-                result = c.items[args[2]]
-        elif target is aten.permute.default and isinstance(values[0], Columns) and len(values[0].shape) == 1:
-            if list(args[1]) == [1, 0]:
-                c = values[0]
-                result = Columns(c.items, c.shape, c.batch, not c.rows)
-
+        handler = HANDLERS.get(node.target)
+        values = [_lookup(env, a) for a in node.args]
+        result = None if handler is None else handler(rw, node, node.args, values)
         if result is None:
-            result = new.node_copy(node, lambda n: plain(env[n]))
+            result = new.node_copy(node, lambda n: rw.plain(env[n]))
         env[node] = result
-
     new.eliminate_dead_code()
     new.lint()
     gm.graph = new
     gm.recompile()
-    return expanded
+    return rw.expanded
