@@ -47,3 +47,32 @@ def test_an_unknown_benchmark_is_refused_naming_it():
 def test_a_record_whose_shapes_disagree_with_its_plant_is_refused_naming_the_field():
     with pytest.raises(ConfigError, match=r"measurement_std=\(0.1,\) must have 4 entries"):
         dataclasses.replace(get_benchmark("bicycle"), measurement_std=(0.1,))
+    with pytest.raises(ConfigError, match=r"speed_state=\(4,\) must index 0..3"):
+        dataclasses.replace(get_benchmark("bicycle"), speed_state=4)
+    with pytest.raises(ConfigError, match=r"accel_control=\(2,\) must index 0..1"):
+        dataclasses.replace(get_benchmark("bicycle"), accel_control=2)
+    with pytest.raises(ConfigError, match=r"position_states=\(0, 2\) must index 0..1"):
+        dataclasses.replace(get_benchmark("duffing"), position_states=(0, 2))
+
+
+def test_the_vehicle_fields_name_the_bicycle_states_and_a_state_outside_the_envelope_is_refused():
+    """The controller reads the stop's speed, the envelope and cmd_vel from these fields, not from a name."""
+    from cert_mppi_ros.core.errors import NonFiniteError
+    from cert_mppi_ros.nodes.controller import check_envelope
+
+    bicycle, duffing = get_benchmark("bicycle"), get_benchmark("duffing")
+    plant = make_plant("bicycle")
+    assert plant.state_names[bicycle.speed_state] == "v" and [
+        plant.state_names[i] for i in bicycle.position_states
+    ] == ["p_x", "p_y"]
+    assert (
+        plant.control_names[bicycle.accel_control] == "a"
+        and bicycle.tracks_path
+        and not bicycle.timed_reference
+    )
+    assert duffing.speed_state is None and duffing.accel_control is None and duffing.timed_reference
+    check_envelope(np.array([1e5, -1e5, 0.0, 10.0]), bicycle)
+    check_envelope(np.array([1e9, 1e9]), duffing)  # no envelope for the oscillator
+    for state in ([2e6, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1e3]):
+        with pytest.raises(NonFiniteError, match="outside the envelope"):
+            check_envelope(np.array(state), bicycle)

@@ -56,7 +56,13 @@ from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
 from cert_mppi_ros.core.paths import PathDistance, ReferencePath
 from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
 from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
-from cert_mppi_ros.plants.benchmark import BENCHMARKS, DEFAULT_HORIZON, DEFAULT_SAMPLES
+from cert_mppi_ros.plants.benchmark import (
+    BENCHMARKS,
+    DEFAULT_HORIZON,
+    DEFAULT_SAMPLES,
+    Benchmark,
+    get_benchmark,
+)
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     MAX_SPEED,
@@ -235,7 +241,7 @@ SPECS = (
 def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> object:
     """The nominal tracking controller for ``scenario`` (raises on a missing or corrupt model)."""
     if values["algorithm"] == "pure_pursuit":
-        if values["benchmark"] == "bicycle":
+        if get_benchmark(values["benchmark"]).tracks_path:
             return PurePursuit(plant, scenario)
         return DuffingPD(plant, scenario)
     from cert_mppi_ros.control.mppi_nominal import build_mppi
@@ -250,21 +256,23 @@ class ControllerNode(ManagedNode):
         super().__init__("controller")
         v = self.values = declare(self, SPECS)
         self.benchmark = v["benchmark"]
+        self.record = record = get_benchmark(self.benchmark)
         self.plant = make_plant(self.benchmark, vehicle_parameters(v))
         self.dt = 1.0 / v["plant_rate"]
         if v["control_rate"] > v["plant_rate"]:
             raise ConfigError(
                 f"parameter control_rate={v['control_rate']!r} Hz must not exceed plant_rate={v['plant_rate']!r} Hz"
             )
-        bicycle = self.benchmark == "bicycle"
         # the stop is held until the next one: the next control step, or the next watchdog tick
         hold = max(2.0 / v["control_rate"], 2.0 * v["watchdog_period"])
         stopper = BrakeToHold(
-            self.plant.control_dim, 1 if bicycle else None, brake_accel=v["brake_accel"], hold_time=hold
+            self.plant.control_dim, record.accel_control, brake_accel=v["brake_accel"], hold_time=hold
         )
-        speed = SpeedTracker(self.plant, speed_index=3) if bicycle else None
+        speed = (
+            None if record.speed_state is None else SpeedTracker(self.plant, speed_index=record.speed_state)
+        )
         self.supervisor = Supervisor(safe=_Unready(), stopper=stopper, speed=speed)
-        self.supervisor.tracking_limit = v["max_tracking_error"] if bicycle else 0.0
+        self.supervisor.tracking_limit = v["max_tracking_error"] if record.tracks_path else 0.0
         self.supervisor.certificate_ok = not v["require_certificate"]
         self.supervisor.certificate_reason = "no certificate status yet" if v["require_certificate"] else ""
         self.diag = DiagnosticsReporter(self, TASKS["controller"], period=v["diagnostics_period"])
@@ -293,10 +301,11 @@ class ControllerNode(ManagedNode):
             )
         # command age [ms]: the clock at the command minus the stamp of the estimate it answers
         self.ages = ComputeStats(keep=2000)
-        # MPPI's clock: seconds since the first estimate (bicycle: its models are time-invariant, and a
-        # wall-clock stamp of ~1.8e9 s would lose precision in float32); Duffing's reference is timed
-        self.epoch_ns: int | None = None if bicycle else 0
-        self.last_heading: float | None = None
+        # MPPI's clock: seconds since the first estimate (a path-tracking vehicle's models are time-invariant,
+        # and a wall-clock stamp of ~1.8e9 s would lose precision in float32), or the stamp when the
+        # reference and forcing are timed (Duffing)
+        self.epoch_ns: int | None = 0 if record.timed_reference else None
+        self.last_angles: dict[int, float] = {}  # the last value of each angle state, to unwrap the next
         self.last_command_stamp = -1  # stamp of the last published command (any mode)
         self.last_answered = -1  # plant step of the last step answered by the supervisor
         self.compute = ComputeStats()
@@ -334,7 +343,7 @@ class ControllerNode(ManagedNode):
         exists: a lockstep plant waits for them, so it never starts while the controller is not ready.
         A nominal model that does not load does not fail the transition: the safe mode needs no model,
         so the controller runs it and reports ERROR (fail safe)."""
-        if self.benchmark == "duffing":
+        if not self.record.tracks_path:
             self.set_scenario(None)
         else:  # the reference path replaces this placeholder when the plan arrives
             self.set_scenario(ReferencePath.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])))
@@ -379,7 +388,8 @@ class ControllerNode(ManagedNode):
                 qos_overriding_options=overrides,
             ),
         ]
-        if self.benchmark == "bicycle":  # the vehicle's own odometry: the stop's speed when estimates stall
+        # the vehicle's own odometry: the stop's speed when estimates stall
+        if self.record.speed_state is not None:
             subs.append(
                 self.create_subscription(
                     Odometry, C.VEHICLE_ODOM, self.on_odometry, stream, qos_overriding_options=overrides
@@ -419,12 +429,13 @@ class ControllerNode(ManagedNode):
     def set_scenario(self, path: ReferencePath | None) -> None:
         """(Re)build the safe and nominal controllers for a new reference."""
         v = self.values
-        if self.benchmark == "bicycle":
+        nominal = Schedule.constant(list(self.record.nominal_extrinsic))
+        if self.record.tracks_path:
             assert path is not None
             scenario = TrackingScenario(
-                benchmark="bicycle",
+                benchmark=self.benchmark,
                 duration=max(path.length / v["reference_speed"], self.dt),
-                extrinsic=Schedule.constant([0.9, 0.0]),
+                extrinsic=nominal,
                 initial_state=np.array([path.x[0], path.y[0], path.heading[0], v["reference_speed"]]),
                 path=path,
                 speed=v["reference_speed"],
@@ -433,10 +444,10 @@ class ControllerNode(ManagedNode):
             safe = PurePursuit(self.plant, scenario, speed_scale=v["safe_speed_scale"])
         else:
             scenario = TrackingScenario(
-                benchmark="duffing",
+                benchmark=self.benchmark,
                 duration=1e6,
-                extrinsic=Schedule.constant([0.0]),
-                initial_state=np.zeros(2),
+                extrinsic=nominal,
+                initial_state=np.zeros(self.record.state_dim),
                 ref_amplitude=v["ref_amplitude"],
                 ref_omega=v["ref_omega"],
                 name="reference",
@@ -463,7 +474,7 @@ class ControllerNode(ManagedNode):
             self.started = wallclock.monotonic()
 
     def on_path(self, msg: PathMsg) -> None:
-        if self.benchmark != "bicycle":
+        if not self.record.tracks_path:
             return
         stamp, poses = msg.header.stamp, msg.poses
         probes = (
@@ -521,16 +532,16 @@ class ControllerNode(ManagedNode):
             return
         try:
             state = state_from_odometry(msg, self.benchmark)
-            check_envelope(state, self.benchmark)
+            check_envelope(state, self.record)
         except CertMppiError as exc:
             self.gate.reject(ODOM)
             kind = "implausible" if "envelope" in str(exc) else "non_finite"
             self.diag.drop(kind, f"{self.names[ODOM]}: {exc}")
             return
-        if self.benchmark == "bicycle":
-            if self.last_heading is not None:
-                state[2] = unwrap_to(state[2], self.last_heading)
-            self.last_heading = float(state[2])
+        for index in self.record.angle_states:  # continuous angles: the heading as it was last seen
+            if index in self.last_angles:
+                state[index] = unwrap_to(state[index], self.last_angles[index])
+            self.last_angles[index] = float(state[index])
         self.last_seen[ODOM] = wallclock.monotonic()
         self.first_input = self.first_input or self.last_seen[ODOM]
         if self.lockstep:
@@ -656,8 +667,8 @@ class ControllerNode(ManagedNode):
         frame = self.values["command_frame_id"]
         self.pub_command.publish(vector_from_array(command, stamp, frame))
         self.last_command_stamp = stamp
-        if self.benchmark == "bicycle":
-            speed = None if stopping or state is None else float(state[3])
+        if self.record.speed_state is not None:
+            speed = None if stopping or state is None else float(state[self.record.speed_state])
             period = 1.0 / self.values["control_rate"]
             self.pub_cmd_vel.publish(twist_from_command(command, speed, period, self.plant, stamp, frame))
 
@@ -820,12 +831,12 @@ class ControllerNode(ManagedNode):
         )
 
 
-def check_envelope(state: np.ndarray, benchmark: str) -> None:
+def check_envelope(state: np.ndarray, record: Benchmark) -> None:
     """Refuse a state no vehicle can be in (a finite but absurd estimate would otherwise drive MPPI and
-    ``cmd_vel``): bicycle |p_x|, |p_y| <= 1e6 m (the path limit) and |v| <= MAX_SPEED."""
-    if benchmark != "bicycle":
-        return
-    if abs(state[0]) > 1e6 or abs(state[1]) > 1e6 or abs(state[3]) > MAX_SPEED:
+    ``cmd_vel``): a vehicle's |position| <= 1e6 m per axis (the path limit) and |speed| <= MAX_SPEED."""
+    position = [abs(state[i]) for i in record.position_states]
+    speed = 0.0 if record.speed_state is None else abs(state[record.speed_state])
+    if any(p > 1e6 for p in position) or speed > MAX_SPEED:
         raise NonFiniteError(
             f"state {np.round(state, 3).tolist()} is outside the envelope |p| <= 1e6 m, |v| <= {MAX_SPEED:g} m/s"
         )

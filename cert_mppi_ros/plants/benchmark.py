@@ -27,7 +27,12 @@ class Benchmark:
     (control_dim,) or None: MPPI's exploration std Sigma_u^(1/2) and its per-second rate limit.
     ``state_weights`` / ``control_weights`` / ``terminal_weights``: the diagonal tracking cost Q, R, Q_f;
     ``angle_states``: the state indices wrapped to (-pi, pi] in the cost. ``tracks_path``: the reference is a
-    path in the plane (a vehicle) rather than a time-indexed state reference. ``mppi_samples`` M and
+    path in the plane (a vehicle) rather than a time-indexed state reference. ``position_states``: the
+    state indices of the position in the plane, ``speed_state`` that of the forward speed and
+    ``accel_control`` the control index of the longitudinal acceleration (a vehicle's; empty/None
+    otherwise): what the nodes' stop, envelope and ``cmd_vel`` read. ``timed_reference``: the reference and
+    the plant's forcing are functions of absolute time (the controller's clock is then the stamp, not the
+    time since its first estimate). ``mppi_samples`` M and
     ``mppi_horizon`` T [s]: MPPI's defaults.
     """
 
@@ -43,6 +48,10 @@ class Benchmark:
     terminal_weights: tuple[float, ...]
     angle_states: tuple[int, ...]
     tracks_path: bool
+    position_states: tuple[int, ...] = ()
+    speed_state: int | None = None
+    accel_control: int | None = None
+    timed_reference: bool = False
     mppi_samples: int = DEFAULT_SAMPLES
     mppi_horizon: float = DEFAULT_HORIZON
 
@@ -70,6 +79,14 @@ class Benchmark:
         ):
             if value is not None and len(value) != dim:
                 raise ConfigError(f"benchmark {self.name}: {field}={value!r} must have {dim} entries")
+        for field, indices, dim in (
+            ("angle_states", self.angle_states, self.state_dim),
+            ("position_states", self.position_states, self.state_dim),
+            ("speed_state", () if self.speed_state is None else (self.speed_state,), self.state_dim),
+            ("accel_control", () if self.accel_control is None else (self.accel_control,), self.control_dim),
+        ):
+            if any(not 0 <= i < dim for i in indices):
+                raise ConfigError(f"benchmark {self.name}: {field}={indices!r} must index 0..{dim - 1}")
 
 
 _RECORDS = (
@@ -86,6 +103,9 @@ _RECORDS = (
         terminal_weights=(8.0, 8.0, 4.0, 1.0),
         angle_states=(2,),
         tracks_path=True,
+        position_states=(0, 1),
+        speed_state=3,
+        accel_control=1,
     ),
     Benchmark(
         name="duffing",  # state [q, q'], control [u], xi [a_w]
@@ -100,6 +120,7 @@ _RECORDS = (
         terminal_weights=(20.0, 1.0),
         angle_states=(),
         tracks_path=False,
+        timed_reference=True,
     ),
 )
 REGISTRY: dict[str, Benchmark] = {record.name: record for record in _RECORDS}

@@ -30,7 +30,7 @@ import yaml
 from cert_mppi_ros.core.errors import ConfigError
 from cert_mppi_ros.core.files import config_dirs
 from cert_mppi_ros.data.bag import PARAMS_KEY, bag_info, deserialize, read_bag
-from cert_mppi_ros.plants.benchmark import BENCHMARKS
+from cert_mppi_ros.plants.benchmark import BENCHMARKS, get_benchmark
 from cert_mppi_ros.ros import topics
 from cert_mppi_ros.ros.diagnostics import is_node_status
 from cert_mppi_ros.ros.lifecycle import LifecycleError, bring_up
@@ -456,8 +456,10 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
     times = np.array([_stamp(m) for m in true_msgs]) * 1e-9
     states = np.array([_state(m, benchmark) for m in true_msgs])
     arrays: dict[str, Any] = {"benchmark": benchmark, "times": times, "states": states}
-    if benchmark == "bicycle":
-        states[:, 2] = np.unwrap(states[:, 2])
+    record = get_benchmark(benchmark)
+    for index in record.angle_states:
+        states[:, index] = np.unwrap(states[:, index])
+    if record.tracks_path:
         from cert_mppi_ros.core.paths import ReferencePath
 
         paths = _messages(bag, topics.REFERENCE_PATH)
@@ -479,8 +481,8 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
         common = [i for i, m in enumerate(true_msgs) if _stamp(m) in estimates]
         est = np.array([estimates[_stamp(true_msgs[i])] for i in common])
         err = est - states[common]
-        if benchmark == "bicycle":
-            err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        for index in record.angle_states:
+            err[:, index] = (err[:, index] + np.pi) % (2 * np.pi) - np.pi
         out["estimate_rmse"] = np.sqrt(np.mean(err**2, axis=0)).tolist()
         arrays.update(estimate_times=times[common], estimate_error=err)
     timed = [(m.log_time, deserialize(m.data, m.msgtype)) for m in read_bag(bag, [topics.DIAGNOSTICS])]

@@ -108,6 +108,13 @@ def plant_mutes(faults: tuple[Fault, ...] | list[Fault]) -> list[str]:
 
 
 # -- checking the safe state from the bag -------------------------------------------------------------
+def _is_vehicle(plant: dict[str, Any]) -> bool:
+    """Whether the plant node's parameters name a benchmark with a forward speed (a vehicle: the bicycle)."""
+    from cert_mppi_ros.plants import get_benchmark
+
+    return get_benchmark(plant.get("benchmark", "bicycle")).speed_state is not None
+
+
 def _speeds(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     """(simulated times [s], true speeds [m/s]) of the recorded plant states (bicycle)."""
     from cert_mppi_ros.data.bag import deserialize, read_bag
@@ -217,7 +224,7 @@ def _check(
         # step the bag holds (in real time 1:1 with the wall clock; it leaves out how late the driver
         # itself saw the clock on a loaded machine, which is no loss of the recorder's)
         flush = float(params_flush(bag))
-        times, _ = _speeds(bag) if plant.get("benchmark", "bicycle") == "bicycle" else (np.array([]), None)
+        times, _ = _speeds(bag) if _is_vehicle(plant) else (np.array([]), None)
         if not len(times):
             times = np.array([_stamp_seconds(m) for m in _messages(bag, topics.ODOM_TRUE)])
         if not len(times):
@@ -351,7 +358,7 @@ def _speed_check(
 ) -> tuple[bool, str]:
     """The vehicle never reverses (min speed >= -REVERSE_TOLERANCE), and is at rest (|v| <= AT_REST) at
     the end when the episode left time to brake from its speed at the fault (``v / |brake| + 1.5 s``)."""
-    if not applies or plant.get("benchmark", "bicycle") != "bicycle":
+    if not applies or not _is_vehicle(plant):
         return True, "no speed to check"
     times, speeds = _speeds(bag)
     if not len(speeds):

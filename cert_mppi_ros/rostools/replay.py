@@ -337,7 +337,7 @@ def replay_bag(
         def controller_ready() -> bool:
             found = [s for _, a in diags for s in a.status if is_node_status(s.name, "controller")]
             values = status_values(found[-1]) if found else {}
-            reference = values.get("reference") == "True" or benchmark != "bicycle"
+            reference = values.get("reference") == "True" or not get_benchmark(benchmark).tracks_path
             return reference and (values.get("certificate_ok") == expect_ok or not initial_status)
 
         if not probe.spin_until(controller_ready, 120.0, launch.check_alive):
@@ -395,8 +395,8 @@ def replay_bag(
             continue
         rep = index_est[stamp]
         a, b = state_from_odometry(rec, benchmark), state_from_odometry(rep, benchmark)
-        if benchmark == "bicycle":
-            b[2] = a[2] + (b[2] - a[2] + np.pi) % (2 * np.pi) - np.pi
+        for index in get_benchmark(benchmark).angle_states:
+            b[index] = a[index] + (b[index] - a[index] + np.pi) % (2 * np.pi) - np.pi
         cmp_state.add(stamp, a, b)
         cmp_cov.add(stamp, covariance_from_odometry(rec, benchmark), covariance_from_odometry(rep, benchmark))
     for stamp, rec in sorted(recorded[topics.RESIDUAL].items()):
