@@ -85,11 +85,11 @@ def prediction_table(args: argparse.Namespace) -> list[dict]:
 
 
 def estimator_table(seeds: int) -> list[dict]:
-    from cert_mppi_ros.core.scenario import double_lane_change_scenario
     from cert_mppi_ros.experiments.estimation import filter_errors
     from cert_mppi_ros.koopman import KoopmanModel
     from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
     from cert_mppi_ros.koopman.state_filter import StateKalmanFilter
+    from cert_mppi_ros.plants.scenario import double_lane_change_scenario
 
     lifted = KoopmanModel.load(MODELS / "koopman_bicycle.npz")
     pose = KoopmanModel.load(MODELS / "koopman_bicycle_pose.npz")

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 
 from cert_mppi_ros.control.baseline import PurePursuit
-from cert_mppi_ros.core.simulate import run_closed_loop
 from cert_mppi_ros.experiments.episodes import episode_scenario
 from cert_mppi_ros.experiments.methods import ABLATIONS, get_method, load_method_model
 from cert_mppi_ros.mppi import MppiController, default_config, default_cost, scenario_reference
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.simulate import run_closed_loop
 
 PREDICTORS = {  # label -> (method name, ablation?)
     "plant (oracle)": None,

@@ -232,11 +232,11 @@ def closed_loop(task: tuple[str, str, int, str]) -> dict:
     from cert_mppi_ros.control.mppi_nominal import NodeMppi
     from cert_mppi_ros.control.stop import BrakeToHold, roll
     from cert_mppi_ros.control.supervisor import SAFE, Supervisor
-    from cert_mppi_ros.core.scenario import double_lane_change_scenario
     from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
     from cert_mppi_ros.koopman.model import KoopmanModel
     from cert_mppi_ros.koopman.state_filter import StateKalmanFilter, state_process_cov
     from cert_mppi_ros.plants import make_plant
+    from cert_mppi_ros.plants.scenario import double_lane_change_scenario
 
     predictor, model_path, seed, condition = task
     filtered = condition in ("filtered", "supervised")

@@ -173,8 +173,8 @@ def test_plant_faults_report_act_and_refuse_bad_fields():
 
 
 def test_the_plant_simulation_reports_what_the_fault_says():
-    from cert_mppi_ros.core.scenario import double_lane_change_scenario
-    from cert_mppi_ros.core.simulate import PlantSimulation
+    from cert_mppi_ros.plants.scenario import double_lane_change_scenario
+    from cert_mppi_ros.plants.simulate import PlantSimulation
 
     scenario = double_lane_change_scenario(mu_before=0.9, mu_after=0.4, drop_time=1.0, wind=2.0, duration=3.0)
     fault = PlantFault(2, 2, reported_extrinsic=(0.9, math.nan), control_gain=(0.5, 1.0))

@@ -93,3 +93,31 @@ def test_core_imports_no_rclpy():
         "    assert 'rclpy' not in sys.modules, name\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
+
+
+def test_core_is_the_ground_floor():
+    """cert_mppi_ros.core imports no other package of cert_mppi_ros (scenarios and the simulation loop,
+    which need the plants, live in plants/)."""
+    import ast
+
+    root = Path(__file__).parents[1] / "cert_mppi_ros"
+    above = sorted(
+        p.name for p in root.iterdir() if p.is_dir() and (p / "__init__.py").is_file() and p.name != "core"
+    )
+    found = []
+    for file in sorted((root / "core").glob("*.py")):
+        for node in ast.walk(ast.parse(file.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                name = ("." * node.level) + (node.module or "")
+                parts = name.lstrip(".").split(".")
+                absolute = name.startswith("cert_mppi_ros.") and len(parts) > 1 and parts[1] in above
+                relative = node.level >= 2 and parts[0] in above
+                if absolute or relative:
+                    found.append(f"{file.name}: from {name} import ...")
+            elif isinstance(node, ast.Import):
+                found += [
+                    f"{file.name}: import {a.name}"
+                    for a in node.names
+                    if a.name.split(".")[1:2] in ([p] for p in above)
+                ]
+    assert not found, found

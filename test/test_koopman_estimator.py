@@ -16,7 +16,6 @@ from cert_mppi_ros.certify.certificate import (
 )
 from cert_mppi_ros.certify.hinf import exact_gain
 from cert_mppi_ros.core.errors import ArtifactError, ConfigError, NonFiniteError, ShapeError
-from cert_mppi_ros.core.simulate import simulate_batch
 from cert_mppi_ros.data.dataset import Dataset, DatasetSpec, generate_dataset
 from cert_mppi_ros.koopman.dictionary import DictionarySpec, default_base, polynomial_dictionary
 from cert_mppi_ros.koopman.disturbance import DisturbanceMap, default_disturbance
@@ -33,6 +32,7 @@ from cert_mppi_ros.koopman.estimator import (
 from cert_mppi_ros.koopman.model import KoopmanModel
 from cert_mppi_ros.koopman.training import trajectory_disturbance
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.simulate import simulate_batch
 
 MODELS = Path(__file__).resolve().parent.parent / "cert_mppi_ros" / "models"
 

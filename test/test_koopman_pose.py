@@ -17,7 +17,6 @@ from cert_mppi_ros.certify.invariant_block import (
 from cert_mppi_ros.certify.state_filter import certify_state_filter
 from cert_mppi_ros.cli.main import main
 from cert_mppi_ros.core.errors import ArtifactError, ConfigError, ShapeError
-from cert_mppi_ros.core.scenario import double_lane_change_scenario
 from cert_mppi_ros.data.dataset import DatasetSpec, generate_dataset
 from cert_mppi_ros.experiments.estimation import filter_errors
 from cert_mppi_ros.experiments.methods import MODELS_DIR
@@ -25,6 +24,7 @@ from cert_mppi_ros.koopman import KoopmanModel, PoseFrame
 from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
 from cert_mppi_ros.koopman.state_filter import StateKalmanFilter
 from cert_mppi_ros.koopman.training import KoopmanConfig, KoopmanFitter
+from cert_mppi_ros.plants.scenario import double_lane_change_scenario
 
 SHIPPED_POSE = MODELS_DIR / "koopman_bicycle_pose.npz"
 NOISE = np.array([0.1, 0.1, 0.02, 0.1])  # the plant node's default odometry noise (bicycle)

@@ -9,11 +9,11 @@ import pytest
 
 from cert_mppi_ros.cli.main import main
 from cert_mppi_ros.core.paths import ReferencePath
-from cert_mppi_ros.core.scenario import Schedule, TrackingScenario, duffing_scenario
-from cert_mppi_ros.core.simulate import run_closed_loop
 from cert_mppi_ros.mppi import MppiController, default_config, default_cost, scenario_reference
 from cert_mppi_ros.mppi.metrics import lateral_deviation, tracking_metrics
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.scenario import Schedule, TrackingScenario, duffing_scenario
+from cert_mppi_ros.plants.simulate import run_closed_loop
 
 
 def test_straight_line_is_tracked_with_small_error() -> None:

@@ -214,8 +214,8 @@ def test_the_vehicle_parameters_are_recorded_and_a_model_for_another_vehicle_is_
 def test_the_controllers_mppi_samples_within_its_vehicles_limits():
     """MPPI's control box is the controller's vehicle's (steer_limit, accel limits), not the default's."""
     from cert_mppi_ros.control.mppi_nominal import NodeMppi
-    from cert_mppi_ros.core.scenario import double_lane_change_scenario
     from cert_mppi_ros.nodes.controller import SPECS
+    from cert_mppi_ros.plants.scenario import double_lane_change_scenario
     from cert_mppi_ros.ros.params import vehicle_parameters
 
     values = {spec.name: spec.default for spec in SPECS} | {"predictor": "nominal", "samples": 64}

@@ -5,7 +5,7 @@ import pytest
 
 from cert_mppi_ros.core.errors import ConfigError, PathError
 from cert_mppi_ros.core.paths import ReferencePath, double_lane_change, load_waypoints_csv
-from cert_mppi_ros.core.scenario import Schedule, TrackingScenario, double_lane_change_scenario
+from cert_mppi_ros.plants.scenario import Schedule, TrackingScenario, double_lane_change_scenario
 
 
 def test_double_lane_change_geometry():

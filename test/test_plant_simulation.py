@@ -7,9 +7,9 @@ import pytest
 
 from cert_mppi_ros.core.dynamics import rk4_step
 from cert_mppi_ros.core.errors import ConfigError
-from cert_mppi_ros.core.scenario import TrackingScenario, scenario_from_parameters
-from cert_mppi_ros.core.simulate import PlantSimulation
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.scenario import TrackingScenario, scenario_from_parameters
+from cert_mppi_ros.plants.simulate import PlantSimulation
 
 BICYCLE = dict(
     benchmark="bicycle",
@@ -81,8 +81,8 @@ def test_measurements_are_seeded_and_the_noise_is_checked():
 
 def test_the_simulated_vehicle_takes_its_parameters():
     """PlantSimulation (the plant node's) with a 5 m wheelbase turns half as fast as the default 2.5 m."""
-    from cert_mppi_ros.core.scenario import double_lane_change_scenario
-    from cert_mppi_ros.core.simulate import PlantSimulation
+    from cert_mppi_ros.plants.scenario import double_lane_change_scenario
+    from cert_mppi_ros.plants.simulate import PlantSimulation
 
     scenario = double_lane_change_scenario(wind=0.0)
     rates = []

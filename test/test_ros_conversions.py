@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from cert_mppi_ros.core.errors import ConfigError, NonFiniteError, ShapeError
-from cert_mppi_ros.core.scenario import double_lane_change_scenario
-from cert_mppi_ros.core.simulate import run_closed_loop
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.scenario import double_lane_change_scenario
+from cert_mppi_ros.plants.simulate import run_closed_loop
 from cert_mppi_ros.ros import conversions as cv
 from cert_mppi_ros.ros.gate import InputGate, StampSync, call_steps, is_call_stamp
 from cert_mppi_ros.ros.params import ParamSpec, help_text

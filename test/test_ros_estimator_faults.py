@@ -36,8 +36,8 @@ STEPS = 300
 @pytest.fixture(scope="module")
 def trajectory():
     """True states (STEPS+1, 4), controls (STEPS, 2), xi (STEPS+1, 2) and seeded measurements (STEPS+1, 4)."""
-    from cert_mppi_ros.core.simulate import simulate_batch
     from cert_mppi_ros.plants import make_plant
+    from cert_mppi_ros.plants.simulate import simulate_batch
 
     t = np.arange(STEPS) * 0.02
     controls = np.stack([0.05 * np.sin(0.8 * t), 0.3 * np.cos(0.5 * t)], -1)
@@ -253,8 +253,8 @@ def test_the_estimator_node_filters_with_a_pose_frame_model_in_the_wind(ros, tra
     launch, probe = ros
     states, controls, _, noisy = trajectory
     windy = np.tile([0.9, 3.0], (STEPS + 1, 1))
-    from cert_mppi_ros.core.simulate import simulate_batch
     from cert_mppi_ros.plants import make_plant
+    from cert_mppi_ros.plants.simulate import simulate_batch
 
     states = simulate_batch(make_plant("bicycle"), states[:1], controls[None], windy[None, :-1], 0.02)[0]
     noisy = states + np.random.default_rng(8).normal(size=states.shape) * NOISE_STD

@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from cert_mppi_ros.core.scenario import double_lane_change_scenario
-from cert_mppi_ros.core.simulate import run_closed_loop
 from cert_mppi_ros.data.bag import bag_info, deserialize, read_bag, repair_bag
 from cert_mppi_ros.plants import make_plant
+from cert_mppi_ros.plants.scenario import double_lane_change_scenario
+from cert_mppi_ros.plants.simulate import run_closed_loop
 from cert_mppi_ros.ros import topics
 from cert_mppi_ros.ros.conversions import (
     stamp_to_ns,

@@ -177,9 +177,9 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from ..core.scenario import double_lane_change_scenario
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
     from ..mppi.models import load_named_model
+    from ..plants.scenario import double_lane_change_scenario
 
     peer_threads = args.peer_threads or torch.get_num_threads()  # before our controller sets its threads
     scenario = double_lane_change_scenario()

@@ -24,9 +24,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..control.baseline import baseline_controller
-    from ..core.scenario import default_scenario
-    from ..core.simulate import run_closed_loop
     from ..plants import BENCHMARKS, make_plant
+    from ..plants.scenario import default_scenario
+    from ..plants.simulate import run_closed_loop
     from ..viz.plots import plot_episodes
 
     out = Path(args.out)

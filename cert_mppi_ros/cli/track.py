@@ -69,7 +69,7 @@ def build_scenario(args: argparse.Namespace):
 
     from ..core.errors import ConfigError
     from ..core.paths import load_waypoints_csv
-    from ..core.scenario import (
+    from ..plants.scenario import (
         Schedule,
         TrackingScenario,
         double_lane_change_scenario,
@@ -152,11 +152,11 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
     import torch
     from tqdm import tqdm
 
-    from ..core.simulate import run_closed_loop
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
     from ..mppi.metrics import ess_summary, tracking_metrics
     from ..mppi.models import load_named_model
     from ..plants import make_plant
+    from ..plants.simulate import run_closed_loop
 
     plant = make_plant(args.benchmark)
     model = load_named_model(name, args.benchmark, args.model_file)

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.scenario import TrackingScenario
 from ..plants import Duffing, KinematicBicycle
+from ..plants.scenario import TrackingScenario
 
 
 @dataclass

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from cert_mppi_ros.core.errors import ConfigError
-from cert_mppi_ros.core.scenario import TrackingScenario
+from cert_mppi_ros.plants.scenario import TrackingScenario
 
 PREDICTORS = ("residual", "nominal", "koopman", "node", "csode", "icode")
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cert_mppi_ros.control.stop import BrakeToHold, SpeedTracker
-from cert_mppi_ros.core.simulate import Controller
+from cert_mppi_ros.plants.simulate import Controller
 
 NOMINAL, SAFE, STOP = "nominal", "safe", "stop"
 

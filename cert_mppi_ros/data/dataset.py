@@ -30,10 +30,10 @@ from ..core.arrays import check_positive
 from ..core.dynamics import rk4_step
 from ..core.errors import ConfigError, DatasetError
 from ..core.files import sha256_file
-from ..core.scenario import DT
 from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant, plant_parameters
 from ..plants.bicycle import FRICTION_RANGE, WIND_LIMIT
 from ..plants.duffing import AMPLITUDE_RANGE
+from ..plants.scenario import DT
 
 FORMAT = "cert_mppi_ros.dataset"
 GENERATOR_VERSION = 1

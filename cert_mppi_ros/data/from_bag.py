@@ -37,8 +37,8 @@ import numpy as np
 from ..core.errors import ConfigError, DatasetError, NonFiniteError
 from ..core.files import sha256_file
 from ..core.messages import array_from_vector, stamp_to_ns, state_from_odometry
-from ..core.scenario import DT
 from ..plants import BENCHMARKS, NOMINAL_EXTRINSIC, get_benchmark, make_plant, plant_parameters
+from ..plants.scenario import DT
 from .bag import BagError, _mcap_file, bag_info, deserialize, read_bag
 from .dataset import FORMAT, publish
 

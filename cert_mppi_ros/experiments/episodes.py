@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
 from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
+from ..plants.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
 from .methods import certificate_status, get_method, load_method_model, models_dir_of
 from .runner import EpisodeTask
 
@@ -98,10 +98,10 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     """Run ``task`` and return its metrics (flat dict of numbers and short strings)."""
     import torch
 
-    from ..core.simulate import run_closed_loop
     from ..mppi import scenario_reference
     from ..mppi.metrics import ess_summary, tracking_metrics
     from ..plants import make_plant
+    from ..plants.simulate import run_closed_loop
 
     params = task.params
     benchmark = params["benchmark"]

@@ -121,7 +121,7 @@ def filter_errors(
     filter) is reset at the first measurement, then predicts with the applied command and the model's
     ``w(t, xi)`` and updates with the next measurement."""
     from ..control.baseline import PurePursuit
-    from ..core.simulate import PlantSimulation
+    from ..plants.simulate import PlantSimulation
 
     sim = PlantSimulation(scenario, dt, noise_std, seed)
     controller = PurePursuit(sim.plant, scenario)

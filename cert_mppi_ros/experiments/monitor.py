@@ -48,9 +48,9 @@ from ..certify.prediction_test import (
     window_drifts,
 )
 from ..core.errors import ConfigError
-from ..core.scenario import Schedule, TrackingScenario, double_lane_change_scenario
 from ..plants import make_plant
 from ..plants.faults import PlantFault
+from ..plants.scenario import Schedule, TrackingScenario, double_lane_change_scenario
 from .runner import EpisodeTask
 
 KINDS = ("nominal", "stuck_friction", "friction_low", "wind_high", "steering_gain", "other_vehicle")
@@ -119,9 +119,9 @@ def run_monitor_episode(task: EpisodeTask) -> dict[str, Any]:
     ``task.params['trace_dir']``; returns the row (onset, region-WARN time, tracking metrics, wall time)."""
     import torch
 
-    from ..core.simulate import EpisodeResult, PlantSimulation
     from ..mppi import scenario_reference
     from ..mppi.metrics import tracking_metrics
+    from ..plants.simulate import EpisodeResult, PlantSimulation
     from ..ros.gate import call_steps
     from .episodes import controller_for
     from .methods import get_method, load_method_model, models_dir_of

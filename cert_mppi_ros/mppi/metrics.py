@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from ..core.scenario import TrackingScenario
-from ..core.simulate import EpisodeResult
+from ..plants.scenario import TrackingScenario
+from ..plants.simulate import EpisodeResult
 
 
 def compute_stats(compute_ms: np.ndarray) -> dict[str, float]:

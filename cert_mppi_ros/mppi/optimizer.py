@@ -201,7 +201,7 @@ def _rate_limit_sequence(sequence: np.ndarray, previous: np.ndarray, rate_step: 
 
 
 class MppiController:
-    """ICODE-MPPI over any dynamics model; satisfies :class:`~cert_mppi_ros.core.simulate.Controller`.
+    """ICODE-MPPI over any dynamics model; satisfies :class:`~cert_mppi_ros.plants.simulate.Controller`.
 
     Parameters
     ----------

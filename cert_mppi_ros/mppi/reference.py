@@ -16,8 +16,8 @@ import numpy as np
 from ..core.arrays import check_positive
 from ..core.errors import ConfigError
 from ..core.paths import ReferencePath
-from ..core.scenario import TrackingScenario
 from ..plants import get_benchmark
+from ..plants.scenario import TrackingScenario
 
 
 class PathReference:

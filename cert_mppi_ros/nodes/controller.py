@@ -54,7 +54,6 @@ from cert_mppi_ros.control.supervisor import (
 )
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
 from cert_mppi_ros.core.paths import PathDistance, ReferencePath
-from cert_mppi_ros.core.scenario import Schedule, TrackingScenario
 from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
 from cert_mppi_ros.plants.benchmark import (
     BENCHMARKS,
@@ -63,6 +62,7 @@ from cert_mppi_ros.plants.benchmark import (
     Benchmark,
     get_benchmark,
 )
+from cert_mppi_ros.plants.scenario import Schedule, TrackingScenario
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     MAX_SPEED,

@@ -8,7 +8,7 @@ that was applied over ``[t_k-1, t_k)``, zeros at k = 0). The reference path is l
 
 Modes: ``lockstep`` (deterministic: at each controller call step, see
 :func:`~cert_mppi_ros.ros.gate.call_steps`, the plant waits for the command stamped ``t_k``; between
-calls it holds the last command, as :func:`cert_mppi_ros.core.simulate.run_closed_loop` does) and
+calls it holds the last command, as :func:`cert_mppi_ros.plants.simulate.run_closed_loop` does) and
 ``realtime`` (a wall-clock timer at the plant rate applies the newest command; a tick more than 1.5
 periods after the previous one counts as a deadline miss, and the real-time factor sim time / wall time
 is reported, both
@@ -40,11 +40,11 @@ from rosgraph_msgs.msg import Clock
 
 from cert_mppi_ros.control.stop import BrakeToHold
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError
-from cert_mppi_ros.core.scenario import scenario_from_parameters
-from cert_mppi_ros.core.simulate import PlantSimulation
 from cert_mppi_ros.plants import get_benchmark, make_plant
 from cert_mppi_ros.plants.benchmark import BENCHMARKS
 from cert_mppi_ros.plants.faults import PlantFault
+from cert_mppi_ros.plants.scenario import scenario_from_parameters
+from cert_mppi_ros.plants.simulate import PlantSimulation
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import (
     array_from_vector,

@@ -147,7 +147,7 @@ def _steps_per_call(dt: float, control_rate: float) -> Fraction:
 def call_steps(steps: int, dt: float, control_rate: float) -> frozenset[int]:
     """Plant steps below ``steps`` at which the controller is called: the first step at or after each
     multiple of ``1 / control_rate`` seconds (20 Hz on 50 Hz: 0, 3, 5, 8, 10, ...), exactly as
-    :func:`cert_mppi_ros.core.simulate.run_closed_loop` calls it (memory grows with ``steps``: for an
+    :func:`cert_mppi_ros.plants.simulate.run_closed_loop` calls it (memory grows with ``steps``: for an
     episode's plant; a node tests single stamps with :func:`is_call_step`)."""
     ratio = _steps_per_call(dt, control_rate)
     return frozenset(k for k in range(int(steps)) if _is_call(k, ratio))

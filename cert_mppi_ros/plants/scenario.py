@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plants import make_plant
-from .arrays import check_positive
-from .errors import ConfigError
-from .paths import ReferencePath, double_lane_change, load_waypoints_csv
+from ..core.arrays import check_positive
+from ..core.errors import ConfigError
+from ..core.paths import ReferencePath, double_lane_change, load_waypoints_csv
+from . import make_plant
 
 DT = 0.02  # 50 Hz, the paper's sample rate
 

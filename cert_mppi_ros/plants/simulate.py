@@ -9,11 +9,11 @@ from typing import Protocol
 
 import numpy as np
 
-from ..plants import Plant, make_plant
-from ..plants.faults import PlantFault
-from .arrays import check_finite, check_shape
-from .dynamics import rk4_step
-from .errors import ConfigError
+from ..core.arrays import check_finite, check_shape
+from ..core.dynamics import rk4_step
+from ..core.errors import ConfigError
+from . import Plant, make_plant
+from .faults import PlantFault
 from .scenario import TrackingScenario
 
 
@@ -114,7 +114,7 @@ class PlantSimulation:
     """The plant side of the closed loop, without ROS: state, step, noisy measurement.
 
     ``step(control)`` applies the (clipped) control over one ``dt`` with RK4 and zero-order hold on
-    control and xi, like :func:`~cert_mppi_ros.core.simulate.run_closed_loop`. ``plant_parameters``: the
+    control and xi, like :func:`~cert_mppi_ros.plants.simulate.run_closed_loop`. ``plant_parameters``: the
     simulated vehicle's (:func:`~cert_mppi_ros.plants.make_plant`), None for the benchmark's default.
     ``fault`` (:class:`~cert_mppi_ros.plants.faults.PlantFault`): what it injects; ``extrinsic`` is then
     the xi its physics uses, ``reported_extrinsic`` the one it publishes, ``applied`` what its actuators
