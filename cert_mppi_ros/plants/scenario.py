@@ -13,7 +13,7 @@ import numpy as np
 from ..core.arrays import check_positive
 from ..core.errors import ConfigError
 from ..core.paths import ReferencePath, double_lane_change, load_waypoints_csv
-from . import make_plant
+from . import get_benchmark, make_plant
 
 DT = 0.02  # 50 Hz, the paper's sample rate
 
@@ -112,9 +112,9 @@ class TrackingScenario:
                 f"{plant.extrinsic_names[col]}={float(self.extrinsic.values[row, col])!r} at t={float(self.extrinsic.times[row])} "
                 f"is outside [{low[col]}, {high[col]}]"
             )
-        if self.benchmark == "bicycle" and self.path is None:
-            raise ConfigError("bicycle scenario needs a path")
-        if self.benchmark == "bicycle":
+        if get_benchmark(self.benchmark).tracks_path:
+            if self.path is None:
+                raise ConfigError(f"{self.benchmark} scenario needs a path")
             check_positive("speed", self.speed)
 
     @property
@@ -128,8 +128,7 @@ class TrackingScenario:
         ``[q_ref, dq_ref/dt]``.
         """
         times = np.asarray(times, dtype=float)
-        if self.benchmark == "bicycle":
-            assert self.path is not None
+        if self.path is not None:  # a path-tracking vehicle (checked at construction)
             pose = self.path.sample(self.speed * times)
             return np.concatenate([pose, np.full(times.shape + (1,), self.speed)], -1)
         q = self.ref_amplitude * np.sin(self.ref_omega * times)
@@ -171,13 +170,13 @@ def duffing_scenario(amplitude_w: float = 0.5, duration: float = 15.0) -> Tracki
     )
 
 
+DEFAULT_SCENARIOS = {"bicycle": double_lane_change_scenario, "duffing": duffing_scenario}
+
+
 def default_scenario(benchmark: str) -> TrackingScenario:
-    if benchmark == "bicycle":
-        return double_lane_change_scenario()
-    if benchmark == "duffing":
-        return duffing_scenario()
-    make_plant(benchmark)  # raises the standard unknown-benchmark error
-    raise AssertionError("unreachable")
+    """The benchmark's default episode (:data:`DEFAULT_SCENARIOS`); ConfigError naming an unknown one."""
+    get_benchmark(benchmark)  # raises the standard unknown-benchmark error
+    return DEFAULT_SCENARIOS[benchmark]()
 
 
 def scenario_from_parameters(values: dict) -> TrackingScenario:
@@ -185,7 +184,8 @@ def scenario_from_parameters(values: dict) -> TrackingScenario:
     mu_after, drop_time, wind, duration, waypoints_csv, extrinsic_schedule, initial_state, amplitude_w):
     the default episodes of this module with those settings."""
     benchmark = values["benchmark"]
-    if benchmark == "bicycle":
+    vehicle = get_benchmark(benchmark).tracks_path
+    if vehicle:
         base = double_lane_change_scenario(
             speed=values["speed"],
             mu_before=values["mu_before"],
@@ -209,7 +209,7 @@ def scenario_from_parameters(values: dict) -> TrackingScenario:
     initial = (
         np.asarray(values["initial_state"], dtype=float) if values["initial_state"] else base.initial_state
     )
-    if benchmark == "bicycle" and values["waypoints_csv"] and not values["initial_state"]:
+    if vehicle and values["waypoints_csv"] and not values["initial_state"]:
         assert path is not None
         initial = np.array([path.x[0], path.y[0], path.heading[0], values["speed"]])
     return TrackingScenario(
@@ -218,7 +218,7 @@ def scenario_from_parameters(values: dict) -> TrackingScenario:
         extrinsic=extrinsic,
         initial_state=initial,
         path=path,
-        speed=values["speed"] if benchmark == "bicycle" else base.speed,
+        speed=values["speed"] if vehicle else base.speed,
         ref_amplitude=base.ref_amplitude,
         ref_omega=base.ref_omega,
         name=base.name,
