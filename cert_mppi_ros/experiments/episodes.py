@@ -146,7 +146,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
         trace_dir = Path(params["trace_dir"])
         trace_dir.mkdir(parents=True, exist_ok=True)
         extra: dict[str, np.ndarray] = {}
-        if benchmark == "bicycle":
+        if scenario.path is not None:  # a path-tracking vehicle
             from ..mppi.metrics import lateral_deviation
 
             extra["lateral"] = lateral_deviation(scenario, result)

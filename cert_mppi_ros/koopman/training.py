@@ -624,14 +624,15 @@ def multistep_rmse(
     z = model.lift(x)
     sq = np.zeros((horizon, n))
     pos = np.zeros(horizon)
+    position = list(get_benchmark(model.benchmark).position_states) if model.benchmark else []
     with np.errstate(over="ignore", invalid="ignore"):
-        _rollout(model, data, states, starts, x, z, dt, horizon, relift, sq, pos)
+        _rollout(model, data, states, starts, x, z, dt, horizon, relift, sq, pos, position)
     names = model.dictionary.state_names
     at = {}
     for hz in EVAL_HORIZONS:
         if hz <= horizon:
             row = {name: float(np.sqrt(sq[hz - 1, i])) for i, name in enumerate(names)}
-            if model.benchmark == "bicycle":
+            if position:  # a benchmark with a position in the plane
                 row["position"] = float(np.sqrt(pos[hz - 1]))
             at[str(hz)] = row
     finite = bool(np.isfinite(sq).all())
@@ -657,6 +658,7 @@ def _rollout(
     relift: bool,
     sq: np.ndarray,
     pos: np.ndarray,
+    position: list[int],
 ) -> None:
     s, _, n = states.shape
     x_start = x
@@ -674,4 +676,4 @@ def _rollout(
                 x = model.frame.to_world(x, x_start)
         err = x - states[:, idx + 1].reshape(-1, n)
         sq[h] = np.mean(err**2, axis=0)
-        pos[h] = np.mean(np.sum(err[:, :2] ** 2, axis=1)) if model.benchmark == "bicycle" else np.nan
+        pos[h] = np.mean(np.sum(err[:, position] ** 2, axis=1)) if position else np.nan

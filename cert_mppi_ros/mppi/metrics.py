@@ -60,7 +60,7 @@ def ess_summary(effective_samples: list[float] | np.ndarray, samples: int) -> di
 def tracking_metrics(scenario: TrackingScenario, result: EpisodeResult) -> dict[str, Any]:
     """The metrics of the module docstring as a flat dict of floats."""
     duration = float(result.times[-1] - result.times[0])
-    if scenario.benchmark == "bicycle":
+    if scenario.path is not None:  # a path-tracking vehicle
         lateral = lateral_deviation(scenario, result)
         metrics: dict[str, Any] = {
             "lateral_rmse_m": float(np.sqrt(np.mean(lateral**2))),

@@ -199,14 +199,13 @@ class PlantNode(Node):
         self.last_tick: float | None = None
         self.finished_logged = False
         self.mute = [_parse_mute(item) for item in v["mute"]]
-        bicycle = benchmark == "bicycle"
         self.stopper = BrakeToHold(
             self.sim.plant.control_dim,
-            1 if bicycle else None,
+            get_benchmark(benchmark).accel_control,
             brake_accel=v["brake_accel"],
             hold_time=2.0 * self.sim.dt,
         )
-        self.speed_state = 3 if bicycle else None
+        self.speed_state = get_benchmark(benchmark).speed_state
         self.own_stops = 0  # steps the plant braked on its own (no command)
 
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, qos.CLOCK)
