@@ -97,3 +97,29 @@ def test_a_graph_with_too_many_weights_is_left_unchanged() -> None:
         assert _count(graph, aten.addmm.default) == 5
         assert columnize(graph, max_total=5 * 1024) == 5
         torch.testing.assert_close(graph(x), deep(x))
+
+
+def test_koopman_lifting_picks_its_monomials_as_columns() -> None:
+    """A Koopman step (the dictionary's constant-index gathers and slices, then the small output map):
+    after the rewrite no index_select or slice of a column value is left, and the step is unchanged."""
+    from cert_mppi_ros.core.files import shipped_model
+    from cert_mppi_ros.koopman.model import KoopmanModel
+
+    model = KoopmanModel.load(shipped_model("koopman_bicycle.npz"))
+    generator = torch.Generator().manual_seed(4)
+    B = 23
+    state = torch.randn(B, 4, dtype=torch.float64, generator=generator) * torch.tensor([30.0, 5.0, 1.0, 3.0])
+    state[:, 3] += 9.0
+    control = 0.2 * torch.randn(B, 2, dtype=torch.float64, generator=generator)
+    extrinsic = torch.stack(
+        [0.3 + 0.6 * torch.rand(B, generator=generator), torch.rand(B, generator=generator)], 1
+    )
+    step = lambda x, u, xi: model.step(torch.zeros(B, dtype=torch.float64), x, u, xi.double(), model.dt)  # noqa: E731
+    with torch.no_grad():
+        expected = step(state, control, extrinsic)
+        graph = make_fx(step)(state, control, extrinsic)
+        assert _count(graph, aten.index_select.default) > 0
+        columnize(graph)
+        assert _count(graph, aten.index_select.default) == 0
+        got = graph(state, control, extrinsic)
+    torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-10)

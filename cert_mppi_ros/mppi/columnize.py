@@ -73,10 +73,25 @@ class Columns:
         return self.items[flat]
 
 
+# views and copies of a constant that are still a constant (applied to its value by _constant_value)
+_CONSTANT_VIEWS = {
+    *_TRANSPOSES,
+    aten.select.int,
+    aten.slice.Tensor,
+    aten.lift_fresh_copy.default,
+    aten.detach.default,
+    aten.alias.default,
+    aten.clone.default,
+}
+
+
 def _constant_value(gm: fx.GraphModule, node: Any) -> torch.Tensor | None:
-    """The value of a constant node (a get_attr, possibly transposed), or None."""
+    """The value of a constant node (a get_attr, possibly through views and copies such as a transpose or a
+    select of it), or None."""
     ops = []
-    while isinstance(node, fx.Node) and node.op == "call_function" and node.target in _TRANSPOSES:
+    while isinstance(node, fx.Node) and node.op == "call_function" and node.target in _CONSTANT_VIEWS:
+        if node.kwargs or any(isinstance(a, fx.Node) for a in node.args[1:]):
+            return None
         ops.append(node)
         node = node.args[0]
     if not (isinstance(node, fx.Node) and node.op == "get_attr"):
@@ -85,12 +100,7 @@ def _constant_value(gm: fx.GraphModule, node: Any) -> torch.Tensor | None:
     if not isinstance(value, torch.Tensor):
         return None
     for op in reversed(ops):
-        if op.target is aten.t.default:
-            value = value.t()
-        elif op.target is aten.permute.default:
-            value = value.permute(*op.args[1])
-        else:
-            value = value.transpose(op.args[1], op.args[2])
+        value = op.target(value, *op.args[1:])
     return value.detach()
 
 
@@ -363,6 +373,32 @@ def _permute(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[An
     return None
 
 
+def _index_select(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    """``index_select(x, 1, idx)`` with a constant index: the columns it picks (a dictionary's monomials)."""
+    if len(args) != 3 or args[1] not in (-1, 1) or node.kwargs:
+        return None
+    index = _constant_value(rw.gm, args[2])
+    x = rw.as_columns(args[0], values[0])
+    if index is None or index.dim() != 1 or x is None or len(x.shape) != 1 or index.numel() > rw.max_features:
+        return None
+    picks = [int(i) for i in index.tolist()]
+    if any(not -x.shape[0] <= i < x.shape[0] for i in picks):
+        return None
+    return Columns([x.items[i] for i in picks], (len(picks),), x.batch)
+
+
+def _slice(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    """``x[:, start:end:step]`` of columns (dim 1, step >= 1)."""
+    c = _columns_in_order(values)
+    if c is None or len(c.shape) != 1 or node.kwargs:
+        return None
+    dim, start, end, step = (list(args[1:]) + [0, None, None, 1][len(args) - 1 :])[:4]
+    if dim not in (-1, 1) or not isinstance(step, int) or step < 1:
+        return None
+    items = c.items[slice(start, end, step)]
+    return Columns(items, (len(items),), c.batch) if items else None
+
+
 HANDLERS: dict[Any, Handler] = {
     aten.stack.default: _stack,
     aten.cat.default: _cat,
@@ -377,6 +413,8 @@ HANDLERS: dict[Any, Handler] = {
     operator.getitem: _getitem,
     aten.select.int: _select,
     aten.permute.default: _permute,
+    aten.index_select.default: _index_select,
+    aten.slice.Tensor: _slice,
 }
 
 
