@@ -37,8 +37,7 @@ def run(args: argparse.Namespace) -> int:
         plant, scenario = make_plant(name), default_scenario(name)
         result = run_closed_loop(plant, scenario, baseline_controller(plant, scenario))
         episodes[name] = (scenario, result)
-        if name == "bicycle":
-            assert scenario.path is not None
+        if scenario.path is not None:  # a path-tracking vehicle
             _, lateral = scenario.path.project(result.states[:, :2])
             print(
                 f"bicycle  double lane change, pure pursuit: lateral RMSE {np.sqrt(np.mean(lateral**2)):.3f} m, "

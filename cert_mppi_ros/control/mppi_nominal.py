@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from cert_mppi_ros.core.errors import ConfigError
+from cert_mppi_ros.plants.benchmark import get_benchmark
 from cert_mppi_ros.plants.scenario import TrackingScenario
 
 PREDICTORS = ("residual", "nominal", "koopman", "node", "csode", "icode")
@@ -153,8 +154,11 @@ class NodeMppi:
         )
         if integrator == "discrete":
             overrides["integrator"] = "discrete"
-        if benchmark == "bicycle":
-            overrides["safe_command"] = (0.0, float(values["brake_accel"]))
+        accel = get_benchmark(benchmark).accel_control
+        if accel is not None:  # a vehicle's safe command brakes (and steers straight)
+            safe = [0.0] * plant.control_dim
+            safe[accel] = float(values["brake_accel"])
+            overrides["safe_command"] = tuple(safe)
         self.config = default_config(benchmark, **overrides)
         self.mppi = MppiController(model, default_cost(benchmark), self.config, scenario_reference(scenario))
         self.last_flag = ""

@@ -15,8 +15,8 @@ def plot_episodes(episodes: dict, file: str | Path) -> Path:
     reference for Duffing. Returns the PNG path."""
     file = Path(file)
     fig, axes = plt.subplots(len(episodes), 2, figsize=(11, 3.6 * len(episodes)), squeeze=False)
-    for row, (name, (scenario, result)) in zip(axes, episodes.items(), strict=True):
-        if name == "bicycle":
+    for row, (scenario, result) in zip(axes, episodes.values(), strict=True):
+        if scenario.path is not None:  # a path-tracking vehicle
             path = scenario.path
             _, lateral = path.project(result.states[:, :2])
             row[0].plot(path.x, path.y, "k--", lw=1, label="reference")

@@ -26,7 +26,7 @@ def plot_tracking(episodes: dict[str, tuple[Any, Any]], file: str | Path, title:
     switches = first_scenario.extrinsic.times[1:]
     for index, (label, (scenario, result)) in enumerate(episodes.items()):
         color = f"C{index}"
-        if scenario.benchmark == "bicycle":
+        if scenario.path is not None:  # a path-tracking vehicle
             _, lateral = scenario.path.project(result.states[:, :2])
             if index == 0:
                 ax_xy.plot(scenario.path.x, scenario.path.y, "k--", lw=1, label="reference")
@@ -48,7 +48,7 @@ def plot_tracking(episodes: dict[str, tuple[Any, Any]], file: str | Path, title:
                 lw=0.8,
                 label=f"{label} (median {np.median(result.compute_ms):.1f} ms)",
             )
-    if first_scenario.benchmark == "bicycle":
+    if first_scenario.path is not None:
         ax_xy.set(xlabel="x (m)", ylabel="y (m)", title="path")
         ax_err.set(xlabel="time (s)", ylabel="lateral deviation (m)", title="lateral deviation")
         ax_u.set(xlabel="time (s)", ylabel="steering angle (rad)", title="steering command")
