@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from cert_mppi_ros.certify.prediction_test import (
+    Alternative,
     MonitorCalibration,
     OneStepPredictor,
     PredictionTest,
     PredictionWatch,
     StampedInputs,
     calibration_data_hash,
+    conformal_rank,
     conformal_threshold,
     load_calibration,
     load_prediction_watch,
@@ -22,6 +25,7 @@ from cert_mppi_ros.certify.prediction_test import (
 )
 from cert_mppi_ros.certify.rollout_model import Region
 from cert_mppi_ros.core.errors import ArtifactError, ConfigError
+from cert_mppi_ros.experiments.monitor import statistic_series
 from cert_mppi_ros.plants import make_plant
 from cert_mppi_ros.plants.faults import PlantFault
 
@@ -37,6 +41,27 @@ def test_conformal_threshold_is_the_order_statistic_and_refuses_too_few_episodes
         conformal_threshold(maxima, 0.005)
     with pytest.raises(ConfigError, match="alpha"):
         conformal_threshold(maxima, 0.0)
+
+
+def test_training_conditional_rank_by_hand_and_by_simulation():
+    """n = 450, alpha = 0.01, confidence 0.9: P(Bin(450, 0.99) >= 450) = 0.99^450 = 0.011 and
+    P(>= 449) = 0.011 + 450 * 0.01 * 0.99^449 = 0.061 <= 0.1, but P(>= 448) = 0.173: rank 449."""
+    assert conformal_rank(450, 0.01, 0.9) == 449
+    assert conformal_rank(450, 0.01) == 447  # marginal: ceil(451 * 0.99)
+    assert conformal_threshold(np.arange(1.0, 451.0), 0.01, 0.9) == 449.0
+    with pytest.raises(ConfigError, match="at least 230"):  # 0.99^n <= 0.1 needs n >= 230
+        conformal_rank(200, 0.01, 0.9)
+    with pytest.raises(ConfigError, match="confidence"):
+        conformal_rank(450, 0.01, 1.0)
+    # the guarantee: over many calibration draws, the threshold's true false-alarm rate exceeds alpha in at
+    # most 1 - confidence of them (uniform maxima: the rate of threshold h is 1 - h)
+    rng = np.random.default_rng(5)
+    draws = rng.uniform(size=(4000, 100))
+    rates = 1.0 - np.array([conformal_threshold(d, 0.05, 0.8) for d in draws])
+    assert np.mean(rates > 0.05) <= 0.2 + 3 * math.sqrt(0.2 * 0.8 / 4000)
+    marginal = 1.0 - np.array([conformal_threshold(d, 0.05) for d in draws])
+    assert np.mean(marginal > 0.05) > 0.3  # marginal thresholds exceed alpha often for one draw
+    assert marginal.mean() <= 0.05 + 3 * marginal.std() / math.sqrt(4000)  # but not on average
 
 
 def test_window_drift_is_the_slope_of_a_bias_and_ignores_differenced_noise():
@@ -211,6 +236,19 @@ def test_a_calibration_file_is_bound_to_its_model_and_its_data(tmp_path):
         MonitorCalibration.from_dict({**json.loads(calibration.to_json()), "data_sha256": "0" * 64})
 
 
+def test_a_training_conditional_calibration_round_trips_and_its_confidence_is_checked():
+    maxima = np.linspace(1.0, 30.0, 40)
+    draft = _calibration(np.full((2, 4), 0.01), maxima)
+    conditional = replace(draft, confidence=0.9, thresholds={"0.1": conformal_threshold(maxima, 0.1, 0.9)})
+    assert conditional.threshold() > draft.threshold()  # the stronger claim needs a higher threshold
+    loaded = MonitorCalibration.from_dict(json.loads(conditional.to_json()))
+    assert loaded.confidence == 0.9 and loaded.threshold() == conditional.threshold()
+    with pytest.raises(ArtifactError, match="does not follow"):  # thresholds of another confidence
+        MonitorCalibration.from_dict({**json.loads(conditional.to_json()), "confidence": None})
+    with pytest.raises(ArtifactError, match="confidence"):
+        MonitorCalibration.from_dict({**json.loads(conditional.to_json()), "confidence": 1.5})
+
+
 def test_the_shipped_calibration_is_bound_to_the_shipped_residual():
     watch, note = load_prediction_watch("bicycle", "", "", None, True)
     assert watch is not None, note
@@ -255,3 +293,42 @@ def test_a_non_finite_prediction_is_an_alarm():
     value = test.push_error(1.0, np.array([0.0, np.nan, 0.0, 0.0]))
     assert value.level == "ERROR" and value.channel == "non-finite"
     assert test.push_error(1.02, np.zeros(4)).statistic < 1.0  # the NaN is not in the window
+
+
+def test_the_bank_follows_its_alternative_and_replays_offline_as_it_ran_live():
+    """A vehicle whose steering delivers 70 % projects on the "steering x0.7" signature with z of order
+    sqrt(signal energy), a nominal one near zero; the offline replay (batch signatures of the recorded
+    intervals, what the calibration uses) gives the live statistics exactly."""
+    from cert_mppi_ros.core.dynamics import rk4_step
+
+    plant = make_plant("bicycle")
+    bank = [
+        Alternative("friction x0.5", (1.0, 1.0), (0.5, 1.0)),
+        Alternative("steering x0.7", (0.7, 1.0), (1.0, 1.0)),
+    ]
+    noise = plant.error_std(np.array([0.1, 0.1, 0.02, 0.1]))
+    results = {}
+    for gain in (1.0, 0.7):
+        test = PredictionTest(plant, OneStepPredictor(plant), alternatives=bank, noise_std=noise)
+        rng = np.random.default_rng(3)
+        x, xi = np.array([0.0, 0.0, 0.0, 10.0]), np.array([0.9, 0.0])
+        test.update(0.0, x, None, None)
+        live, intervals = [], []
+        for k in range(200):
+            u = np.array([0.08 * math.sin(1.5 * k * DT), 0.0])
+            x = rk4_step(plant, 0.0, x[None], (u * [gain, 1.0])[None], xi[None], DT)[0]
+            anchor = test.previous
+            value = test.update((k + 1) * DT, x + rng.normal(0.0, [0.1, 0.1, 0.02, 0.1]), u, xi)
+            live.append(value.statistic)
+            intervals.append((value.stamp_s, value.error, anchor[1], u, xi, DT))
+        results[gain] = test.projections[1].max()
+        trace = {
+            "stamps": np.array([i[0] for i in intervals]),
+            "errors": np.array([i[1] for i in intervals]),
+            "previous": np.array([i[2] for i in intervals]),
+            "commands": np.array([i[3] for i in intervals]),
+            "reported": np.array([i[4] for i in intervals]),
+            "dts": np.array([i[5] for i in intervals]),
+        }
+        np.testing.assert_allclose(statistic_series(test, trace), live, rtol=1e-12, atol=1e-12)
+    assert results[0.7] > 8.0 and abs(results[1.0]) < 4.0, results

@@ -301,3 +301,15 @@ def test_a_wall_clock_reaction_is_charged_only_for_the_time_the_machine_ran(monk
     assert _stall_s(None, 0, 1420 * ms, realtime) == pytest.approx(1.23 + 0.03)
     assert _stall_s(None, 1310 * ms, 1350 * ms, realtime) == 0.0  # on time inside the window
     assert _stall_s(None, 0, 1420 * ms, {"mode": "lockstep"}) == 0.0
+
+
+@pytest.mark.parametrize("speed", [0.05, 0.3, 1.0, 4.0, 12.0])
+def test_a_stop_command_held_through_a_stall_never_reverses(speed):
+    """A stop command held for its whole ``hold_time`` (a machine stall: no newer command comes) brakes to
+    zero at most: v + a * hold_time >= 0, and the strongest braking is used above the ramp."""
+    stop = BrakeToHold(2, 1, brake_accel=-2.0, hold_time=0.5)
+    accel = stop.command(speed)[1]
+    assert accel <= 0.0
+    assert speed + accel * 0.5 >= -1e-12, f"held 0.5 s from {speed} m/s: reverses to {speed + accel * 0.5}"
+    if speed > 2.0 * 0.5:
+        assert accel == -2.0

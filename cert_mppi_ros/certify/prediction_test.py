@@ -62,22 +62,126 @@ ALPHAS = (
 MAX_GAP_S = 0.5  # a measurement gap longer than this restarts the test (nothing to predict across it)
 FULL_WINDOW = 0.8  # a window counts once its steps span this fraction of its length
 MAX_STEP_S = 0.02  # the one-step prediction integrates in RK4 steps of at most this [s]
+DEFAULT_BANK_WINDOWS_S = (1.0, 2.0, 4.0)
 
 
-def conformal_threshold(maxima: Sequence[float], alpha: float) -> float:
-    """The split-conformal threshold: the ``ceil((n + 1)(1 - alpha))``-th smallest of ``maxima`` (n,).
+@dataclass(frozen=True)
+class Alternative:
+    """One alternative vehicle of the test's bank: the plant with its control scaled by ``control_scale``
+    (m,) and its xi scaled by ``extrinsic_scale`` (k,) (e.g. friction halved: (1, 1), (0.5, 1)).
 
-    Raises :class:`ConfigError` when alpha is not in (0, 1) or ``n`` is too small for it (n + 1 < 1/alpha:
-    no finite threshold has the guarantee)."""
-    values = np.sort(np.asarray(maxima, dtype=float).reshape(-1))
+    Its *signature* at a step is how far its one-step prediction lands from the nominal plant's
+    (:func:`alternative_signatures`); the bank statistic asks whether the measured errors follow it."""
+
+    name: str
+    control_scale: tuple[float, ...]
+    extrinsic_scale: tuple[float, ...]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Alternative:
+        return cls(
+            str(data["name"]),
+            tuple(float(v) for v in data["control_scale"]),
+            tuple(float(v) for v in data["extrinsic_scale"]),
+        )
+
+
+def alternative_signatures(
+    plant: Any,
+    alternatives: Sequence[Alternative],
+    states: np.ndarray,
+    controls: np.ndarray,
+    extrinsic: np.ndarray,
+    dts: np.ndarray,
+) -> np.ndarray:
+    """(N, A, d) one-step signatures: ``plant.state_error(alternative's prediction, plant's prediction)``
+    from ``states`` (N, n) under ``controls`` (N, m) and ``extrinsic`` (N, k) over ``dts`` (N,) [s] (one
+    RK4 step each, numpy), for each of the A ``alternatives``."""
+    from ..core.dynamics import rk4_step
+
+    states = np.asarray(states, dtype=float)
+    controls, extrinsic = np.asarray(controls, dtype=float), np.asarray(extrinsic, dtype=float)
+    dts = np.asarray(dts, dtype=float).reshape(-1, 1)
+    nominal = rk4_step(plant, 0.0, states, plant.clip_control(controls), extrinsic, dts)
+    out = np.zeros((states.shape[0], len(alternatives), len(plant.error_names)))
+    for a, alt in enumerate(alternatives):
+        control = plant.clip_control(controls * np.asarray(alt.control_scale))
+        moved = rk4_step(plant, 0.0, states, control, extrinsic * np.asarray(alt.extrinsic_scale), dts)
+        out[:, a] = plant.state_error(moved, nominal)
+    return out
+
+
+def window_projections(
+    stamps: np.ndarray,
+    errors: np.ndarray,
+    signatures: np.ndarray,
+    now_s: float,
+    windows_s: Sequence[float],
+    noise_std: np.ndarray,
+) -> np.ndarray:
+    """(A, W) signed projections z of the cumulative one-step errors (N, d) on each alternative's
+    cumulative signature (N, A, d) over the steps within the last tau seconds of ``now_s``: the GLR of a
+    change to that alternative with an unknown size, ``z = <G, C>_R / |G|_R`` with centred cumulative sums
+    and the channel weights ``R = diag(noise_std)^-2`` (d,). z is N(0, 1) for white measurement noise of
+    that std and grows as sqrt(signal energy) when the vehicle follows the alternative; zero while a window
+    fills (as :func:`window_drifts`) or when the signature has no energy."""
+    weights = 1.0 / np.maximum(np.asarray(noise_std, dtype=float), 1e-12) ** 2
+    out = np.zeros((signatures.shape[1], len(windows_s)))
+    for w, tau in enumerate(windows_s):
+        inside = stamps > now_s - tau - 1e-9
+        if inside.sum() < 3 or now_s - stamps[inside][0] < FULL_WINDOW * tau - 1e-9:
+            continue
+        drift = np.cumsum(errors[inside], axis=0)
+        drift -= drift.mean(axis=0)
+        signature = np.cumsum(signatures[inside], axis=0)
+        signature -= signature.mean(axis=0)
+        energy = np.einsum("nad,nad,d->a", signature, signature, weights)
+        inner = np.einsum("nad,nd,d->a", signature, drift, weights)
+        out[:, w] = np.where(energy > 1e-12, inner / np.sqrt(np.maximum(energy, 1e-300)), 0.0)
+    return out
+
+
+def conformal_rank(n: int, alpha: float, confidence: float | None = None) -> int:
+    """The rank (1-based, of ``n`` sorted calibration maxima) of the threshold for a false-alarm rate
+    ``alpha`` per episode.
+
+    ``confidence`` None: split conformal, ``ceil((n + 1)(1 - alpha))``: P(a new episode alarms) <= alpha,
+    on average over the calibration draw (marginal validity). ``confidence`` in (0, 1), e.g. 0.9: the
+    training-conditional rank, the smallest ``k`` with ``P(Binomial(n, 1 - alpha) >= k) <= 1 - confidence``:
+    with probability >= ``confidence`` over the draw of the calibration episodes, the threshold's own
+    false-alarm rate is <= alpha (its rate is Beta(n + 1 - k, k) distributed; Vovk 2012, "Conditional
+    validity of inductive conformal predictors"). Raises :class:`ConfigError` when alpha or confidence is
+    not in (0, 1) or ``n`` is too small for them (no finite threshold has the guarantee)."""
     if not (0.0 < alpha < 1.0):
         raise ConfigError(f"alpha={alpha!r} must be in (0, 1)")
-    n = values.size
-    rank = math.ceil((n + 1) * (1.0 - alpha))
-    if n == 0 or rank > n:
+    if confidence is None:
+        rank = math.ceil((n + 1) * (1.0 - alpha))
+        if n == 0 or rank > n:
+            raise ConfigError(
+                f"alpha={alpha:g} needs at least {math.ceil(1.0 / alpha) - 1} calibration episodes, got {n}"
+            )
+        return rank
+    if not (0.0 < confidence < 1.0):
+        raise ConfigError(f"confidence={confidence!r} must be in (0, 1) (or None: marginal)")
+    from scipy.stats import binom
+
+    ranks = np.arange(1, n + 1)
+    valid = binom.sf(ranks - 1, n, 1.0 - alpha) <= 1.0 - confidence
+    if n == 0 or not valid.any():
+        needed = math.ceil(math.log(1.0 - confidence) / math.log(1.0 - alpha))
         raise ConfigError(
-            f"alpha={alpha:g} needs at least {math.ceil(1.0 / alpha) - 1} calibration episodes, got {n}"
+            f"alpha={alpha:g} at confidence {confidence:g} needs at least {needed} calibration episodes, "
+            f"got {n}"
         )
+    return int(ranks[valid][0])
+
+
+def conformal_threshold(maxima: Sequence[float], alpha: float, confidence: float | None = None) -> float:
+    """The threshold for a false-alarm rate ``alpha`` per episode: the :func:`conformal_rank`-th smallest
+    of ``maxima`` (n,) (``confidence`` None: split conformal; else training-conditional at that
+    confidence). Raises :class:`ConfigError` as :func:`conformal_rank` does, or on non-finite maxima."""
+    values = np.sort(np.asarray(maxima, dtype=float).reshape(-1))
+    rank = conformal_rank(values.size, alpha, confidence)
     if not np.isfinite(values).all():
         raise ConfigError("calibration maxima must be finite")
     return float(values[rank - 1])
@@ -92,7 +196,12 @@ class MonitorCalibration:
     ``thresholds``: alpha (as text) -> h_alpha; ``maxima``: the per-episode maxima of S on the threshold
     episodes; ``alpha``: the default false-alarm rate per episode of ``episode_duration`` seconds;
     ``warn_factor``: the WARN level is the threshold of ``warn_factor * alpha`` (so a nominal episode
-    reaches WARN with probability <= that, e.g. 0.1 for alpha = 0.01). ``data_sha256`` hashes the calibration data (scales inputs and maxima), ``command`` recomputes it.
+    reaches WARN with probability <= that, e.g. 0.1 for alpha = 0.01); ``confidence``: None for split
+    conformal thresholds (rate <= alpha on average over calibration draws), else the probability over the
+    calibration draw that each threshold's rate is <= its alpha (:func:`conformal_rank`).
+    ``alternatives`` (A): the bank, ``bank_windows_s`` (Wb) its windows and ``bank_scales`` (A, Wb) the RMS
+    of its projections on the scale episodes (none: the drift statistic alone, the first calibrations).
+    ``data_sha256`` hashes the calibration data (scales and maxima), ``command`` recomputes it.
     """
 
     benchmark: str
@@ -116,7 +225,23 @@ class MonitorCalibration:
     model_file: str = ""
     model_sha256: str | None = None
     content_sha256: str | None = None
+    confidence: float | None = None
+    alternatives: tuple[Alternative, ...] = ()
+    bank_windows_s: tuple[float, ...] = ()
+    bank_scales: tuple[tuple[float, ...], ...] = ()
     format: str = FORMAT
+
+    @property
+    def control_dim(self) -> int:
+        from ..plants import get_benchmark
+
+        return get_benchmark(self.benchmark).control_dim
+
+    @property
+    def extrinsic_dim(self) -> int:
+        from ..plants import get_benchmark
+
+        return get_benchmark(self.benchmark).extrinsic_dim
 
     def warn_alpha(self, alpha: float | None = None) -> float:
         """The false-alarm rate of the WARN level: ``warn_factor`` times ``alpha`` (at most 0.5)."""
@@ -124,7 +249,7 @@ class MonitorCalibration:
 
     def threshold(self, alpha: float | None = None) -> float:
         """h_alpha for ``alpha`` (default: the calibration's): recomputed from the stored maxima."""
-        return conformal_threshold(self.maxima, self.alpha if alpha is None else alpha)
+        return conformal_threshold(self.maxima, self.alpha if alpha is None else alpha, self.confidence)
 
     def to_json(self) -> str:
         data = asdict(self)
@@ -149,6 +274,9 @@ class MonitorCalibration:
                 "maxima": tuple(float(v) for v in data["maxima"]),
                 "thresholds": {str(k): float(v) for k, v in data["thresholds"].items()},
                 "command": tuple(data.get("command", ())),
+                "alternatives": tuple(Alternative.from_dict(a) for a in data.get("alternatives", ())),
+                "bank_windows_s": tuple(float(w) for w in data.get("bank_windows_s", ())),
+                "bank_scales": tuple(tuple(float(v) for v in row) for row in data.get("bank_scales", ())),
             }
             calibration = cls(**fields)
         except (KeyError, TypeError, ValueError) as exc:
@@ -170,21 +298,37 @@ class MonitorCalibration:
             raise ArtifactError(
                 f"{path}: alpha={self.alpha} must be in (0, 1) and warn_factor={self.warn_factor} >= 1"
             )
-        data_hash = calibration_data_hash(self.scales, self.maxima)
+        shape = (len(self.alternatives), len(self.bank_windows_s))
+        bank = np.asarray(self.bank_scales, dtype=float)
+        if self.alternatives and (bank.shape != shape or not (np.isfinite(bank).all() and (bank > 0).all())):
+            raise ArtifactError(f"{path}: bank_scales must be {shape} positive numbers")
+        for alt in self.alternatives:
+            if len(alt.control_scale) != self.control_dim or len(alt.extrinsic_scale) != self.extrinsic_dim:
+                raise ArtifactError(
+                    f"{path}: alternative {alt.name!r} must scale {self.control_dim} controls and "
+                    f"{self.extrinsic_dim} extrinsic inputs"
+                )
+        if self.confidence is not None and not (0 < self.confidence < 1):
+            raise ArtifactError(f"{path}: confidence={self.confidence} must be in (0, 1) or null")
+        data_hash = calibration_data_hash(self.scales, self.maxima, self.bank_scales)
         if data_hash != self.data_sha256:
             raise ArtifactError(f"{path}: data_sha256 does not match the stored scales and maxima")
         for key, value in self.thresholds.items():
-            if abs(conformal_threshold(self.maxima, float(key)) - value) > 1e-9 * max(1.0, abs(value)):
+            expected = conformal_threshold(self.maxima, float(key), self.confidence)
+            if abs(expected - value) > 1e-9 * max(1.0, abs(value)):
                 raise ArtifactError(
                     f"{path}: threshold for alpha={key} does not follow from the stored maxima"
                 )
 
 
-def calibration_data_hash(scales: Any, maxima: Any) -> str:
-    """sha256 of the calibration data (scales and per-episode maxima, as float64 bytes)."""
+def calibration_data_hash(scales: Any, maxima: Any, bank_scales: Any = ()) -> str:
+    """sha256 of the calibration data (scales, per-episode maxima and, when there is a bank, its scales,
+    as float64 bytes)."""
     digest = hashlib.sha256()
     digest.update(np.ascontiguousarray(np.asarray(scales, dtype=np.float64)).tobytes())
     digest.update(np.ascontiguousarray(np.asarray(maxima, dtype=np.float64)).tobytes())
+    if len(bank_scales):
+        digest.update(np.ascontiguousarray(np.asarray(bank_scales, dtype=np.float64)).tobytes())
     return digest.hexdigest()
 
 
@@ -256,9 +400,11 @@ class OneStepPredictor:
 class PredictionTest:
     """The sequential test of the module docstring over a stream of measurements.
 
-    ``plant`` gives ``state_error``; ``predictor`` a :class:`OneStepPredictor` of the rollout model;
-    ``calibration`` the scales and threshold (None: uncalibrated: ``scales`` (W, d), default ones, and no
-    threshold, what the calibration runs); ``alpha`` overrides the calibration's false-alarm rate.
+    ``plant`` gives ``state_error`` (and the bank's signatures); ``predictor`` a :class:`OneStepPredictor`
+    of the rollout model; ``calibration`` the scales, bank and threshold (None: uncalibrated, what the
+    calibration runs: ``scales`` (W, d) and ``bank_scales`` (A, Wb), default ones, the bank
+    ``alternatives`` over ``bank_windows_s``, channel weights from ``noise_std`` (d,) in error
+    coordinates, and no threshold); ``alpha`` overrides the calibration's false-alarm rate.
     """
 
     def __init__(
@@ -269,20 +415,41 @@ class PredictionTest:
         alpha: float | None = None,
         windows_s: Sequence[float] = DEFAULT_WINDOWS_S,
         scales: np.ndarray | None = None,
+        alternatives: Sequence[Alternative] = (),
+        bank_windows_s: Sequence[float] = DEFAULT_BANK_WINDOWS_S,
+        bank_scales: np.ndarray | None = None,
+        noise_std: np.ndarray | None = None,
     ) -> None:
         self.plant = plant
         self.predictor = predictor
         self.calibration = calibration
-        self.windows_s = tuple(calibration.windows_s) if calibration else tuple(float(w) for w in windows_s)
-        if not self.windows_s or min(self.windows_s) <= 0:
-            raise ConfigError(f"windows_s={list(self.windows_s)} must be positive durations [s]")
         d = len(plant.error_names)
         if calibration is not None:
+            self.windows_s = tuple(calibration.windows_s)
             self.scales = np.asarray(calibration.scales, dtype=float)
+            self.alternatives = tuple(calibration.alternatives)
+            self.bank_windows_s = tuple(calibration.bank_windows_s) if self.alternatives else ()
+            bank = np.asarray(calibration.bank_scales, dtype=float)
+            self.noise_std = np.asarray(calibration.measurement_std, dtype=float)
         else:
+            self.windows_s = tuple(float(w) for w in windows_s)
             self.scales = np.ones((len(self.windows_s), d)) if scales is None else np.asarray(scales, float)
+            self.alternatives = tuple(alternatives)
+            self.bank_windows_s = tuple(float(w) for w in bank_windows_s) if self.alternatives else ()
+            bank = None if bank_scales is None else np.asarray(bank_scales, dtype=float)
+            self.noise_std = np.ones(d) if noise_std is None else np.asarray(noise_std, dtype=float)
+        if not self.windows_s or min(self.windows_s) <= 0 or min(self.bank_windows_s, default=1.0) <= 0:
+            raise ConfigError(
+                f"windows_s={list(self.windows_s)} and bank_windows_s={list(self.bank_windows_s)} must be "
+                "positive durations [s]"
+            )
         if self.scales.shape != (len(self.windows_s), d):
             raise ConfigError(f"scales: expected shape ({len(self.windows_s)}, {d}), got {self.scales.shape}")
+        shape = (len(self.alternatives), len(self.bank_windows_s))
+        self.bank_scales = np.ones(shape) if bank is None or not self.alternatives else bank.reshape(shape)
+        if self.noise_std.shape != (d,):
+            raise ConfigError(f"noise_std: expected {d} entries, got {self.noise_std.shape}")
+        self.longest = max((*self.windows_s, *self.bank_windows_s))
         self.alpha = (calibration.alpha if alpha is None else float(alpha)) if calibration else math.nan
         if calibration is not None:
             self.threshold = calibration.threshold(alpha)
@@ -294,8 +461,10 @@ class PredictionTest:
     def reset(self) -> None:
         """Forget the past: the next measurement starts a fresh window."""
         self.previous: tuple[float, np.ndarray] | None = None  # (stamp [s], state) of the last measurement
-        self.errors: deque[tuple[float, np.ndarray]] = deque()
+        self.errors: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (stamp, error, signatures)
         self.steps = 0
+        self.drifts = np.zeros_like(self.scales)  # the newest raw b (W, d) and z (A, Wb), before scaling
+        self.projections = np.zeros_like(self.bank_scales)
 
     def noise_mismatch(self, measurement_std: np.ndarray, tolerance: float = 0.2) -> str:
         """Why the odometry noise std (d,) in error coordinates is not the calibration's ("" when every
@@ -330,36 +499,63 @@ class PredictionTest:
             elif control is not None and extrinsic is not None:
                 u, w = np.asarray(control, dtype=float), np.asarray(extrinsic, dtype=float)
                 predicted = self.predictor.predict(x0, u, w, dt)
-                value = self.push_error(stamp_s, np.asarray(self.plant.state_error(state, predicted)))
+                error = np.asarray(self.plant.state_error(state, predicted))
+                value = self.push_error(stamp_s, error, self.signatures(x0[None], u[None], w[None], [dt])[0])
         self.previous = (stamp_s, state)
         return value
 
-    def push_error(self, stamp_s: float, error: np.ndarray) -> TestValue:
-        """Add the one-step error (d,) of the interval ending at ``stamp_s`` and return the test value
-        (what :meth:`update` does after its prediction; the offline calibration replays recorded errors)."""
+    def signatures(
+        self, states: np.ndarray, controls: np.ndarray, extrinsic: np.ndarray, dts: Sequence[float]
+    ) -> np.ndarray:
+        """(N, A, d) the bank's one-step signatures (:func:`alternative_signatures`) for N intervals."""
+        if not self.alternatives:
+            return np.zeros((len(dts), 0, len(self.plant.error_names)))
+        return alternative_signatures(
+            self.plant, self.alternatives, states, controls, extrinsic, np.asarray(dts)
+        )
+
+    def push_error(
+        self, stamp_s: float, error: np.ndarray, signatures: np.ndarray | None = None
+    ) -> TestValue:
+        """Add the one-step error (d,) of the interval ending at ``stamp_s`` (and the bank's signatures
+        (A, d) of that interval) and return the test value (what :meth:`update` does after its prediction;
+        the offline calibration replays recorded intervals)."""
         error = np.asarray(error, dtype=float)
-        if not np.isfinite(error).all():  # the model predicted inf/NaN: nothing it says can be trusted
-            self.steps += 1
+        d = len(self.plant.error_names)
+        signatures = (
+            np.zeros((len(self.alternatives), d)) if signatures is None else np.asarray(signatures, float)
+        )
+        if not (np.isfinite(error).all() and np.isfinite(signatures).all()):
+            self.steps += 1  # the model predicted inf/NaN: nothing it says can be trusted
             return TestValue(stamp_s, math.inf, self.threshold, self.warn_threshold, 0.0, "non-finite", error)
-        self.errors.append((stamp_s, error))
-        longest = max(self.windows_s)
-        while self.errors and self.errors[0][0] <= stamp_s - longest - 1e-9:
+        self.errors.append((stamp_s, error, signatures))
+        while self.errors and self.errors[0][0] <= stamp_s - self.longest - 1e-9:
             self.errors.popleft()
         self.steps += 1
-        stamps = np.array([s for s, _ in self.errors])
-        errors = np.stack([e for _, e in self.errors])
-        drifts = window_drifts(stamps, errors, stamp_s, self.windows_s)
-        normalized = (drifts / self.scales) ** 2
+        stamps = np.array([item[0] for item in self.errors])
+        errors = np.stack([item[1] for item in self.errors])
+        self.drifts = window_drifts(stamps, errors, stamp_s, self.windows_s)
+        normalized = (self.drifts / self.scales) ** 2
         best, channel = np.unravel_index(int(np.argmax(normalized)), normalized.shape)
-        return TestValue(
-            stamp_s,
+        statistic, window, name = (
             float(normalized[best, channel]),
-            self.threshold,
-            self.warn_threshold,
             self.windows_s[best],
             self.plant.error_names[channel],
-            error,
         )
+        if self.alternatives:
+            signed = np.stack([item[2] for item in self.errors])
+            self.projections = window_projections(
+                stamps, errors, signed, stamp_s, self.bank_windows_s, self.noise_std
+            )
+            bank = (np.maximum(self.projections, 0.0) / self.bank_scales) ** 2
+            alt, w = np.unravel_index(int(np.argmax(bank)), bank.shape)
+            if bank[alt, w] > statistic:
+                statistic, window, name = (
+                    float(bank[alt, w]),
+                    self.bank_windows_s[w],
+                    self.alternatives[alt].name,
+                )
+        return TestValue(stamp_s, statistic, self.threshold, self.warn_threshold, window, name, error)
 
     def region_violation(self, region: Region, state: np.ndarray, extrinsic: np.ndarray | None) -> str:
         """Why (state, xi) is outside ``region`` ("" when inside), e.g. ``"mu=0.15 < 0.3"``; the speed is

@@ -29,6 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seed", type=int, default=None, help="first episode seed (default 1000000)")
     parser.add_argument("--alpha", type=float, default=0.01, help="default false-alarm rate per episode")
+    parser.add_argument(
+        "--confidence",
+        type=float,
+        default=None,
+        help="training-conditional thresholds: with this probability over the calibration draw, each "
+        "threshold's false-alarm rate is <= its alpha (e.g. 0.9; default: split conformal, <= alpha on average)",
+    )
     parser.add_argument("--out", default="out/monitor/calibration", help="episodes and traces directory")
     parser.add_argument("--models", default=None, help="models directory (default: the shipped models)")
     parser.add_argument(
@@ -81,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         alpha=args.alpha,
         command=["cert-mppi", *(args.argv or [])],
         scenario={"duration": args.duration, "samples": args.samples, "horizon": args.horizon},
+        confidence=args.confidence,
     )
     target = Path(args.calibration) if args.calibration else monitor.calibration_path(model_path)
     from ..core.files import atomic_write
@@ -88,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
     atomic_write(target, lambda handle: handle.write(calibration.to_json()))
     print(
         f"calibration: {target}\n  h(alpha={args.alpha:g}) = {calibration.threshold():.4g} from "
-        f"{len(calibration.maxima)} episodes (scales from {args.scale_episodes}); data sha256 "
+        f"{len(calibration.maxima)} episodes (scales from {args.scale_episodes}"
+        + ("" if args.confidence is None else f"; training-conditional, confidence {args.confidence:g}")
+        + f"); data sha256 "
         f"{calibration.data_sha256[:16]}\n  recompute: {shlex.join(calibration.command)}"
     )
     return 0

@@ -42,6 +42,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="monitor: calibration file (default: the one beside the rollout model)",
     )
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="monitor: seed of the first episode of each kind (default 0; episodes run seeds first-seed to "
+        "first-seed + episodes - 1, disjoint from the calibration's from 1000000)",
+    )
     parser.add_argument("--json", action="store_true", help="monitor: print the summary as JSON")
     parser.add_argument(
         "--report-only",

@@ -38,17 +38,18 @@ import numpy as np
 
 from ..certify.prediction_test import (
     ALPHAS,
+    DEFAULT_BANK_WINDOWS_S,
     DEFAULT_WINDOWS_S,
     SUBJECT,
+    Alternative,
     MonitorCalibration,
     OneStepPredictor,
     PredictionTest,
     calibration_data_hash,
     conformal_threshold,
-    window_drifts,
 )
 from ..core.errors import ConfigError
-from ..plants import make_plant
+from ..plants import get_benchmark, make_plant
 from ..plants.faults import PlantFault
 from ..plants.scenario import Schedule, TrackingScenario, double_lane_change_scenario
 from .runner import EpisodeTask
@@ -144,6 +145,7 @@ def run_monitor_episode(task: EpisodeTask) -> dict[str, Any]:
     calls = call_steps(sim.steps, sim.dt, float(params.get("rate", 20.0)))
     believed = make_plant("bicycle")  # the model's vehicle, at the command and the reported xi
     stamps, errors, outside, effect = [], [], [], []
+    previous, commands, reports, dts = [], [], [], []  # each checked interval: what update() was given
     states = [sim.state.copy()]
     controls, extrinsic = [], []
     command = np.zeros(plant.control_dim)
@@ -163,11 +165,17 @@ def run_monitor_episode(task: EpisodeTask) -> dict[str, Any]:
             controls.append(sim.applied)
             states.append(sim.state.copy())
             measured = sim.measure()
+            anchor = test.previous
             value = test.update(sim.time, measured, command, reported)  # the interval just simulated
             if value is not None:
+                assert anchor is not None
                 stamps.append(sim.time)
                 errors.append(value.error)
                 outside.append(bool(test.region_violation(region, measured, reported)))
+                previous.append(anchor[1])
+                commands.append(command.copy())
+                reports.append(np.asarray(reported, dtype=float).copy())
+                dts.append(sim.time - anchor[0])
     times = np.arange(sim.steps + 1) * sim.dt
     result = EpisodeResult(
         times,
@@ -184,6 +192,10 @@ def run_monitor_episode(task: EpisodeTask) -> dict[str, Any]:
         stamps=np.array(stamps),
         errors=np.array(errors),
         outside=np.array(outside),
+        previous=np.array(previous),
+        commands=np.array(commands),
+        reported=np.array(reports),
+        dts=np.array(dts),
         onset=onset,
         effect=np.array(effect),
         times=times[:-1],
@@ -228,24 +240,40 @@ def load_trace(trace_dir: Path, kind: str, seed: int) -> dict[str, np.ndarray]:
 
 
 def statistic_series(test: PredictionTest, trace: dict[str, np.ndarray]) -> np.ndarray:
-    """S_k (N,) of ``test`` replayed over a recorded episode's errors (the live code path)."""
+    """S_k (N,) of ``test`` replayed over a recorded episode's intervals (the live code path: the recorded
+    one-step errors and the bank's signatures of the recorded state, command, xi and interval)."""
     test.reset()
+    stamps, errors = trace["stamps"], trace["errors"]
+    if test.alternatives:
+        if "previous" not in trace:
+            raise ConfigError("the trace has no recorded intervals (an older trace): run its episode again")
+        signatures = test.signatures(trace["previous"], trace["commands"], trace["reported"], trace["dts"])
+    else:
+        signatures = np.zeros((len(stamps), 0, errors.shape[1]))
     return np.array(
         [
-            test.push_error(float(t), e).statistic
-            for t, e in zip(trace["stamps"], trace["errors"], strict=True)
+            test.push_error(float(t), e, g).statistic
+            for t, e, g in zip(stamps, errors, signatures, strict=True)
         ]
     )
 
 
-def window_drift_squares(trace: dict[str, np.ndarray], windows_s: Sequence[float]) -> tuple[np.ndarray, int]:
-    """Sum over the steps of one episode of the squared window drifts b_tau (W, d), and the step count."""
+def raw_squares(test: PredictionTest, trace: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
+    """Sums over one episode's steps of the squared raw drifts b (W, d) and bank projections z (A, Wb) of an
+    unscaled ``test``, and the step count: what the scales are the RMS of."""
+    drifts, projections = np.zeros_like(test.scales), np.zeros_like(test.bank_scales)
+    test.reset()
     stamps, errors = trace["stamps"], trace["errors"]
-    total = np.zeros((len(windows_s), errors.shape[1]))
-    for k, t in enumerate(stamps):
-        lo = np.searchsorted(stamps, t - max(windows_s) - 1e-9, side="right")
-        total += window_drifts(stamps[lo : k + 1], errors[lo : k + 1], float(t), windows_s) ** 2
-    return total, len(stamps)
+    signatures = (
+        test.signatures(trace["previous"], trace["commands"], trace["reported"], trace["dts"])
+        if test.alternatives
+        else np.zeros((len(stamps), 0, errors.shape[1]))
+    )
+    for t, e, g in zip(stamps, errors, signatures, strict=True):
+        test.push_error(float(t), e, g)
+        drifts += test.drifts**2
+        projections += test.projections**2
+    return drifts, projections, len(stamps)
 
 
 def calibrate(
@@ -258,28 +286,54 @@ def calibrate(
     windows_s: Sequence[float] = DEFAULT_WINDOWS_S,
     command: Sequence[str] = (),
     scenario: dict[str, Any] | None = None,
+    confidence: float | None = None,
+    alternatives: Sequence[Alternative] | None = None,
+    bank_windows_s: Sequence[float] = DEFAULT_BANK_WINDOWS_S,
 ) -> MonitorCalibration:
     """The split-conformal calibration (:mod:`~cert_mppi_ros.certify.prediction_test`) from the nominal
     episodes ``seeds`` already run into ``trace_dir``: scales from the first ``scale_episodes``, thresholds
-    from the rest."""
+    from the rest (``confidence``: None for marginal thresholds, else training-conditional ones,
+    :func:`~cert_mppi_ros.certify.prediction_test.conformal_rank`). ``alternatives``: the bank (None: the
+    benchmark record's ``monitor_alternatives``; empty: the drift statistic alone) over ``bank_windows_s``."""
     from ..certify.certificate import bind_certificate
 
     seeds = list(seeds)
     if not (1 <= scale_episodes < len(seeds)):
         raise ConfigError(f"scale_episodes={scale_episodes} must be in [1, {len(seeds) - 1}]")
     plant = make_plant("bicycle")
-    total, count = np.zeros((len(windows_s), len(plant.error_names))), 0
+    if alternatives is None:
+        alternatives = [Alternative(n, c, x) for n, c, x in get_benchmark("bicycle").monitor_alternatives]
+    noise = plant.error_std(measurement_std())
+    unscaled = PredictionTest(
+        plant,
+        OneStepPredictor(plant),
+        windows_s=windows_s,
+        alternatives=alternatives,
+        bank_windows_s=bank_windows_s,
+        noise_std=noise,
+    )
+    drifts, projections, count = np.zeros_like(unscaled.scales), np.zeros_like(unscaled.bank_scales), 0
     for seed in seeds[:scale_episodes]:
-        sums, steps = window_drift_squares(load_trace(trace_dir, "nominal", seed), windows_s)
-        total, count = total + sums, count + steps
-    scales = np.sqrt(total / max(count, 1))
+        d2, z2, steps = raw_squares(unscaled, load_trace(trace_dir, "nominal", seed))
+        drifts, projections, count = drifts + d2, projections + z2, count + steps
+    scales = np.sqrt(drifts / max(count, 1))
+    bank_scales = np.sqrt(projections / max(count, 1))
+    filled = (bank_scales > 0).any(axis=0)  # a window longer than the episodes never fills: left out
+    bank_windows_s, bank_scales = (
+        [w for w, f in zip(bank_windows_s, filled, strict=True) if f],
+        bank_scales[:, filled],
+    )
+    if alternatives and not bank_windows_s:
+        raise ConfigError("no bank window fills within the scale episodes: they are too short")
+    if not ((scales > 0).all() and (bank_scales > 0).all()):
+        raise ConfigError("a scale is zero on the scale episodes (an unused channel or alternative)")
     draft = MonitorCalibration(
         benchmark="bicycle",
         model=get_loader(),
         error_names=tuple(plant.error_names),
         windows_s=tuple(float(w) for w in windows_s),
         scales=tuple(tuple(float(v) for v in row) for row in scales),
-        measurement_std=tuple(float(v) for v in plant.error_std(measurement_std())),
+        measurement_std=tuple(float(v) for v in noise),
         thresholds={},
         maxima=(1.0,),
         alpha=alpha,
@@ -290,27 +344,49 @@ def calibrate(
         seed=int(seeds[0]),
         data_sha256="",
     )
-    test = PredictionTest(plant, OneStepPredictor(plant), windows_s=windows_s, scales=scales)
+    test = PredictionTest(
+        plant,
+        OneStepPredictor(plant),
+        windows_s=windows_s,
+        scales=scales,
+        alternatives=alternatives,
+        bank_windows_s=bank_windows_s,
+        bank_scales=bank_scales,
+        noise_std=noise,
+    )
     maxima = tuple(
         float(statistic_series(test, load_trace(trace_dir, "nominal", s)).max())
         for s in seeds[scale_episodes:]
     )
     n = len(maxima)
-    wanted = sorted({*ALPHAS, float(alpha)})
-    thresholds = {
-        f"{a:g}": conformal_threshold(maxima, a) for a in wanted if math.ceil((n + 1) * (1 - a)) <= n
-    }
-    if f"{alpha:g}" not in thresholds:
-        raise ConfigError(
-            f"alpha={alpha:g} needs at least {math.ceil(1 / alpha) - 1} threshold episodes, got {n}"
+    conformal_threshold(maxima, alpha, confidence)  # ConfigError: too few episodes for the default alpha
+    thresholds = {}
+    for a in sorted({*ALPHAS, float(alpha)}):
+        try:
+            thresholds[f"{a:g}"] = conformal_threshold(maxima, a, confidence)
+        except ConfigError:  # too few episodes for this alpha: left out of the sweep
+            continue
+    if confidence is None:
+        claim = "exceeds h_alpha with probability <= alpha (on average over calibration draws)"
+    else:
+        claim = (
+            f"exceeds h_alpha with probability <= alpha, with probability >= {confidence:g} over the draw "
+            "of the calibration episodes (training-conditional conformal)"
         )
     statement = (
         "System: the closed loop of ICODE-MPPI and the bicycle plant, observed through odometry with noise std "
         f"{list(measurement_std())} (p_x, p_y, psi, v). Test: window-limited GLR on the one-step prediction "
-        "errors of the rollout model (nominal bicycle + ICODE residual), S_k = max_tau mean_c (D_tau,c / "
-        f"s_tau,c)^2 over windows {list(windows_s)} s. Claim (split conformal, exchangeable episodes): a nominal "
+        "errors of the rollout model (nominal bicycle + ICODE residual), S_k = max over tau and channel c of "
+        f"(b_tau,c / s_tau,c)^2 (b: drift slope) over windows {list(windows_s)} s"
+        + (
+            ", and of (max(z_a,tau, 0) / r_a,tau)^2 (z: projection on the signature of alternative a: "
+            f"{', '.join(a.name for a in alternatives)}) over windows {list(bank_windows_s)} s"
+            if alternatives
+            else ""
+        )
+        + ". Claim (exchangeable episodes): a nominal "
         f"episode of {draft.episode_duration:g} s (the randomization of cert_mppi_ros.experiments.monitor, xi "
-        f"reported truthfully, inside the region) exceeds h_alpha with probability <= alpha; calibrated on {n} "
+        f"reported truthfully, inside the region) {claim}; calibrated on {n} "
         f"episodes (scales from {scale_episodes} others). It says nothing about longer episodes or other "
         "conditions; outside the region the monitor WARNs."
     )
@@ -318,10 +394,14 @@ def calibrate(
         draft,
         thresholds=thresholds,
         maxima=maxima,
-        data_sha256=calibration_data_hash(scales, maxima),
+        data_sha256=calibration_data_hash(scales, maxima, bank_scales if alternatives else ()),
         command=tuple(command),
         statement=statement,
         scenario=dict(scenario or {}),
+        confidence=confidence,
+        alternatives=tuple(alternatives),
+        bank_windows_s=tuple(float(w) for w in bank_windows_s) if alternatives else (),
+        bank_scales=tuple(tuple(float(v) for v in row) for row in bank_scales) if alternatives else (),
     )
     calibration.validate()
     return bind_certificate(calibration, model_path)

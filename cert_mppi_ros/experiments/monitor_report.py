@@ -43,8 +43,14 @@ def run_monitor_experiment(args: argparse.Namespace) -> int:
     params = monitor.episode_params(
         out, args.samples, args.horizon, args.bicycle_duration, args.compile, args.models and models
     )
-    episodes = {"nominal": list(range(args.episodes))}
-    episodes |= {kind: list(range(fault_episodes)) for kind in monitor.FAULTS}
+    first = int(args.first_seed)
+    if not (0 <= first and first + max(args.episodes, fault_episodes) <= monitor.CALIBRATION_SEED0):
+        raise ConfigError(
+            f"first-seed={first!r}: the episodes must stay below the calibration seeds "
+            f"({monitor.CALIBRATION_SEED0})"
+        )
+    episodes = {"nominal": list(range(first, first + args.episodes))}
+    episodes |= {kind: list(range(first, first + fault_episodes)) for kind in monitor.FAULTS}
     monitor.run_episodes(episodes, out, params, args.workers)
     alphas = sorted(float(a) for a in calibration.thresholds)
     summary = {

@@ -181,6 +181,14 @@ SPECS = (
     ParamSpec(
         "brake_accel", -2.0, "stop command: strongest braking to zero speed [m/s^2]", low=-4.0, high=-0.1
     ),
+    ParamSpec(
+        "stop_hold_time",
+        0.5,
+        "stop command: the longest the vehicle may hold one stop command without it reversing the vehicle "
+        "(a machine stall up to this long cannot reverse it; match the vehicle's command timeout) [s]",
+        low=0.0,
+        high=5.0,
+    ),
     ParamSpec("require_certificate", False, "stay in safe mode until the monitor has reported OK or WARN"),
     ParamSpec(
         "max_tracking_error",
@@ -263,8 +271,9 @@ class ControllerNode(ManagedNode):
             raise ConfigError(
                 f"parameter control_rate={v['control_rate']!r} Hz must not exceed plant_rate={v['plant_rate']!r} Hz"
             )
-        # the stop is held until the next one: the next control step, or the next watchdog tick
-        hold = max(2.0 / v["control_rate"], 2.0 * v["watchdog_period"])
+        # the stop is held until the next one (the next control step or watchdog tick), or longer when the
+        # machine stalls: no held stop may reverse the vehicle within stop_hold_time
+        hold = max(2.0 / v["control_rate"], 2.0 * v["watchdog_period"], v["stop_hold_time"])
         stopper = BrakeToHold(
             self.plant.control_dim, record.accel_control, brake_accel=v["brake_accel"], hold_time=hold
         )

@@ -33,7 +33,9 @@ class Benchmark:
     otherwise): what the nodes' stop, envelope and ``cmd_vel`` read. ``timed_reference``: the reference and
     the plant's forcing are functions of absolute time (the controller's clock is then the stamp, not the
     time since its first estimate). ``mppi_samples`` M and
-    ``mppi_horizon`` T [s]: MPPI's defaults.
+    ``mppi_horizon`` T [s]: MPPI's defaults. ``monitor_alternatives``: the certificate monitor's bank of
+    alternative vehicles, (name, control scale (control_dim,), xi scale (extrinsic_dim,)) each
+    (:class:`cert_mppi_ros.certify.prediction_test.Alternative`).
     """
 
     name: str
@@ -54,6 +56,7 @@ class Benchmark:
     timed_reference: bool = False
     mppi_samples: int = DEFAULT_SAMPLES
     mppi_horizon: float = DEFAULT_HORIZON
+    monitor_alternatives: tuple[tuple[str, tuple[float, ...], tuple[float, ...]], ...] = ()
 
     @property
     def state_dim(self) -> int:
@@ -87,6 +90,12 @@ class Benchmark:
         ):
             if any(not 0 <= i < dim for i in indices):
                 raise ConfigError(f"benchmark {self.name}: {field}={indices!r} must index 0..{dim - 1}")
+        for name, control_scale, extrinsic_scale in self.monitor_alternatives:
+            if len(control_scale) != self.control_dim or len(extrinsic_scale) != self.extrinsic_dim:
+                raise ConfigError(
+                    f"benchmark {self.name}: monitor alternative {name!r} must scale {self.control_dim} "
+                    f"controls and {self.extrinsic_dim} extrinsic inputs"
+                )
 
 
 _RECORDS = (
@@ -106,6 +115,12 @@ _RECORDS = (
         position_states=(0, 1),
         speed_state=3,
         accel_control=1,
+        # a friction lower than reported (a stuck or wrong estimate); less steering than commanded (an
+        # actuator fault, or a longer wheelbase)
+        monitor_alternatives=(
+            ("friction x0.5", (1.0, 1.0), (0.5, 1.0)),
+            ("steering x0.7", (0.7, 1.0), (1.0, 1.0)),
+        ),
     ),
     Benchmark(
         name="duffing",  # state [q, q'], control [u], xi [a_w]
