@@ -332,3 +332,18 @@ def test_the_bank_follows_its_alternative_and_replays_offline_as_it_ran_live():
         }
         np.testing.assert_allclose(statistic_series(test, trace), live, rtol=1e-12, atol=1e-12)
     assert results[0.7] > 8.0 and abs(results[1.0]) < 4.0, results
+
+
+def test_the_oracle_snr_of_a_constant_yaw_rate_error_by_hand():
+    """A yaw-rate error r from the onset for N steps integrates to D_k = r dt k: SNR^2 = (r dt / sigma)^2
+    N (N^2 - 1) / 12."""
+    from cert_mppi_ros.experiments.monitor import oracle_snr
+
+    times = np.arange(300) * DT
+    effect = np.zeros((300, 4))
+    effect[100:, 2] = 0.05  # rad/s from t = 2 s
+    trace = {"times": times, "effect": effect, "onset": np.array(2.0)}
+    n = 200
+    expected = 0.05 * DT / 0.02 * math.sqrt(n * (n * n - 1) / 12)
+    assert oracle_snr(trace, [0.1, 0.1, 0.02, 0.1]) == pytest.approx(expected, rel=1e-9)
+    assert oracle_snr({**trace, "effect": np.zeros((300, 4))}, [0.1, 0.1, 0.02, 0.1]) == 0.0

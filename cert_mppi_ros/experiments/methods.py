@@ -160,7 +160,6 @@ def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS
     """
     if method.certificate is None or not (Path(models_dir) / method.certificate).is_file():
         return {"lmi": "none"}
-    from ..certify.certificate import certificate_path
     from ..certify.checks import load_checks
 
     model_path = method_file(method, models_dir)
@@ -168,23 +167,24 @@ def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS
     if key not in _CHECKS:  # loaded once per process (the rollout check re-derives its bounds at load, ~3 s)
         _CHECKS[key] = load_checks(model_path)
     for check in _CHECKS[key]:
-        if getattr(check, "kind", "") == "rollout-model":
-            result = check.verify()
-            gamma = float(check.gamma) if result.ok else float("nan")
-            return {"lmi": "feasible" if result.ok else "infeasible", "kind": "rollout", "gamma": gamma}
-        if getattr(check, "kind", "") == "koopman-invariant-block" and method.certificate.endswith(
-            ".invariant-block.cert.json"
-        ):
+        label = _table_kind(check, method, model_path)
+        if label is not None:
             result = check.verify()
             gamma = float(check.gamma) if result.ok and check.gamma is not None else float("nan")
-            return {
-                "lmi": "feasible" if result.ok else "infeasible",
-                "kind": "ISS speed block",
-                "gamma": gamma,
-            }
-        subject = getattr(check, "subject", None)
-        if subject is not None and certificate_path(model_path, subject).name == method.certificate:
-            result = check.verify()
-            gamma = float(check.gamma) if result.ok and check.gamma is not None else float("nan")
-            return {"lmi": "feasible" if result.ok else "infeasible", "kind": "ISS LMI", "gamma": gamma}
+            return {"lmi": "feasible" if result.ok else "infeasible", "kind": label, "gamma": gamma}
     raise ArtifactError(f"method {method.name!r}: no check of {method.certificate} beside {model_path}")
+
+
+def _table_kind(check: Any, method: Method, model_path: Path) -> str | None:
+    """Table I's name of the certificate ``check`` verifies when it is ``method``'s certificate, else None."""
+    from ..certify.certificate import certificate_path
+
+    kind = getattr(check, "kind", "")
+    if kind == "rollout-model":
+        return "rollout"
+    if kind == "koopman-invariant-block" and str(method.certificate).endswith(".invariant-block.cert.json"):
+        return "ISS speed block"
+    subject = getattr(check, "subject", None)
+    if subject is not None and certificate_path(model_path, subject).name == method.certificate:
+        return "ISS LMI"
+    return None

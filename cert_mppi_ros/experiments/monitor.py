@@ -227,6 +227,28 @@ def fault_effect(times: np.ndarray, effect: np.ndarray, onset: float, window_s: 
     return float(np.abs(means).max())
 
 
+def oracle_snr(
+    trace: dict[str, np.ndarray], noise_std: Sequence[float], channels: Sequence[int] = (2, 3)
+) -> float:
+    """The detection SNR of an oracle that knows the fault's onset and its exact effect on the dynamics
+    (``trace["effect"]``, the derivative differences between the true vehicle and the model's at the
+    reported xi) and sees the measured states of ``channels`` (default heading and speed) with white noise
+    of ``noise_std`` (d,) and no model error: ``sqrt(sum_c sum_k (D_kc - mean D_c)^2 / sigma_c^2)`` with
+    ``D`` the effect integrated from the onset (an unknown offset removed). Its matched filter detects the
+    fault at a false-alarm rate alpha with probability ``Phi(SNR - z_{1-alpha})``: no test of these
+    measurements does better, so it bounds what a monitor can see."""
+    times, effect = trace["times"], trace["effect"]
+    after = times >= float(trace["onset"]) - 1e-9
+    if after.sum() < 2:
+        return 0.0
+    dt = float(np.median(np.diff(times)))
+    total = 0.0
+    for c in channels:
+        drift = np.cumsum(effect[after, c]) * dt
+        total += float(np.sum((drift - drift.mean()) ** 2)) / float(noise_std[c]) ** 2
+    return math.sqrt(total)
+
+
 def rollout_region(models_dir: Path) -> Any:
     """The region of the rollout model's certificate (``residual_bicycle.rollout.cert.json``)."""
     from ..certify.rollout_model import load_rollout_certificate

@@ -60,6 +60,7 @@ def run_monitor_experiment(args: argparse.Namespace) -> int:
         "alpha": calibration.alpha,
         "by_alpha": monitor.evaluate(calibration, out / "traces", episodes, alphas),
         "detection_by_effect": detection_by_effect(calibration, out / "traces", episodes),
+        "oracle": oracle_detection(calibration, out / "traces", episodes),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=_json) + "\n")
     figure = plot_delay_vs_false_alarms(summary, out / "delay_vs_false_alarms.png")
@@ -105,6 +106,28 @@ def detection_by_effect(calibration: Any, trace_dir: Path, episodes: dict[str, l
         out[kind] = {
             key: {"episodes": len(v), "detection_rate": float(np.mean(v))} for key, v in bins.items()
         }
+    return out
+
+
+def oracle_detection(calibration: Any, trace_dir: Path, episodes: dict[str, list[int]]) -> dict[str, Any]:
+    """Per fault with a physical effect (the model's vehicle at the reported xi differs from the true one):
+    the oracle's SNR (:func:`monitor.oracle_snr`) and its expected detection rate at the calibration's
+    alpha, ``mean Phi(SNR - z_{1-alpha})``: what no test of the heading and speed could beat."""
+    from scipy.stats import norm
+
+    z = float(norm.ppf(1.0 - calibration.alpha))
+    out: dict[str, Any] = {}
+    for kind in monitor.FAULTS:
+        snrs = [
+            monitor.oracle_snr(monitor.load_trace(trace_dir, kind, seed), calibration.measurement_std)
+            for seed in episodes.get(kind, [])
+        ]
+        if snrs and max(snrs) > 0:
+            out[kind] = {
+                "episodes": len(snrs),
+                "median_snr": float(np.median(snrs)),
+                "detection_rate": float(np.mean(norm.cdf(np.asarray(snrs) - z))),
+            }
     return out
 
 
@@ -182,6 +205,20 @@ def markdown(summary: dict[str, Any], figure: Path, command: list[str]) -> str:
             f"{bins[b]['detection_rate']:.2f} ({bins[b]['episodes']})" if b in bins else "-" for b in _bins()
         ]
         parts.append(f"| {kind} | " + " | ".join(cells) + " |")
+    if summary.get("oracle"):
+        parts += [
+            "",
+            "An oracle that knows each fault's onset and exact effect, sees heading and speed with white odometry "
+            "noise and no model error (`monitor.oracle_snr`; faults reported truthfully have no effect at the "
+            "reported xi and are left out):",
+            "",
+            "| fault | episodes | oracle median SNR | oracle expected detection rate |",
+            "|---|---|---|---|",
+        ]
+        for kind, row in summary["oracle"].items():
+            parts.append(
+                f"| {kind} | {row['episodes']} | {row['median_snr']:.1f} | {row['detection_rate']:.3f} |"
+            )
     parts += ["", f"![delay against false alarms]({figure.name})", ""]
     return "\n".join(parts)
 
