@@ -347,3 +347,37 @@ def test_the_oracle_snr_of_a_constant_yaw_rate_error_by_hand():
     expected = 0.05 * DT / 0.02 * math.sqrt(n * (n * n - 1) / 12)
     assert oracle_snr(trace, [0.1, 0.1, 0.02, 0.1]) == pytest.approx(expected, rel=1e-9)
     assert oracle_snr({**trace, "effect": np.zeros((300, 4))}, [0.1, 0.1, 0.02, 0.1]) == 0.0
+
+
+@pytest.mark.slow
+def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, capsys):
+    """`cert-mppi experiment monitor` on a tiny calibration: episodes from --first-seed, the summary with
+    the bank's statistic, the oracle bound and the figure; a first seed inside the calibration's is refused."""
+    from cert_mppi_ros.cli.main import main
+    from cert_mppi_ros.experiments import monitor
+    from cert_mppi_ros.experiments.methods import MODELS_DIR
+
+    model = MODELS_DIR / "residual_bicycle.json"
+    seeds = [1_000_000 + i for i in range(5)]
+    params = monitor.episode_params(tmp_path / "cal", 32, 0.5, 2.0, False, None)
+    monitor.run_episodes({"nominal": seeds}, tmp_path / "cal", params, workers=1)
+    calibration = monitor.calibrate(
+        tmp_path / "cal" / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5, bank_windows_s=(1.0,)
+    )
+    assert [a.name for a in calibration.alternatives] == ["friction x0.5", "steering x0.7"]
+    cal_file = tmp_path / "cal.json"
+    cal_file.write_text(calibration.to_json())
+    size = ["--samples", "32", "--horizon", "0.5", "--bicycle-duration", "2", "--workers", "1"]
+    common = ["experiment", "monitor", "--out", str(tmp_path / "x"), "--calibration", str(cal_file), *size]
+    assert main([*common, "--episodes", "2", "--fault-episodes", "1", "--first-seed", "7", "--json"]) == 0
+    summary = json.loads((tmp_path / "x" / "monitor" / "summary.json").read_text())
+    assert summary["by_alpha"]["0.5"]["nominal"]["episodes"] == 2
+    assert summary["oracle"]["other_vehicle"]["median_snr"] > 0  # the only onset inside 2 s episodes
+    assert sorted(p.name for p in (tmp_path / "x" / "monitor" / "traces").glob("nominal_*")) == [
+        "nominal_seed7.npz",
+        "nominal_seed8.npz",
+    ]
+    assert (tmp_path / "x" / "monitor" / "delay_vs_false_alarms.png").stat().st_size > 0
+    assert '"false_alarm_rate"' in capsys.readouterr().out
+    assert main([*common, "--episodes", "2", "--first-seed", str(monitor.CALIBRATION_SEED0)]) == 2
+    assert "first-seed=1000000" in capsys.readouterr().err
