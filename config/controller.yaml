@@ -16,6 +16,7 @@ controller:
     reference_speed: 10.0     # m/s
     safe_speed_scale: 0.5     # safe mode: pure pursuit at half the reference speed
     brake_accel: -2.0         # m/s^2, the stop command when inputs are stale
+    stop_hold_time: 0.5       # s: a stop command held this long (a stall) cannot reverse the car
     require_certificate: true # safe mode until the certificate monitor has reported OK/WARN
     max_tracking_error: 2.0   # m: safe mode while the estimate is this far off the path (0: off)
     # the vehicle (a model trained for other values is refused; docs/your_vehicle.md)

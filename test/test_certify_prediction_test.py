@@ -253,13 +253,14 @@ def test_the_shipped_calibration_is_bound_to_the_shipped_residual():
     watch, note = load_prediction_watch("bicycle", "", "", None, True)
     assert watch is not None, note
     calibration = watch.test.calibration
-    assert calibration.alpha == 0.01 and len(calibration.maxima) >= 199  # enough for alpha = 0.01
-    assert "split conformal" in calibration.statement and calibration.command[:3] == (
+    assert calibration.alpha == 0.01 and calibration.confidence == 0.9
+    assert len(calibration.maxima) >= 230  # enough for alpha = 0.01 at confidence 0.9
+    assert "training-conditional" in calibration.statement and calibration.command[:3] == (
         "cert-mppi",
         "calibrate",
         "monitor",
     )
-    assert watch.test.threshold == conformal_threshold(calibration.maxima, 0.01)
+    assert watch.test.threshold == conformal_threshold(calibration.maxima, 0.01, 0.9)
     none, why = load_prediction_watch("duffing", "", "", None, True)
     assert none is None and "not calibrated" in why
 
@@ -381,3 +382,17 @@ def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, caps
     assert '"false_alarm_rate"' in capsys.readouterr().out
     assert main([*common, "--episodes", "2", "--first-seed", str(monitor.CALIBRATION_SEED0)]) == 2
     assert "first-seed=1000000" in capsys.readouterr().err
+
+
+def test_a_calibration_without_the_bank_is_the_drift_statistic_alone(tmp_path):
+    """calibrate(alternatives=()) (the shipped form): no bank fields, and the test's statistic is the drift's."""
+    from cert_mppi_ros.experiments import monitor
+    from cert_mppi_ros.experiments.methods import MODELS_DIR
+
+    seeds = [1_000_000 + i for i in range(4)]
+    params = monitor.episode_params(tmp_path, 32, 0.5, 2.0, False, None)
+    monitor.run_episodes({"nominal": seeds}, tmp_path, params, workers=1)
+    model = MODELS_DIR / "residual_bicycle.json"
+    plain = monitor.calibrate(tmp_path / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5, alternatives=())
+    assert plain.alternatives == () and plain.bank_windows_s == () and plain.bank_scales == ()
+    assert MonitorCalibration.from_dict(json.loads(plain.to_json())).threshold() == plain.threshold()

@@ -200,7 +200,7 @@ class MonitorCalibration:
     conformal thresholds (rate <= alpha on average over calibration draws), else the probability over the
     calibration draw that each threshold's rate is <= its alpha (:func:`conformal_rank`).
     ``alternatives`` (A): the bank, ``bank_windows_s`` (Wb) its windows and ``bank_scales`` (A, Wb) the RMS
-    of its projections on the scale episodes (none: the drift statistic alone, the first calibrations).
+    of its projections' positive parts, max(z, 0), on the scale episodes (none: the drift statistic alone, the first calibrations).
     ``data_sha256`` hashes the calibration data (scales and maxima), ``command`` recomputes it.
     """
 

@@ -13,13 +13,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="calibrate the certificate monitor's prediction test on nominal episodes",
         description="Runs nominal bicycle episodes (ICODE-MPPI on the shipped residual, randomized wind, speed "
         "and friction inside the trained box, xi reported truthfully; cert_mppi_ros.experiments.monitor), "
-        "fits the test's scales on the first --scale-episodes and its split-conformal thresholds on the rest, "
+        "fits the test's scales on the first --scale-episodes and its conformal thresholds on the rest, "
         "and writes the calibration beside the rollout model (MODEL.monitor.cert.json: statement, data "
         "sha256, the command that recomputes it). Resumable: finished episodes in OUT are reused.",
     )
     parser.add_argument("what", choices=("monitor",), help="what to calibrate")
     parser.add_argument(
-        "--episodes", type=int, default=250, help="nominal calibration episodes (default 250)"
+        "--episodes", type=int, default=500, help="nominal calibration episodes (default 500)"
     )
     parser.add_argument(
         "--scale-episodes",
@@ -32,9 +32,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--confidence",
         type=float,
-        default=None,
-        help="training-conditional thresholds: with this probability over the calibration draw, each "
-        "threshold's false-alarm rate is <= its alpha (e.g. 0.9; default: split conformal, <= alpha on average)",
+        default=0.9,
+        help="training-conditional thresholds: with this probability over the draw of the calibration "
+        "episodes, each threshold's false-alarm rate is <= its alpha (default 0.9; 0: split conformal, <= alpha "
+        "on average over draws)",
+    )
+    parser.add_argument(
+        "--bank",
+        action="store_true",
+        help="add the benchmark's bank of alternative vehicles to the statistic (docs/monitor.md; off by "
+        "default: on the development episodes its null tails raised the threshold more than it gained)",
     )
     parser.add_argument("--out", default="out/monitor/calibration", help="episodes and traces directory")
     parser.add_argument("--models", default=None, help="models directory (default: the shipped models)")
@@ -88,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
         alpha=args.alpha,
         command=["cert-mppi", *(args.argv or [])],
         scenario={"duration": args.duration, "samples": args.samples, "horizon": args.horizon},
-        confidence=args.confidence,
+        confidence=args.confidence or None,
+        alternatives=None if args.bank else (),
     )
     target = Path(args.calibration) if args.calibration else monitor.calibration_path(model_path)
     from ..core.files import atomic_write
@@ -97,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"calibration: {target}\n  h(alpha={args.alpha:g}) = {calibration.threshold():.4g} from "
         f"{len(calibration.maxima)} episodes (scales from {args.scale_episodes}"
-        + ("" if args.confidence is None else f"; training-conditional, confidence {args.confidence:g}")
+        + ("" if not args.confidence else f"; training-conditional, confidence {args.confidence:g}")
         + f"); data sha256 "
         f"{calibration.data_sha256[:16]}\n  recompute: {shlex.join(calibration.command)}"
     )

@@ -281,8 +281,10 @@ def statistic_series(test: PredictionTest, trace: dict[str, np.ndarray]) -> np.n
 
 
 def raw_squares(test: PredictionTest, trace: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
-    """Sums over one episode's steps of the squared raw drifts b (W, d) and bank projections z (A, Wb) of an
-    unscaled ``test``, and the step count: what the scales are the RMS of."""
+    """Sums over one episode's steps of the squared raw drifts b (W, d) and of the squared positive parts of
+    the bank projections max(z, 0) (A, Wb) of an unscaled ``test``, and the step count: the scales are
+    their RMS, so each term of S has mean 1 on the scale episodes (the bank's is one-sided: a vehicle that
+    turns more than the model, away from every alternative, does not inflate its scale)."""
     drifts, projections = np.zeros_like(test.scales), np.zeros_like(test.bank_scales)
     test.reset()
     stamps, errors = trace["stamps"], trace["errors"]
@@ -294,7 +296,7 @@ def raw_squares(test: PredictionTest, trace: dict[str, np.ndarray]) -> tuple[np.
     for t, e, g in zip(stamps, errors, signatures, strict=True):
         test.push_error(float(t), e, g)
         drifts += test.drifts**2
-        projections += test.projections**2
+        projections += np.maximum(test.projections, 0.0) ** 2  # the one-sided statistic's own scale
     return drifts, projections, len(stamps)
 
 
@@ -325,6 +327,8 @@ def calibrate(
     plant = make_plant("bicycle")
     if alternatives is None:
         alternatives = [Alternative(n, c, x) for n, c, x in get_benchmark("bicycle").monitor_alternatives]
+    if not alternatives:
+        bank_windows_s = ()
     noise = plant.error_std(measurement_std())
     unscaled = PredictionTest(
         plant,
