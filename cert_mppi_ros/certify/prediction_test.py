@@ -17,11 +17,17 @@ estimate of that slope, with a noise std of about ``sigma sqrt(12 / (N tau^2))``
 the errors would only see the window's two end points). The scales ``s_tau`` are the RMS of ``b_tau`` on
 nominal episodes, so the model error the residual network never removed is part of "nominal".
 
-Calibration (:func:`cert_mppi_ros.experiments.monitor.calibrate`, split-conformal): scales from a first
-group of nominal episodes, the threshold from a second: for a false-alarm rate ``alpha`` per episode,
-``h_alpha`` is the ``ceil((n + 1)(1 - alpha))``-th smallest of the ``n`` per-episode maxima of ``S``. If a
-nominal episode is exchangeable with the calibration episodes (same scenario distribution, length, odometry
-noise), P(it alarms) <= alpha (Vovk et al. 2005; Angelopoulos & Bates 2023). It says nothing about longer
+Optionally (a calibration with ``alternatives``) ``S_k`` also takes the bank statistic
+``(max(z_a,tau, 0) / r_a,tau)^2``: the projection of the cumulative errors on the cumulative one-step
+*signature* of an alternative vehicle a (friction halved, steering at 70 %; :func:`window_projections`).
+
+Calibration (:func:`cert_mppi_ros.experiments.monitor.calibrate`, conformal): scales from a first group of
+nominal episodes, the threshold from a second: for a false-alarm rate ``alpha`` per episode, ``h_alpha`` is
+an order statistic of the ``n`` per-episode maxima of ``S`` (:func:`conformal_rank`). If a nominal episode is
+exchangeable with the calibration episodes (same scenario distribution, length, odometry noise), P(it
+alarms) <= alpha: on average over calibration draws for the split conformal rank (Vovk et al. 2005;
+Angelopoulos & Bates 2023), or with probability ``confidence`` over the draw for the training-conditional
+rank (Vovk 2012). It says nothing about longer
 episodes, another odometry noise (the monitor WARNs when the odometry covariance differs from the
 calibration's) or conditions outside the calibration distribution (WARN by the region check,
 :meth:`PredictionTest.region_violation`).
@@ -199,8 +205,8 @@ class MonitorCalibration:
     reaches WARN with probability <= that, e.g. 0.1 for alpha = 0.01); ``confidence``: None for split
     conformal thresholds (rate <= alpha on average over calibration draws), else the probability over the
     calibration draw that each threshold's rate is <= its alpha (:func:`conformal_rank`).
-    ``alternatives`` (A): the bank, ``bank_windows_s`` (Wb) its windows and ``bank_scales`` (A, Wb) the RMS
-    of its projections' positive parts, max(z, 0), on the scale episodes (none: the drift statistic alone, the first calibrations).
+    ``alternatives`` (A): the bank, ``bank_windows_s`` (Wb) its windows and ``bank_scales`` (A, Wb) the
+    RMS of its projections' positive parts, max(z, 0), on the scale episodes (none: the drift alone).
     ``data_sha256`` hashes the calibration data (scales and maxima), ``command`` recomputes it.
     """
 
