@@ -314,7 +314,7 @@ def calibrate(
     alternatives: Sequence[Alternative] | None = None,
     bank_windows_s: Sequence[float] = DEFAULT_BANK_WINDOWS_S,
 ) -> MonitorCalibration:
-    """The split-conformal calibration (:mod:`~cert_mppi_ros.certify.prediction_test`) from the nominal
+    """The conformal calibration (:mod:`~cert_mppi_ros.certify.prediction_test`) from the nominal
     episodes ``seeds`` already run into ``trace_dir``: scales from the first ``scale_episodes``, thresholds
     from the rest (``confidence``: None for marginal thresholds, else training-conditional ones,
     :func:`~cert_mppi_ros.certify.prediction_test.conformal_rank`). ``alternatives``: the bank (None: the
