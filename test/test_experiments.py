@@ -157,6 +157,37 @@ def _constant_episode(task):
     return {"value": 1}
 
 
+def test_the_ray_backend_refuses_clearly_without_ray_and_an_unknown_backend(tmp_path, monkeypatch):
+    import sys
+
+    from cert_mppi_ros.core.errors import ConfigError
+    from cert_mppi_ros.experiments.runner import run_sweep
+
+    task = EpisodeTask("x", "m", 0, {})
+    monkeypatch.setitem(sys.modules, "ray", None)  # ray not installed
+    with pytest.raises(ConfigError, match="optional dependency ray"):
+        run_sweep([task], _constant_episode, tmp_path / "a.csv", workers=1, backend="ray")
+    with pytest.raises(ConfigError, match="backend='dask' is unknown"):
+        run_sweep([task], _constant_episode, tmp_path / "b.csv", backend="dask")
+
+
+@pytest.mark.slow
+def test_the_ray_backend_gives_the_process_pools_rows(tmp_path):
+    """Real monitor episodes (tiny MPPI) on a local Ray cluster of 2 CPUs and on the process pool: the same
+    rows, bit for bit, but for the wall time (skipped where ray does not import: an optional dependency)."""
+    pytest.importorskip("ray")
+    from cert_mppi_ros.experiments import monitor
+
+    rows = {}
+    for backend in ("process", "ray"):
+        out = tmp_path / backend
+        params = monitor.episode_params(out, 32, 0.5, 1.0, False, None)
+        params["trace_dir"] = str(tmp_path / "traces")  # the same task keys for both backends
+        found = monitor.run_episodes({"nominal": [3, 4], "steering_gain": [3]}, out, params, 2, backend)
+        rows[backend] = sorted(({k: v for k, v in r.items() if k != "wall_s"} for r in found), key=str)
+    assert len(rows["ray"]) == 3 and rows["ray"] == rows["process"]
+
+
 def test_several_experiments_in_one_invocation_share_one_report(tmp_path):
     tiny = ["--episodes", "1", "--samples", "16", "--bicycle-duration", "1", "--duffing-duration", "2"]
     assert (

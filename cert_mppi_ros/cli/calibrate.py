@@ -57,6 +57,9 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
     add_mppi_size_options(parser)
     parser.add_argument("--duration", type=float, default=12.0, help="episode length [s] (default 12)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    from .experiment import add_backend_option
+
+    add_backend_option(parser)
     parser.add_argument(
         "--compile",
         action="store_true",
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     params = monitor.episode_params(
         out, args.samples, args.horizon, args.duration, args.compile, args.models and models
     )
-    monitor.run_episodes({"nominal": seeds}, out, params, args.workers)
+    monitor.run_episodes({"nominal": seeds}, out, params, args.workers, args.backend)
     model_path = method_file(get_method("bicycle", monitor.METHOD), models)
     assert model_path is not None
     calibration = monitor.calibrate(

@@ -80,8 +80,20 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         help="a_w levels of the Duffing sweep (default 0, 0.1, ..., 1)",
     )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    add_backend_option(parser)
     parser.add_argument(
         "--compile", action="store_true", help="compile the rollouts (make_fx + Inductor) in each worker"
+    )
+
+
+def add_backend_option(parser: argparse.ArgumentParser) -> None:
+    """``--backend``: where a sweep's episodes run (shared by the experiments and the monitor calibration)."""
+    parser.add_argument(
+        "--backend",
+        choices=("process", "ray"),
+        default="process",
+        help="process: a local process pool (default); ray: Ray tasks, on a local cluster of --workers CPUs or "
+        "on the cluster RAY_ADDRESS names (optional dependency ray); the rows are the same",
     )
 
 
@@ -100,6 +112,8 @@ def run_options_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--amplitudes", *(f"{a:g}" for a in args.amplitudes)]
     if args.workers is not None:
         argv += ["--workers", str(args.workers)]
+    if args.backend != "process":
+        argv += ["--backend", args.backend]
     return [*argv, "--compile"] if args.compile else argv
 
 
@@ -167,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
                 workers=args.workers,
                 amplitudes=amplitudes,
                 sweep_episodes=args.sweep_episodes,
+                backend=args.backend,
             )
         )
         timings[name] = time.perf_counter() - start

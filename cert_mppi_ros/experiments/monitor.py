@@ -545,9 +545,14 @@ def episode_params(
 
 
 def run_episodes(
-    kind_seeds: dict[str, Sequence[int]], out: Path, params: dict[str, Any], workers: int | None = None
+    kind_seeds: dict[str, Sequence[int]],
+    out: Path,
+    params: dict[str, Any],
+    workers: int | None = None,
+    backend: str = "process",
 ) -> list[dict[str, str]]:
-    """Run (resumably, in ``workers`` processes) every (kind, seed) episode not yet in ``out/episodes.csv``."""
+    """Run (resumably, in ``workers`` processes of ``backend``) every (kind, seed) episode not yet in
+    ``out/episodes.csv``."""
     from .runner import run_sweep
 
     tasks = [
@@ -556,5 +561,10 @@ def run_episodes(
         for seed in seeds
     ]
     return run_sweep(
-        tasks, run_monitor_episode, Path(out) / "episodes.csv", workers=workers, desc="monitor episodes"
+        tasks,
+        run_monitor_episode,
+        Path(out) / "episodes.csv",
+        workers=workers,
+        desc="monitor episodes",
+        backend=backend,
     )

@@ -51,7 +51,7 @@ def run_monitor_experiment(args: argparse.Namespace) -> int:
         )
     episodes = {"nominal": list(range(first, first + args.episodes))}
     episodes |= {kind: list(range(first, first + fault_episodes)) for kind in monitor.FAULTS}
-    monitor.run_episodes(episodes, out, params, args.workers)
+    monitor.run_episodes(episodes, out, params, args.workers, args.backend)
     alphas = sorted(float(a) for a in calibration.thresholds)
     summary = {
         "calibration": os.path.relpath(calibration_file),

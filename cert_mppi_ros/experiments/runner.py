@@ -1,9 +1,10 @@
 """Resumable, parallel execution of episode sweeps.
 
 An episode is a pure function of its :class:`EpisodeTask` (configuration + seed) returning a flat dict of
-results, so a sweep can run on a local process pool (the default) or be shipped to a distributed engine
-such as Ray (``ray.remote(run_task)``) unchanged. Results append to a CSV as they finish; re-running a sweep
-skips the tasks whose key is already in the CSV.
+results, so a sweep runs unchanged on a local process pool (``backend="process"``, the default) or on a Ray
+cluster (``backend="ray"``, the optional dependency ``ray``: a local cluster of ``workers`` CPUs, or the
+one ``RAY_ADDRESS`` names). Both give the same rows for the same tasks. Results append to a CSV as they
+finish; re-running a sweep skips the tasks whose key is already in the CSV.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from typing import Any
 from tqdm import tqdm
 
 from ..core.errors import ConfigError
+
+BACKENDS = ("process", "ray")
 
 
 @dataclass(frozen=True)
@@ -51,14 +54,18 @@ def run_sweep(
     csv_file: str | Path,
     workers: int | None = None,
     desc: str = "episodes",
+    backend: str = "process",
 ) -> list[dict[str, str]]:
     """Run every task not yet in ``csv_file`` with ``episode_fn`` (a picklable top-level function), in
-    ``workers`` processes (default: the CPU count; 1 runs in-process), appending one CSV row per task
-    as it finishes. Tasks run in order of their seed (stable: the given order within a seed). Returns all rows of the CSV (earlier runs included)."""
+    ``workers`` processes (default: the CPU count; 1 runs in-process) of ``backend`` (:data:`BACKENDS`),
+    appending one CSV row per task as it finishes. Tasks are submitted in order of their seed (stable: the
+    given order within a seed). Returns all rows of the CSV (earlier runs included)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend={backend!r} is unknown; expected one of {BACKENDS}")
     csv_file = Path(csv_file)
     csv_file.parent.mkdir(parents=True, exist_ok=True)
     with _exclusive(csv_file):
-        _run_pending(tasks, episode_fn, csv_file, workers, desc)
+        _run_pending(tasks, episode_fn, csv_file, workers, desc, backend)
     return _read_done(csv_file)[1]
 
 
@@ -103,6 +110,7 @@ def _run_pending(
     csv_file: Path,
     workers: int | None,
     desc: str,
+    backend: str = "process",
 ) -> None:
     done, _ = _read_done(csv_file)
     # seed-major order: an interrupted sweep leaves every method and setting with the same seeds done
@@ -117,7 +125,9 @@ def _run_pending(
         bar.update()
 
     try:
-        if workers == 1 or len(pending) <= 1:
+        if backend == "ray" and pending:
+            _run_on_ray(pending, episode_fn, workers, write)
+        elif workers == 1 or len(pending) <= 1:
             for task in pending:
                 write(task, episode_fn(task))
         else:
@@ -127,6 +137,45 @@ def _run_pending(
                     write(futures[future], future.result())
     finally:
         bar.close()
+
+
+def _run_on_ray(
+    pending: list[EpisodeTask],
+    episode_fn: Callable[[EpisodeTask], dict[str, Any]],
+    workers: int,
+    write: Callable[[EpisodeTask, dict[str, Any]], None],
+) -> None:
+    """Run ``pending`` as Ray tasks of one CPU each and ``write`` each result as it finishes: on the cluster
+    ``RAY_ADDRESS`` names, else on a local cluster of ``workers`` CPUs started (and stopped) here."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(
+            "backend='ray' needs the optional dependency ray (pip install 'ray[default]'); it is not installed"
+        ) from None
+    started = not ray.is_initialized()
+    if started:
+        if os.environ.get("RAY_ADDRESS"):
+            ray.init(log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(_run_limited)
+        refs = {remote.remote(episode_fn, task): task for task in pending}
+        remaining = list(refs)
+        while remaining:
+            ready, remaining = ray.wait(remaining, num_returns=1)
+            for ref in ready:
+                write(refs[ref], ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_limited(episode_fn: Callable[[EpisodeTask], dict[str, Any]], task: EpisodeTask) -> dict[str, Any]:
+    """``episode_fn(task)`` with one BLAS/torch thread, as in a pool worker."""
+    _limit_threads()
+    return episode_fn(task)
 
 
 def _limit_threads() -> None:

@@ -90,9 +90,10 @@ def run_experiment(
     workers: int | None = None,
     amplitudes: tuple[float, ...] = AMPLITUDES,
     sweep_episodes: int | None = None,
+    backend: str = "process",
 ) -> list[str]:
-    """Run (or resume) ``experiment`` into ``out/episodes.csv``; returns the keys of its tasks (the rows
-    a report of this run should use)."""
+    """Run (or resume) ``experiment`` into ``out/episodes.csv`` on ``backend`` (:data:`runner.BACKENDS`);
+    returns the keys of its tasks (the rows a report of this run should use)."""
     from .episodes import run_episode
     from .estimation import run_estimation
 
@@ -101,8 +102,15 @@ def run_experiment(
     closed_loop = [t for t in tasks if t.experiment != "b2_estimation"]
     if estimation:
         run_sweep(
-            estimation, run_estimation, out / "episodes.csv", workers=workers, desc=f"{experiment} estimation"
+            estimation,
+            run_estimation,
+            out / "episodes.csv",
+            workers=workers,
+            desc=f"{experiment} estimation",
+            backend=backend,
         )
     if closed_loop:
-        run_sweep(closed_loop, run_episode, out / "episodes.csv", workers=workers, desc=experiment)
+        run_sweep(
+            closed_loop, run_episode, out / "episodes.csv", workers=workers, desc=experiment, backend=backend
+        )
     return [task.key for task in tasks]
