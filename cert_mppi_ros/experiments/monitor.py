@@ -352,7 +352,10 @@ def calibrate(
     if alternatives and not bank_windows_s:
         raise ConfigError("no bank window fills within the scale episodes: they are too short")
     if not ((scales > 0).all() and (bank_scales > 0).all()):
-        raise ConfigError("a scale is zero on the scale episodes (an unused channel or alternative)")
+        raise ConfigError(
+            "a scale is zero on the scale episodes: episodes shorter than a window, or an unused channel or "
+            "alternative"
+        )
     draft = MonitorCalibration(
         benchmark="bicycle",
         model=get_loader(),
