@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import time as wallclock
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -45,6 +45,7 @@ from ..certify.prediction_test import (
     MonitorCalibration,
     OneStepPredictor,
     PredictionTest,
+    TestValue,
     calibration_data_hash,
     conformal_threshold,
 )
@@ -261,23 +262,28 @@ def load_trace(trace_dir: Path, kind: str, seed: int) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
-def statistic_series(test: PredictionTest, trace: dict[str, np.ndarray]) -> np.ndarray:
-    """S_k (N,) of ``test`` replayed over a recorded episode's intervals (the live code path: the recorded
-    one-step errors and the bank's signatures of the recorded state, command, xi and interval)."""
+def trace_signatures(test: PredictionTest, trace: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, A, d) the bank's signatures of a recorded episode's intervals (A = 0 without a bank)."""
+    if not test.alternatives:
+        return np.zeros((len(trace["stamps"]), 0, trace["errors"].shape[1]))
+    if "previous" not in trace:
+        raise ConfigError("the trace has no recorded intervals (an older trace): run its episode again")
+    return test.signatures(trace["previous"], trace["commands"], trace["reported"], trace["dts"])
+
+
+def replay(test: PredictionTest, trace: dict[str, np.ndarray]) -> Iterator[TestValue]:
+    """``test`` (reset first) fed a recorded episode's intervals: the recorded one-step errors and the
+    bank's signatures of the recorded state, command, xi and interval (the live code path); one value per
+    interval."""
     test.reset()
-    stamps, errors = trace["stamps"], trace["errors"]
-    if test.alternatives:
-        if "previous" not in trace:
-            raise ConfigError("the trace has no recorded intervals (an older trace): run its episode again")
-        signatures = test.signatures(trace["previous"], trace["commands"], trace["reported"], trace["dts"])
-    else:
-        signatures = np.zeros((len(stamps), 0, errors.shape[1]))
-    return np.array(
-        [
-            test.push_error(float(t), e, g).statistic
-            for t, e, g in zip(stamps, errors, signatures, strict=True)
-        ]
-    )
+    signatures = trace_signatures(test, trace)
+    for t, e, g in zip(trace["stamps"], trace["errors"], signatures, strict=True):
+        yield test.push_error(float(t), e, g)
+
+
+def statistic_series(test: PredictionTest, trace: dict[str, np.ndarray]) -> np.ndarray:
+    """S_k (N,) of ``test`` replayed over a recorded episode (:func:`replay`)."""
+    return np.array([value.statistic for value in replay(test, trace)])
 
 
 def raw_squares(test: PredictionTest, trace: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -285,19 +291,12 @@ def raw_squares(test: PredictionTest, trace: dict[str, np.ndarray]) -> tuple[np.
     the bank projections max(z, 0) (A, Wb) of an unscaled ``test``, and the step count: the scales are
     their RMS, so each term of S has mean 1 on the scale episodes (the bank's is one-sided: a vehicle that
     turns more than the model, away from every alternative, does not inflate its scale)."""
-    drifts, projections = np.zeros_like(test.scales), np.zeros_like(test.bank_scales)
-    test.reset()
-    stamps, errors = trace["stamps"], trace["errors"]
-    signatures = (
-        test.signatures(trace["previous"], trace["commands"], trace["reported"], trace["dts"])
-        if test.alternatives
-        else np.zeros((len(stamps), 0, errors.shape[1]))
-    )
-    for t, e, g in zip(stamps, errors, signatures, strict=True):
-        test.push_error(float(t), e, g)
+    drifts, projections, steps = np.zeros_like(test.scales), np.zeros_like(test.bank_scales), 0
+    for _ in replay(test, trace):
         drifts += test.drifts**2
         projections += np.maximum(test.projections, 0.0) ** 2  # the one-sided statistic's own scale
-    return drifts, projections, len(stamps)
+        steps += 1
+    return drifts, projections, steps
 
 
 def calibrate(
@@ -330,14 +329,22 @@ def calibrate(
     if not alternatives:
         bank_windows_s = ()
     noise = plant.error_std(measurement_std())
-    unscaled = PredictionTest(
-        plant,
-        OneStepPredictor(plant),
-        windows_s=windows_s,
-        alternatives=alternatives,
-        bank_windows_s=bank_windows_s,
-        noise_std=noise,
-    )
+
+    def make_test(
+        bank_windows: Sequence[float], scales: Any = None, bank_scales: Any = None
+    ) -> PredictionTest:
+        return PredictionTest(
+            plant,
+            OneStepPredictor(plant),
+            windows_s=windows_s,
+            scales=scales,
+            alternatives=alternatives,
+            bank_windows_s=bank_windows,
+            bank_scales=bank_scales,
+            noise_std=noise,
+        )
+
+    unscaled = make_test(bank_windows_s)
     drifts, projections, count = np.zeros_like(unscaled.scales), np.zeros_like(unscaled.bank_scales), 0
     for seed in seeds[:scale_episodes]:
         d2, z2, steps = raw_squares(unscaled, load_trace(trace_dir, "nominal", seed))
@@ -373,16 +380,7 @@ def calibrate(
         seed=int(seeds[0]),
         data_sha256="",
     )
-    test = PredictionTest(
-        plant,
-        OneStepPredictor(plant),
-        windows_s=windows_s,
-        scales=scales,
-        alternatives=alternatives,
-        bank_windows_s=bank_windows_s,
-        bank_scales=bank_scales,
-        noise_std=noise,
-    )
+    test = make_test(bank_windows_s, scales, bank_scales)
     maxima = tuple(
         float(statistic_series(test, load_trace(trace_dir, "nominal", s)).max())
         for s in seeds[scale_episodes:]
