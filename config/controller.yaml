@@ -4,8 +4,8 @@ controller:
     use_sim_time: true
     benchmark: bicycle
     algorithm: mppi           # mppi | pure_pursuit
-    predictor: residual       # nominal bicycle + the shipped ICODE residual network
-    model_path: ""            # empty: the shipped default of the predictor
+    model: residual           # rollout model: nominal bicycle + the shipped ICODE residual network
+    model_path: ""            # empty: the shipped default of the model
     samples: 1500
     horizon: 2.0              # s
     seed: 0

@@ -207,11 +207,11 @@ def train(out: Path) -> dict:
 
 
 # -- 4. evaluate offline --------------------------------------------------------------------------
-def controller_values(predictor: str, model_path: str, seed: int) -> dict:
+def controller_values(model_name: str, model_path: str, seed: int) -> dict:
     from cert_mppi_ros.nodes.controller import SPECS
 
     values = {spec.name: spec.default for spec in SPECS}
-    return values | VEHICLE | {"predictor": predictor, "model_path": model_path, "seed": seed}
+    return values | VEHICLE | {"model": model_name, "model_path": model_path, "seed": seed}
 
 
 def closed_loop(task: tuple[str, str, int, str]) -> dict:
@@ -223,8 +223,8 @@ def closed_loop(task: tuple[str, str, int, str]) -> dict:
     covariance. ``condition``: 'odometry', 'filtered', or 'supervised' (filtered, and the controller node's
     :class:`~cert_mppi_ros.control.supervisor.Supervisor` with its default tracking-error watchdog: the
     safe mode, pure pursuit at half speed, while the estimate is more than 2 m off the path).
-    ``predictor='pure_pursuit'``: the model-free baseline (no delay compensation).
-    ``task = (predictor, model_path, seed, condition)``."""
+    ``model_name='pure_pursuit'``: the model-free baseline (no delay compensation).
+    ``task = (model_name, model_path, seed, condition)``."""
     import torch
     from foreign_vehicle import SlipBicycle
 
@@ -238,7 +238,7 @@ def closed_loop(task: tuple[str, str, int, str]) -> dict:
     from cert_mppi_ros.plants import make_plant
     from cert_mppi_ros.plants.scenario import double_lane_change_scenario
 
-    predictor, model_path, seed, condition = task
+    model_name, model_path, seed, condition = task
     filtered = condition in ("filtered", "supervised")
     seconds = 12.0
 
@@ -247,11 +247,11 @@ def closed_loop(task: tuple[str, str, int, str]) -> dict:
         speed=SPEED, mu_before=MU_BEFORE, mu_after=MU_AFTER, drop_time=DROP_TIME, wind=0.0, duration=seconds
     )
     plant = make_plant("bicycle", VEHICLE)
-    if predictor == "pure_pursuit":
+    if model_name == "pure_pursuit":
         controller, delay = PurePursuit(plant, scenario), 0.0
     else:
         controller, delay = (
-            NodeMppi(controller_values(predictor, model_path, seed), plant, scenario),
+            NodeMppi(controller_values(model_name, model_path, seed), plant, scenario),
             SERVO_LAG,
         )
         if condition == "supervised":
@@ -312,7 +312,7 @@ def models(out: Path) -> dict[str, tuple[str, str]]:
     learned = out / "models" / "residual_vehicle.json"
     return {
         "pure pursuit (reference)": ("pure_pursuit", ""),
-        "(a) nominal model": ("nominal", ""),
+        "(a) nominal model": ("plant", ""),
         "(b) residual learned from its bags": ("residual", str(learned)),
         "(c) residual shipped for our bicycle": ("residual", ""),
     }
@@ -325,18 +325,18 @@ def evaluate(out: Path, seeds: int, condition: str, first_seed: int) -> dict:
     from tqdm import tqdm
 
     tasks = [
-        (predictor, path, seed, condition)
-        for predictor, path in models(out).values()
+        (model_name, path, seed, condition)
+        for model_name, path in models(out).values()
         for seed in range(first_seed, first_seed + seeds)
     ]
     with Pool(2) as pool:
         done = list(tqdm(pool.imap(closed_loop, tasks), total=len(tasks), desc="closed loops"))
     results = {}
-    for index, (label, (predictor, path)) in enumerate(models(out).items()):
+    for index, (label, (model_name, path)) in enumerate(models(out).items()):
         runs = done[index * seeds : (index + 1) * seeds]
         rmse = np.array([r["lateral_rmse_m"] for r in runs])
         results[label] = {
-            "predictor": predictor,
+            "model": model_name,
             "model_path": path,
             "lateral_rmse_m": rmse.tolist(),
             "mean_m": float(rmse.mean()),
@@ -358,12 +358,12 @@ def deploy(out: Path) -> dict:
     from cert_mppi_ros.rostools.launch import domain_id_for
 
     results = {}
-    for index, (label, (predictor, path)) in enumerate(models(out).items()):
-        algorithm = "pure_pursuit" if predictor == "pure_pursuit" else "mppi"
+    for index, (label, (model_name, path)) in enumerate(models(out).items()):
+        algorithm = "pure_pursuit" if model_name == "pure_pursuit" else "mppi"
         params = {**VEHICLE}
         if algorithm == "mppi":
             params |= {
-                "predictor": predictor,
+                "model": model_name,
                 "model_path": path,
                 "compile": True,
                 "actuation_delay": SERVO_LAG,

@@ -267,10 +267,10 @@ def test_the_shipped_calibration_is_bound_to_the_shipped_residual():
 
 @pytest.mark.slow
 def test_the_calibration_is_reproducible_from_its_seeds(tmp_path):
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
     from cert_mppi_ros.experiments import monitor
-    from cert_mppi_ros.experiments.methods import MODELS_DIR
 
-    model = MODELS_DIR / "residual_bicycle.json"
+    model = SHIPPED_MODELS_DIR / "residual_bicycle.json"
     results = []
     for run, seeds in (("a", [5, 6, 7, 8]), ("b", [5, 6, 7, 8]), ("c", [9, 10, 11, 12])):
         out = tmp_path / run
@@ -279,7 +279,7 @@ def test_the_calibration_is_reproducible_from_its_seeds(tmp_path):
         )
         rows = monitor.run_episodes({"nominal": seeds}, out, params, workers=1)
         assert len(rows) == 4 and all(r["kind"] == "nominal" for r in rows)
-        results.append(monitor.calibrate(out / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5))
+        results.append(monitor.calibrate(out / "traces", seeds, 2, model, SHIPPED_MODELS_DIR, alpha=0.5))
     a, b, c = results
     assert a.data_sha256 == b.data_sha256 and a.maxima == b.maxima and a.scales == b.scales
     assert c.data_sha256 != a.data_sha256  # other episodes, other data
@@ -355,15 +355,15 @@ def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, caps
     """`cert-mppi experiment monitor` on a tiny calibration: episodes from --first-seed, the summary with
     the bank's statistic, the oracle bound and the figure; a first seed inside the calibration's is refused."""
     from cert_mppi_ros.cli.main import main
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
     from cert_mppi_ros.experiments import monitor
-    from cert_mppi_ros.experiments.methods import MODELS_DIR
 
-    model = MODELS_DIR / "residual_bicycle.json"
+    model = SHIPPED_MODELS_DIR / "residual_bicycle.json"
     seeds = [1_000_000 + i for i in range(5)]
     params = monitor.episode_params(tmp_path / "cal", 32, 0.5, 2.0, False, None)
     monitor.run_episodes({"nominal": seeds}, tmp_path / "cal", params, workers=1)
     calibration = monitor.calibrate(
-        tmp_path / "cal" / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5, bank_windows_s=(1.0,)
+        tmp_path / "cal" / "traces", seeds, 2, model, SHIPPED_MODELS_DIR, alpha=0.5, bank_windows_s=(1.0,)
     )
     assert [a.name for a in calibration.alternatives] == ["friction x0.5", "steering x0.7"]
     cal_file = tmp_path / "cal.json"
@@ -386,13 +386,15 @@ def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, caps
 
 def test_a_calibration_without_the_bank_is_the_drift_statistic_alone(tmp_path):
     """calibrate(alternatives=()) (the shipped form): no bank fields, and the test's statistic is the drift's."""
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
     from cert_mppi_ros.experiments import monitor
-    from cert_mppi_ros.experiments.methods import MODELS_DIR
 
     seeds = [1_000_000 + i for i in range(4)]
     params = monitor.episode_params(tmp_path, 32, 0.5, 2.0, False, None)
     monitor.run_episodes({"nominal": seeds}, tmp_path, params, workers=1)
-    model = MODELS_DIR / "residual_bicycle.json"
-    plain = monitor.calibrate(tmp_path / "traces", seeds, 2, model, MODELS_DIR, alpha=0.5, alternatives=())
+    model = SHIPPED_MODELS_DIR / "residual_bicycle.json"
+    plain = monitor.calibrate(
+        tmp_path / "traces", seeds, 2, model, SHIPPED_MODELS_DIR, alpha=0.5, alternatives=()
+    )
     assert plain.alternatives == () and plain.bank_windows_s == () and plain.bank_scales == ()
     assert MonitorCalibration.from_dict(json.loads(plain.to_json())).threshold() == plain.threshold()

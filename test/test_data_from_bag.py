@@ -16,10 +16,10 @@ from foreign_vehicle import SlipBicycle
 
 from cert_mppi_ros.core.errors import ArtifactError, ConfigError, DatasetError
 from cert_mppi_ros.core.files import sha256_file
-from cert_mppi_ros.core.messages import array_from_vector, stamp_to_ns, state_from_odometry
 from cert_mppi_ros.data.bag import BagWriter, deserialize, read_bag
 from cert_mppi_ros.data.dataset import Dataset
 from cert_mppi_ros.data.from_bag import BagConversion, bag_dataset, convert_bag
+from cert_mppi_ros.ros.conversions import array_from_vector, stamp_to_ns, state_from_odometry
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "bags" / "reference_bicycle"

@@ -227,11 +227,12 @@ def test_table_one_reads_the_certificate_through_the_monitors_check(benchmark):
     """Koopman+ISS's LMI column is the monitor's own check of the shipped certificate (issue 15, item 7);
     methods without a certificate say so."""
     from cert_mppi_ros.certify.certificate import load_certificate
-    from cert_mppi_ros.experiments.methods import MODELS_DIR, certificate_status, get_method, method_file
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
+    from cert_mppi_ros.experiments.methods import certificate_status, get_method, method_file
 
     method = get_method(benchmark, "koopman_iss")
     status = certificate_status(benchmark, method)
-    cert = load_certificate(MODELS_DIR / method.certificate, method_file(method))
+    cert = load_certificate(SHIPPED_MODELS_DIR / method.certificate, method_file(method))
     assert status == {"lmi": "feasible", "kind": "ISS LMI", "gamma": pytest.approx(cert.gamma)}
     assert certificate_status(benchmark, get_method(benchmark, "koopman")) == {"lmi": "none"}
     full = certificate_status(benchmark, get_method(benchmark, "csode_icode_mppi"))
@@ -253,11 +254,12 @@ def test_a_wrong_pose_model_fails_its_table_one_certificate(tmp_path):
     is bound to the shipped model's sha256; test_koopman_pose shows the re-derivation fails as well)."""
     import shutil
 
-    from cert_mppi_ros.experiments.methods import MODELS_DIR, certificate_status, get_method
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
+    from cert_mppi_ros.experiments.methods import certificate_status, get_method
     from cert_mppi_ros.koopman import KoopmanModel
 
     method = get_method("bicycle", "koopman_pose")
-    model = KoopmanModel.load(MODELS_DIR / method.file)
+    model = KoopmanModel.load(SHIPPED_MODELS_DIR / method.file)
     arrays = {"A": model.A.copy()}
     speed = model.metadata["invariant_features"]
     arrays["A"][np.ix_(speed, speed)] *= 1.05
@@ -268,5 +270,5 @@ def test_a_wrong_pose_model_fails_its_table_one_certificate(tmp_path):
         frame=model.frame,
     )  # fmt: skip
     wrong.save(tmp_path / method.file)
-    shutil.copy(MODELS_DIR / method.certificate, tmp_path / method.certificate)
+    shutil.copy(SHIPPED_MODELS_DIR / method.certificate, tmp_path / method.certificate)
     assert certificate_status("bicycle", method, tmp_path)["lmi"] == "infeasible"

@@ -17,16 +17,16 @@ from cert_mppi_ros.certify.invariant_block import (
 from cert_mppi_ros.certify.state_filter import certify_state_filter
 from cert_mppi_ros.cli.main import main
 from cert_mppi_ros.core.errors import ArtifactError, ConfigError, ShapeError
+from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
 from cert_mppi_ros.data.dataset import DatasetSpec, generate_dataset
 from cert_mppi_ros.experiments.estimation import filter_errors
-from cert_mppi_ros.experiments.methods import MODELS_DIR
 from cert_mppi_ros.koopman import KoopmanModel, PoseFrame
 from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
 from cert_mppi_ros.koopman.state_filter import StateKalmanFilter
 from cert_mppi_ros.koopman.training import KoopmanConfig, KoopmanFitter
 from cert_mppi_ros.plants.scenario import double_lane_change_scenario
 
-SHIPPED_POSE = MODELS_DIR / "koopman_bicycle_pose.npz"
+SHIPPED_POSE = SHIPPED_MODELS_DIR / "koopman_bicycle_pose.npz"
 NOISE = np.array([0.1, 0.1, 0.02, 0.1])  # the plant node's default odometry noise (bicycle)
 
 
@@ -143,7 +143,7 @@ def test_predictions_shift_and_rotate_with_the_world(fitted, angle, shift):
 
 def test_the_world_model_is_not_invariant_but_the_pose_model_is():
     """What the issue measured on the shipped world-frame model: a shifted world changes its prediction."""
-    world = KoopmanModel.load(MODELS_DIR / "koopman_bicycle.npz")
+    world = KoopmanModel.load(SHIPPED_MODELS_DIR / "koopman_bicycle.npz")
     x0, controls, xi = random_inputs(2)
     x0[:, :2] = 0.0
     moved = world.predict(move_world(x0, 0.0, (200.0, 0.0)), controls, xi)
@@ -262,13 +262,13 @@ def test_state_filter_certificate_accepts_the_model_and_refuses_wrong_ones(data,
         with_matrices(model, B=1.5 * model.B), test, NOISE, trajectories=4
     ).feasible
     with pytest.raises(ConfigError, match="is 'bicycle', the model is 'duffing'"):
-        certify_state_filter(KoopmanModel.load(MODELS_DIR / "koopman_duffing.npz"), test, (0.1, 0.1))
+        certify_state_filter(KoopmanModel.load(SHIPPED_MODELS_DIR / "koopman_duffing.npz"), test, (0.1, 0.1))
 
 
 def test_the_state_filter_sees_the_wind():
     """Double lane change with 3 m/s wind, pure pursuit: the shipped world-frame lifted filter's p_y is
     biased by the wind (RMSE > 0.06 m); the pose model's EKF is not (<= 0.03 m, the issue's target)."""
-    lifted = KoopmanModel.load(MODELS_DIR / "koopman_bicycle.npz")
+    lifted = KoopmanModel.load(SHIPPED_MODELS_DIR / "koopman_bicycle.npz")
     pose = KoopmanModel.load(SHIPPED_POSE)
     filters = {
         "lifted": LiftedKalmanFilter(lifted),

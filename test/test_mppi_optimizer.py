@@ -429,10 +429,10 @@ def test_the_target_ess_temperature_reaches_its_target(target):
 def test_a_controller_with_a_target_ess_reports_it():
     from cert_mppi_ros.core.paths import double_lane_change
     from cert_mppi_ros.mppi import MppiController, default_config, default_cost
-    from cert_mppi_ros.mppi.models import load_named_model
+    from cert_mppi_ros.mppi.models import load_rollout_model
     from cert_mppi_ros.mppi.reference import PathReference
 
-    model = load_named_model("plant", "bicycle")
+    model = load_rollout_model("plant", "bicycle").model
     config = default_config("bicycle", samples=200, horizon=0.5, target_ess=0.2)
     controller = MppiController(
         model, default_cost("bicycle"), config, PathReference(double_lane_change(), 10.0)

@@ -167,16 +167,58 @@ def test_fixed_extrinsic_of_a_discrete_model_stays_discrete() -> None:
 
 
 def test_named_models() -> None:
-    from cert_mppi_ros.mppi.models import load_named_model
+    from cert_mppi_ros.mppi.models import load_rollout_model
 
-    assert load_named_model("plant", "duffing").name == "duffing"
-    nominal = load_named_model("nominal", "bicycle")
+    plant = load_rollout_model("plant", "duffing")
+    assert plant.model.name == "duffing" and plant.integrator == "euler" and plant.sha256 == ""
+    nominal = load_rollout_model("nominal", "bicycle").model
     assert isinstance(nominal, FixedExtrinsic)
     np.testing.assert_allclose(nominal.extrinsic.numpy(), NOMINAL_EXTRINSIC["bicycle"])
-    assert isinstance(load_named_model("untrained-residual", "bicycle"), ResidualDynamics)
-    with pytest.raises(ConfigError, match="unknown"):
-        load_named_model("koopmann", "bicycle")
-    with pytest.raises(ConfigError, match="model-file"):
-        load_named_model("plant", "bicycle", "x.json")
-    with pytest.raises(ConfigError, match="model-file"):
-        load_named_model("file", "bicycle")
+    assert isinstance(load_rollout_model("untrained-residual", "bicycle").model, ResidualDynamics)
+    with pytest.raises(ConfigError, match="model='koopmann' is unknown"):
+        load_rollout_model("koopmann", "bicycle")
+    with pytest.raises(ConfigError, match="takes no model file"):
+        load_rollout_model("plant", "bicycle", "x.json")
+    with pytest.raises(ConfigError, match="needs a model file"):
+        load_rollout_model("file", "bicycle")
+
+
+def test_every_shipped_rollout_model_loads_with_its_integrator_and_digest() -> None:
+    """Each registered name with a shipped default loads it; Koopman steps itself, the ODEs integrate; the
+    digest is the artifact's (the node reports it); a file of the other benchmark is refused by name."""
+    from cert_mppi_ros.core.errors import ArtifactError
+    from cert_mppi_ros.core.files import sha256_file
+    from cert_mppi_ros.mppi.models import ROLLOUT_MODELS, load_rollout_model, shipped_model_path
+
+    # Koopman steps itself; CSODE and ICODE step in their latent space (encode, RK4, decode)
+    integrators = {"koopman": "discrete", "csode": "discrete", "icode": "discrete"}
+    for name in ROLLOUT_MODELS:
+        path = shipped_model_path(name, "bicycle")
+        if path is None:
+            continue
+        loaded = load_rollout_model(name, "bicycle")
+        assert loaded.integrator == integrators.get(name, "euler"), name
+        assert len(loaded.sha256) == 64 and loaded.source == str(path), name
+    koopman = load_rollout_model("koopman", "bicycle")
+    assert koopman.sha256 == sha256_file(shipped_model_path("koopman", "bicycle"))
+    with pytest.raises(ConfigError, match="holds a 'duffing' model, expected benchmark 'bicycle'"):
+        load_rollout_model("koopman", "bicycle", shipped_model_path("koopman", "duffing"))
+    with pytest.raises(ArtifactError):
+        load_rollout_model("residual", "bicycle", "/nonexistent/residual.json")
+
+
+def test_the_node_the_cli_and_the_experiments_name_the_same_models() -> None:
+    """One vocabulary: every method of the experiments names a registered model, and the controller node's
+    ``plant`` is its own vehicle while ``nominal`` holds the nominal xi (the CLI's meanings)."""
+    from cert_mppi_ros.experiments.methods import ABLATIONS, get_method, methods_of
+    from cert_mppi_ros.mppi.models import ROLLOUT_MODELS, load_rollout_model
+    from cert_mppi_ros.plants import make_plant
+
+    for benchmark in ("bicycle", "duffing"):
+        for name in methods_of(benchmark):
+            assert get_method(benchmark, name).model in ROLLOUT_MODELS, name
+    assert all(method.model in ROLLOUT_MODELS for method in ABLATIONS.values())
+    car = make_plant("bicycle", {"wheelbase": 2.7})
+    assert load_rollout_model("plant", "bicycle", plant=car).model is car
+    nominal = load_rollout_model("nominal", "bicycle", plant=car).model
+    assert isinstance(nominal, FixedExtrinsic) and nominal.model is car

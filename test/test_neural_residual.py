@@ -186,7 +186,7 @@ def test_the_vehicle_parameters_are_recorded_and_a_model_for_another_vehicle_is_
     """A residual trained for a 2.7 m, 0.45 rad car records those parameters; it loads with them (the
     nominal part is that car's bicycle, not the default one) and a controller with the default wheelbase
     refuses it, naming the field and both values. Old artifacts (no record) count as the default plant."""
-    from cert_mppi_ros.control.mppi_nominal import check_vehicle, load_predictor_model
+    from cert_mppi_ros.mppi.models import check_vehicle, load_rollout_model
 
     car = {"wheelbase": 2.7, "steer_limit": 0.45}
     net = ResidualNet("bicycle", seed=1, plant_parameters=car)
@@ -202,13 +202,13 @@ def test_the_vehicle_parameters_are_recorded_and_a_model_for_another_vehicle_is_
     yaw = loaded.nominal_derivative(0.0, state, control)[0, 2]
     assert yaw == pytest.approx(5.0 * math.tan(0.05) / 2.7, rel=1e-3)
     own = make_plant("bicycle", car)
-    assert load_predictor_model("residual", "bicycle", str(meta_path), own)[0].plant.params.wheelbase == 2.7
+    assert load_rollout_model("residual", "bicycle", meta_path, own).model.plant.params.wheelbase == 2.7
     with pytest.raises(ConfigError, match=r"wheelbase=2\.7 \(this node: 2\.5\), steer_limit=0\.45"):
-        load_predictor_model("residual", "bicycle", str(meta_path), make_plant("bicycle"))
+        load_rollout_model("residual", "bicycle", meta_path, make_plant("bicycle"))
     check_vehicle(None, make_plant("bicycle"), "an old model")  # no record: the default plant, accepted
     with pytest.raises(ConfigError, match=r"wheelbase=2\.5 \(this node: 2\.7\)"):
-        load_predictor_model("residual", "bicycle", "", own)  # the shipped model, on the 2.7 m car
-    assert load_predictor_model("nominal", "bicycle", "", own)[0] is own
+        load_rollout_model("residual", "bicycle", "", own)  # the shipped model, on the 2.7 m car
+    assert load_rollout_model("plant", "bicycle", "", own).model is own
 
 
 def test_the_controllers_mppi_samples_within_its_vehicles_limits():
@@ -218,7 +218,7 @@ def test_the_controllers_mppi_samples_within_its_vehicles_limits():
     from cert_mppi_ros.plants.scenario import double_lane_change_scenario
     from cert_mppi_ros.ros.params import vehicle_parameters
 
-    values = {spec.name: spec.default for spec in SPECS} | {"predictor": "nominal", "samples": 64}
+    values = {spec.name: spec.default for spec in SPECS} | {"model": "plant", "samples": 64}
     values |= {"steer_limit": 0.3, "accel_max": 2.0}
     plant = make_plant("bicycle", vehicle_parameters(values))
     mppi = NodeMppi(values, plant, double_lane_change_scenario())

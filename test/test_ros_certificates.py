@@ -175,9 +175,9 @@ def test_missing_and_corrupt_files_are_failed_checks_not_exceptions(tmp_path):
 
 @pytest.mark.parametrize("kind", ["csode", "icode"])
 def test_shipped_neural_certificates_reverify_and_tampered_weights_are_refused(kind, tmp_path):
-    from cert_mppi_ros.neural.io import MODELS_DIR
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
 
-    meta = MODELS_DIR / f"{kind}_bicycle.json"
+    meta = SHIPPED_MODELS_DIR / f"{kind}_bicycle.json"
     (check,) = load_checks(meta)
     assert check.kind == kind
     result = check.verify()
@@ -186,7 +186,7 @@ def test_shipped_neural_certificates_reverify_and_tampered_weights_are_refused(k
     assert result.ok == bool(expected), result.message
     shutil.copy(meta, tmp_path)
     weights = tmp_path / f"{kind}_bicycle.safetensors"
-    data = bytearray((MODELS_DIR / weights.name).read_bytes())
+    data = bytearray((SHIPPED_MODELS_DIR / weights.name).read_bytes())
     data[-1] ^= 0xFF
     weights.write_bytes(bytes(data))
     (bad,) = load_checks(tmp_path / meta.name)

@@ -248,7 +248,7 @@ def test_the_estimator_node_filters_with_a_pose_frame_model_in_the_wind(ros, tra
     """``model_path:=`` the shipped pose-frame bilinear model: the node runs the state EKF (measurement
     'state'), with 3 m/s of wind in xi and 1.8e9 s wall-clock stamps, and its estimate beats the
     measurement (issue 15)."""
-    from cert_mppi_ros.experiments.methods import MODELS_DIR
+    from cert_mppi_ros.core.files import SHIPPED_MODELS_DIR
 
     launch, probe = ros
     states, controls, _, noisy = trajectory
@@ -261,7 +261,8 @@ def test_the_estimator_node_filters_with_a_pose_frame_model_in_the_wind(ros, tra
     diags = probe.subscribe(topics.DIAGNOSTICS)
     estimates = probe.subscribe(topics.ESTIMATE)
     launch.start(
-        "estimator", {"use_sim_time": True, "model_path": str(MODELS_DIR / "koopman_bicycle_pose.npz")}
+        "estimator",
+        {"use_sim_time": True, "model_path": str(SHIPPED_MODELS_DIR / "koopman_bicycle_pose.npz")},
     )
     for topic in (topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC):
         assert probe.wait_for_subscribers(topic, 1, 30), f"nobody subscribed to {topic}"

@@ -13,11 +13,10 @@ import numpy as np
 import pytest
 from foreign_vehicle import ForeignVehicleNode
 
-from cert_mppi_ros.core.messages import stamp_to_ns, state_from_odometry
 from cert_mppi_ros.data.bag import bag_info, deserialize, read_bag
 from cert_mppi_ros.data.from_bag import BagConversion, bag_dataset, convert_bag
 from cert_mppi_ros.ros import qos, topics
-from cert_mppi_ros.ros.conversions import status_values
+from cert_mppi_ros.ros.conversions import stamp_to_ns, state_from_odometry, status_values
 from cert_mppi_ros.ros.diagnostics import is_node_status
 from cert_mppi_ros.rostools.launch import Launch, domain_id_for
 from cert_mppi_ros.rostools.probe import Probe

@@ -76,7 +76,7 @@ def test_demo_bag_replays_exactly_and_a_changed_model_fails_the_replay(koopman, 
             "estimator": {"model_path": str(model)},
             "certificate_monitor": {"models": [str(model)], "info_models": []},
             # eager (the demo's default compiles: ~20 s that this test does not need)
-            "controller": {"predictor": "nominal", "samples": 256, "compile": False},
+            "controller": {"model": "plant", "samples": 256, "compile": False},
         },
     )
     summary = run_demo(config)
@@ -135,12 +135,12 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
         )
         launch.start(
             "controller",
-            {"predictor": "residual", "model_path": str(weights.with_suffix(".json")), "use_sim_time": True},
+            {"model": "residual", "model_path": str(weights.with_suffix(".json")), "use_sim_time": True},
         )
         # a model trained for another vehicle: the shipped residual (wheelbase 2.5 m) on a 2.7 m car
         launch.start(
             "controller",
-            {"predictor": "residual", "wheelbase": 2.7, "use_sim_time": True},
+            {"model": "residual", "wheelbase": 2.7, "use_sim_time": True},
             name="controller_wheelbase",
         )
 

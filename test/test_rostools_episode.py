@@ -20,5 +20,5 @@ def test_lockstep_watches_the_rollout_model_and_real_time_leaves_the_prediction_
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_another_predictor_has_no_calibration_and_the_test_is_off(mode):
-    params = node_parameters(DemoConfig(mode=mode, overrides={"controller": {"predictor": "nominal"}}))
+    params = node_parameters(DemoConfig(mode=mode, overrides={"controller": {"model": "plant"}}))
     assert params["certificate_monitor"]["watch_prediction"] is False

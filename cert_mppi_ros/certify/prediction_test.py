@@ -750,7 +750,7 @@ def load_prediction_watch(
     (None, why) when no calibration exists for that model (nothing to test against, said on /diagnostics);
     raises :class:`ArtifactError`/:class:`ConfigError` when one exists but is corrupt, edited, of another
     model, or the model itself does not load: a calibration that cannot be trusted is a fault."""
-    from ..mppi.models import load_named_model
+    from ..mppi.models import load_rollout_model
     from ..neural.io import default_model_path
     from ..plants import make_plant
     from .certificate import sidecar_path
@@ -766,6 +766,6 @@ def load_prediction_watch(
         raise ConfigError(
             f"{target}: calibration is for benchmark {calibration.benchmark!r}, not {benchmark!r}"
         )
-    model = load_named_model(calibration.model, benchmark, str(model_file))
+    model = load_rollout_model(calibration.model, benchmark, model_file).model
     test = PredictionTest(make_plant(benchmark), OneStepPredictor(model), calibration, alpha)
     return PredictionWatch(test, calibration.region, latch), ""

@@ -25,8 +25,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--dt", type=float, default=0.02, help="rollout step [s] (default 0.02)")
     parser.add_argument("--steps", type=int, default=40, help="timed control steps (default 40)")
     parser.add_argument("--warmup", type=int, default=5, help="untimed control steps first (default 5)")
-    parser.add_argument("--model", default="residual", help="rollout model name (default: shipped residual)")
-    parser.add_argument("--model-file", help="artifact for --model residual or file")
+    parser.add_argument(
+        "--model", default="residual", help="rollout model (cert_mppi_ros.mppi.models; default: residual)"
+    )
+    parser.add_argument("--model-file", help="artifact for --model (default: its shipped file)")
     parser.add_argument("--integrator", help="rollout integrator (default: the controller's default)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's setting)")
     parser.add_argument(
@@ -178,12 +180,12 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
-    from ..mppi.models import load_named_model
+    from ..mppi.models import load_rollout_model
     from ..plants.scenario import double_lane_change_scenario
 
     peer_threads = args.peer_threads or torch.get_num_threads()  # before our controller sets its threads
     scenario = double_lane_change_scenario()
-    model = load_named_model(args.model, "bicycle", args.model_file)
+    model = load_rollout_model(args.model, "bicycle", args.model_file).model
     overrides: dict[str, object] = dict(
         samples=args.samples,
         horizon=args.horizon,

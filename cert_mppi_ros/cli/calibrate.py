@@ -72,14 +72,15 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..core.errors import ConfigError
+    from ..core.files import SHIPPED_MODELS_DIR
     from ..experiments import monitor
-    from ..experiments.methods import MODELS_DIR, get_method, method_file
+    from ..experiments.methods import get_method, method_file
 
     if args.episodes < 2 or not (1 <= args.scale_episodes < args.episodes):
         raise ConfigError(
             f"episodes={args.episodes} and scale-episodes={args.scale_episodes}: need 1 <= scale-episodes < episodes"
         )
-    models = Path(args.models).resolve() if args.models else MODELS_DIR
+    models = Path(args.models).resolve() if args.models else SHIPPED_MODELS_DIR
     seed0 = monitor.CALIBRATION_SEED0 if args.seed is None else args.seed
     seeds = list(range(seed0, seed0 + args.episodes))
     out = Path(args.out)

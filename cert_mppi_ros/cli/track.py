@@ -29,11 +29,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--model",
         default="residual",
-        help="rollout model: residual (default: the shipped ICODE residual), nominal, plant, file, "
-        "untrained-residual, or another registered name; several comma-separated names are compared "
-        "(one run each, one plot)",
+        help="rollout model (cert_mppi_ros.mppi.models): residual (default: the shipped ICODE residual), "
+        "plant (measured xi), nominal (nominal xi), koopman, node, csode, icode, file, untrained-residual; "
+        "several comma-separated names are compared (one run each, one plot)",
     )
-    parser.add_argument("--model-file", help="artifact for --model residual or file")
+    parser.add_argument("--model-file", help="artifact for --model (default: its shipped file)")
     add_mppi_size_options(parser)
     parser.add_argument("--temperature", type=float, help="lambda_T (default per benchmark)")
     parser.add_argument(
@@ -69,6 +69,7 @@ def build_scenario(args: argparse.Namespace):
 
     from ..core.errors import ConfigError
     from ..core.paths import load_waypoints_csv
+    from ..plants.benchmark import get_benchmark
     from ..plants.scenario import (
         Schedule,
         TrackingScenario,
@@ -76,7 +77,7 @@ def build_scenario(args: argparse.Namespace):
         duffing_scenario,
     )
 
-    if args.benchmark == "duffing":
+    if not get_benchmark(args.benchmark).tracks_path:  # Duffing: a time-indexed reference
         if args.path or args.friction or args.wind:
             raise ConfigError("--path, --friction and --wind apply to the bicycle, not Duffing")
         scenario = duffing_scenario(duration=args.duration or 15.0)
@@ -154,12 +155,12 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
 
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
     from ..mppi.metrics import ess_summary, tracking_metrics
-    from ..mppi.models import load_named_model
+    from ..mppi.models import load_rollout_model
     from ..plants import make_plant
     from ..plants.simulate import run_closed_loop
 
     plant = make_plant(args.benchmark)
-    model = load_named_model(name, args.benchmark, args.model_file)
+    model = load_rollout_model(name, args.benchmark, args.model_file).model
     overrides: dict[str, object] = dict(
         samples=args.samples,
         horizon=args.horizon,
@@ -207,8 +208,10 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
 
 
 def _print_metrics(benchmark: str, metrics: dict) -> None:
+    from ..plants.benchmark import get_benchmark
+
     name, scenario = metrics["model"], metrics["scenario"]
-    if benchmark == "bicycle":
+    if get_benchmark(benchmark).tracks_path:
         print(
             f"{scenario}, model {name}: lateral RMSE {metrics['lateral_rmse_m']:.3f} m, "
             f"max {metrics['lateral_max_m']:.3f} m, mean |steering rate| {metrics['steering_rate_mean_rad_s']:.3f} rad/s"

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from ..certify.certificate import write_certificate
     from ..certify.procedure import koopman_iss
     from ..core.errors import ConfigError
-    from ..koopman.training import PRIMARY_SUBJECT, KoopmanConfig, KoopmanFitter
+    from ..koopman.training import KoopmanConfig, KoopmanFitter, primary_subject
 
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     fitter = KoopmanFitter(args.data, config, test=args.test, progress=not args.quiet)
     if config.frame == "pose":
         return run_pose(fitter, out)
-    subject = PRIMARY_SUBJECT[fitter.benchmark] if args.subject == "auto" else args.subject
+    subject = primary_subject(fitter.benchmark) if args.subject == "auto" else args.subject
     result = koopman_iss(
         fitter.fit,
         fitter.evaluate,

@@ -1,19 +1,17 @@
-"""The controller node's nominal controller: :class:`cert_mppi_ros.mppi.MppiController` on a predictor.
+"""The controller node's nominal controller: :class:`cert_mppi_ros.mppi.MppiController` on a rollout model.
 
-Predictors (``predictor`` parameter; ``model_path`` empty = the shipped default of the benchmark):
-
-``residual``   the nominal plant at nominal xi plus the ICODE residual network (ICODE-MPPI, the default)
-``nominal``    the plant equations at the measured xi (no learned part)
-``koopman``    the Koopman predictor ``koopman_<benchmark>.npz`` (discrete steps)
-``node``, ``csode``, ``icode``   the neural ODE models of :mod:`cert_mppi_ros.neural`
+The node's ``model`` parameter names an entry of :data:`cert_mppi_ros.mppi.models.ROLLOUT_MODELS` (the
+CLI's ``--model`` and the experiments' methods name the same entries): ``residual`` (ICODE-MPPI, the
+default), ``plant`` (the node's vehicle at the measured xi), ``nominal`` (the vehicle at the nominal xi),
+``koopman``, ``node``, ``csode``, ``icode``, ``file``; ``model_path`` empty = the shipped default.
 
 A missing or corrupt model file raises :class:`~cert_mppi_ros.core.errors.ArtifactError` at
-construction; the node then runs its safe mode and reports ERROR.
+construction, a model for another vehicle :class:`~cert_mppi_ros.core.errors.ConfigError`; the node then
+runs its safe mode and reports ERROR.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,48 +19,6 @@ import numpy as np
 from cert_mppi_ros.core.errors import ConfigError
 from cert_mppi_ros.plants.benchmark import get_benchmark
 from cert_mppi_ros.plants.scenario import TrackingScenario
-
-PREDICTORS = ("residual", "nominal", "koopman", "node", "csode", "icode")
-
-
-def load_predictor_model(
-    predictor: str, benchmark: str, model_path: str, plant: Any = None
-) -> tuple[Any, str, str]:
-    """(dynamics model, integrator, model sha256) for a predictor name.
-
-    ``plant`` is the controller's own plant (its vehicle parameters; None: the benchmark's default): the
-    ``nominal`` predictor is that plant, and a learned model recorded for other vehicle parameters is
-    refused (:func:`check_vehicle`)."""
-    from cert_mppi_ros.plants import make_plant
-
-    if predictor not in PREDICTORS:
-        raise ConfigError(f"predictor={predictor!r} is unknown; expected one of {PREDICTORS}")
-    plant = plant if plant is not None else make_plant(benchmark)
-    if predictor == "nominal":
-        return plant, "euler", ""
-    model, integrator, digest = _load_learned(predictor, benchmark, model_path)
-    if predictor == "residual":
-        from cert_mppi_ros.plants import plant_parameters
-
-        recorded = plant_parameters(model.plant)
-    else:
-        recorded = model.metadata.get("plant_parameters")
-    check_vehicle(recorded, plant, model_path or f"the shipped {predictor} model of {benchmark}")
-    return model, integrator, digest
-
-
-def check_vehicle(recorded: dict | None, plant: Any, source: str) -> None:
-    """Raise :class:`ConfigError` when the vehicle parameters a model records (``plant_parameters``; None:
-    the benchmark's defaults) differ from ``plant``'s, naming each field with both values."""
-    from cert_mppi_ros.plants import parameter_mismatch
-
-    mismatch = parameter_mismatch(recorded, plant)
-    if mismatch:
-        fields = ", ".join(f"{k}={a:g} (this node: {b:g})" for k, (a, b) in mismatch.items())
-        raise ConfigError(
-            f"model {source} was trained for a vehicle with {fields}: set the node's parameters to the "
-            f"vehicle's, or train a model on this vehicle's data (docs/your_vehicle.md)"
-        )
 
 
 def check_command_delay(model: Any, actuation_delay: float, source: str) -> None:
@@ -79,39 +35,18 @@ def check_command_delay(model: Any, actuation_delay: float, source: str) -> None
         )
 
 
-def _load_learned(predictor: str, benchmark: str, model_path: str) -> tuple[Any, str, str]:
-    if predictor == "koopman":
-        from cert_mppi_ros.core.files import sha256_file, shipped_model
-        from cert_mppi_ros.koopman.model import KoopmanModel
-
-        path = Path(model_path) if model_path else shipped_model(f"koopman_{benchmark}.npz")
-        model = KoopmanModel.load(path)
-        return model, "discrete", sha256_file(path)
-    if predictor == "residual":
-        from cert_mppi_ros.neural.residual import load_residual
-
-        model = load_residual(model_path or None, benchmark=benchmark)
-        return model, "euler", str(model.metadata.get("weights", {}).get("sha256", ""))
-    from cert_mppi_ros.neural.io import default_model_path
-    from cert_mppi_ros.neural.models import load_model
-
-    model = load_model(model_path or default_model_path(predictor, benchmark), predictor)
-    integrator = "euler" if callable(getattr(model, "derivative", None)) else "discrete"
-    return model, integrator, str(model.metadata.get("weights", {}).get("sha256", ""))
-
-
 def rollout_step(values: dict, integrator: str) -> float:
     """The MPPI rollout step [s] for the node's parameters: ``rollout_dt`` if set; else, in timer mode,
     the command period ``1 / control_rate`` (the vehicle holds a command until the next one, so a rollout
     that changes its control every plant step plans moves the vehicle never makes); else the plant step.
-    A discrete-time predictor (``integrator='discrete'``) is always stepped at the plant step it was
+    A discrete-time model (``integrator='discrete'``) is always stepped at the plant step it was
     identified at."""
     plant_step = 1.0 / float(values["plant_rate"])
     if integrator == "discrete":
         if values["rollout_dt"] > 0 and abs(values["rollout_dt"] - plant_step) > 1e-9:
             raise ConfigError(
-                f"parameter rollout_dt={values['rollout_dt']!r} s: the discrete-time predictor "
-                f"{values['predictor']!r} steps at the plant step {plant_step:g} s only"
+                f"parameter rollout_dt={values['rollout_dt']!r} s: the discrete-time model "
+                f"{values['model']!r} steps at the plant step {plant_step:g} s only"
             )
         return plant_step
     if values["rollout_dt"] > 0:
@@ -131,11 +66,11 @@ class NodeMppi:
 
     def __init__(self, values: dict, plant: Any, scenario: TrackingScenario) -> None:
         from cert_mppi_ros.mppi import MppiController, default_config, default_cost, scenario_reference
+        from cert_mppi_ros.mppi.models import load_rollout_model
 
         benchmark = values["benchmark"]
-        model, integrator, self.model_hash = load_predictor_model(
-            values["predictor"], benchmark, values["model_path"], plant
-        )
+        loaded = load_rollout_model(values["model"], benchmark, values["model_path"], plant)
+        model, integrator, self.model_hash = loaded.model, loaded.integrator, loaded.sha256
         check_command_delay(model, float(values.get("actuation_delay", 0.0)), values["model_path"])
         dt = rollout_step(values, integrator)
         overrides: dict[str, Any] = dict(
@@ -166,9 +101,7 @@ class NodeMppi:
         self.cost_variance = float("nan")
         self.effective_samples = float("nan")  # 1 / sum w^2 of the last step
         self.temperature = float("nan")  # the weights' lambda_T of the last step
-        self.label = (
-            f"{values['predictor']}:{self.model_hash[:12]}" if self.model_hash else values["predictor"]
-        )
+        self.label = f"{values['model']}:{self.model_hash[:12]}" if self.model_hash else values["model"]
 
     def set_scenario(self, scenario: TrackingScenario) -> None:
         """Track ``scenario`` from now on, keeping the built (and possibly compiled) rollouts."""

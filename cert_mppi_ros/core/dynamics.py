@@ -10,6 +10,7 @@ Shapes: ``B`` is the batch (trajectories or MPPI rollouts), ``n`` the state, ``m
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 Array = Any  # numpy.ndarray or torch.Tensor
@@ -64,6 +65,50 @@ def rk4_step(
     k3 = model.derivative(time + half, state + half * k2, control, extrinsic)
     k4 = model.derivative(time + dt, state + dt * k3, control, extrinsic)
     return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def open_loop(
+    step: Callable[[Array | float, Array, Array, Array], Array],
+    time0: Array | float,
+    state0: Array,
+    controls: Array,
+    extrinsic: Array,
+    dt: float,
+) -> Array:
+    """Roll a one-step map out open loop: ``x[k+1] = step(time0 + k dt, x[k], u[:, k], xi[:, k])``.
+
+    The one open-loop loop of the package (the plant simulator's batch, the neural models' rollouts, the
+    MPPI predictors' plain rollout). numpy or torch, by ``state0``'s type.
+
+    Parameters
+    ----------
+    step : the one-step map (time float or (B,), state (B, n), control (B, m), xi (B, k)) -> (B, n)
+    time0 : float or (B,) [s] ; state0 : (B, n) ; controls : (B, H, m) ; extrinsic : (B, H, k) ; dt [s]
+
+    Returns
+    -------
+    (B, H + 1, n) states, ``states[:, 0] == state0``.
+    """
+    from .arrays import namespace
+
+    states = [state0]
+    for k in range(controls.shape[1]):
+        states.append(step(time0 + k * dt, states[-1], controls[:, k], extrinsic[:, k]))
+    return namespace(state0).stack(states, 1)
+
+
+def rk4_rollout(
+    model: ContinuousDynamics,
+    time0: Array | float,
+    state0: Array,
+    controls: Array,
+    extrinsic: Array,
+    dt: float,
+) -> Array:
+    """:func:`open_loop` of :func:`rk4_step` (zero-order hold): (B, n), (B, H, m), (B, H, k) -> (B, H+1, n)."""
+    return open_loop(
+        lambda t, x, u, w: rk4_step(model, t, x, u, w, dt), time0, state0, controls, extrinsic, dt
+    )
 
 
 class RK4Discretization:

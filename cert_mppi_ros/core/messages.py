@@ -7,22 +7,61 @@ nodes, rosbags' deserialized messages in the bag tools). The layout is documente
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from .errors import ConfigError, NonFiniteError, ShapeError
 
-# benchmark -> {state index: row of pose.covariance} and {state index: row of twist.covariance}
-_POSE_ROWS = {"bicycle": {0: 0, 1: 1, 2: 5}, "duffing": {0: 0}}
-_TWIST_ROWS = {"bicycle": {3: 0}, "duffing": {1: 0}}
-STATE_DIM = {"bicycle": 4, "duffing": 2}
+# an Odometry field a state entry can travel in -> (part, row of that part's 6x6 covariance)
+ODOMETRY_FIELDS: dict[str, tuple[str, int]] = {
+    "position.x": ("pose", 0),
+    "position.y": ("pose", 1),
+    "position.z": ("pose", 2),
+    "yaw": ("pose", 5),  # of pose.orientation, about z
+    "linear.x": ("twist", 0),
+    "linear.y": ("twist", 1),
+    "linear.z": ("twist", 2),
+    "angular.z": ("twist", 5),
+}
 
 
-def _benchmark(benchmark: str) -> str:
-    if benchmark not in STATE_DIM:
-        raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {tuple(STATE_DIM)}")
-    return benchmark
+@dataclass(frozen=True)
+class OdometryLayout:
+    """Where each state entry travels in ``nav_msgs/Odometry``: ``fields[i]`` is a key of
+    :data:`ODOMETRY_FIELDS` (``position.*`` and ``yaw`` in ``pose.pose``, ``linear.*``/``angular.z`` in
+    ``twist.twist``). A plant's record (:class:`cert_mppi_ros.plants.benchmark.Benchmark`) holds its layout;
+    the functions below read and write any layout, so a new plant is a new record, not a new branch."""
+
+    fields: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.fields if f not in ODOMETRY_FIELDS]
+        if unknown or not self.fields or len(set(self.fields)) != len(self.fields):
+            raise ConfigError(
+                f"odometry layout fields={self.fields!r}: expected distinct names of {tuple(ODOMETRY_FIELDS)}"
+            )
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.fields)
+
+    def rows(self, part: str) -> dict[int, int]:
+        """{state index: covariance row} of the entries in ``part`` ('pose' or 'twist')."""
+        return {i: ODOMETRY_FIELDS[f][1] for i, f in enumerate(self.fields) if ODOMETRY_FIELDS[f][0] == part}
+
+
+def _field_holder(msg: Any, name: str) -> tuple[Any, str]:
+    """(object, attribute) of field ``name`` (not ``yaw``) in an Odometry message."""
+    group, axis = name.split(".")
+    pose, twist = msg.pose.pose, msg.twist.twist
+    return {"position": pose.position, "linear": twist.linear, "angular": twist.angular}[group], axis
+
+
+def _message_field(name: str) -> str:
+    group = name.split(".")[0]
+    return f"{'pose' if group == 'position' else 'twist'}.{name}"
 
 
 def stamp_to_ns(stamp: Any) -> int:
@@ -53,40 +92,69 @@ def unwrap_to(angle: float, reference: float) -> float:
     return reference + (angle - reference + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def state_from_odometry(msg: Any, benchmark: str) -> np.ndarray:
-    """The state (n,) an Odometry message carries (layout in the module docstring).
+def state_from_odometry(msg: Any, layout: OdometryLayout) -> np.ndarray:
+    """The state (n,) an Odometry message carries in ``layout``.
 
-    Raises :class:`NonFiniteError` naming the field when a used field is NaN or inf. The bicycle's
-    heading comes back in (-pi, pi]; :func:`unwrap_to` makes it continuous.
+    Raises :class:`NonFiniteError` naming the field when a used field is NaN or inf. A heading (``yaw``)
+    comes back in (-pi, pi]; :func:`unwrap_to` makes it continuous.
     """
-    pose, twist = msg.pose.pose, msg.twist.twist
-    if _benchmark(benchmark) == "bicycle":
-        q = pose.orientation
-        values = {
-            "pose.position.x": pose.position.x,
-            "pose.position.y": pose.position.y,
-            "pose.orientation": q.x + q.y + q.z + q.w,
-            "twist.linear.x": twist.linear.x,
-        }
-        _check_fields(values)
-        yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
-        return np.array([pose.position.x, pose.position.y, yaw, twist.linear.x])
-    values = {"pose.position.x": pose.position.x, "twist.linear.x": twist.linear.x}
+    values: dict[str, float] = {}
+    for name in layout.fields:
+        if name == "yaw":
+            q = msg.pose.pose.orientation
+            values["pose.orientation"] = q.x + q.y + q.z + q.w
+        else:
+            holder, axis = _field_holder(msg, name)
+            values[_message_field(name)] = getattr(holder, axis)
     _check_fields(values)
-    return np.array([pose.position.x, twist.linear.x])
+    state = []
+    for name in layout.fields:
+        if name == "yaw":
+            q = msg.pose.pose.orientation
+            state.append(quaternion_to_yaw(q.x, q.y, q.z, q.w))
+        else:
+            holder, axis = _field_holder(msg, name)
+            state.append(float(getattr(holder, axis)))
+    return np.array(state)
 
 
-def covariance_from_odometry(msg: Any, benchmark: str) -> np.ndarray:
-    """The (n, n) state covariance an Odometry message carries (cross pose/twist terms are 0)."""
-    n = STATE_DIM[_benchmark(benchmark)]
-    pose_cov = np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)
-    twist_cov = np.asarray(msg.twist.covariance, dtype=float).reshape(6, 6)
+def write_odometry_state(msg: Any, state: np.ndarray, layout: OdometryLayout) -> None:
+    """Set the fields of ``layout`` in Odometry ``msg`` from ``state`` (n,) (the orientation stays the
+    identity when the layout has no ``yaw``)."""
+    msg.pose.pose.orientation.w = 1.0
+    for name, value in zip(layout.fields, state, strict=True):
+        if name == "yaw":
+            o = msg.pose.pose.orientation
+            o.x, o.y, o.z, o.w = yaw_to_quaternion(float(value))
+        else:
+            holder, axis = _field_holder(msg, name)
+            setattr(holder, axis, float(value))
+
+
+def covariance_from_odometry(msg: Any, layout: OdometryLayout) -> np.ndarray:
+    """The (n, n) state covariance an Odometry message carries in ``layout`` (cross pose/twist terms are 0)."""
+    n = layout.state_dim
     cov = np.zeros((n, n))
-    for rows, block in ((_POSE_ROWS[benchmark], pose_cov), (_TWIST_ROWS[benchmark], twist_cov)):
+    for part in ("pose", "twist"):
+        block = np.asarray(getattr(msg, part).covariance, dtype=float).reshape(6, 6)
+        rows = layout.rows(part)
         for i, ri in rows.items():
             for j, rj in rows.items():
                 cov[i, j] = block[ri, rj]
     return cov
+
+
+def covariance_blocks(cov: np.ndarray, layout: OdometryLayout) -> tuple[np.ndarray, np.ndarray]:
+    """The 6x6 pose and twist covariance blocks that carry the (n, n) state covariance ``cov``."""
+    blocks = []
+    for part in ("pose", "twist"):
+        block = np.zeros((6, 6))
+        rows = layout.rows(part)
+        for i, ri in rows.items():
+            for j, rj in rows.items():
+                block[ri, rj] = cov[i, j]
+        blocks.append(block)
+    return blocks[0], blocks[1]
 
 
 def _check_fields(values: dict[str, float]) -> None:

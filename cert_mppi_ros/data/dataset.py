@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.arrays import check_positive
-from ..core.dynamics import rk4_step
+from ..core.dynamics import rk4_rollout, rk4_step
 from ..core.errors import ConfigError, DatasetError
 from ..core.files import sha256_file
 from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant, plant_parameters
@@ -164,8 +164,7 @@ def _generate_shard(spec: DatasetSpec, plant: Plant, index: int, size: int) -> S
         )
         off = rng.random((size, 1)) < 0.15  # some unforced trajectories
         controls[:] = np.where(off[..., None], 0.0, levels)
-        for k in range(steps):
-            states[:, k + 1] = rk4_step(plant, k * dt, states[:, k], controls[:, k], extrinsic[:, k], dt)
+        states[:] = rk4_rollout(plant, 0.0, states[:, 0], controls, extrinsic, dt)
     if not np.isfinite(states).all():
         raise DatasetError(f"shard {index}: simulation produced non-finite states (seed {spec.seed})")
     return Shard(states.astype(np.float32), controls.astype(np.float32), extrinsic.astype(np.float32))

@@ -133,11 +133,12 @@ class _Series:
 
 def _series(bag: Path, topic: str, kind: str, dim: int, benchmark: str) -> _Series:
     times, values, bad = [], [], []
+    layout = get_benchmark(benchmark).odometry
     for message in read_bag(bag, [topic]):
         msg = deserialize(message.data, message.msgtype)
         stamp = stamp_to_ns(msg.header.stamp)
         try:
-            value = state_from_odometry(msg, benchmark) if kind == "odom" else array_from_vector(msg, dim)
+            value = state_from_odometry(msg, layout) if kind == "odom" else array_from_vector(msg, dim)
         except NonFiniteError:
             bad.append(stamp)
             continue

@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import ConfigError
+from ..core.files import SHIPPED_MODELS_DIR
 from ..data.dataset import DatasetSpec, simulate_trajectories
-from .methods import MODELS_DIR, certificate_status, get_method, load_method_model, models_dir_of
+from .methods import certificate_status, get_method, load_method_model, models_dir_of
 from .runner import EpisodeTask
 
 
@@ -35,7 +36,7 @@ def prediction_rmse(
     duration: float = 15.0,
     window: float = 2.0,
     seed: int = 1,
-    models_dir: Path = MODELS_DIR,
+    models_dir: Path = SHIPPED_MODELS_DIR,
     integrator: str = "rk4",
 ) -> np.ndarray:
     """Per held-out trajectory, the RMSE of ``method``'s prediction of state 0 (Duffing: q [m]) over

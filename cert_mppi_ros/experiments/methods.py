@@ -34,36 +34,40 @@ from typing import Any
 from ..core.errors import ArtifactError, ConfigError
 from ..core.files import SHIPPED_MODELS_DIR
 
-MODELS_DIR = SHIPPED_MODELS_DIR
-
 
 @dataclass(frozen=True)
 class Method:
-    """A rollout model for MPPI: ``loader`` is a name of :data:`cert_mppi_ros.mppi.models.MODEL_LOADERS`,
-    ``file`` an artifact path relative to the package's models directory (or None for the loader's default),
+    """A rollout model for MPPI: ``model`` is a name of :data:`cert_mppi_ros.mppi.models.ROLLOUT_MODELS`,
+    ``file`` an artifact path relative to the models directory (or None for a model that takes no file),
     ``certificate`` the Koopman ISS certificate JSON of that model (or None for no certificate)."""
 
     name: str
     label: str
-    loader: str
+    model: str
     file: str | None
     certificate: str | None
 
 
+# the Koopman model re-identified until its ISS LMI is feasible, where the plain fit is not (Duffing's is)
+ISS_MODELS = {"bicycle": "koopman_bicycle_iss.npz"}
+
+
 def _methods(benchmark: str) -> dict[str, Method]:
-    iss = "koopman_bicycle_iss.npz" if benchmark == "bicycle" else f"koopman_{benchmark}.npz"
-    pose = {  # a pose frame needs a pose: the bicycle's
+    from ..plants.benchmark import get_benchmark
+
+    iss = ISS_MODELS.get(benchmark, f"koopman_{benchmark}.npz")
+    pose = {  # a pose frame needs a planar pose (a heading): the bicycle's
         "koopman_pose": Method(
             "koopman_pose",
             "Koopman EDMD, pose frame, bilinear (speed block ISS)",
             "koopman",
-            "koopman_bicycle_pose.npz",
-            "koopman_bicycle_pose.invariant-block.cert.json",
+            f"koopman_{benchmark}_pose.npz",
+            f"koopman_{benchmark}_pose.invariant-block.cert.json",
         )
     }
     return {
         "vanilla_node": Method(
-            "vanilla_node", "Vanilla NODE (unconstrained)", "file", f"node_{benchmark}.json", None
+            "vanilla_node", "Vanilla NODE (unconstrained)", "node", f"node_{benchmark}.json", None
         ),
         "koopman": Method(
             "koopman", "Koopman EDMD, world frame (uncertified)", "koopman", f"koopman_{benchmark}.npz", None
@@ -75,7 +79,7 @@ def _methods(benchmark: str) -> dict[str, Method]:
             iss,
             iss.replace(".npz", ".model.cert.json"),
         ),
-        **(pose if benchmark == "bicycle" else {}),
+        **(pose if get_benchmark(benchmark).heading_state is not None else {}),
         # the rollout model (nominal plant + residual) carries the rollout-model certificate (Lipschitz
         # bounds and the prediction tube, certify/rollout_model.py) where one exists (bicycle), no LMI
         "csode_icode_mppi": Method(
@@ -90,8 +94,8 @@ def _methods(benchmark: str) -> dict[str, Method]:
 
 ABLATIONS: dict[str, Method] = {
     "full": Method("full", "Full pipeline", "residual", "residual_bicycle.json", None),
-    "icode_latent": Method("icode_latent", "ICODE latent (bundle)", "file", "icode_bicycle.json", None),
-    "no_bundle": Method("no_bundle", "w/o Bundle", "file", "ablation/icode_bicycle.json", None),
+    "icode_latent": Method("icode_latent", "ICODE latent (bundle)", "icode", "icode_bicycle.json", None),
+    "no_bundle": Method("no_bundle", "w/o Bundle", "icode", "ablation/icode_bicycle.json", None),
     "no_icode": Method("no_icode", "w/o ICODE", "nominal", None, None),
     "no_iss": Method("no_iss", "w/o ISS", "koopman", "koopman_bicycle.npz", None),
 }
@@ -118,15 +122,15 @@ def get_method(benchmark: str, name: str) -> Method:
 
 def models_dir_of(params: dict[str, Any]) -> Path:
     """The models directory named by a task's (or run's) ``params["models"]``; the shipped one if unset."""
-    return Path(params["models"]) if params.get("models") else MODELS_DIR
+    return Path(params["models"]) if params.get("models") else SHIPPED_MODELS_DIR
 
 
-def is_available(method: Method, models_dir: Path = MODELS_DIR) -> bool:
+def is_available(method: Method, models_dir: Path = SHIPPED_MODELS_DIR) -> bool:
     """Whether ``models_dir`` has the method's artifact (methods without a file always are)."""
     return method.file is None or (Path(models_dir) / method.file).is_file()
 
 
-def method_file(method: Method, models_dir: Path = MODELS_DIR) -> Path | None:
+def method_file(method: Method, models_dir: Path = SHIPPED_MODELS_DIR) -> Path | None:
     """Path of the method's artifact in ``models_dir`` (ArtifactError if it is not there)."""
     if method.file is None:
         return None
@@ -136,18 +140,21 @@ def method_file(method: Method, models_dir: Path = MODELS_DIR) -> Path | None:
     return path
 
 
-def load_method_model(benchmark: str, method: Method, models_dir: Path = MODELS_DIR) -> Any:
+def load_method_model(benchmark: str, method: Method, models_dir: Path = SHIPPED_MODELS_DIR) -> Any:
     """The rollout model (Continuous- or DiscreteDynamics) of ``method``, from ``models_dir``."""
-    from ..mppi.models import load_named_model
+    from ..mppi.models import load_rollout_model
 
-    path = method_file(method, models_dir)
-    return load_named_model(method.loader, benchmark, None if path is None else str(path))
+    if method.file is None:
+        return load_rollout_model(method.model, benchmark).model
+    return load_rollout_model(method.model, benchmark, method_file(method, models_dir)).model
 
 
 _CHECKS: dict[tuple[str, int, int], list[Any]] = {}  # this process's loaded checks, by model file
 
 
-def certificate_status(benchmark: str, method: Method, models_dir: Path = MODELS_DIR) -> dict[str, Any]:
+def certificate_status(
+    benchmark: str, method: Method, models_dir: Path = SHIPPED_MODELS_DIR
+) -> dict[str, Any]:
     """LMI status of the method's model, re-verified now: ``{"lmi": "feasible"|"infeasible"|"none", ...}``.
 
     The Koopman+ISS method carries an ISS certificate (``"kind": "ISS LMI"``, gamma the L2 gain), the

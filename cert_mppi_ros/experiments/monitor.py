@@ -365,7 +365,7 @@ def calibrate(
         )
     draft = MonitorCalibration(
         benchmark="bicycle",
-        model=get_loader(),
+        model=rollout_model_name(),
         error_names=tuple(plant.error_names),
         windows_s=tuple(float(w) for w in windows_s),
         scales=tuple(tuple(float(v) for v in row) for row in scales),
@@ -434,10 +434,11 @@ def calibrate(
     return bind_certificate(calibration, model_path)
 
 
-def get_loader() -> str:
+def rollout_model_name() -> str:
+    """The :data:`~..mppi.models.ROLLOUT_MODELS` name of the model the monitor watches."""
     from .methods import get_method
 
-    return get_method("bicycle", METHOD).loader
+    return get_method("bicycle", METHOD).model
 
 
 def calibration_path(model_path: Path) -> Path:

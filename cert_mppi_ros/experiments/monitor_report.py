@@ -25,9 +25,10 @@ EFFECT_BINS = (0.0, 0.02, 0.05, math.inf)  # rad/s of yaw-rate change the fault 
 def run_monitor_experiment(args: argparse.Namespace) -> int:
     from ..certify.prediction_test import load_calibration
     from ..core.errors import ConfigError
-    from .methods import MODELS_DIR, get_method, method_file
+    from ..core.files import SHIPPED_MODELS_DIR
+    from .methods import get_method, method_file
 
-    models = Path(args.models).resolve() if args.models else MODELS_DIR
+    models = Path(args.models).resolve() if args.models else SHIPPED_MODELS_DIR
     model_path = method_file(get_method("bicycle", monitor.METHOD), models)
     assert model_path is not None
     calibration_file = Path(args.calibration) if args.calibration else monitor.calibration_path(model_path)

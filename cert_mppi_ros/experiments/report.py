@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .methods import ABLATIONS, METHOD_ORDER, MODELS_DIR, get_method, is_available, methods_of
+from ..core.files import SHIPPED_MODELS_DIR
+from .methods import ABLATIONS, METHOD_ORDER, get_method, is_available, methods_of
 
 # Table I and the text of the paper (claims, quoted verbatim for comparison).
 PAPER_CLAIMS: dict[str, dict[str, str]] = {
@@ -295,7 +296,7 @@ def write_report(
         lines += ["| variant | RMSE (m) | paper |", "|---|---|---|"]
         for name, method in ABLATIONS.items():
             value = _mean_std(numbers["rmse"].get(name, []))
-            if not is_available(method, models_dir or MODELS_DIR):
+            if not is_available(method, models_dir or SHIPPED_MODELS_DIR):
                 value = f"unavailable: `{method.file}` is not in the models directory"
             paper = f"{PAPER_ABLATION[name]:.3f}" if name in PAPER_ABLATION else "—"
             lines.append(f"| {method.label} | {value} | {paper} |")

@@ -35,7 +35,7 @@ from ..koopman.dictionary import (
     median_width,
 )
 from ..koopman.edmd import EdmdFit, residual_rms
-from ..koopman.training import KoopmanConfig, KoopmanFitter
+from ..koopman.training import KoopmanConfig, KoopmanFitter, primary_subject
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ def dictionary_sweep(
     max_rbf = max(rbf_counts, default=0)
     spec = build_sweep_dictionary(base, max_deg, max_rbf, pool, seed)
     fitter = KoopmanFitter(data, cfg, test=test, dictionary=spec, progress=progress)
-    subject = subject or ("estimator" if fitter.benchmark == "bicycle" else "model")
+    subject = subject or primary_subject(fitter.benchmark)
     check_subject(subject)
     n = spec.state_dim
     k = len(spec.monomials)

@@ -365,17 +365,22 @@ class BaseVariables:
 
 
 def default_base(benchmark: str, scale: Sequence[float]) -> BaseVariables:
-    """Base variables of ``benchmark`` ('bicycle': [p_x, p_y, psi, v], psi an angle; 'duffing': [q, q_dot])."""
-    from ..plants import make_plant
+    """Base variables of ``benchmark``: its states (scaled) and the cos, sin of each angle state of its record.
+    The nonlinear features are of the states that are neither a position (a vehicle's dynamics do not change
+    when it is moved) nor an angle (which enters through its cos and sin): bicycle [p_x, p_y, psi, v] ->
+    features in v, cos psi, sin psi; Duffing [q, q_dot] -> in q, q_dot."""
+    from ..plants.benchmark import get_benchmark
 
-    plant = make_plant(benchmark)
+    record = get_benchmark(benchmark)
+    n = record.state_dim
     scale = tuple(float(s) for s in scale)
-    if len(scale) != plant.state_dim:
-        raise ConfigError(f"scale has {len(scale)} entries, expected {plant.state_dim} for {benchmark}")
-    if benchmark == "bicycle":
-        # base: p_x, p_y, psi, v (scaled), cos psi, sin psi; nonlinear features in v, cos psi, sin psi
-        return BaseVariables(plant.state_names, scale, angles=(2,), nonlinear=(3, 4, 5))
-    return BaseVariables(plant.state_names, scale, angles=(), nonlinear=(0, 1))
+    if len(scale) != n:
+        raise ConfigError(f"scale has {len(scale)} entries, expected {n} for {benchmark}")
+    skipped = set(record.position_states) | set(record.angle_states)
+    plain = tuple(i for i in range(n) if i not in skipped)
+    trigonometric = tuple(range(n, n + 2 * len(record.angle_states)))  # cos, sin of each angle
+    names = tuple(record.plant_type.state_names)
+    return BaseVariables(names, scale, angles=record.angle_states, nonlinear=plain + trigonometric)
 
 
 def estimate_scale(states: np.ndarray, floor: float = 1e-3) -> tuple[float, ...]:

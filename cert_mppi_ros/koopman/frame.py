@@ -133,10 +133,15 @@ WORLD = PoseFrame()
 
 
 def pose_frame(benchmark: str) -> PoseFrame:
-    """The pose frame of a benchmark: bicycle ``[p_x, p_y, psi, v]``; Duffing has no pose (ConfigError)."""
-    if benchmark != "bicycle":
-        raise ConfigError(f"frame 'pose': benchmark {benchmark!r} has no planar pose (only 'bicycle' does)")
-    return PoseFrame("pose", 0, 1, 2)
+    """The pose frame of a benchmark whose record has a planar position and a heading (bicycle
+    ``[p_x, p_y, psi, v]``: states 0, 1, 2); one without (Duffing) has no pose (ConfigError)."""
+    from ..plants.benchmark import get_benchmark
+
+    record = get_benchmark(benchmark)
+    if len(record.position_states) != 2 or record.heading_state is None:
+        raise ConfigError(f"frame 'pose': benchmark {benchmark!r} has no planar pose (position and heading)")
+    x, y = record.position_states
+    return PoseFrame("pose", x, y, record.heading_state)
 
 
 def _replace(state: Array, columns: dict[int, Array]) -> Array:

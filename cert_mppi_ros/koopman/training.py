@@ -68,7 +68,17 @@ REFERENCE_STATES = 500  # states kept in a bag-trained model's metadata for its 
 
 DICTIONARIES = ("polynomial", "sindy-rbf")
 FRAMES = ("world", "pose")
-PRIMARY_SUBJECT = {"bicycle": "estimator", "duffing": "model"}
+
+
+def primary_subject(benchmark: str) -> str:
+    """The certificate subject that gates a Koopman model of ``benchmark``: 'estimator' (the lifted Kalman
+    filter's error dynamics) for a plant with a position (the predictor's positions integrate, so its own
+    ISS LMI is infeasible by construction), else 'model' (the predictor itself)."""
+    from ..plants.benchmark import get_benchmark
+
+    return "estimator" if get_benchmark(benchmark).position_states else "model"
+
+
 EVAL_HORIZONS = (1, 10, 25, 50, 100)
 
 
@@ -521,7 +531,7 @@ class KoopmanFitter:
             # the vehicle the data came from (bag datasets record it; simulated ones: the default plant)
             "plant_parameters": plant_parameters(self.plant),
             "disturbance": self.disturbance.describe(),
-            "primary_subject": PRIMARY_SUBJECT[self.benchmark],
+            "primary_subject": primary_subject(self.benchmark),
             "regularization": fit.regularization,
             "regularization_note": "relative Tikhonov: lambda * trace(G)/d * I added to the Gram matrix",
             "dictionary_kind": spec.kind,

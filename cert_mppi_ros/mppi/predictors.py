@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import torch
 
-from ..core.dynamics import Array, ContinuousDynamics, DiscreteDynamics, rk4_step
+from ..core.dynamics import Array, ContinuousDynamics, DiscreteDynamics, open_loop, rk4_step
 from ..core.errors import ConfigError, ShapeError
 from .config import INTEGRATORS
 
@@ -210,11 +210,12 @@ def rollout(
         raise ShapeError(
             f"extrinsic: expected shape ({batch}, {steps}, {predictor.extrinsic_dim}), got {tuple(extrinsic.shape)}"
         )
-    states = torch.empty(batch, steps + 1, predictor.state_dim, dtype=state0.dtype)
-    states[:, 0] = state0
-    x = state0
-    for k in range(steps):
-        t = torch.tensor(time0 + k * predictor.dt, dtype=state0.dtype)
-        x = predictor.step(t, x, controls[:, k], extrinsic[:, k])
-        states[:, k + 1] = x
-    return states
+    dtype = state0.dtype
+    return open_loop(
+        lambda t, x, u, w: predictor.step(torch.tensor(t, dtype=dtype), x, u, w).to(dtype),
+        float(time0),
+        state0,
+        controls,
+        extrinsic,
+        predictor.dt,
+    )

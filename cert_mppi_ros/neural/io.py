@@ -29,7 +29,6 @@ from ..core.files import SHIPPED_MODELS_DIR, sha256_file
 FORMAT = "cert_mppi_ros.neural"
 FORMAT_VERSION = 1
 MODEL_KINDS = ("node", "csode", "icode", "residual")
-MODELS_DIR = SHIPPED_MODELS_DIR
 _FILE_MODE = 0o644
 
 
@@ -57,7 +56,7 @@ def default_model_path(kind: str, benchmark: str) -> Path:
         raise ConfigError(f"kind={kind!r} is unknown; expected one of {MODEL_KINDS}")
     if benchmark not in BENCHMARKS:
         raise ConfigError(f"benchmark={benchmark!r} is unknown; expected one of {BENCHMARKS}")
-    meta, weights = artifact_paths(MODELS_DIR / f"{kind}_{benchmark}")
+    meta, weights = artifact_paths(SHIPPED_MODELS_DIR / f"{kind}_{benchmark}")
     if not (meta.is_file() and weights.is_file()):
         raise ArtifactError(
             f"no shipped default {kind!r} model for {benchmark!r}: expected {meta} and {weights.name} "

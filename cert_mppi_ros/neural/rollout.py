@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..core.dynamics import ContinuousDynamics, rk4_step
+from ..core.dynamics import ContinuousDynamics, rk4_rollout
 from ..core.errors import ConfigError, DatasetError
 from ..data.dataset import Dataset, Shard
 
@@ -90,13 +90,9 @@ def rollout_continuous(
     extrinsic: torch.Tensor,
     dt: float,
 ) -> torch.Tensor:
-    """RK4 rollout of a continuous-time model: (B,), (B, n), (B, H, m), (B, H, k) -> (B, H+1, n)."""
-    states = [state0]
-    state = state0
-    for k in range(controls.shape[1]):
-        state = rk4_step(model, time0 + k * dt, state, controls[:, k], extrinsic[:, k], dt)
-        states.append(state)
-    return torch.stack(states, 1)
+    """RK4 rollout of a continuous-time model: (B,), (B, n), (B, H, m), (B, H, k) -> (B, H+1, n)
+    (:func:`cert_mppi_ros.core.dynamics.rk4_rollout` on tensors)."""
+    return rk4_rollout(model, time0, state0, controls, extrinsic, dt)
 
 
 Rollout = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]

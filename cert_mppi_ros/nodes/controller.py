@@ -118,8 +118,14 @@ and to a stop command (brake to zero speed and hold, never reverse) when its inp
 SPECS = (
     ParamSpec("benchmark", "bicycle", "plant being controlled", choices=BENCHMARKS),
     ParamSpec("algorithm", "mppi", "nominal controller", choices=("mppi", "pure_pursuit")),
-    ParamSpec("predictor", "residual", "MPPI rollout model (see cert_mppi_ros.mppi)"),
-    ParamSpec("model_path", "", "model file for the predictor; empty: the shipped default"),
+    ParamSpec(
+        "model",
+        "residual",
+        "MPPI rollout model, a name of cert_mppi_ros.mppi.models.ROLLOUT_MODELS: residual, plant (this "
+        "vehicle at the measured xi), nominal (at the nominal xi), koopman, node, csode, icode, file",
+    ),
+    ParamSpec("model_path", "", "model file for the rollout model; empty: the shipped default"),
+    ParamSpec("predictor", "", "renamed `model` (its `nominal` is now `plant`); a value is refused"),
     ParamSpec("samples", DEFAULT_SAMPLES, "MPPI rollouts per step M", low=1),
     ParamSpec(
         "horizon", DEFAULT_HORIZON, "MPPI horizon T [s] (rounded to whole rollout steps)", low=0.02, high=10.0
@@ -263,6 +269,11 @@ class ControllerNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__("controller")
         v = self.values = declare(self, SPECS)
+        if v["predictor"]:  # an old launch file: refused, never silently ignored
+            raise ConfigError(
+                f"parameter predictor={v['predictor']!r} was renamed model (same names, except that the "
+                f"vehicle at the measured xi, predictor 'nominal', is now model 'plant')"
+            )
         self.benchmark = v["benchmark"]
         self.record = record = get_benchmark(self.benchmark)
         self.plant = make_plant(self.benchmark, vehicle_parameters(v))
@@ -826,7 +837,7 @@ class ControllerNode(ManagedNode):
             extra["mode_since_s"] = round(self.mode_since, 3)
         if sup.nominal is not None and getattr(sup.nominal, "model_hash", ""):
             extra["model_hash"] = sup.nominal.model_hash[:16]
-            extra["predictor"] = self.values["predictor"]
+            extra["model"] = self.values["model"]
         self.diag.report(
             level,
             "; ".join(parts),

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..core.errors import ConfigError
+from ..core.messages import OdometryLayout
 from .bicycle import BicycleParams, KinematicBicycle
 from .duffing import Duffing, DuffingParams
 
@@ -27,7 +28,9 @@ class Benchmark:
     (control_dim,) or None: MPPI's exploration std Sigma_u^(1/2) and its per-second rate limit.
     ``state_weights`` / ``control_weights`` / ``terminal_weights``: the diagonal tracking cost Q, R, Q_f;
     ``angle_states``: the state indices wrapped to (-pi, pi] in the cost. ``tracks_path``: the reference is a
-    path in the plane (a vehicle) rather than a time-indexed state reference. ``position_states``: the
+    path in the plane (a vehicle) rather than a time-indexed state reference. ``odometry``: where each state
+    entry travels in ``nav_msgs/Odometry`` (:class:`~cert_mppi_ros.core.messages.OdometryLayout`, read and
+    written by every node, bag tool and replay). ``position_states``: the
     state indices of the position in the plane, ``speed_state`` that of the forward speed and
     ``accel_control`` the control index of the longitudinal acceleration (a vehicle's; empty/None
     otherwise): what the nodes' stop, envelope and ``cmd_vel`` read. ``timed_reference``: the reference and
@@ -50,6 +53,7 @@ class Benchmark:
     terminal_weights: tuple[float, ...]
     angle_states: tuple[int, ...]
     tracks_path: bool
+    odometry: OdometryLayout
     position_states: tuple[int, ...] = ()
     speed_state: int | None = None
     accel_control: int | None = None
@@ -57,6 +61,12 @@ class Benchmark:
     mppi_samples: int = DEFAULT_SAMPLES
     mppi_horizon: float = DEFAULT_HORIZON
     monitor_alternatives: tuple[tuple[str, tuple[float, ...], tuple[float, ...]], ...] = ()
+
+    @property
+    def heading_state(self) -> int | None:
+        """The state index of the heading in the plane (the odometry's ``yaw`` entry), None without one."""
+        fields = self.odometry.fields
+        return fields.index("yaw") if "yaw" in fields else None
 
     @property
     def state_dim(self) -> int:
@@ -82,6 +92,10 @@ class Benchmark:
         ):
             if value is not None and len(value) != dim:
                 raise ConfigError(f"benchmark {self.name}: {field}={value!r} must have {dim} entries")
+        if self.odometry.state_dim != self.state_dim:
+            raise ConfigError(
+                f"benchmark {self.name}: odometry fields {self.odometry.fields!r} must have {self.state_dim} entries"
+            )
         for field, indices, dim in (
             ("angle_states", self.angle_states, self.state_dim),
             ("position_states", self.position_states, self.state_dim),
@@ -112,6 +126,7 @@ _RECORDS = (
         terminal_weights=(8.0, 8.0, 4.0, 1.0),
         angle_states=(2,),
         tracks_path=True,
+        odometry=OdometryLayout(("position.x", "position.y", "yaw", "linear.x")),  # v: body-frame forward
         position_states=(0, 1),
         speed_state=3,
         accel_control=1,
@@ -135,6 +150,7 @@ _RECORDS = (
         terminal_weights=(20.0, 1.0),
         angle_states=(),
         tracks_path=False,
+        odometry=OdometryLayout(("position.x", "linear.x")),
         timed_reference=True,
     ),
 )

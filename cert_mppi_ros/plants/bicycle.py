@@ -73,6 +73,7 @@ class KinematicBicycle:
     control_dim = 2
     extrinsic_dim = 2
     state_names = ("p_x", "p_y", "psi", "v")
+    state_units = ("m", "m", "rad", "m/s")
     control_names = ("delta", "a")
     extrinsic_names = ("mu", "wind")
     extrinsic_low = np.array([FRICTION_RANGE[0], -WIND_LIMIT])

@@ -44,6 +44,7 @@ class Duffing:
     control_dim = 1
     extrinsic_dim = 1
     state_names = ("q", "q_dot")
+    state_units = ("m", "m/s")
     control_names = ("u",)
     extrinsic_names = ("a_w",)
     extrinsic_low = np.array([AMPLITUDE_RANGE[0]])

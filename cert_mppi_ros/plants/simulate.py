@@ -10,7 +10,7 @@ from typing import Protocol
 import numpy as np
 
 from ..core.arrays import check_finite, check_shape
-from ..core.dynamics import rk4_step
+from ..core.dynamics import rk4_rollout, rk4_step
 from ..core.errors import ConfigError
 from . import Plant, make_plant
 from .faults import PlantFault
@@ -43,11 +43,7 @@ def simulate_batch(
     check_shape("extrinsic", extrinsic, (batch, steps, plant.extrinsic_dim))
     check_finite("controls", controls)
     check_finite("extrinsic", extrinsic)
-    states = np.empty((batch, steps + 1, plant.state_dim))
-    states[:, 0] = initial_state
-    for k in range(steps):
-        states[:, k + 1] = rk4_step(plant, t0 + k * dt, states[:, k], controls[:, k], extrinsic[:, k], dt)
-    return states
+    return rk4_rollout(plant, t0, initial_state, controls, extrinsic, dt)
 
 
 class Controller(Protocol):

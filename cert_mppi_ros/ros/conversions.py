@@ -32,24 +32,38 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path
 from visualization_msgs.msg import Marker, MarkerArray
 
-from cert_mppi_ros.core.errors import ConfigError, NonFiniteError, ShapeError
-
 # the readers are ROS-free (the bag tools use them too): core.messages; re-exported here
+from cert_mppi_ros.core import messages
+from cert_mppi_ros.core.errors import ConfigError, NonFiniteError, ShapeError
 from cert_mppi_ros.core.messages import (
-    _POSE_ROWS,
-    _TWIST_ROWS,
-    STATE_DIM,
-    _benchmark,
+    OdometryLayout,
+    covariance_blocks,
+    write_odometry_state,
     yaw_to_quaternion,
 )
 from cert_mppi_ros.core.messages import array_from_vector as array_from_vector
-from cert_mppi_ros.core.messages import covariance_from_odometry as covariance_from_odometry
 from cert_mppi_ros.core.messages import points_from_path as points_from_path
 from cert_mppi_ros.core.messages import quaternion_to_yaw as quaternion_to_yaw
 from cert_mppi_ros.core.messages import seconds_to_ns as seconds_to_ns
 from cert_mppi_ros.core.messages import stamp_to_ns as stamp_to_ns
-from cert_mppi_ros.core.messages import state_from_odometry as state_from_odometry
 from cert_mppi_ros.core.messages import unwrap_to as unwrap_to
+from cert_mppi_ros.plants.benchmark import get_benchmark
+
+
+def odometry_layout(benchmark: str | OdometryLayout) -> OdometryLayout:
+    """The Odometry layout of a benchmark (its record's ``odometry``), or ``benchmark`` if it is one."""
+    return benchmark if isinstance(benchmark, OdometryLayout) else get_benchmark(benchmark).odometry
+
+
+def state_from_odometry(msg: Any, benchmark: str | OdometryLayout) -> np.ndarray:
+    """The state (n,) an Odometry message carries (:func:`cert_mppi_ros.core.messages.state_from_odometry`)."""
+    return messages.state_from_odometry(msg, odometry_layout(benchmark))
+
+
+def covariance_from_odometry(msg: Any, benchmark: str | OdometryLayout) -> np.ndarray:
+    """The (n, n) state covariance of an Odometry message (cross pose/twist terms are 0)."""
+    return messages.covariance_from_odometry(msg, odometry_layout(benchmark))
+
 
 LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
 LEVEL_NAMES = {v: k for k, v in LEVELS.items()}
@@ -75,7 +89,8 @@ def odometry_from_state(
     covariance: np.ndarray | None = None,
 ) -> Odometry:
     """An Odometry message for state (n,) at ``stamp_ns``, with an optional (n, n) covariance."""
-    n = STATE_DIM[_benchmark(benchmark)]
+    layout = odometry_layout(benchmark)
+    n = layout.state_dim
     state = np.asarray(state, dtype=float).reshape(-1)
     if state.shape != (n,):
         raise ShapeError(f"{benchmark} state: expected shape ({n},), got {state.shape}")
@@ -85,27 +100,14 @@ def odometry_from_state(
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
-    pose, twist = msg.pose.pose, msg.twist.twist
-    pose.orientation.w = 1.0
-    if benchmark == "bicycle":
-        pose.position.x, pose.position.y = float(state[0]), float(state[1])
-        qx, qy, qz, qw = yaw_to_quaternion(float(state[2]))
-        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = qx, qy, qz, qw
-        twist.linear.x = float(state[3])
-    else:
-        pose.position.x = float(state[0])
-        twist.linear.x = float(state[1])
+    write_odometry_state(msg, state, layout)
     if covariance is not None:
         cov = np.asarray(covariance, dtype=float)
         if cov.shape != (n, n):
             raise ShapeError(f"{benchmark} covariance: expected shape ({n}, {n}), got {cov.shape}")
         if not np.isfinite(cov).all():
             raise NonFiniteError(f"{benchmark} covariance is not finite")
-        pose_cov, twist_cov = np.zeros((6, 6)), np.zeros((6, 6))
-        for rows, block in ((_POSE_ROWS[benchmark], pose_cov), (_TWIST_ROWS[benchmark], twist_cov)):
-            for i, ri in rows.items():
-                for j, rj in rows.items():
-                    block[ri, rj] = cov[i, j]
+        pose_cov, twist_cov = covariance_blocks(cov, layout)
         msg.pose.covariance = pose_cov.reshape(-1)
         msg.twist.covariance = twist_cov.reshape(-1)
     return msg
@@ -157,11 +159,15 @@ def path_from_points(
 
 
 def path_from_states(states: np.ndarray, stamp_ns: int, benchmark: str, frame_id: str = "odom") -> Path:
-    """A predicted trajectory (T, n) as a Path: bicycle (p_x, p_y) with heading psi; duffing (q, q_dot)."""
+    """A predicted trajectory (T, n) as a Path: the record's planar position with its heading (the
+    odometry's ``yaw`` entry; bicycle (p_x, p_y), psi), or a plant without a position's phase plane of its
+    first two states with no heading (Duffing (q, q_dot))."""
+    record = get_benchmark(benchmark)
     states = np.asarray(states, dtype=float)
-    if _benchmark(benchmark) == "bicycle":
-        return path_from_points(states[:, :2], stamp_ns, frame_id, headings=states[:, 2])
-    return path_from_points(states[:, :2], stamp_ns, frame_id, headings=np.zeros(len(states)))
+    planar = list(record.position_states or (0, 1))
+    heading = record.heading_state
+    headings = states[:, heading] if heading is not None else np.zeros(len(states))
+    return path_from_points(states[:, planar], stamp_ns, frame_id, headings=headings)
 
 
 def rollout_markers(

@@ -231,7 +231,13 @@ VEHICLE_SPECS = (
 
 
 def vehicle_parameters(values: dict) -> dict[str, float] | None:
-    """The plant parameters that :data:`VEHICLE_SPECS` set in a node's ``values`` (None for Duffing)."""
-    if values["benchmark"] != "bicycle":
+    """The plant parameters that :data:`VEHICLE_SPECS` set in a node's ``values`` (None for a plant whose
+    parameters have no such fields, e.g. Duffing)."""
+    from dataclasses import fields
+
+    from cert_mppi_ros.plants.benchmark import get_benchmark
+
+    own = {f.name for f in fields(get_benchmark(values["benchmark"]).parameter_type)}
+    if not {spec.name for spec in VEHICLE_SPECS} <= own:
         return None
     return {spec.name: float(values[spec.name]) for spec in VEHICLE_SPECS}

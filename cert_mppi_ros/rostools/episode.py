@@ -154,14 +154,14 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     for node, values in config.overrides.items():
         params[node].update(values)
     # the monitor's prediction test checks the model the controller rolls out: the residual (calibrated
-    # beside it); for another predictor there is no calibration and the test is off (said on /diagnostics).
+    # beside it); for another model there is no calibration and the test is off (said on /diagnostics).
     # Its calibration is of the call-grid loop (commands in force from their stamps) over 12 s episodes: in
     # real time (a command acts from the plant tick after it arrives; runs of minutes) it is off unless
     # set, because its false-alarm rate there is not the calibrated one (a 5-minute real-time run under
     # load alarmed at t = 15.6 s, S = 26.1 > h = 25.9; docs/monitor.md)
     monitor, controller = params["certificate_monitor"], params["controller"]
     if (
-        controller.get("predictor", "residual") == "residual"
+        controller.get("model", "residual") == "residual"
         and controller.get("algorithm", "mppi") == "mppi"
         and config.mode == "lockstep"
     ):
@@ -416,12 +416,9 @@ def _stamp(msg: Any) -> int:
 
 
 def _state(msg: Any, benchmark: str) -> np.ndarray:
-    p, t = msg.pose.pose, msg.twist.twist
-    if benchmark == "bicycle":
-        q = p.orientation
-        yaw = np.arctan2(2.0 * (q.w * q.z + q.x * q.y), q.w * q.w + q.x * q.x - q.y * q.y - q.z * q.z)
-        return np.array([p.position.x, p.position.y, yaw, t.linear.x])
-    return np.array([p.position.x, t.linear.x])
+    from cert_mppi_ros.core.messages import state_from_odometry
+
+    return state_from_odometry(msg, get_benchmark(benchmark).odometry)
 
 
 def recorded_parameters(bag: Path) -> dict[str, dict[str, Any]]:

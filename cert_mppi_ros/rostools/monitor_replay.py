@@ -36,6 +36,7 @@ def replayed_alarm_s(bag: Path, monitor_params: dict[str, Any]) -> tuple[float |
     no calibration for its model)."""
     from cert_mppi_ros.certify.prediction_test import StampedInputs, load_prediction_watch
     from cert_mppi_ros.core.messages import covariance_from_odometry, state_from_odometry
+    from cert_mppi_ros.plants.benchmark import get_benchmark
     from cert_mppi_ros.ros.conversions import array_from_vector, stamp_to_ns
 
     if not monitor_params.get("watch_prediction", True):
@@ -52,15 +53,14 @@ def replayed_alarm_s(bag: Path, monitor_params: dict[str, Any]) -> tuple[float |
     if watch is None:
         return None
     plant = watch.test.plant
+    layout = get_benchmark(benchmark).odometry
     inputs = StampedInputs(keep=1_000_000)
     odometry: list[tuple[int, np.ndarray, np.ndarray]] = []
     for m in read_bag(bag, [topics.ODOM_MEASURED, topics.COMMAND, topics.EXTRINSIC]):
         msg = deserialize(m.data, m.msgtype)
         stamp = stamp_to_ns(msg.header.stamp)
         if m.topic == topics.ODOM_MEASURED:
-            odometry.append(
-                (stamp, state_from_odometry(msg, benchmark), covariance_from_odometry(msg, benchmark))
-            )
+            odometry.append((stamp, state_from_odometry(msg, layout), covariance_from_odometry(msg, layout)))
         elif m.topic == topics.COMMAND:
             inputs.add_command(stamp, array_from_vector(msg, plant.control_dim))
         else:
