@@ -48,6 +48,34 @@ def test_odometry_round_trip_with_covariance(benchmark, n):
     np.testing.assert_allclose(back, expected, atol=1e-12)
 
 
+def test_a_layout_that_is_not_ours_round_trips_and_a_bad_one_is_refused():
+    """A plant with another state layout is one OdometryLayout, not a branch: a 5-state vehicle with a yaw
+    rate and a lateral speed travels through Odometry and back, covariance included, and the existing
+    benchmarks' records give the documented fields."""
+    from cert_mppi_ros.core.messages import OdometryLayout
+    from cert_mppi_ros.plants.benchmark import get_benchmark
+
+    layout = OdometryLayout(("position.x", "position.y", "yaw", "linear.x", "angular.z"))
+    state = np.array([3.0, -1.0, 0.4, 7.5, 0.2])
+    cov = np.diag([0.01, 0.02, 0.003, 0.04, 0.005])
+    cov[3, 4] = cov[4, 3] = 0.001  # twist-twist: kept
+    cov[0, 3] = cov[3, 0] = 0.002  # pose-twist: no place in Odometry
+    msg = cv.odometry_from_state(state, 10, layout, covariance=cov)
+    assert msg.twist.twist.angular.z == pytest.approx(0.2) and msg.twist.covariance[5 * 6 + 0] == 0.001
+    np.testing.assert_allclose(cv.state_from_odometry(msg, layout), state, atol=1e-12)
+    expected = cov.copy()
+    expected[0, 3] = expected[3, 0] = 0.0
+    np.testing.assert_allclose(cv.covariance_from_odometry(msg, layout), expected, atol=1e-15)
+    msg.twist.twist.angular.z = float("nan")
+    with pytest.raises(NonFiniteError, match=r"twist\.angular\.z"):
+        cv.state_from_odometry(msg, layout)
+    for bad in ((), ("position.x", "position.x"), ("position.w",)):
+        with pytest.raises(ConfigError, match="odometry layout"):
+            OdometryLayout(bad)
+    assert get_benchmark("bicycle").odometry.fields == ("position.x", "position.y", "yaw", "linear.x")
+    assert get_benchmark("bicycle").heading_state == 2 and get_benchmark("duffing").heading_state is None
+
+
 def test_non_finite_fields_are_named():
     msg = cv.odometry_from_state(np.zeros(4), 0, "bicycle")
     msg.twist.twist.linear.x = float("nan")

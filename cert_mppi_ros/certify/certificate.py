@@ -34,7 +34,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -55,6 +55,17 @@ from .hinf import exact_gain
 from .lmi import LmiCheck, gain_of, verify_lmi
 from .riccati import riccati_certificate_p
 from .sdp import DEFAULT_MARGIN, solve_iss_sdp
+
+if TYPE_CHECKING:
+    from typing import TypedDict
+
+    class _ModelHashes(TypedDict):
+        """What :func:`_model_hashes` returns (Certificate fields of the same names)."""
+
+        dictionary_sha256: str | None
+        data_manifest_sha256: str | None
+        data_content_hash: str | None
+
 
 DERIVE_RTOL = 1e-6  # relative agreement of a stored residual-bound number with its re-derivation
 GAMMA_RTOL = 1e-3  # gamma may exceed the gain its P certifies by this much (the SDP's margin is ~1e-7)
@@ -298,7 +309,7 @@ def certify_system(
         msg = f"infeasible: SDP status {sdp.status}; {sdp.message}"
         if exact.stable:
             msg += f" (but the exact method finds gamma*={exact.gamma:.6g}: solver failure)"
-        failed = (False, None, None, check, msg)
+        failed: tuple[bool, float | None, np.ndarray | None, LmiCheck, str] = (False, None, None, check, msg)
         return _riccati_fallback(A, E, exact, sdp.to_dict(), margin, failed, sdp.status)
     gamma = sdp.gamma
     check = verify_lmi(sdp.P, A, E, gamma)
@@ -386,6 +397,9 @@ def certify_model(
     )
     estimator = bound = None
     if subject == "estimator":
+        # the gain was designed here (none given), so every estimator field of the system is set
+        assert system.gain is not None and system.measurement_cov is not None
+        assert system.measurement_matrix is not None and system.posterior_cov is not None
         r_bar = float(model.metadata.get("residual_norm_rms", np.sqrt(max(np.trace(model.Q), 0.0))))
         v_bar = float(np.sqrt(np.trace(system.measurement_cov)))
         estimator = {
@@ -403,6 +417,7 @@ def certify_model(
             ),
         }
         if feasible:
+            assert gamma is not None and P is not None  # certify_system returns both when feasible
             rb = innovation_bound(
                 gamma, model.A, system.measurement_matrix, np.hypot(r_bar, v_bar), P, system.posterior_cov
             )
@@ -449,7 +464,7 @@ def _system_info(model: KoopmanModel, subject: str, system: SubjectSystem | None
     return info
 
 
-def _model_hashes(model: KoopmanModel) -> dict[str, str | None]:
+def _model_hashes(model: KoopmanModel) -> _ModelHashes:
     data = model.metadata.get("data", {})
     return {
         "dictionary_sha256": model.dictionary.sha256,
@@ -583,6 +598,7 @@ def derive_residual_bound(cert: Certificate, model: KoopmanModel, rtol: float = 
     ``rtol`` (relative), and ConfigError for a certificate that has no residual bound.
     """
     bound = cert.residual()  # ConfigError unless a feasible estimator certificate with a bound
+    assert cert.P is not None and cert.gamma is not None  # feasible: from_dict refuses one without them
     estimator = cert.estimator or {}
     measurement = estimator.get("measurement", "state")
     meas = measurement_model(model, measurement)

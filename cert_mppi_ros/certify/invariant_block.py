@@ -191,7 +191,7 @@ def certify_invariant_block(model: KoopmanModel) -> InvariantBlockCertificate:
         "ultimately |z_I,i| <= b / ((1 - rho) d_i). Nothing is claimed about the pose block (relative position "
         "and heading integrate) or about the model's accuracy."
     )
-    common = {
+    common: dict[str, Any] = {
         "statement": statement,
         "system": {
             "model": "pose-frame bilinear Koopman predictor, invariant block",

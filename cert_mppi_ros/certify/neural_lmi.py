@@ -197,6 +197,7 @@ def _solve_omega(A, kappa, solver, p_max, margin) -> OmegaCertificate:
         return OmegaCertificate(
             False, str(phase2.status), solver, float(kappa), slack, message="phase 2 failed"
         )
+    assert lam.value is not None  # solved together with P, whose value is set
     P_val, lam_val = _sym(np.asarray(P.value)), float(lam.value)
     omega_eig = float(np.linalg.eigvalsh(omega_matrix(A, P_val, lam_val, kappa)).max())
     p_eig = np.linalg.eigvalsh(P_val)

@@ -435,7 +435,7 @@ class PredictionTest:
             self.scales = np.asarray(calibration.scales, dtype=float)
             self.alternatives = tuple(calibration.alternatives)
             self.bank_windows_s = tuple(calibration.bank_windows_s) if self.alternatives else ()
-            bank = np.asarray(calibration.bank_scales, dtype=float)
+            bank: np.ndarray | None = np.asarray(calibration.bank_scales, dtype=float)
             self.noise_std = np.asarray(calibration.measurement_std, dtype=float)
         else:
             self.windows_s = tuple(float(w) for w in windows_s)
@@ -511,7 +511,11 @@ class PredictionTest:
         return value
 
     def signatures(
-        self, states: np.ndarray, controls: np.ndarray, extrinsic: np.ndarray, dts: Sequence[float]
+        self,
+        states: np.ndarray,
+        controls: np.ndarray,
+        extrinsic: np.ndarray,
+        dts: Sequence[float] | np.ndarray,
     ) -> np.ndarray:
         """(N, A, d) the bank's one-step signatures (:func:`alternative_signatures`) for N intervals."""
         if not self.alternatives:
@@ -631,6 +635,7 @@ class PredictionWatch:
         self.last = value
         self.max_statistic = max(self.max_statistic, value.statistic)
         if value.level == "ERROR" and not self.error:
+            assert self.test.calibration is not None  # __init__ refuses an uncalibrated test
             self.error = (
                 f"model prediction test: S={value.statistic:.3g} > h={value.threshold:.3g} (alpha="
                 f"{self.alpha:g} per {self.test.calibration.episode_duration:g} s episode; {value.channel} "

@@ -415,7 +415,7 @@ def _residual_lipschitz_piece(net: ResidualNet, w: dict[str, np.ndarray], region
 
 
 def nominal_lipschitz(
-    plant: Plant, region: Region | None = None, extrinsic: Sequence[float] | None = None
+    plant: Plant, region: Region | None = None, extrinsic: Sequence[float] | np.ndarray | None = None
 ) -> LipschitzBound:
     r"""Sound analytic bound on the Lipschitz constant of ``x -> f(x, u, xi)`` (bicycle, 2-norm).
 

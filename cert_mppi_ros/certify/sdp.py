@@ -224,7 +224,7 @@ def _reduced_dual(A: np.ndarray, E: np.ndarray, weight: float, p_floor: float) -
     for i in range(n):
         ai = A[:, i]
         for j in range(p):
-            x = stein.solve(np.outer(ai, E[:, j]))
+            x: np.ndarray | cp.Variable = stein.solve(np.outer(ai, E[:, j]))
             mat = np.zeros((nt, nt))
             mat[:n, :n] = x + x.T
             mat[i, n + j] = mat[n + j, i] = 1.0

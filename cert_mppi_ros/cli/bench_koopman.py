@@ -9,6 +9,7 @@ the single-core numbers the monitor sees).
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def _median_time(fn, repeat: int) -> tuple[float, object]:
+def _median_time(fn, repeat: int) -> tuple[float, Any]:
     import statistics
     import time
 

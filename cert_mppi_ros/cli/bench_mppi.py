@@ -9,6 +9,7 @@ pytorch_mppi's perturbation term; pytorch_mppi has no rate limits, which only ad
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from .options import add_mppi_size_options
 
@@ -208,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
             controller.command, scenario, args.warmup + args.steps, lambda: controller.worker_cpu_s
         )
     ours, ours_cpu = wall[args.warmup :], cpu[args.warmup :]
-    report: dict[str, object] = {
+    report: dict[str, Any] = {
         "problem": {
             "samples": config.samples,
             "horizon_s": config.horizon,
@@ -236,8 +237,8 @@ def run(args: argparse.Namespace) -> int:
             "threads": peer_threads,
         }
         report["pytorch_mppi_cpu"] = _stats(peer_cpu)
-        report["speedup"] = report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]  # type: ignore[index]
-        report["speedup_cpu"] = report["pytorch_mppi_cpu"]["median_ms"] / report["ours_cpu"]["median_ms"]  # type: ignore[index]
+        report["speedup"] = report["pytorch_mppi"]["median_ms"] / report["ours"]["median_ms"]
+        report["speedup_cpu"] = report["pytorch_mppi_cpu"]["median_ms"] / report["ours_cpu"]["median_ms"]
         if not args.no_peer_compiled:
             peer_ms_c, peer_cpu_c, _ = _peer(
                 controller, scenario, config.samples, args.peer_steps, 3, peer_threads, compiled=True
@@ -252,15 +253,15 @@ def run(args: argparse.Namespace) -> int:
             # the ratio to report: the peer at its best
             report["speedup_compiled"] = (
                 report["pytorch_mppi_compiled"]["median_ms"] / report["ours"]["median_ms"]
-            )  # type: ignore[index]
+            )
     ours_stats = report["ours"]
     report["goals"] = {
-        "median_le_8.3ms": ours_stats["median_ms"] <= 8.3,  # type: ignore[index]
-        "max_le_20ms": ours_stats["max_ms"] <= 20.0,  # type: ignore[index]
-        "speedup_ge_3x": (report["speedup"] >= 3.0) if "speedup" in report else None,  # type: ignore[operator]
+        "median_le_8.3ms": ours_stats["median_ms"] <= 8.3,
+        "max_le_20ms": ours_stats["max_ms"] <= 20.0,
+        "speedup_ge_3x": (report["speedup"] >= 3.0) if "speedup" in report else None,
         # issue 17's goals (M = 1500, T = 2 s, 2 cores, the shipped residual)
-        "median_le_4ms": ours_stats["median_ms"] <= 4.0,  # type: ignore[index]
-        "max_le_10ms": ours_stats["max_ms"] <= 10.0,  # type: ignore[index]
+        "median_le_4ms": ours_stats["median_ms"] <= 4.0,
+        "max_le_10ms": ours_stats["max_ms"] <= 10.0,
     }
     if args.plot:
         from ..viz.tracking import plot_bench
@@ -285,38 +286,38 @@ def run(args: argparse.Namespace) -> int:
         f"{config.workers} rollout process(es):"
     )
     print(
-        f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, min {s['min_ms']:.2f} ms, "  # type: ignore[index]
-        f"max {s['max_ms']:.2f} ms "  # type: ignore[index]
-        f"over {s['steps']} steps (build {build_s:.1f} s)"  # type: ignore[index]
+        f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, min {s['min_ms']:.2f} ms, "
+        f"max {s['max_ms']:.2f} ms "
+        f"over {s['steps']} steps (build {build_s:.1f} s)"
     )
     c = report["ours_cpu"]
     print(
-        f"  CPU time on the critical path: median {c['median_ms']:.2f} ms, p95 {c['p95_ms']:.2f} ms "  # type: ignore[index]
+        f"  CPU time on the critical path: median {c['median_ms']:.2f} ms, p95 {c['p95_ms']:.2f} ms "
         "(estimates the wall time on cores no other job uses)"
     )
     if "pytorch_mppi" in report:
         p = report["pytorch_mppi"]
         print(
-            f"pytorch_mppi {p['version']} (eager, torch threads {p['threads']}), same problem: "  # type: ignore[index]
-            f"median {p['median_ms']:.2f} ms, "  # type: ignore[index]
-            f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup']:.2f}x"  # type: ignore[index]
+            f"pytorch_mppi {p['version']} (eager, torch threads {p['threads']}), same problem: "
+            f"median {p['median_ms']:.2f} ms, "
+            f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup']:.2f}x"
         )
         print(
-            f"  CPU time: median {report['pytorch_mppi_cpu']['median_ms']:.2f} ms; "  # type: ignore[index]
+            f"  CPU time: median {report['pytorch_mppi_cpu']['median_ms']:.2f} ms; "
             f"CPU-time ratio {report['speedup_cpu']:.2f}x"
         )
     if "pytorch_mppi_compiled" in report:
         p = report["pytorch_mppi_compiled"]
         print(
-            f"pytorch_mppi {p['version']} with torch.compile(dynamics): median {p['median_ms']:.2f} ms, "  # type: ignore[index]
-            f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup_compiled']:.2f}x "  # type: ignore[index]
+            f"pytorch_mppi {p['version']} with torch.compile(dynamics): median {p['median_ms']:.2f} ms, "
+            f"p95 {p['p95_ms']:.2f} ms over {p['steps']} steps; ratio {report['speedup_compiled']:.2f}x "
             "(the ratio to report)"
         )
     goals = report["goals"]
     print(
         "goals: median <= 8.3 ms: {}; never > 20 ms: {}; >= 3x pytorch_mppi: {}; median <= 4 ms: {}; "
         "never > 10 ms: {}".format(
-            *("met" if g else ("n/a" if g is None else "NOT met") for g in goals.values())  # type: ignore[union-attr]
+            *("met" if g else ("n/a" if g is None else "NOT met") for g in goals.values())
         )
     )
     if args.plot:

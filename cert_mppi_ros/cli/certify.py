@@ -7,6 +7,12 @@ check fails), 2 bad input (unreadable model, a certificate whose model sha256 do
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from ..koopman.model import KoopmanModel
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -121,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if cert.feasible else 1
 
 
-def run_pose(args: argparse.Namespace, model: object, model_path: object) -> int:
+def run_pose(args: argparse.Namespace, model: KoopmanModel, model_path: str | Path) -> int:
     """The certificates of a pose-frame model: invariant block (computed or re-derived) and state filter."""
     import sys
     from pathlib import Path
@@ -146,7 +152,7 @@ def run_pose(args: argparse.Namespace, model: object, model_path: object) -> int
     if args.check is not None:
         cert_file = Path(args.check) if args.check else certificate_path(model_path)
         cert = load_invariant_certificate(cert_file, model_path)
-        ok, reason = verify_invariant_block(cert, model)  # type: ignore[arg-type]
+        ok, reason = verify_invariant_block(cert, model)
         print(f"{cert_file}: subject=invariant-block feasible={cert.feasible} re-derived ok={ok}: {reason}")
         filter_file = filter_path(model_path)
         if filter_file.is_file():
@@ -156,7 +162,7 @@ def run_pose(args: argparse.Namespace, model: object, model_path: object) -> int
                 f"{filter_file}: subject=state-filter feasible={filter_cert.feasible}: {filter_cert.message}"
             )
         return 0 if ok else 1
-    cert = certify_invariant_block(model)  # type: ignore[arg-type]
+    cert = certify_invariant_block(model)
     if args.write or args.out:
         print(f"wrote {write_invariant_certificate(cert, model_path, args.out)}", file=sys.stderr)
     print(
@@ -166,7 +172,7 @@ def run_pose(args: argparse.Namespace, model: object, model_path: object) -> int
     return 0 if cert.feasible else 1
 
 
-def run_rollout(args: argparse.Namespace, model_path: object) -> int:
+def run_rollout(args: argparse.Namespace, model_path: str | Path) -> int:
     """The rollout-model certificate of an MPPI residual (nominal bicycle + ICODE residual): computed
     (``--write`` writes ``MODEL.rollout.cert.json``) or, with ``--check``, re-derived from the weights."""
     import sys

@@ -6,6 +6,10 @@ Writes ``sweep.csv``, ``sweep.json``, ``sweep.md`` (table and the monotonicity v
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -96,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot(rows: list, file: object, setup: dict) -> None:
+def _plot(rows: list, file: Path, setup: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")

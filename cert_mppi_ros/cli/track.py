@@ -99,6 +99,7 @@ def build_scenario(args: argparse.Namespace):
     if args.path is None:
         base = double_lane_change_scenario(speed=args.speed, duration=args.duration or 12.0)
         path, duration, name = base.path, base.duration, base.name
+        assert path is not None  # the double lane change is a path-tracking scenario
         default_extrinsic = base.extrinsic
     else:
         path = load_waypoints_csv(args.path)
@@ -126,26 +127,6 @@ def build_scenario(args: argparse.Namespace):
     )
 
 
-class _Recorder:
-    """Wrap an MppiController: count the status of every step and advance a tqdm bar."""
-
-    def __init__(self, controller, bar) -> None:
-        self.controller, self.bar = controller, bar
-        self.statuses: dict[str, int] = {}
-        self.effective_samples: list[float] = []  # 1 / sum w^2 of every step
-
-    def reset(self) -> None:
-        self.controller.reset()
-
-    def command(self, time, state, extrinsic):
-        out = self.controller.command(time, state, extrinsic)
-        status = self.controller.last_result.status
-        self.statuses[status] = self.statuses.get(status, 0) + 1
-        self.effective_samples.append(self.controller.last_result.effective_samples)
-        self.bar.update(1)
-        return out
-
-
 def _track_one(args: argparse.Namespace, name: str, scenario):
     """Run the closed loop with rollout model ``name``; returns (EpisodeResult, metrics)."""
     import math
@@ -154,7 +135,7 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
     from tqdm import tqdm
 
     from ..mppi import MppiController, default_config, default_cost, scenario_reference
-    from ..mppi.metrics import ess_summary, tracking_metrics
+    from ..mppi.metrics import StepRecorder, ess_summary, tracking_metrics
     from ..mppi.models import load_rollout_model
     from ..plants import make_plant
     from ..plants.simulate import run_closed_loop
@@ -185,7 +166,7 @@ def _track_one(args: argparse.Namespace, name: str, scenario):
         total=calls, desc=f"track {scenario.name} [{name}]", unit="step", disable=args.quiet, leave=False
     )
     with controller, bar:
-        recorder = _Recorder(controller, bar)
+        recorder = StepRecorder(controller, on_step=lambda: bar.update(1))
         result = run_closed_loop(plant, scenario, recorder, control_rate=args.rate)
     metrics = tracking_metrics(scenario, result)
     metrics.update(

@@ -13,6 +13,13 @@ graded fit needs no regularization sweep).
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from ..certify.procedure import ProcedureResult
+    from ..koopman.training import KoopmanFitter
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -122,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result.feasible else 1
 
 
-def run_pose(fitter: object, out: object) -> int:
+def run_pose(fitter: KoopmanFitter, out: Path) -> int:
     """Fit, evaluate and save a pose-frame model, then certify its invariant block (ISS) and its state
     filter (acceptance on the held-out data, measurement noise = the model's R)."""
     import numpy as np
@@ -135,14 +142,14 @@ def run_pose(fitter: object, out: object) -> int:
     )
     from ..koopman.state_filter import PROCESS_SCALE_KEY
 
-    model = fitter.fit()  # type: ignore[attr-defined]
-    prediction = fitter.evaluate(model)  # type: ignore[attr-defined]
+    model = fitter.fit()
+    prediction = fitter.evaluate(model)
     model.metadata["prediction"] = prediction
-    model.metadata["timings"] = fitter.timings_  # type: ignore[attr-defined]
-    if fitter.test_dataset is not None:  # type: ignore[attr-defined]
-        held_out, first = fitter.test_dataset.path, 0  # type: ignore[attr-defined]
+    model.metadata["timings"] = fitter.timings_
+    if fitter.test_dataset is not None:
+        held_out, first = fitter.test_dataset.path, 0
     else:
-        held_out, first = fitter.dataset.path, fitter.train_count_  # type: ignore[attr-defined]
+        held_out, first = fitter.dataset.path, fitter.train_count_
     std = np.sqrt(np.diag(model.R))
     factor, table = calibrate_process_noise(model, held_out, std, first=first)
     model.metadata[PROCESS_SCALE_KEY] = factor
@@ -171,22 +178,22 @@ def run_pose(fitter: object, out: object) -> int:
     return 0 if cert.feasible and filter_cert.feasible else 1
 
 
-def print_summary(size: int, result: object, model_path: object, cert_path: object) -> None:
+def print_summary(size: int, result: ProcedureResult, model_path: Path, cert_path: Path) -> None:
     """Attempt table and the certificate's headline numbers."""
-    cert = result.certificate  # type: ignore[attr-defined]
-    model = result.model  # type: ignore[attr-defined]
+    cert = result.certificate
+    model = result.model
     print(
         f"model {model_path}: {model.benchmark}, lifted dimension N={size}, dictionary {model.dictionary.kind}"
     )
     print(f"{'lambda':>10} {'rho(A)':>10} {'rho(subj)':>10} {'gamma*':>12} {'feasible':>9}  one-step RMSE")
-    for a in result.attempts:  # type: ignore[attr-defined]
+    for a in result.attempts:
         g = a["gamma_exact"]
         one = ", ".join(f"{k}={v:.3g}" for k, v in a["prediction"]["one_step"].items())
         print(
             f"{a['regularization']:>10.1e} {a['spectral_radius_A']:>10.6f} {a['spectral_radius_subject']:>10.6f} "
             f"{(g if g is not None else float('inf')):>12.5g} {a['feasible']!s:>9}  {one}"
         )
-    last = result.attempts[-1]["prediction"]  # type: ignore[attr-defined]
+    last = result.attempts[-1]["prediction"]
     for key, row in last.items():
         if key != "one_step":
             print(f"  {key}: " + ", ".join(f"{k}={v:.3g}" for k, v in row.items()))

@@ -44,7 +44,12 @@ class DiscreteDynamics(Protocol):
 
 
 def rk4_step(
-    model: ContinuousDynamics, time: Array | float, state: Array, control: Array, extrinsic: Array, dt: float
+    model: ContinuousDynamics,
+    time: Array | float,
+    state: Array,
+    control: Array,
+    extrinsic: Array,
+    dt: float | Array,
 ) -> Array:
     """One classical Runge-Kutta (RK4) step of ``model`` with zero-order hold on control and extrinsic input.
 

@@ -27,7 +27,7 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
 
 
 def atomic_write(
-    path: str | os.PathLike[str], write: Callable[[IO[Any]], None], binary: bool = False
+    path: str | os.PathLike[str], write: Callable[[IO[Any]], object], binary: bool = False
 ) -> Path:
     """Write ``path`` through ``write(handle)`` into a temporary sibling, then rename it into place.
 

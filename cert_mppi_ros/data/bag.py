@@ -29,7 +29,7 @@ import os
 import re
 import shutil
 import time as wallclock
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cache
 from pathlib import Path
@@ -739,7 +739,7 @@ def _parse_record(opcode: int, content: bytes) -> Any:
     from mcap.opcode import Opcode
     from mcap.records import Channel, ChunkIndex, DataEnd, Footer, Header, Message, MessageIndex, Schema
 
-    readers = {
+    readers: dict[int, Callable[[ReadDataStream], Any]] = {
         Opcode.HEADER: Header.read,
         Opcode.FOOTER: Footer.read,
         Opcode.SCHEMA: Schema.read,

@@ -99,7 +99,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     import torch
 
     from ..mppi import scenario_reference
-    from ..mppi.metrics import ess_summary, tracking_metrics
+    from ..mppi.metrics import StepRecorder, tracking_metrics
     from ..plants import make_plant
     from ..plants.simulate import run_closed_loop
 
@@ -110,33 +110,13 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
     plant = make_plant(benchmark)
     controller = controller_for(task)
     controller.reference = scenario_reference(scenario)
-    variances: list[float] = []
-    effective: list[float] = []
-    statuses: dict[str, int] = {}
-
-    class Recording:
-        def reset(self) -> None:
-            controller.reset()
-
-        def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
-            out = controller.command(time, state, extrinsic)
-            result = controller.last_result
-            assert result is not None
-            statuses[result.status] = statuses.get(result.status, 0) + 1
-            if np.isfinite(result.cost_variance):
-                variances.append(float(result.cost_variance))
-            effective.append(float(result.effective_samples))
-            return out
-
+    recorder = StepRecorder(controller)
     start = wallclock.perf_counter()
     with torch.inference_mode():
-        result = run_closed_loop(plant, scenario, Recording(), control_rate=float(params.get("rate", 20.0)))
+        result = run_closed_loop(plant, scenario, recorder, control_rate=float(params.get("rate", 20.0)))
     metrics = tracking_metrics(scenario, result)
     metrics["wall_s"] = wallclock.perf_counter() - start
-    metrics["cost_variance_mean"] = float(np.mean(variances)) if variances else float("nan")
-    metrics["cost_variance_median"] = float(np.median(variances)) if variances else float("nan")
-    metrics |= ess_summary(effective, controller.config.samples)
-    metrics["steps_ok_fraction"] = statuses.get("ok", 0) / max(sum(statuses.values()), 1)
+    metrics |= recorder.summary()
     metrics["diverged"] = bool(not np.isfinite(result.states).all() or np.abs(result.states).max() > 1e6)
     metrics |= {
         f"cert_{k}": v for k, v in certificate_status(benchmark, method, models_dir_of(params)).items()
@@ -156,6 +136,7 @@ def run_episode(task: EpisodeTask) -> dict[str, Any]:
             states=result.states,
             controls=result.controls,
             reference=result.reference,
-            **extra,
+            # numpy's stub lets mypy match **extra against savez's allow_pickle: bool (no key is named so)
+            **extra,  # type: ignore[arg-type]
         )
     return metrics

@@ -122,9 +122,11 @@ def filter_errors(
     filter) is reset at the first measurement, then predicts with the applied command and the model's
     ``w(t, xi)`` and updates with the next measurement."""
     from ..control.baseline import PurePursuit
+    from ..plants import KinematicBicycle
     from ..plants.simulate import PlantSimulation
 
     sim = PlantSimulation(scenario, dt, noise_std, seed)
+    assert isinstance(sim.plant, KinematicBicycle)  # pure pursuit: a path-tracking (bicycle) scenario
     controller = PurePursuit(sim.plant, scenario)
     y = sim.measure()
     for f in filters.values():

@@ -170,6 +170,7 @@ def certificate_status(
     from ..certify.checks import load_checks
 
     model_path = method_file(method, models_dir)
+    assert model_path is not None  # every method with a certificate has a file (_methods)
     key = (str(model_path), model_path.stat().st_mtime_ns, model_path.stat().st_size)
     if key not in _CHECKS:  # loaded once per process (the rollout check re-derives its bounds at load, ~3 s)
         _CHECKS[key] = load_checks(model_path)

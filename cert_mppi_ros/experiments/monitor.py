@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import time as wallclock
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -352,6 +352,7 @@ def calibrate(
     scales = np.sqrt(drifts / max(count, 1))
     bank_scales = np.sqrt(projections / max(count, 1))
     filled = (bank_scales > 0).any(axis=0)  # a window longer than the episodes never fills: left out
+    assert isinstance(filled, np.ndarray)  # bank_scales is 2-D (scale rows x bank windows)
     bank_windows_s, bank_scales = (
         [w for w, f in zip(bank_windows_s, filled, strict=True) if f],
         bank_scales[:, filled],
@@ -471,7 +472,7 @@ def median_interval(values: Sequence[float]) -> tuple[float, float]:
 def evaluate(
     calibration: MonitorCalibration,
     trace_dir: Path,
-    episodes: dict[str, Sequence[int]],
+    episodes: Mapping[str, Sequence[int]],
     alphas: Sequence[float] = (DEFAULT_ALPHA,),
 ) -> dict[str, Any]:
     """Per kind and alpha: false-alarm rate (any alarm in a nominal episode, or before the onset of a fault),
@@ -547,7 +548,7 @@ def episode_params(
 
 
 def run_episodes(
-    kind_seeds: dict[str, Sequence[int]],
+    kind_seeds: Mapping[str, Sequence[int]],
     out: Path,
     params: dict[str, Any],
     workers: int | None = None,

@@ -54,7 +54,7 @@ def run_monitor_experiment(args: argparse.Namespace) -> int:
     episodes |= {kind: list(range(first, first + fault_episodes)) for kind in monitor.FAULTS}
     monitor.run_episodes(episodes, out, params, args.workers, args.backend)
     alphas = sorted(float(a) for a in calibration.thresholds)
-    summary = {
+    summary: dict[str, Any] = {
         "calibration": os.path.relpath(calibration_file),
         "calibration_data_sha256": calibration.data_sha256,
         "calibration_episodes": len(calibration.maxima),

@@ -79,7 +79,7 @@ def build_stages(out: Path, scale: PaperScale, train_config: Path) -> list[Stage
     for benchmark in BENCHMARKS:
         for split, count, seed in (("train", scale.trajectories, 0), ("test", scale.test_trajectories, 1)):
             target = data / f"{benchmark}_{split}"
-            argv = ("dataset", "--benchmark", benchmark, "--trajectories", str(count))
+            argv: tuple[str, ...] = ("dataset", "--benchmark", benchmark, "--trajectories", str(count))
             argv += (
                 "--duration",
                 f"{scale.duration:g}",
@@ -93,7 +93,7 @@ def build_stages(out: Path, scale: PaperScale, train_config: Path) -> list[Stage
 
     def koopman(name: str, benchmark: str, *flags: str, ok_codes: tuple[int, ...] = (0,)) -> Stage:
         target = models / f"{name}.npz"
-        argv = ("train", "koopman", "--data", str(data / f"{benchmark}_train"))
+        argv: tuple[str, ...] = ("train", "koopman", "--data", str(data / f"{benchmark}_train"))
         argv += ("--test", str(data / f"{benchmark}_test"), "--out", str(target), *flags, "--quiet")
         return Stage(f"koopman {name}", "fit", argv, target, ok_codes)
 
@@ -105,7 +105,14 @@ def build_stages(out: Path, scale: PaperScale, train_config: Path) -> list[Stage
     ]
 
     def neural(kind: str, benchmark: str, directory: Path = models, *flags: str, label: str = "") -> Stage:
-        argv = ("train", kind, "--benchmark", benchmark, "--data", str(data / f"{benchmark}_train"))
+        argv: tuple[str, ...] = (
+            "train",
+            kind,
+            "--benchmark",
+            benchmark,
+            "--data",
+            str(data / f"{benchmark}_train"),
+        )
         argv += ("--test-data", str(data / f"{benchmark}_test"), "--out", str(directory))
         argv += ("--config", str(train_config), *flags, "--quiet")
         if scale.epochs is not None:

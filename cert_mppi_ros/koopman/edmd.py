@@ -18,12 +18,23 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg as sla
 
 from ..core.arrays import check_finite, check_shape
 from ..core.errors import ConfigError, ShapeError
+
+if TYPE_CHECKING:
+    from typing import TypedDict
+
+    class ResidualStats(TypedDict):
+        """What :func:`residual_rms` returns."""
+
+        per_feature: list[float]
+        norm_rms: float
+        relative: float
 
 
 class Moments:
@@ -179,7 +190,7 @@ def residual_covariance(moments: Moments, fit: EdmdFit) -> np.ndarray:
     return cov
 
 
-def residual_rms(moments: Moments, fit: EdmdFit) -> dict[str, float | list[float]]:
+def residual_rms(moments: Moments, fit: EdmdFit) -> ResidualStats:
     """Residual statistics: per lifted coordinate RMS, RMS of ||r|| and the relative residual
     ``||Y - Theta^T X||_F / ||Y||_F``."""
     cov = residual_covariance(moments, fit)

@@ -129,7 +129,8 @@ def reference_states(model: KoopmanModel, trajectories: int = REFERENCE_TRAJECTO
     from ..data.dataset import DatasetSpec, _generate_shard
     from ..plants import make_plant
 
-    spec = DatasetSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
+    # the recorded spec's values are untyped JSON (lists made tuples); DatasetSpec's per-field types do not fit
+    spec = DatasetSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})  # type: ignore[arg-type]
     shard = _generate_shard(spec, make_plant(spec.benchmark), REFERENCE_SHARD, int(trajectories))
     return shard.states[:, ::REFERENCE_STRIDE].reshape(-1, model.state_dim).astype(np.float64)
 

@@ -506,7 +506,8 @@ class KoopmanModel:
         payload: dict[str, np.ndarray] = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
         payload.update({k: np.array(v) for k, v in texts.items()})
         payload["digest"] = np.array(_digest(arrays, texts))
-        return atomic_write(path, lambda handle: np.savez(handle, **payload), binary=True)
+        # numpy's stub lets mypy match **payload against savez's allow_pickle: bool (no key is named so)
+        return atomic_write(path, lambda handle: np.savez(handle, **payload), binary=True)  # type: ignore[arg-type]
 
     @classmethod
     def load(cls, path: str | Path) -> KoopmanModel:

@@ -32,11 +32,15 @@ re-calibrated sensor) must eventually be followed. The certificate monitor has b
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..core.errors import ConfigError
 from .estimator import Estimate, LiftedKalmanFilter
+
+if TYPE_CHECKING:
+    from .state_filter import StateKalmanFilter
 
 KINDS = ("init", "update", "rejected", "reinit", "gap", "early")
 
@@ -96,7 +100,7 @@ class OnlineEstimator:
 
     def __init__(
         self,
-        kf: LiftedKalmanFilter,
+        kf: LiftedKalmanFilter | StateKalmanFilter,
         dt_ns: int,
         period_tolerance: float = 0.5,
         max_gap_ns: int | None = None,
@@ -130,7 +134,7 @@ class OnlineEstimator:
         self.counts = dict.fromkeys(KINDS, 0)
         self.multi_steps = 0  # updates that predicted more than one model step
 
-    def restart(self, kf: LiftedKalmanFilter | None = None) -> None:
+    def restart(self, kf: LiftedKalmanFilter | StateKalmanFilter | None = None) -> None:
         """Forget the previous measurement (the next one initializes), optionally with a new filter."""
         if kf is not None:
             self.kf = kf

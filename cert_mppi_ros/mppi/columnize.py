@@ -20,7 +20,7 @@ import math
 import operator
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import fx
@@ -217,7 +217,9 @@ def _stack(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]
 def _cat(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
     if not (len(args) < 2 or args[1] in (-1, 1)):
         return None
-    pieces = [rw.as_columns(a, v) for a, v in zip(args[0], values[0], strict=True)]
+    maybe = [rw.as_columns(a, v) for a, v in zip(args[0], values[0], strict=True)]
+    # all() below checks every piece is not None before it is used; mypy cannot narrow through all()
+    pieces = cast(list[Columns], maybe)
     if all(p is not None and len(p.shape) == 1 for p in pieces) and len({p.batch for p in pieces}) == 1:
         return Columns(
             [i for p in pieces for i in p.items], (sum(p.shape[0] for p in pieces),), pieces[0].batch

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -195,13 +196,13 @@ class MppiConfig:
         return len(self.control_low)
 
     @classmethod
-    def from_std(cls, noise_std: tuple[float, ...] | list[float], **kwargs: object) -> MppiConfig:
+    def from_std(cls, noise_std: tuple[float, ...] | list[float], **kwargs: Any) -> MppiConfig:
         """Build a config with a diagonal ``Sigma_u = diag(noise_std^2)``."""
         std = _vector("noise_std", noise_std)
         if min(std) <= 0:
             raise ConfigError(f"noise_std={list(std)} must be > 0 per channel")
         cov = tuple(tuple(s * s if i == j else 0.0 for j in range(len(std))) for i, s in enumerate(std))
-        return cls(noise_covariance=cov, **kwargs)  # type: ignore[arg-type]
+        return cls(noise_covariance=cov, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -252,7 +253,7 @@ class CostConfig:
         object.__setattr__(self, "perturbation_weight", float(self.perturbation_weight))
 
 
-def default_config(benchmark: str, **overrides: object) -> MppiConfig:
+def default_config(benchmark: str, **overrides: Any) -> MppiConfig:
     """The controller settings used by ``cert-mppi track`` and ``bench mppi`` for ``benchmark``.
 
     Sigma_u and the rate limit from the benchmark's record (``plants.benchmark``; bicycle: Sigma_u =
@@ -264,7 +265,7 @@ def default_config(benchmark: str, **overrides: object) -> MppiConfig:
     from ..plants import get_benchmark, make_plant
 
     record, plant = get_benchmark(benchmark), make_plant(benchmark)
-    base: dict[str, object] = dict(
+    base: dict[str, Any] = dict(
         noise_std=record.mppi_noise_std,
         rate_limit=record.mppi_rate_limit,
         samples=record.mppi_samples,
@@ -278,8 +279,8 @@ def default_config(benchmark: str, **overrides: object) -> MppiConfig:
     base.update(overrides)
     if "noise_covariance" in base:
         base.pop("noise_std", None)
-        return MppiConfig(**base)  # type: ignore[arg-type]
-    return MppiConfig.from_std(**base)  # type: ignore[arg-type]
+        return MppiConfig(**base)
+    return MppiConfig.from_std(**base)
 
 
 def default_cost(benchmark: str) -> CostConfig:

@@ -79,3 +79,41 @@ def tracking_metrics(scenario: TrackingScenario, result: EpisodeResult) -> dict[
     metrics.update(compute_stats(result.compute_ms))
     metrics["controller_calls"] = int(len(result.compute_ms))
     return metrics
+
+
+class StepRecorder:
+    """A closed-loop controller (:class:`~cert_mppi_ros.plants.simulate.Controller`) that forwards to an
+    :class:`~cert_mppi_ros.mppi.MppiController` and records every step's ``statuses`` (status -> count),
+    finite ``cost_variances`` and ``effective_samples`` (1 / sum w^2); ``on_step`` is called after each
+    step (a progress bar's update, say). What ``cert-mppi track`` and the experiments' episodes report."""
+
+    def __init__(self, controller: Any, on_step: Any = None) -> None:
+        self.controller, self.on_step = controller, on_step
+        self.statuses: dict[str, int] = {}
+        self.cost_variances: list[float] = []
+        self.effective_samples: list[float] = []
+
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def command(self, time: float, state: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+        out = self.controller.command(time, state, extrinsic)
+        result = self.controller.last_result
+        self.statuses[result.status] = self.statuses.get(result.status, 0) + 1
+        if math.isfinite(result.cost_variance):
+            self.cost_variances.append(float(result.cost_variance))
+        self.effective_samples.append(float(result.effective_samples))
+        if self.on_step is not None:
+            self.on_step()
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """The cost variance's mean and median over the recorded steps, :func:`ess_summary` of them and the
+        fraction of steps that were ok (the experiments' episode columns, in their order)."""
+        variances = self.cost_variances
+        return {
+            "cost_variance_mean": float(np.mean(variances)) if variances else float("nan"),
+            "cost_variance_median": float(np.median(variances)) if variances else float("nan"),
+            **ess_summary(self.effective_samples, self.controller.config.samples),
+            "steps_ok_fraction": self.statuses.get("ok", 0) / max(sum(self.statuses.values()), 1),
+        }

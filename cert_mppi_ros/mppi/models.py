@@ -82,6 +82,7 @@ def _untrained_residual(benchmark: str, path: Path | None, plant: Any) -> Any:
 def _koopman(benchmark: str, path: Path | None, plant: Any) -> Any:
     from ..koopman.model import KoopmanModel
 
+    assert path is not None  # takes_file: load_rollout_model always passes a file
     return KoopmanModel.load(path)
 
 
@@ -89,6 +90,7 @@ def _neural(kind: str | None) -> Callable[[str, Path | None, Any], Any]:
     def load(benchmark: str, path: Path | None, plant: Any) -> Any:
         from ..neural.models import load_model
 
+        assert path is not None  # takes_file: load_rollout_model always passes a file
         return load_model(path, kind)
 
     return load

@@ -143,6 +143,7 @@ class FixedExtrinsic:
         self.extrinsic = value
         self._cache: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
         # Forward only what the inner model implements, so make_predictor picks the right adapter.
+        # (mypy: the methods below are shadowed by None on purpose)
         if not callable(getattr(model, "derivative", None)):
             self.derivative = None  # type: ignore[assignment]
         if not callable(getattr(model, "step", None)):
@@ -154,6 +155,7 @@ class FixedExtrinsic:
             self._cache[key] = self.extrinsic.to(dtype=like.dtype, device=like.device)
         return self._cache[key].expand_as(like)
 
+    # each forwards to a method the inner model has (__init__ sets the other to None); mypy sees the union
     def derivative(self, time: Array, state: Array, control: Array, extrinsic: Array) -> Array:
         return self.model.derivative(time, state, control, self._fixed(extrinsic))  # type: ignore[union-attr]
 
@@ -179,6 +181,7 @@ def make_predictor(
                 f"model {type(model).__name__!r} implements neither derivative() nor step(): expected a "
                 "ContinuousDynamics or a DiscreteDynamics"
             )
+        # the callable() checks above pick the protocol; mypy cannot narrow the union by them
         return DiscretePredictor(model, dt)  # type: ignore[arg-type]
     return ContinuousPredictor(model, dt, integrator)  # type: ignore[arg-type]
 

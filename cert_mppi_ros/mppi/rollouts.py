@@ -62,7 +62,7 @@ def make_step(
         upper = torch.minimum(previous + rate_step, high)
         return torch.minimum(torch.maximum(proposal, lower), upper)
 
-    def step(time, state, previous, proposal, reference, cost, extrinsic, control_out, state_out):  # type: ignore[no-untyped-def]
+    def step(time, state, previous, proposal, reference, cost, extrinsic, control_out, state_out):
         control = saturate(previous, proposal)
         state = predictor.step(time, state.T, control.T, extrinsic.T).T.contiguous()
         cost.copy_(control_cost(tracking(cost, state, reference), control))
@@ -88,7 +88,7 @@ def make_chunk(step: StepFn, length: int) -> StepFn:
     (L, n, keep). Traced, the loop unrolls into one graph.
     """
 
-    def chunk(times, state, previous, proposals, references, cost, extrinsic, controls_out, states_out):  # type: ignore[no-untyped-def]
+    def chunk(times, state, previous, proposals, references, cost, extrinsic, controls_out, states_out):
         control = previous
         for j in range(length):
             state, control = step(

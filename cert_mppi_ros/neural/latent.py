@@ -114,6 +114,7 @@ class LatentODE(nn.Module):
     ) -> torch.Tensor:
         """Latent trajectory (B, H+1, r) from state0 (B, n), controls (B, H, m), extrinsic (B, H, k)."""
         z = self.encode(state0, state0, extrinsic[:, 0])
+        # _LatentField has only the derivative rollout_continuous calls, not ContinuousDynamics' dimensions
         return rollout_continuous(self._field, time0, z, controls, extrinsic, dt)  # type: ignore[arg-type]
 
     def rollout(
@@ -138,7 +139,8 @@ class LatentODE(nn.Module):
     ) -> torch.Tensor:
         """``DiscreteDynamics.step``: lift ``state`` (B, n), one latent RK4 step of ``dt``, decode (B, n)."""
         z = self.encode(state, state, extrinsic)
-        z = rk4_step(self._field, time, z, control, extrinsic, dt)
+        # _LatentField has only the derivative rk4_step calls, not ContinuousDynamics' dimensions
+        z = rk4_step(self._field, time, z, control, extrinsic, dt)  # type: ignore[arg-type]
         return self.decode(z, state)
 
     def box_samples(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 from ..core.errors import ArtifactError, ConfigError
 from .csode import CSODE
@@ -69,6 +69,13 @@ def save_model(path: str | os.PathLike[str], model: NeuralModel, extra: dict[str
     return write_artifact(path, model.state_dict(), meta)
 
 
+# read_metadata refuses an artifact of another kind, so a given "csode" / "icode" loads that class
+@overload
+def load_model(path: str | os.PathLike[str], kind: Literal["csode"]) -> CSODE: ...
+@overload
+def load_model(path: str | os.PathLike[str], kind: Literal["icode"]) -> ICODE: ...
+@overload
+def load_model(path: str | os.PathLike[str], kind: str | None = None) -> NeuralModel: ...
 def load_model(path: str | os.PathLike[str], kind: str | None = None) -> NeuralModel:
     """Load any neural model artifact, verifying the weight file's sha256 (ArtifactError otherwise)."""
     meta = read_metadata(path, kind)

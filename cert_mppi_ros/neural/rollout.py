@@ -27,7 +27,7 @@ class Windows(NamedTuple):
     controls: torch.Tensor  # (W, H, m)
     extrinsic: torch.Tensor  # (W, H, k)
 
-    def __len__(self) -> int:  # type: ignore[override]
+    def __len__(self) -> int:
         return int(self.time0.shape[0])
 
     def select(self, index: torch.Tensor) -> Windows:
@@ -106,6 +106,10 @@ def prediction_errors(
     Returns ``{"one_step": (n,), "final": (n,), "mean": (n,)}``: the RMSE after one step, after the whole
     horizon, and averaged over steps 1..H, in the state's units (m, rad, m/s, ...).
     """
+    # the float zeros become (n,) tensors at the first batch
+    sq_one: torch.Tensor
+    sq_final: torch.Tensor
+    sq_mean: torch.Tensor
     sq_one, sq_final, sq_mean, count = 0.0, 0.0, 0.0, 0
     with torch.no_grad():
         for start in range(0, len(windows), batch_size):
@@ -137,6 +141,7 @@ class ContinuousRolloutMixin:
         dt: float,
     ) -> torch.Tensor:
         """RK4 rollout (B, H+1, n) from state0 (B, n) under controls (B, H, m) and extrinsic (B, H, k)."""
+        # the mixin's host class provides derivative and the dimensions of ContinuousDynamics
         return rollout_continuous(self, time0, state0, controls, extrinsic, dt)  # type: ignore[arg-type]
 
     def forward_train(self, batch: Windows, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

@@ -58,6 +58,7 @@ from __future__ import annotations
 import sys
 import time as wallclock
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
@@ -82,6 +83,9 @@ from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
 from cert_mppi_ros.ros.params import ParamSpec, declare
 from cert_mppi_ros.ros.runtime import wall_timer
+
+if TYPE_CHECKING:
+    import numpy as np
 
 DESCRIPTION = """Load every model's certificate, re-verify it at start-up and on a timer (numpy check of P), watch the
 estimator's one-step prediction residual against the ISS bound, and publish diagnostic_msgs/DiagnosticArray
@@ -206,7 +210,7 @@ class CertificateMonitorNode(ManagedNode):
         self.prediction: PredictionWatch | None = None
         self.prediction_note = ""  # why there is no prediction test ("" when there is one)
         self.inputs = StampedInputs()
-        self.pending: list[tuple[int, object, object]] = []  # odometry one step behind (see on_odom)
+        self.pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # odometry one step behind (see on_odom)
         self.prediction_drops = 0
         # CPU budget of the prediction test: a flood of odometry must not starve the other nodes
         self._budget_start, self._budget_used, self.prediction_overloads = 0.0, 0.0, 0

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import sys
 import time as wallclock
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -54,7 +55,7 @@ from cert_mppi_ros.control.supervisor import (
 )
 from cert_mppi_ros.core.errors import CertMppiError, ConfigError, NonFiniteError
 from cert_mppi_ros.core.paths import PathDistance, ReferencePath
-from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, make_plant
+from cert_mppi_ros.plants import NOMINAL_EXTRINSIC, Plant, make_plant
 from cert_mppi_ros.plants.benchmark import (
     BENCHMARKS,
     DEFAULT_HORIZON,
@@ -84,6 +85,10 @@ from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
 from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, vehicle_parameters
 from cert_mppi_ros.ros.runtime import code_hash, wall_timer
+
+if TYPE_CHECKING:
+    from cert_mppi_ros.plants import Duffing, KinematicBicycle
+    from cert_mppi_ros.plants.simulate import Controller
 
 MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
 
@@ -252,12 +257,13 @@ SPECS = (
 )
 
 
-def build_nominal(values: dict, plant: object, scenario: TrackingScenario) -> object:
+def build_nominal(values: dict, plant: Plant, scenario: TrackingScenario) -> Controller:
     """The nominal tracking controller for ``scenario`` (raises on a missing or corrupt model)."""
     if values["algorithm"] == "pure_pursuit":
         if get_benchmark(values["benchmark"]).tracks_path:
-            return PurePursuit(plant, scenario)
-        return DuffingPD(plant, scenario)
+            # duck-typed: any vehicle plant with the bicycle's parameters (no runtime check of the class)
+            return PurePursuit(cast("KinematicBicycle", plant), scenario)
+        return DuffingPD(cast("Duffing", plant), scenario)
     from cert_mppi_ros.control.mppi_nominal import build_mppi
 
     return build_mppi(values, plant, scenario)
@@ -449,7 +455,9 @@ class ControllerNode(ManagedNode):
     def set_scenario(self, path: ReferencePath | None) -> None:
         """(Re)build the safe and nominal controllers for a new reference."""
         v = self.values
+        nominal: Schedule | Controller | None  # the nominal xi, later the nominal controller
         nominal = Schedule.constant(list(self.record.nominal_extrinsic))
+        safe: Controller
         if self.record.tracks_path:
             assert path is not None
             scenario = TrackingScenario(
@@ -461,7 +469,9 @@ class ControllerNode(ManagedNode):
                 speed=v["reference_speed"],
                 name="reference",
             )
-            safe = PurePursuit(self.plant, scenario, speed_scale=v["safe_speed_scale"])
+            safe = PurePursuit(
+                cast("KinematicBicycle", self.plant), scenario, speed_scale=v["safe_speed_scale"]
+            )
         else:
             scenario = TrackingScenario(
                 benchmark=self.benchmark,
@@ -472,7 +482,7 @@ class ControllerNode(ManagedNode):
                 ref_omega=v["ref_omega"],
                 name="reference",
             )
-            safe = DuffingPD(self.plant, scenario)
+            safe = DuffingPD(cast("Duffing", self.plant), scenario)
         self.scenario = scenario
         self.supervisor.safe = safe
         if scenario is not None and scenario.path is not None:  # local projection: O(window) per step
@@ -805,7 +815,8 @@ class ControllerNode(ManagedNode):
         ess = getattr(self.supervisor.nominal, "effective_samples", float("nan"))
         if np.isfinite(ess):  # MPPI's last step: 1 / sum w^2 of M samples, and the weights' temperature
             out["effective_samples"] = round(float(ess), 1)
-            out["temperature"] = float(f"{self.supervisor.nominal.temperature:.4g}")
+            # only an MPPI nominal (NodeMppi) has effective_samples, hence a temperature
+            out["temperature"] = float(f"{self.supervisor.nominal.temperature:.4g}")  # type: ignore[union-attr]
         return out
 
     def refresh(self) -> None:
@@ -835,8 +846,9 @@ class ControllerNode(ManagedNode):
         extra = {}
         if self.mode_since is not None:
             extra["mode_since_s"] = round(self.mode_since, 3)
-        if sup.nominal is not None and getattr(sup.nominal, "model_hash", ""):
-            extra["model_hash"] = sup.nominal.model_hash[:16]
+        # mypy picks getattr's bool-default overload from the `and`; model_hash: an MPPI nominal's only
+        if sup.nominal is not None and getattr(sup.nominal, "model_hash", ""):  # type: ignore[arg-type]
+            extra["model_hash"] = sup.nominal.model_hash[:16]  # type: ignore[attr-defined]
             extra["model"] = self.values["model"]
         self.diag.report(
             level,

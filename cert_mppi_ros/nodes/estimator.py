@@ -41,6 +41,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
@@ -65,6 +66,12 @@ from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
 from cert_mppi_ros.ros.params import ParamSpec, declare
 from cert_mppi_ros.ros.runtime import code_hash
+
+if TYPE_CHECKING:
+    from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
+    from cert_mppi_ros.koopman.model import KoopmanModel
+    from cert_mppi_ros.koopman.online import OnlineEstimator
+    from cert_mppi_ros.koopman.state_filter import StateKalmanFilter
 
 CODE = ("cert_mppi_ros.koopman", "cert_mppi_ros.nodes.estimator", "cert_mppi_ros.ros.conversions")
 
@@ -184,9 +191,9 @@ class EstimatorNode(ManagedNode):
         self.dt_ns = seconds_to_ns(1.0 / v["plant_rate"])
         self.diag = DiagnosticsReporter(self, TASKS["estimator"], period=v["diagnostics_period"])
         self.diag.update(code_hash=code_hash(*CODE)[:16])
-        self.model = None
-        self.filter = None
-        self.online = None
+        self.model: KoopmanModel | None = None
+        self.filter: LiftedKalmanFilter | StateKalmanFilter | None = None
+        self.online: OnlineEstimator | None = None
         self.model_error = ""
         self.model_hash = ""
         self.measurement_kind = "lifted"
@@ -276,6 +283,7 @@ class EstimatorNode(ManagedNode):
     def activate(self) -> None:
         """A fresh input state: the next measurement initializes the filter."""
         self.gate, self.sync = self._make_gate(), self._make_sync()
+        assert self.online is not None  # configure raised without one, so the node was not activated
         self.online.restart()
         self.warn_until = None
 
@@ -298,9 +306,10 @@ class EstimatorNode(ManagedNode):
             return StampSync([topics.ODOM_MEASURED])
         return StampSync([topics.ODOM_MEASURED, topics.CONTROL_APPLIED, topics.EXTRINSIC])
 
-    def _make_filter(self, measurement_cov: np.ndarray | None) -> object:
+    def _make_filter(self, measurement_cov: np.ndarray | None) -> LiftedKalmanFilter | StateKalmanFilter:
         from cert_mppi_ros.koopman.estimator import LiftedKalmanFilter
 
+        assert self.model is not None  # called with a loaded model (configure, and step with a filter)
         if self.model.frame.is_pose or self.model.is_bilinear:  # the EKF on the state (its certificate's)
             from cert_mppi_ros.koopman.state_filter import StateKalmanFilter, state_process_cov
 
@@ -317,7 +326,7 @@ class EstimatorNode(ManagedNode):
             measurement=self.measurement_kind,
         )
 
-    def _make_online(self, kf: object) -> object:
+    def _make_online(self, kf: LiftedKalmanFilter | StateKalmanFilter) -> OnlineEstimator:
         from cert_mppi_ros.koopman.online import OnlineEstimator
 
         v = self.values
@@ -404,6 +413,7 @@ class EstimatorNode(ManagedNode):
             try:
                 self.step(stamp, y, cov, control, xi)
             except CertMppiError as exc:  # e.g. a covariance that is not positive definite
+                assert self.online is not None  # checked above; step never clears it
                 self.online.restart()
                 self.diag.drop("rejected", f"step t={stamp * 1e-9:.3f} s: {exc}")
 
@@ -417,6 +427,7 @@ class EstimatorNode(ManagedNode):
         return self.default_xi
 
     def step(self, stamp: int, y: np.ndarray, cov: np.ndarray, control: np.ndarray, xi: np.ndarray) -> None:
+        assert self.online is not None  # process() steps only with a filter
         if self.values["use_message_covariance"] and np.any(np.diag(cov) > 0):
             if self.measurement_cov is None or not np.array_equal(cov, self.measurement_cov):
                 self.filter = self._make_filter(cov)
@@ -434,6 +445,7 @@ class EstimatorNode(ManagedNode):
             )
             return
         estimate, reset = result.estimate, result.reset
+        assert estimate is not None  # None only for 'early' (returned above)
         gate = self.online.nis_gate or 0.0
         if result.kind == "gap":
             self._warn(
@@ -527,6 +539,7 @@ class EstimatorNode(ManagedNode):
                 model_hash=self.model_hash[:16],
             )
         elif self.online is not None:
+            assert self.model is not None  # a filter implies its model (configure, cleanup)
             self.diag.report(
                 "OK",
                 "filtering"

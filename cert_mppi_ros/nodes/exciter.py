@@ -196,7 +196,8 @@ def build_exciter(values: dict) -> Exciter:
             f"(2 / command_rate = {2.0 / values['command_rate']:g} s): the stop would overshoot into reverse"
         )
     settings = ExcitationSettings(
-        **{
+        # each field's own type (int seed, bool resume_after_stale, float others) does not fit one dict type
+        **{  # type: ignore[arg-type]
             name: values[name] if name in ("seed", "resume_after_stale") else float(values[name])
             for name in SETTING_FIELDS
         }

@@ -323,7 +323,8 @@ class RecorderNode(Node):
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
         )
-        sub = self.create_subscription(rec.cls, rec.topic, self._callback(rec), profile, raw=True)
+        # rclpy annotates callback as (msg) -> None, but it also calls a two-argument (msg, info) callback
+        sub = self.create_subscription(rec.cls, rec.topic, self._callback(rec), profile, raw=True)  # type: ignore[arg-type]
         rec.subs.append((sub, reliable, latched))
         rec.since, rec.matched_at = wallclock.monotonic(), None
 

@@ -42,7 +42,7 @@ class Benchmark:
     """
 
     name: str
-    plant_type: type
+    plant_type: type[KinematicBicycle] | type[Duffing]
     parameter_type: type
     nominal_extrinsic: tuple[float, ...]
     measurement_std: tuple[float, ...]

@@ -5,6 +5,7 @@ A scenario is data (frozen dataclasses), so an episode is a pure function of (sc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -170,7 +171,10 @@ def duffing_scenario(amplitude_w: float = 0.5, duration: float = 15.0) -> Tracki
     )
 
 
-DEFAULT_SCENARIOS = {"bicycle": double_lane_change_scenario, "duffing": duffing_scenario}
+DEFAULT_SCENARIOS: dict[str, Callable[[], TrackingScenario]] = {
+    "bicycle": double_lane_change_scenario,
+    "duffing": duffing_scenario,
+}
 
 
 def default_scenario(benchmark: str) -> TrackingScenario:

@@ -23,6 +23,7 @@ message; Vector3Stamped is stamped (needed for lockstep and staleness checks) an
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -114,7 +115,9 @@ def odometry_from_state(
 
 
 # -- vectors ----------------------------------------------------------------------------------------
-def vector_from_array(values: np.ndarray, stamp_ns: int, frame_id: str = "") -> Vector3Stamped:
+def vector_from_array(
+    values: np.ndarray | Sequence[float], stamp_ns: int, frame_id: str = ""
+) -> Vector3Stamped:
     """A Vector3Stamped holding up to 3 finite values in x, y, z (the rest 0)."""
     values = np.asarray(values, dtype=float).reshape(-1)
     if not 1 <= values.size <= 3:

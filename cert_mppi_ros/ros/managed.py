@@ -72,7 +72,7 @@ _GOAL = {
 class ManagedNode(LifecycleNode):
     """A lifecycle node whose transitions run the guarded hooks of the module docstring."""
 
-    def __init__(self, node_name: str, **kwargs: object) -> None:
+    def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._lifecycle_state = "unconfigured"
         self.lifecycle_error = ""  # why the last transition failed; "" after a successful one

@@ -58,7 +58,7 @@ def run_node(
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    stopping = {"signal": None}
+    stopping: dict[str, int | None] = {"signal": None}
 
     def _stop(signum: int, frame: object) -> None:
         del frame

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -36,7 +37,7 @@ def domain_id_for(pid: int | None = None, offset: int = 0) -> int:
     return 1 + ((os.getpid() if pid is None else pid) + offset) % 100
 
 
-def load_params(files: list[str | Path], node: str) -> dict[str, Any]:
+def load_params(files: Sequence[str | Path], node: str) -> dict[str, Any]:
     """Merge the ``ros__parameters`` of ``node`` (or ``/**``) from YAML params files, later files winning."""
     merged: dict[str, Any] = {}
     for file in files:

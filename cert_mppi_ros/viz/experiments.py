@@ -45,6 +45,7 @@ def plot_amplitude_sweep(
 ) -> Path:
     """Fig. 3: ``{label: (a_w values, mean RMSE [m])}`` and the line ``gamma * a_w`` where it fits."""
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    amps: list[float] | np.ndarray
     for label, (amps, rmse) in curves.items():
         ax.plot(amps, rmse, marker="o", ms=3, label=label)
     top = ax.get_ylim()[1]
