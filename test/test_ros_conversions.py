@@ -211,3 +211,18 @@ def test_cli_commands_register():
     assert args.set == ["controller.samples=200"] and args.duration == 3.0
     args = parser.parse_args(["echo", "/certificate/status", "--once"])
     assert args.once and args.topic == "/certificate/status"
+
+
+def test_a_renamed_parameter_is_refused_live_and_upgraded_in_a_recording():
+    """`predictor` became `model` (its `nominal` became `plant`): a node that is given the old name refuses
+    it naming both; a bag recorded before the rename is read in today's names, so it replays as it ran."""
+    from cert_mppi_ros.ros.params import renamed_error, upgrade_recorded
+
+    old = {"predictor": "nominal", "samples": 256}
+    assert upgrade_recorded("controller", old) == {"model": "plant", "samples": 256}
+    assert upgrade_recorded("controller", {"predictor": "koopman"})["model"] == "koopman"
+    assert upgrade_recorded("controller", {"predictor": "", "model": "csode"}) == {"model": "csode"}
+    assert upgrade_recorded("plant", {"predictor": "x"}) == {"predictor": "x"}  # another node's own name
+    message = renamed_error("controller", {"predictor": "nominal", "model": "residual"})
+    assert message is not None and "predictor='nominal' was renamed model" in message
+    assert renamed_error("controller", {"predictor": "", "model": "residual"}) is None

@@ -263,7 +263,8 @@ def test_bad_parameters_are_one_line_errors_and_unknown_ones_warn(tmp_path, ros)
         assert len(lines) == 1 and lines[0].startswith("controller: error:"), (extra, run.stderr[-500:])
         assert "Traceback" not in run.stderr
         if "predictor" in extra[-1]:
-            assert "predictor='nominal' was renamed model" in lines[0] and "'plant'" in lines[0], lines[0]
+            assert "predictor='nominal' was renamed model" in lines[0], lines[0]
+            assert "'nominal' is now 'plant'" in lines[0], lines[0]
     # a typo in a parameter name and a params file for a misspelt node: warnings, not silence
     typo = tmp_path / "typo.yaml"
     typo.write_text("controler:\n  ros__parameters:\n    samples: 10\n")

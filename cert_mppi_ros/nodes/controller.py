@@ -83,7 +83,7 @@ from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
 from cert_mppi_ros.ros.gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
-from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, vehicle_parameters
+from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, renamed_error, vehicle_parameters
 from cert_mppi_ros.ros.runtime import code_hash, wall_timer
 
 if TYPE_CHECKING:
@@ -275,11 +275,9 @@ class ControllerNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__("controller")
         v = self.values = declare(self, SPECS)
-        if v["predictor"]:  # an old launch file: refused, never silently ignored
-            raise ConfigError(
-                f"parameter predictor={v['predictor']!r} was renamed model (same names, except that the "
-                f"vehicle at the measured xi, predictor 'nominal', is now model 'plant')"
-            )
+        renamed = renamed_error("controller", v)  # an old launch file: refused, never silently ignored
+        if renamed:
+            raise ConfigError(renamed)
         self.benchmark = v["benchmark"]
         self.record = record = get_benchmark(self.benchmark)
         self.plant = make_plant(self.benchmark, vehicle_parameters(v))

@@ -219,6 +219,38 @@ def params_file_warnings(files: Sequence[str], node_name: str, namespace: str = 
     return out
 
 
+# Parameters renamed since runs were recorded: node -> {old name: (new name, {old value: new value})}. A
+# node refuses the old name (never ignores it); a recorded run's parameters are read in today's names
+# (:func:`upgrade_recorded`), so an old bag replays as it ran.
+RENAMED_PARAMETERS: dict[str, dict[str, tuple[str, dict[str, str]]]] = {
+    # the rollout model is `model` (the CLI's word); its `plant` is the old `nominal` (the vehicle at the
+    # measured xi), and `nominal` now means the vehicle at the nominal xi, as in the CLI
+    "controller": {"predictor": ("model", {"nominal": "plant"})},
+}
+
+
+def upgrade_recorded(node: str, values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` (a node's recorded parameters) with the :data:`RENAMED_PARAMETERS` of ``node`` renamed,
+    their values translated; an old name that is empty (today's declared placeholder) is dropped."""
+    out = dict(values)
+    for old, (new, translate) in RENAMED_PARAMETERS.get(node, {}).items():
+        if old in out:
+            value = out.pop(old)
+            if value != "":
+                out[new] = translate.get(value, value)
+    return out
+
+
+def renamed_error(node: str, values: dict[str, Any]) -> str | None:
+    """The one-line refusal of an old parameter name that ``values`` (a node's declared parameters) set, or
+    None; the old names are declared with an empty default so that setting one is seen, not ignored."""
+    for old, (new, translate) in RENAMED_PARAMETERS.get(node, {}).items():
+        if values.get(old):
+            changed = ", ".join(f"{a!r} is now {b!r}" for a, b in translate.items())
+            return f"parameter {old}={values[old]!r} was renamed {new} (same values, except that {changed})"
+    return None
+
+
 # The vehicle (bicycle benchmark): the plant parameters a node takes as ROS parameters, shared by the
 # simulator (``plant``) and the ``controller`` (its nominal model, pure pursuit and stop), and recorded in
 # the models trained for a vehicle (a controller refuses a model recorded for other values).

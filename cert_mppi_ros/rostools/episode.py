@@ -426,8 +426,13 @@ def recorded_parameters(bag: Path) -> dict[str, dict[str, Any]]:
     text = bag_info(bag).custom_data.get(PARAMS_KEY)
     if not text:
         return {}
+    from cert_mppi_ros.ros.params import upgrade_recorded
+
     data = yaml.safe_load(text) or {}
-    return {node: (section or {}).get("ros__parameters", {}) for node, section in data.items()}
+    return {
+        node: upgrade_recorded(node, (section or {}).get("ros__parameters", {}))
+        for node, section in data.items()
+    }
 
 
 def _last_values(statuses: list) -> dict[str, str]:
