@@ -163,6 +163,11 @@ class _Step:
     statuses_before: list[bytes] = field(default_factory=list)
 
 
+# how long the replayed nodes may take to start: the controller compiles its MPPI rollouts first, which
+# with an empty compile cache took 55-60 s on a slow 2-core VM (an earlier 60 s limit failed there)
+STARTUP_TIMEOUT_S = 300.0
+
+
 def _load(bag: Path) -> tuple[dict, list[_Step], dict, list[bytes], bytes | None]:
     from cert_mppi_ros.rostools.episode import recorded_parameters
 
@@ -309,11 +314,13 @@ def replay_bag(
                 and pubs[topics.CONTROL_APPLIED].get_subscription_count() >= 1
                 and pubs[topics.CLOCK].get_subscription_count() >= 2
             ),
-            60.0,
+            STARTUP_TIMEOUT_S,
             launch.check_alive,
         )
         if not ready:
-            raise ConfigError(f"the estimator and controller did not subscribe within 60 s (logs in {logs})")
+            raise ConfigError(
+                f"the estimator and controller did not subscribe within {STARTUP_TIMEOUT_S:g} s (logs in {logs})"
+            )
         from rosgraph_msgs.msg import Clock
 
         pubs[topics.CLOCK].publish(Clock(clock=ns_to_stamp(steps[0].stamp)))
