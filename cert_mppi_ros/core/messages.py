@@ -98,24 +98,21 @@ def state_from_odometry(msg: Any, layout: OdometryLayout) -> np.ndarray:
     Raises :class:`NonFiniteError` naming the field when a used field is NaN or inf. A heading (``yaw``)
     comes back in (-pi, pi]; :func:`unwrap_to` makes it continuous.
     """
-    values: dict[str, float] = {}
+    q = msg.pose.pose.orientation
+    values: dict[str, float] = {}  # message field -> value, read once (a node callback's hot path)
     for name in layout.fields:
         if name == "yaw":
-            q = msg.pose.pose.orientation
             values["pose.orientation"] = q.x + q.y + q.z + q.w
         else:
             holder, axis = _field_holder(msg, name)
-            values[_message_field(name)] = getattr(holder, axis)
+            values[_message_field(name)] = float(getattr(holder, axis))
     _check_fields(values)
-    state = []
-    for name in layout.fields:
-        if name == "yaw":
-            q = msg.pose.pose.orientation
-            state.append(quaternion_to_yaw(q.x, q.y, q.z, q.w))
-        else:
-            holder, axis = _field_holder(msg, name)
-            state.append(float(getattr(holder, axis)))
-    return np.array(state)
+    return np.array(
+        [
+            quaternion_to_yaw(q.x, q.y, q.z, q.w) if name == "yaw" else values[_message_field(name)]
+            for name in layout.fields
+        ]
+    )
 
 
 def write_odometry_state(msg: Any, state: np.ndarray, layout: OdometryLayout) -> None:
