@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,10 +43,10 @@ class SlipBicycle:
     steer_limit: float = 0.5
     state: np.ndarray = field(default_factory=lambda: np.zeros(8))
 
-    def derivative(self, s: np.ndarray, command: np.ndarray) -> np.ndarray:
+    def derivative(self, s: Sequence[float], delta_cmd: float, a_cmd: float) -> list[float]:
+        """ds/dt at state ``s`` for the (already clipped) commands; plain floats, no numpy: it runs 40 times
+        per 20 ms tick, and numpy's scalar overhead made the simulator miss its own rate on a slow machine."""
         _, _, psi, vx, vy, r, delta, a = s
-        delta_cmd = float(np.clip(command[0], -self.steer_limit, self.steer_limit))
-        a_cmd = float(np.clip(command[1], -4.0, 3.0))
         vx_safe = max(vx, 0.5)
         alpha_f = delta - math.atan((vy + self.l_front * r) / vx_safe)
         alpha_r = -math.atan((vy - self.l_rear * r) / vx_safe)
@@ -58,29 +58,37 @@ class SlipBicycle:
         lateral = 1.0 if vx > 0.5 else vx / 0.5  # tyre forces fade out at stand-still
         dvy = (force_f * math.cos(delta) + force_r) / self.mass * lateral - vx * r
         dr = (self.l_front * force_f * math.cos(delta) - self.l_rear * force_r) / self.yaw_inertia * lateral
-        ddelta = float(np.clip((delta_cmd - delta) / self.servo_lag, -self.servo_rate, self.servo_rate))
-        return np.array(
-            [
-                vx * math.cos(psi) - vy * math.sin(psi),
-                vx * math.sin(psi) + vy * math.cos(psi),
-                r,
-                a + vy * r - self.drag * vx,
-                dvy,
-                dr,
-                ddelta,
-                (a_cmd - a) / self.accel_lag,
-            ]
-        )
+        ddelta = min(max((delta_cmd - delta) / self.servo_lag, -self.servo_rate), self.servo_rate)
+        return [
+            vx * math.cos(psi) - vy * math.sin(psi),
+            vx * math.sin(psi) + vy * math.cos(psi),
+            r,
+            a + vy * r - self.drag * vx,
+            dvy,
+            dr,
+            ddelta,
+            (a_cmd - a) / self.accel_lag,
+        ]
 
     def step(self, command: np.ndarray, dt: float) -> None:
+        """Hold ``command`` = [steering angle rad, acceleration m/s^2] for ``dt`` s (RK4, <= 2 ms substeps)."""
+        delta_cmd = min(max(float(command[0]), -self.steer_limit), self.steer_limit)
+        a_cmd = min(max(float(command[1]), -4.0), 3.0)
         substeps = max(1, math.ceil(dt / 0.002))
         h = dt / substeps
+        s = [float(v) for v in self.state]
+
+        def shifted(k: list[float], scale: float) -> list[float]:
+            return [v + scale * kv for v, kv in zip(s, k, strict=True)]
+
         for _ in range(substeps):
-            k1 = self.derivative(self.state, command)
-            k2 = self.derivative(self.state + 0.5 * h * k1, command)
-            k3 = self.derivative(self.state + 0.5 * h * k2, command)
-            k4 = self.derivative(self.state + h * k3, command)
-            self.state = self.state + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            k1 = self.derivative(s, delta_cmd, a_cmd)
+            k2 = self.derivative(shifted(k1, 0.5 * h), delta_cmd, a_cmd)
+            k3 = self.derivative(shifted(k2, 0.5 * h), delta_cmd, a_cmd)
+            k4 = self.derivative(shifted(k3, h), delta_cmd, a_cmd)
+            slope = [p + 2 * q + 2 * w + z for p, q, w, z in zip(k1, k2, k3, k4, strict=True)]
+            s = shifted(slope, h / 6.0)
+        self.state = np.array(s)
 
 
 class ForeignVehicleNode:

@@ -82,7 +82,7 @@ from cert_mppi_ros.ros.diagnostics import TASKS, hardware_id, status_name
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
 from cert_mppi_ros.ros.params import ParamSpec, declare
-from cert_mppi_ros.ros.runtime import wall_timer
+from cert_mppi_ros.ros.runtime import LogThrottle, wall_timer
 
 if TYPE_CHECKING:
     import numpy as np
@@ -198,6 +198,7 @@ class CertificateMonitorNode(ManagedNode):
         self._reset_watch()
         self.last_status: tuple[str, str] | None = None
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, qos.DIAGNOSTICS)
+        self.logs = LogThrottle(self)
         self.pub_status = self.create_lifecycle_publisher(
             DiagnosticStatus, topics.MONITOR.STATUS, qos.LATCHED
         )
@@ -305,9 +306,7 @@ class CertificateMonitorNode(ManagedNode):
             flag = step_kind(z)
         except CertMppiError as exc:
             self.watch.drops += 1
-            self.get_logger().warning(
-                f"dropped input: {self.residual_topic}: {exc}", throttle_duration_sec=1.0
-            )
+            self.logs.log("dropped input", f"dropped input: {self.residual_topic}: {exc}")
             return
         stamp = stamp_to_ns(msg.header.stamp)
         self.watch.seen(stamp)

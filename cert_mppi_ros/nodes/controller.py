@@ -91,6 +91,10 @@ if TYPE_CHECKING:
     from cert_mppi_ros.plants.simulate import Controller
 
 MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
+# the optimal path and rollout markers are published only while the step, with them, stays within this
+# fraction of the control period (they cost an extra rollout of the model, 20-30 ms on a slow 2-core VM)
+VISUAL_BUDGET = 0.8
+VISUAL_COST_DECAY = 0.98  # per skipped visual: the estimate shrinks until they fit, and they are re-measured
 
 # keys of the inputs (InputGate / StampSync topics; messages name the resolved topic, self.names)
 ODOM, XI, PLAN, CERTIFICATE, VEHICLE_ODOM, CMD = (
@@ -251,7 +255,13 @@ SPECS = (
     ParamSpec("frame_id", "odom", "frame_id the estimate and the path must carry"),
     ParamSpec("command_frame_id", "base_link", "frame_id of the published command"),
     ParamSpec("rollouts_shown", 16, "sampled rollouts published as markers (0: none)", low=0),
-    ParamSpec("visual_every", 4, "publish the optimal path and rollouts every N control steps", low=1),
+    ParamSpec(
+        "visual_every",
+        4,
+        "publish the optimal path and rollouts every N control steps (later while they would take the step "
+        "past 80 % of the control period: counted as visuals_skipped)",
+        low=1,
+    ),
     ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
     AUTOSTART,
 )
@@ -336,7 +346,9 @@ class ControllerNode(ManagedNode):
         self.last_watchdog: float | None = None  # wall time of the last watchdog tick
         self.stalls = 0  # watchdog ticks that came late: this process was not running
         self.deferred = False  # the last tick deferred its stale decision (a stall)
-        self.visual_count = 0
+        self.visuals_due = 0  # nominal steps since the last optimal path / rollouts were published
+        self.visual_cost = 0.0  # what publishing them last cost [s] (decays while skipped: retried)
+        self.visuals_skipped = 0  # due but left out: they would have taken the step past its budget
         self.deadline_misses = 0
         self.skipped_steps = 0
         self.events = DegradationLog(v["degraded_window"])
@@ -666,10 +678,10 @@ class ControllerNode(ManagedNode):
 
     def control(self, stamp: int, state: np.ndarray, xi: np.ndarray) -> None:
         time = self.seconds(stamp)
+        start = wallclock.perf_counter()
         if self.scenario is None:
             decision = self.supervisor.stop(time, "no reference path received yet")
         else:
-            start = wallclock.perf_counter()
             decision = self.supervisor.command(time, state, xi)
             elapsed = (wallclock.perf_counter() - start) * 1e3
             self.compute.add(elapsed)
@@ -678,7 +690,7 @@ class ControllerNode(ManagedNode):
                 self.events.add("deadline misses")
         self.publish_command(stamp, decision.command, state, stopping=decision.mode == STOP)
         if decision.mode == NOMINAL:
-            self.publish_visuals(stamp)
+            self.publish_visuals(stamp, wallclock.perf_counter() - start)
         self.busy_until = wallclock.monotonic()
         if decision.mode != self.mode or decision.reason != self.mode_reason:
             if decision.mode != self.mode:
@@ -700,10 +712,22 @@ class ControllerNode(ManagedNode):
             period = 1.0 / self.values["control_rate"]
             self.pub_cmd_vel.publish(twist_from_command(command, speed, period, self.plant, stamp, frame))
 
-    def publish_visuals(self, stamp: int) -> None:
-        self.visual_count += 1
-        if (self.visual_count - 1) % self.values["visual_every"]:
+    def publish_visuals(self, stamp: int, spent: float) -> None:
+        """The optimal path (one extra rollout of the model) and ``rollouts_shown`` rollouts, every
+        ``visual_every`` steps, after the command: best effort. They are left out (counted as
+        ``visuals_skipped``, retried on the next step) while ``spent`` [s], this step's time so far, plus
+        what they cost last time would exceed VISUAL_BUDGET of the control period: a visual never delays the
+        next command. The cost estimate decays by VISUAL_COST_DECAY per skip, so a machine that was busy
+        when it was measured gets the visuals back."""
+        self.visuals_due += 1
+        if self.visuals_due < self.values["visual_every"]:
             return
+        if spent + self.visual_cost > VISUAL_BUDGET / self.values["control_rate"]:
+            self.visuals_skipped += 1
+            self.visual_cost *= VISUAL_COST_DECAY
+            return
+        start = wallclock.perf_counter()
+        self.visuals_due = 0
         nominal = self.supervisor.nominal
         optimal = getattr(nominal, "optimal_trajectory", None)
         trajectory = optimal() if optimal is not None else None
@@ -716,6 +740,7 @@ class ControllerNode(ManagedNode):
         if shown and rollouts is not None:
             rollouts = np.asarray(rollouts)[:shown, :, :2]
             self.pub_rollouts.publish(rollout_markers(rollouts, stamp, self.values["frame_id"]))
+        self.visual_cost = wallclock.perf_counter() - start
 
     def stale_reason(self, now: float) -> str | None:
         """Why the inputs are stale (None: a complete input set arrived within ``stale_timeout``)."""
@@ -802,6 +827,7 @@ class ControllerNode(ManagedNode):
             "calls": self.compute.count,
             "deadline_misses": self.deadline_misses,
             "skipped_steps": self.skipped_steps,
+            "visuals_skipped": self.visuals_skipped,
             "stale_drops": self.gate.drops.get("stale", 0),
             **{f"command_age_ms_{k.split('_')[-1]}": v for k, v in self.ages.summary().items()},
             **{f"steps_{k}": n for k, n in self.supervisor.counts.items()},

@@ -449,13 +449,16 @@ class EstimatorNode(ManagedNode):
         gate = self.online.nis_gate or 0.0
         if result.kind == "gap":
             self._warn(
-                stamp, f"gap of {result.gap_ns * 1e-9:.4g} s in the measurements before {t}; re-initialized"
+                stamp,
+                f"gap of {result.gap_ns * 1e-9:.4g} s in the measurements before {t}; re-initialized",
+                "gap",
             )
         elif result.kind == "reinit":
             self._warn(
                 stamp,
                 f"{result.rejected_in_a_row} consecutive measurements rejected by the innovation gate up to "
                 f"{t} (NIS {result.nis:.4g} > {gate:.4g}); re-initialized at the measurement",
+                "reinit",
             )
         elif result.kind == "rejected":
             self.diag.update(last_rejected_time=f"{stamp * 1e-9:.3f}", last_rejected_nis=result.nis)
@@ -463,6 +466,7 @@ class EstimatorNode(ManagedNode):
                 self._warn(
                     stamp,
                     f"measurement at {t} rejected by the innovation gate: NIS {result.nis:.4g} > {gate:.4g}",
+                    "rejected",
                 )
             self.warn_until = stamp + WARN_HOLD_NS
         self.steps += 1
@@ -505,10 +509,11 @@ class EstimatorNode(ManagedNode):
             time=f"{stamp * 1e-9:.2f}",
         )
 
-    def _warn(self, stamp: int, message: str) -> None:
+    def _warn(self, stamp: int, message: str, kind: str) -> None:
+        """WARN on /diagnostics (held WARN_HOLD_NS) and a log line (one per second per ``kind``)."""
         self.warn_until = stamp + WARN_HOLD_NS
         self.diag.report("WARN", message)
-        self.get_logger().warning(message)
+        self.diag.logs.log(kind, message)
 
     def certified_gain(self) -> bool:
         """Whether the filter runs on the model's Q and R (the filter its estimator certificate is about)."""

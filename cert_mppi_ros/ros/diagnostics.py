@@ -1,7 +1,7 @@
 """The ``/diagnostics`` reporter every node uses: a current status plus counted drop reasons.
 
-``report(level, message, **values)`` sets the node's status (published at once when the level or the
-message changes, else every ``period`` seconds, 1 s by default); ``drop(reason)`` counts a refused message
+``report(level, message, **values)`` sets the node's status (published at once when the level changes or,
+at most 10 times a second, the message; else every ``period`` seconds, 1 s by default); ``drop(reason)`` counts a refused message
 and reports it as WARN with the reason, so a malformed input is visible on ``/diagnostics`` while the node
 carries on.
 
@@ -22,7 +22,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.conversions import make_status
-from cert_mppi_ros.ros.runtime import wall_timer
+from cert_mppi_ros.ros.runtime import LogThrottle, wall_timer
 
 TASKS = {
     "plant": "simulation",
@@ -68,14 +68,19 @@ class DiagnosticsReporter:
         self.drops: Counter = Counter()
         self.last_drop = ""
         self._last_drop_wall = 0.0
+        self._last_publish_wall = -1e9
+        self.logs = LogThrottle(node)  # one line per second per kind; the node's other warnings use it too
         self.timer = wall_timer(node, period, self.publish)
 
     def report(self, level: str, message: str, **values: Any) -> None:
-        """Set the status; publish now if the level or the message changed."""
-        changed = level != self.level or message != self.message
+        """Set the status; publish now if the level changed, or if the message changed and the last
+        publication is 0.1 s old (a burst of new messages at one level goes out at 10 Hz, the newest with
+        the next period: publishing a DiagnosticArray per input message would cost the node its rate)."""
+        changed_level = level != self.level
+        changed = changed_level or message != self.message
         self.level, self.message = level, message
         self.values.update(values)
-        if changed:
+        if changed_level or (changed and wallclock.monotonic() - self._last_publish_wall >= 0.1):
             self.publish()
 
     def update(self, **values: Any) -> None:
@@ -87,7 +92,7 @@ class DiagnosticsReporter:
         self.drops[kind] += 1
         reason = reason if len(reason) <= 240 else reason[:240] + "..."  # a 64 KB frame_id floods nothing
         self.last_drop = reason
-        self.node.get_logger().warning(f"dropped input: {reason}", throttle_duration_sec=1.0)
+        self.logs.log("dropped input", f"dropped input: {reason}")
         now = wallclock.monotonic()
         if now - self._last_drop_wall > 0.1:
             self._last_drop_wall = now
@@ -101,6 +106,7 @@ class DiagnosticsReporter:
         level, message = self.level, self.message
         if extra_level is not None and _rank(extra_level) > _rank(level):
             level, message = extra_level, extra_message or message
+        self._last_publish_wall = wallclock.monotonic()
         array = DiagnosticArray()
         array.header.stamp = self.node.get_clock().now().to_msg()
         array.status = [make_status(self.name, level, message, values, self.hardware_id)]

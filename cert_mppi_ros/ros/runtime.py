@@ -242,6 +242,40 @@ class RuntimeHealth:
         self.publisher.publish(array)
 
 
+class LogThrottle:
+    """At most one log line per ``key`` every ``period`` s, decided before rclpy sees the line.
+
+    rclpy's own ``throttle_duration_sec`` filter runs after the logger has looked up its caller
+    (``inspect.getframeinfo``, which reads the source file: 4-30 ms per call on a slow 2-core VM), so a
+    burst of warnings (one per input message: measurement gaps, refused inputs) still costs that much per
+    message and can starve the node it reports on. Here the check is a dictionary lookup; the lines
+    held back are counted and the next line logged for the key says how many there were.
+
+    ``log(key, message, severity)``: severity ``"info"``, ``"warning"`` or ``"error"``; True if logged.
+    """
+
+    def __init__(self, node: Any, period: float = 1.0) -> None:
+        if not period >= 0.0:
+            raise ValueError(f"period={period!r} must be >= 0 s")
+        self.node = node
+        self.period = float(period)
+        self._last: dict[str, float] = {}
+        self.suppressed: dict[str, int] = {}
+
+    def log(self, key: str, message: str, severity: str = "warning") -> bool:
+        now = wallclock.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < self.period:
+            self.suppressed[key] = self.suppressed.get(key, 0) + 1
+            return False
+        self._last[key] = now
+        held = self.suppressed.pop(key, 0)
+        if held and last is not None:
+            message += f" ({held} more like this in the last {now - last:.1f} s not logged)"
+        getattr(self.node.get_logger(), severity)(message)
+        return True
+
+
 def wall_timer(node: Any, period: float, callback: Callable[[], None]) -> Any:
     """A timer on the steady (wall) clock: it fires even when ``use_sim_time`` is on and /clock stands still
     (watchdogs, diagnostics, flushing must not wait for simulated time)."""
