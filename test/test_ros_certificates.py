@@ -157,7 +157,7 @@ def test_a_monitor_with_an_edited_residual_bound_reports_error_naming_the_field(
     with Launch(domain, tmp_path / "logs") as launch, Probe(domain) as probe:
         status = probe.subscribe(topics.CERTIFICATE_STATUS)
         launch.start("certificate_monitor", {"models": [str(path)], "info_models": [], "use_sim_time": True})
-        assert probe.spin_until(lambda: bool(status), 30, launch.check_alive), "no /certificate/status"
+        assert probe.spin_until(lambda: bool(status), 120, launch.check_alive), "no /certificate/status"
         last = status[-1][1]
         assert status_level(last) == "ERROR", last.message
         assert "k.estimator" in last.message and "residual_bound.disturbance_rms" in last.message, (

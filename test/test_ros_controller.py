@@ -62,7 +62,9 @@ def test_controller_bad_inputs_stale_inputs_and_certificate_error(ros):
         },
     )
     # topics missing at start-up: after the grace period the controller commands a stop and says why
-    assert probe.spin_until(lambda: len(commands) >= 1, 20, launch.check_alive), "no stop command at start-up"
+    assert probe.spin_until(lambda: len(commands) >= 1, 120, launch.check_alive), (
+        "no stop command at start-up"
+    )
     stop = array_from_vector(commands[0][1], 2)
     np.testing.assert_allclose(stop, [0.0, 0.0])  # no speed known yet: no braking into reverse
     assert probe.spin_until(

@@ -271,7 +271,7 @@ def test_bad_parameters_are_one_line_errors_and_unknown_ones_warn(tmp_path, ros)
     diags = probe.subscribe(topics.DIAGNOSTICS)
     proc = launch.start("controller", {"algorithm": "pure_pursuit", "sampels": 10}, params_files=[typo])
     runtime = lambda: [s for _, a in diags for s in a.status if s.name == "controller: runtime"]  # noqa: E731
-    assert probe.spin_until(lambda: any(s.level == b"\x01" for s in runtime()), 30, launch.check_alive)
+    assert probe.spin_until(lambda: any(s.level == b"\x01" for s in runtime()), 120, launch.check_alive)
     message = next(s.message for s in runtime() if s.level == b"\x01")
     assert "'sampels'" in message and "did you mean 'samples'" in message, message
     assert "'controler'" in message, message

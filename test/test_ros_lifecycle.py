@@ -338,7 +338,7 @@ def test_autostart_by_default_and_shutdown_on_sigint(ros):
     launch.start("certificate_monitor", {"use_sim_time": True, "status_period": 0.2, "info_models": []})
     for node in ("estimator", "certificate_monitor"):
         assert get_state(probe, node, 60) == "active"
-    assert probe.spin_until(lambda: bool(status), 20, launch.check_alive), "no /certificate/status"
+    assert probe.spin_until(lambda: bool(status), 120, launch.check_alive), "no /certificate/status"
     assert status_level(status[-1][1]) in ("OK", "WARN"), status[-1][1].message
     for topic in INPUTS:
         assert probe.wait_for_subscribers(topic, 1, 10), topic

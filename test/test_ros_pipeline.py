@@ -29,6 +29,9 @@ from cert_mppi_ros.rostools.replay import replay_bag
 
 pytestmark = pytest.mark.ros
 _offsets = itertools.count(71)
+# how long six node processes starting at once may take to report: each imports torch and loads its model;
+# on a slow 2-core VM that took over 30 s. A wait for start-up, not a claim about the nodes' speed.
+STARTUP_S = 180.0
 
 
 def _fit_koopman(directory: Path, regularization: float, name: str = "koopman_test.npz") -> Path:
@@ -152,14 +155,14 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
             lambda: all(
                 status_of(n) is not None for n in ("estimator_bad", "estimator", "certificate_monitor")
             ),
-            30,
+            STARTUP_S,
             launch.check_alive,
         )
         bad = status_of("estimator_bad")
         assert status_level(bad) == "ERROR" and "no model" in bad.message and "corrupt.npz" in bad.message
         monitor = status_of("certificate_monitor")
         assert status_level(monitor) == "ERROR" and "sha256" in monitor.message, monitor.message
-        assert probe.spin_until(lambda: status_of("monitor_info") is not None, 10)
+        assert probe.spin_until(lambda: status_of("monitor_info") is not None, STARTUP_S)
         info = status_of("monitor_info")
         assert status_level(info) == "WARN" and "residual_bad" in info.message, info.message
 
@@ -177,7 +180,7 @@ def test_bad_models_and_inputs_leave_every_node_up_and_reported(koopman, tmp_pat
                     status_of(name) is not None
                     and "nominal controller unavailable" in status_of(name).message
                 ),
-                20,
+                STARTUP_S,
                 launch.check_alive,
             ), status_of(name)
             assert status_level(status_of(name)) == "ERROR", status_of(name).message
@@ -256,7 +259,7 @@ def test_residual_beyond_the_iss_bound_is_an_error_and_the_controller_falls_back
             path_from_points(np.stack([path.x, path.y], -1), 0, "odom", headings=path.heading)
         )
         assert probe.spin_until(
-            lambda: status and status_level(status[-1][1]) in ("OK", "WARN"), 30, launch.check_alive
+            lambda: status and status_level(status[-1][1]) in ("OK", "WARN"), STARTUP_S, launch.check_alive
         )
         assert probe.spin_until(
             lambda: any(status_values(s).get("reference") == "True" for s in _statuses(diags, "controller")),

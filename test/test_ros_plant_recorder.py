@@ -163,7 +163,7 @@ def test_plant_drops_bad_commands_and_stays_up(ros):
     truth = probe.subscribe(topics.ODOM_TRUE)
     pub = probe.publisher(topics.COMMAND)
     launch.start("plant", {"duration": 1.0, "wait_for": ["/plant/odom_true:1"]})
-    assert probe.spin_until(lambda: len(truth) >= 1, 20, launch.check_alive)  # step 0, awaiting command 0
+    assert probe.spin_until(lambda: len(truth) >= 1, 120, launch.check_alive)  # step 0, awaiting command 0
     probe.wait_for_subscribers(topics.COMMAND, 1, 10)
     bad = [
         vector_from_array([0.0, 0.0], 0, "map"),  # wrong frame

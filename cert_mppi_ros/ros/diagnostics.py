@@ -69,23 +69,29 @@ class DiagnosticsReporter:
         self.last_drop = ""
         self._last_drop_wall = 0.0
         self._last_publish_wall = -1e9
+        self._pending = False  # a status message not published yet (held back by the 10 Hz limit)
         self.logs = LogThrottle(node)  # one line per second per kind; the node's other warnings use it too
         self.timer = wall_timer(node, period, self.publish)
 
     def report(self, level: str, message: str, **values: Any) -> None:
         """Set the status; publish now if the level changed, or if the message changed and the last
-        publication is 0.1 s old (a burst of new messages at one level goes out at 10 Hz, the newest with
-        the next period: publishing a DiagnosticArray per input message would cost the node its rate)."""
+        publication is 0.1 s old. A burst of new messages at one level goes out at 10 Hz, the newest with
+        the next ``update``, ``report`` or period: a DiagnosticArray per input message (a warning per
+        measurement gap, say) would cost the node its rate."""
         changed_level = level != self.level
         changed = changed_level or message != self.message
         self.level, self.message = level, message
         self.values.update(values)
-        if changed_level or (changed and wallclock.monotonic() - self._last_publish_wall >= 0.1):
+        self._pending = self._pending or changed
+        if changed_level or (self._pending and wallclock.monotonic() - self._last_publish_wall >= 0.1):
             self.publish()
 
     def update(self, **values: Any) -> None:
-        """Update key-values without changing the level (published with the next period)."""
+        """Update key-values without changing the level (published with the next period, or now if a
+        message change is still unpublished and the last publication is 0.1 s old)."""
         self.values.update(values)
+        if self._pending and wallclock.monotonic() - self._last_publish_wall >= 0.1:
+            self.publish()
 
     def drop(self, kind: str, reason: str) -> None:
         """Count a refused input of ``kind`` and publish the reason (at most 10 times a second)."""
@@ -107,6 +113,7 @@ class DiagnosticsReporter:
         if extra_level is not None and _rank(extra_level) > _rank(level):
             level, message = extra_level, extra_message or message
         self._last_publish_wall = wallclock.monotonic()
+        self._pending = False
         array = DiagnosticArray()
         array.header.stamp = self.node.get_clock().now().to_msg()
         array.status = [make_status(self.name, level, message, values, self.hardware_id)]
