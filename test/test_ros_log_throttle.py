@@ -86,6 +86,8 @@ def test_one_line_per_key_and_period_and_the_next_says_how_many_were_held_back(c
     ]
     with pytest.raises(ValueError, match="period=-1"):
         runtime.LogThrottle(node, period=-1)
+    with pytest.raises(ValueError, match="severity='fatal'"):
+        logs.log("gap", "gap 7", "fatal")
 
 
 def test_status_messages_at_one_level_go_out_at_10_hz_and_the_newest_is_not_lost(clock):

@@ -1,9 +1,10 @@
 """The ``/diagnostics`` reporter every node uses: a current status plus counted drop reasons.
 
-``report(level, message, **values)`` sets the node's status (published at once when the level changes or,
-at most 10 times a second, the message; else every ``period`` seconds, 1 s by default); ``drop(reason)`` counts a refused message
-and reports it as WARN with the reason, so a malformed input is visible on ``/diagnostics`` while the node
-carries on.
+``report(level, message, **values)`` sets the node's status (published at once when the level changes,
+at most 10 times a second when only the message does, else every ``period`` seconds, 1 s by default);
+``drop(reason)`` counts a refused message and reports it as WARN with the reason, so a malformed input is
+visible on ``/diagnostics`` while the node carries on. Log lines go through a
+:class:`~cert_mppi_ros.ros.runtime.LogThrottle` (one per kind per second).
 
 Names follow diagnostic_updater: ``"<node>: <task>"`` (:data:`TASKS`: ``controller: tracking``,
 ``estimator: filter``, ``plant: simulation``, ``recorder: recording``, ``certificate_monitor: certificate``,

@@ -262,7 +262,11 @@ class LogThrottle:
         self._last: dict[str, float] = {}
         self.suppressed: dict[str, int] = {}
 
+    SEVERITIES = ("info", "warning", "error")
+
     def log(self, key: str, message: str, severity: str = "warning") -> bool:
+        if severity not in self.SEVERITIES:
+            raise ValueError(f"severity={severity!r} is not one of {self.SEVERITIES}")
         now = wallclock.monotonic()
         last = self._last.get(key)
         if last is not None and now - last < self.period:
