@@ -15,7 +15,7 @@ from cert_mppi_ros.neural.csode import CSODE, sector_check
 from cert_mppi_ros.neural.icode import ICODE
 from cert_mppi_ros.neural.models import build_model, load_model, save_model
 from cert_mppi_ros.neural.rollout import cut_windows, split_trajectories
-from cert_mppi_ros.neural.training import TrainConfig, fit, load_config
+from cert_mppi_ros.neural.training import PHASES, TrainConfig, fit, load_config
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +54,13 @@ def test_each_model_trains_below_its_initial_validation_loss(kind, duffing_windo
     )
     assert 1 <= result.best_epoch <= result.epochs_run <= QUICK.epochs
     assert len(result.history) == result.epochs_run
+    # where the time went (issue 19): every phase timed, the training ones nonzero, within the total
+    phases = result.phase_seconds
+    assert phases is not None and set(phases) == set(PHASES), phases
+    assert phases["forward"] > 0 and phases["backward"] > 0 and phases["validation"] > 0, phases
+    assert phases["checkpoint"] == 0.0  # no checkpoint file was asked for
+    assert sum(phases.values()) <= result.seconds + 1e-3, (phases, result.seconds)
+    assert result.batches_per_epoch == -(-len(train) // QUICK.batch_size)
 
 
 def test_training_is_seeded(duffing_windows):

@@ -12,6 +12,7 @@ import importlib
 BENCHES: dict[str, str] = {
     "mppi": "cert_mppi_ros.cli.bench_mppi",
     "koopman": "cert_mppi_ros.cli.bench_koopman",
+    "train": "cert_mppi_ros.cli.bench_train",
 }
 
 

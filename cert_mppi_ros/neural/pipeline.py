@@ -95,6 +95,7 @@ def train_neural(
     dt = dataset.dt
     train = cut_windows(train_shard, config.horizon, config.stride, dt)
     val = cut_windows(val_shard, config.horizon, config.stride, dt)
+    prepare_seconds = time.perf_counter() - started  # reading the data and cutting its windows
     # the vehicle the data came from (a bag dataset's manifest; None: the benchmark's default plant)
     model = build_model(kind, benchmark, config, dataset.plant_parameters)
     module = model.net if kind == "residual" else model
@@ -144,6 +145,7 @@ def train_neural(
                 "val_windows": len(val),
             },
             "fit": result.to_dict(),
+            "prepare_seconds": round(prepare_seconds, 3),
             "total_seconds": seconds,
             "resumed_from_checkpoint": resumed,
             "threads": config.threads,

@@ -195,9 +195,40 @@ def _load_checkpoint(path: str | Path, fingerprint: dict[str, Any] | None) -> di
     return state
 
 
+PHASES = ("batching", "forward", "backward", "optimizer", "validation", "checkpoint")
+"""Where :func:`fit` spends an epoch: ``batching`` (gathering a batch of windows), ``forward`` (the
+model's rollout over the windows and the loss), ``backward``, ``optimizer`` (zero_grad, gradient clipping,
+Adam's step), ``validation`` (the loss on every validation window) and ``checkpoint`` (writing it)."""
+
+
+class PhaseClock:
+    """Wall seconds per phase of :data:`PHASES`: ``with clock("forward"): ...`` adds the block's time.
+    torch runs synchronously on the CPU, so a block's wall time is its compute."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(PHASES, 0.0)
+        self._phase: str | None = None
+        self._start = 0.0
+
+    def __call__(self, phase: str) -> PhaseClock:
+        if phase not in self.seconds:
+            raise ConfigError(f"phase={phase!r} is not one of {PHASES}")
+        self._phase = phase
+        return self
+
+    def __enter__(self) -> PhaseClock:
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self._phase is not None  # entered through __call__
+        self.seconds[self._phase] += time.perf_counter() - self._start
+
+
 @dataclass
 class FitResult:
-    """What :func:`fit` did: validation losses, the history per epoch, timing."""
+    """What :func:`fit` did: validation losses, the history per epoch, timing (``phase_seconds``: wall
+    seconds per phase of :data:`PHASES` over the epochs this process ran; ``batches_per_epoch``)."""
 
     initial_val_loss: float
     best_val_loss: float
@@ -207,6 +238,8 @@ class FitResult:
     seconds: float
     state_scale: list[float]
     history: list[dict[str, float]]
+    phase_seconds: dict[str, float] | None = None
+    batches_per_epoch: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -321,27 +354,35 @@ def fit(
         initial=first_epoch - 1,
         total=config.epochs,
     )
+    clock = PhaseClock()
+    batches = 0
     for epoch in bar:
         module.train()
         order = torch.randperm(len(train), generator=generator)
         running, batches = 0.0, 0
         for first in range(0, len(train), config.batch_size):
-            batch = train.select(order[first : first + config.batch_size])
-            total, rollout, _ = _losses(model, batch, dt, scale, weights)
+            with clock("batching"):
+                batch = train.select(order[first : first + config.batch_size])
+            with clock("forward"):
+                total, rollout, _ = _losses(model, batch, dt, scale, weights)
             if not torch.isfinite(total):
                 raise ConfigError(
                     f"{description}: the loss became non-finite at epoch {epoch} (lower learning_rate="
                     f"{config.learning_rate} or the horizon)"
                 )
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip)
-            optimizer.step()
+            with clock("optimizer"):
+                optimizer.zero_grad(set_to_none=True)
+            with clock("backward"):
+                total.backward()
+            with clock("optimizer"):
+                torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip)
+                optimizer.step()
             running += float(rollout.detach())
             batches += 1
         schedule.step()
         module.eval()
-        val_losses = evaluate_loss(model, val, dt, scale)
+        with clock("validation"):
+            val_losses = evaluate_loss(model, val, dt, scale)
         record = {"epoch": epoch, "train_rollout": running / max(batches, 1)}
         record.update({f"val_{k}": v for k, v in val_losses.items()})
         history.append(record)
@@ -354,25 +395,26 @@ def fit(
             if stale >= config.patience:
                 stopped_early = True
         if checkpoint is not None:
-            _save_checkpoint(
-                checkpoint,
-                {
-                    "fingerprint": _fingerprint_text(fingerprint),
-                    "epoch": epoch,
-                    "module": module.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "schedule": schedule.state_dict(),
-                    "generators": {name: g.get_state() for name, g in generators.items()},
-                    "torch_rng": torch.get_rng_state(),
-                    "initial_val": float(initial["rollout"]),
-                    "best_val": float(best_val),
-                    "best_epoch": best_epoch,
-                    "best_state": best_state,
-                    "history": history,
-                    "stale": stale,
-                    "seconds": elapsed_before + time.perf_counter() - start,
-                },
-            )
+            with clock("checkpoint"):
+                _save_checkpoint(
+                    checkpoint,
+                    {
+                        "fingerprint": _fingerprint_text(fingerprint),
+                        "epoch": epoch,
+                        "module": module.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "schedule": schedule.state_dict(),
+                        "generators": {name: g.get_state() for name, g in generators.items()},
+                        "torch_rng": torch.get_rng_state(),
+                        "initial_val": float(initial["rollout"]),
+                        "best_val": float(best_val),
+                        "best_epoch": best_epoch,
+                        "best_state": best_state,
+                        "history": history,
+                        "stale": stale,
+                        "seconds": elapsed_before + time.perf_counter() - start,
+                    },
+                )
         if stopped_early:
             break
     bar.close()
@@ -387,4 +429,6 @@ def fit(
         seconds=elapsed_before + time.perf_counter() - start,
         state_scale=scale.tolist(),
         history=history,
+        phase_seconds={k: round(v, 3) for k, v in clock.seconds.items()},
+        batches_per_epoch=batches,
     )
