@@ -154,22 +154,29 @@ def test_the_training_pipeline_is_a_library_call(tiny_duffing, tmp_path):
 
 def test_bench_train_prints_each_phase_per_batch_size(tiny_duffing, tmp_path, capsys):
     """`cert-mppi bench train --json`: per batch size the epoch's seconds by phase (they add up to the
-    epoch), the windows per second and the paper-scale extrapolation (8000 x 30 s over this dataset's
-    6 x 2 s: x 20000)."""
+    epoch), the windows per second, the paper-scale extrapolation (8000 x 30 s over this dataset's
+    6 x 2 s: x 20000), the learning rate of the scaling rule and the held-out prediction error."""
     from cert_mppi_ros.neural.training import PHASES
 
     config = tmp_path / "train.yaml"
-    config.write_text("common: {horizon: 5, stride: 5, eval_horizon: 20, val_fraction: 0.34, threads: 1}\n")
+    config.write_text(
+        "common: {horizon: 5, stride: 5, eval_horizon: 20, val_fraction: 0.34, threads: 1, batch_size: 32,"
+        " learning_rate: 0.004}\n"
+    )
     argv = ["bench", "train", "--kind", "residual", "--benchmark", "duffing", "--data", str(tiny_duffing)]
-    argv += ["--batch-sizes", "8", "64", "--train-config", str(config), "--json", "--quiet"]
+    argv += ["--batch-sizes", "8", "64", "--lr-scaling", "linear", "--train-config", str(config)]
+    argv += ["--json", "--quiet"]
     capsys.readouterr()
     assert main(argv) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["paper_scale_factor"] == 20000.0 and [r["batch_size"] for r in report["rows"]] == [8, 64]
+    # linear scaling from the config's 0.004 at batch 32
+    assert [r["learning_rate"] for r in report["rows"]] == pytest.approx([0.001, 0.008])
     for row in report["rows"]:
         assert set(row["phases_s"]) == set(PHASES) and row["phases_s"]["forward"] > 0, row
         assert abs(sum(row["phases_s"].values()) - row["epoch_s"]) < 0.01, row
         assert row["batches_per_epoch"] == -(-row["train_windows"] // row["batch_size"]), row
+        assert len(row["prediction_rmse_mean"]) == 2  # Duffing's two states, held out
         assert row["paper_epoch_s_extrapolated"] == pytest.approx(
             row["epoch_s"] * 20000, abs=15
         )  # epoch_s is rounded to ms

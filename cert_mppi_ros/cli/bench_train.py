@@ -14,6 +14,8 @@ import argparse
 from typing import Any
 
 PAPER_TRAJECTORIES, PAPER_DURATION = 8000, 30.0
+# the learning rate at batch size B, from the configuration's rate at its batch size B0 (ratio = B / B0)
+LR_SCALING = {"constant": lambda ratio: 1.0, "sqrt": lambda ratio: ratio**0.5, "linear": lambda ratio: ratio}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,6 +32,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1024, 4096, 16384])
     parser.add_argument("--epochs", type=int, default=1, help="epochs per batch size (1)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: the config's)")
+    parser.add_argument(
+        "--lr-scaling",
+        choices=tuple(LR_SCALING),
+        default="constant",
+        help="learning rate at batch size B: the config's (constant), x sqrt(B / B_config) or x B / B_config",
+    )
     parser.add_argument("--train-config", help="training configuration (default config/train_paper.yaml)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -64,7 +72,11 @@ def run(args: argparse.Namespace) -> int:
             overrides = {"epochs": args.epochs, "batch_size": batch_size, "seed": args.seed}
             if args.threads is not None:
                 overrides["threads"] = args.threads
-            config = load_config(config_path, args.kind, overrides)
+            base = load_config(config_path, args.kind, overrides | {"batch_size": None})
+            factor = LR_SCALING[args.lr_scaling](batch_size / base.batch_size)
+            config = load_config(
+                config_path, args.kind, overrides | {"learning_rate": base.learning_rate * factor}
+            )
             trained = train_neural(
                 args.kind,
                 args.benchmark,
@@ -90,7 +102,10 @@ def run(args: argparse.Namespace) -> int:
                     "phases_s": {k: round(v, 3) for k, v in phases.items()},
                     "windows_per_s": round(windows / epoch_s, 1) if epoch_s > 0 else None,
                     "prepare_s": meta.get("prepare_seconds"),
+                    "learning_rate": config.learning_rate,
                     "best_val_loss": fit.best_val_loss,
+                    # held-out open-loop prediction error, mean over the eval horizon, per state
+                    "prediction_rmse_mean": trained.metrics["prediction"]["mean"],
                     "paper_epoch_s_extrapolated": round(epoch_s * scale, 1),
                 }
             )
@@ -100,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         "trajectories": trajectories,
         "duration_s": duration,
         "epochs": args.epochs,
+        "lr_scaling": args.lr_scaling,
         "train_config": str(config_path),
         "paper_scale_factor": round(scale, 2),
         "rows": rows,
@@ -111,11 +127,15 @@ def run(args: argparse.Namespace) -> int:
         f"{args.kind} {args.benchmark}: {trajectories} x {duration:g} s, {args.epochs} epoch(s) per batch size, "
         f"config {config_path.name} (paper scale = x {scale:.1f} windows)"
     )
-    head = ["batch", "windows", "epoch s", *PHASES, "windows/s", "paper epoch s", "val loss"]
+    head = ["batch", "lr", "windows", "epoch s", *PHASES, "windows/s", "paper epoch s", "val loss"]
     print("  ".join(f"{h:>10}" for h in head))
     for r in rows:
-        cells = [r["batch_size"], r["train_windows"], r["epoch_s"], *r["phases_s"].values()]
+        cells = [r["batch_size"], f"{r['learning_rate']:.3g}", r["train_windows"], r["epoch_s"]]
+        cells += list(r["phases_s"].values())
         cells += [r["windows_per_s"], r["paper_epoch_s_extrapolated"], f"{r['best_val_loss']:.4g}"]
         print("  ".join(f"{c:>10}" for c in cells))
     print(f"load + cut windows: {rows[0]['prepare_s']} s (once per training)")
+    for r in rows:
+        rmse = ", ".join(f"{v:.4g}" for v in r["prediction_rmse_mean"])
+        print(f"batch {r['batch_size']}: held-out prediction RMSE (mean over the horizon, per state) {rmse}")
     return 0
