@@ -256,3 +256,37 @@ def test_an_architecture_record_without_a_constructor_argument_is_refused(kind, 
     path.write_text(json.dumps(meta))
     with pytest.raises(ArtifactError, match=f"metadata is incomplete or invalid.*{names[-1]}"):
         load_model(path)
+
+
+@pytest.mark.slow
+def test_a_compiled_training_step_trains_as_the_eager_one(duffing_windows):
+    """TrainConfig.compile (issue 19): the residual's RK4 step compiled for the training rollouts gives the
+    eager fit's losses to float rounding (one batch shape: one compilation); a model without a compiled
+    step is refused by name."""
+    from dataclasses import replace
+
+    train, val, dt = duffing_windows
+    config = replace(QUICK, epochs=3, batch_size=len(train))
+    results = {}
+    for compiled in (False, True):
+        model = build_model("residual", "duffing", config)
+        results[compiled] = fit(
+            model, train, val, replace(config, compile=compiled), dt, module=model.net, progress=False
+        )
+        assert (model._training_step is not None) == compiled
+    eager, fast = results[False], results[True]
+    assert fast.best_val_loss == pytest.approx(eager.best_val_loss, rel=1e-4)
+    assert [h["train_rollout"] for h in fast.history] == pytest.approx(
+        [h["train_rollout"] for h in eager.history], rel=1e-4
+    )
+    with pytest.raises(ConfigError, match="compile=true: CSODE has no compiled training step"):
+        fit(
+            build_model("csode", "duffing", QUICK),
+            train,
+            val,
+            replace(QUICK, compile=True),
+            dt,
+            progress=False,
+        )
+    with pytest.raises(ConfigError, match="compile='yes' must be true or false"):
+        replace(QUICK, compile="yes")

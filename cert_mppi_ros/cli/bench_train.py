@@ -39,6 +39,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="learning rate at batch size B: the config's (constant), x sqrt(B / B_config) or x B / B_config",
     )
     parser.add_argument("--train-config", help="training configuration (default config/train_paper.yaml)")
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile the model's RK4 training step (TrainConfig.compile; the first epoch includes the compilation)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -70,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         scale = PAPER_TRAJECTORIES * PAPER_DURATION / (trajectories * duration)
         for batch_size in args.batch_sizes:
             overrides = {"epochs": args.epochs, "batch_size": batch_size, "seed": args.seed}
+            if args.compile:
+                overrides["compile"] = True
             if args.threads is not None:
                 overrides["threads"] = args.threads
             base = load_config(config_path, args.kind, overrides | {"batch_size": None})
@@ -116,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         "duration_s": duration,
         "epochs": args.epochs,
         "lr_scaling": args.lr_scaling,
+        "compile": args.compile,
         "train_config": str(config_path),
         "paper_scale_factor": round(scale, 2),
         "rows": rows,

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..core.dynamics import ContinuousDynamics, rk4_rollout
+from ..core.dynamics import ContinuousDynamics, open_loop, rk4_rollout, rk4_step
 from ..core.errors import ConfigError, DatasetError
 from ..data.dataset import Dataset, Shard
 
@@ -144,6 +144,28 @@ class ContinuousRolloutMixin:
         # the mixin's host class provides derivative and the dimensions of ContinuousDynamics
         return rollout_continuous(self, time0, state0, controls, extrinsic, dt)  # type: ignore[arg-type]
 
+    _training_step: Callable | None = None  # the compiled RK4 step (compile_training_step)
+    _training_dt: float | None = None
+
+    def compile_training_step(self, dt: float) -> None:
+        """Compile one RK4 step of the model (``torch.compile``, static shapes) for the training rollouts of
+        :meth:`forward_train` while gradients are on; evaluation stays eager. Measured on a 2-core VM (bicycle
+        residual, horizon 25): 2.35x faster forward + backward at batch 1024 for about 45 s of compilation
+        per batch shape (docs/neural.md). Results agree with the eager step to float rounding."""
+
+        def step(time: torch.Tensor, state: torch.Tensor, control: torch.Tensor, xi: torch.Tensor):
+            return rk4_step(self, time, state, control, xi, dt)  # type: ignore[arg-type]
+
+        self._training_step = torch.compile(step, dynamic=False)
+        self._training_dt = float(dt)
+
     def forward_train(self, batch: Windows, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training hook of :func:`~cert_mppi_ros.neural.training.fit`: the rollout and no extra terms."""
+        if self._training_step is not None and torch.is_grad_enabled():
+            if dt != self._training_dt:
+                raise ConfigError(f"dt={dt!r}: the training step was compiled for dt={self._training_dt!r}")
+            states = open_loop(
+                self._training_step, batch.time0, batch.states[:, 0], batch.controls, batch.extrinsic, dt
+            )
+            return states, {}
         return self.rollout(batch.time0, batch.states[:, 0], batch.controls, batch.extrinsic, dt), {}

@@ -37,7 +37,8 @@ class TrainConfig:
     ``learning_rate * lr_final_fraction``), ``grad_clip`` (global norm), ``horizon`` / ``stride`` (window
     length and spacing, in samples), ``val_fraction`` (trajectories held out), ``patience`` (epochs without
     a relative improvement of ``min_delta`` before stopping), ``max_trajectories`` (cap on the data read),
-    ``eval_horizon`` (samples of the long-horizon metric), ``threads`` (torch CPU threads).
+    ``eval_horizon`` (samples of the long-horizon metric), ``threads`` (torch CPU threads), ``compile``
+    (compile the model's RK4 training step: residual and NODE; about 45 s per batch shape, 2.35x faster).
     Models: ``hidden``, ``latent_dim``, ``lift_hidden``, ``kappa`` (sector bound), ``init_scale``
     (residual), ``omega_margin``, ``contraction_target``. Loss weights: ``*_weight``.
     """
@@ -56,6 +57,7 @@ class TrainConfig:
     max_trajectories: int | None = None
     eval_horizon: int = 50
     threads: int = 1
+    compile: bool = False
     hidden: tuple[int, ...] = (32, 32)
     latent_dim: int = 8
     lift_hidden: tuple[int, ...] = (32,)
@@ -83,6 +85,8 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"TrainConfig.{name}={value!r} must be an integer >= 1")
+        if not isinstance(self.compile, bool):
+            raise ConfigError(f"TrainConfig.compile={self.compile!r} must be true or false")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"TrainConfig.seed={self.seed!r} must be an integer >= 0")
         for name in ("learning_rate", "grad_clip", "kappa"):
@@ -312,6 +316,14 @@ def fit(
         raise ConfigError(f"fit: {type(module).__name__} holds no parameters; pass module=the torch module")
     if len(train) == 0 or len(val) == 0:
         raise ConfigError(f"fit: need training and validation windows, got {len(train)} and {len(val)}")
+    if config.compile:
+        compile_step = getattr(model, "compile_training_step", None)
+        if compile_step is None:
+            raise ConfigError(
+                f"TrainConfig.compile=true: {type(model).__name__} has no compiled training step (the "
+                "residual and the NODE have)"
+            )
+        compile_step(dt)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     weights = config.weights()
