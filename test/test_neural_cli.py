@@ -181,3 +181,27 @@ def test_bench_train_prints_each_phase_per_batch_size(tiny_duffing, tmp_path, ca
             row["epoch_s"] * 20000, abs=15
         )  # epoch_s is rounded to ms
     assert main([*argv[:-2], "--epochs", "0"]) == 2  # refused by name
+
+
+def test_evaluate_puts_a_model_on_a_dataset_it_was_not_trained_on(tiny_duffing, tmp_path, capsys):
+    """cert-mppi evaluate (issue 19): the held-out error of an artifact on a given dataset, the same record
+    as the library call, and a clear error for a window longer than the trajectories."""
+    from cert_mppi_ros.neural.pipeline import evaluate_artifact, train_neural
+    from cert_mppi_ros.neural.training import load_config
+
+    config = load_config(None, "residual", {"epochs": 1, "batch_size": 16, "horizon": 5, "stride": 5,
+                                            "eval_horizon": 20, "val_fraction": 0.34, "hidden": [8]})  # fmt: skip
+    trained = train_neural("residual", "duffing", tiny_duffing, tmp_path, config, name="r", progress=False)
+    other = tmp_path / "other"
+    args = ["dataset", "--benchmark", "duffing", "--trajectories", "3", "--duration", "2", "--seed", "5"]
+    assert main([*args, "--out", str(other), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(trained.path), "--data", str(other), "--horizon", "40", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record == evaluate_artifact(trained.path, other, 40)
+    assert record["windows"] == 3 * 4 and record["horizon_steps"] == 40  # 100 steps: starts 0, 20, 40, 60
+    assert record["artifact"]["model"] == "residual" and len(record["prediction"]["final"]) == 2
+    assert main(["evaluate", str(tmp_path / "r"), "--data", str(other), "--horizon", "40"]) == 0
+    assert "nominal  RMSE one-step" in capsys.readouterr().out
+    assert main(["evaluate", str(trained.path), "--data", str(other), "--horizon", "500"]) == 2
+    assert "horizon=500 steps is longer than the trajectories" in capsys.readouterr().err

@@ -15,7 +15,16 @@ from cert_mppi_ros.neural.csode import CSODE, sector_check
 from cert_mppi_ros.neural.icode import ICODE
 from cert_mppi_ros.neural.models import build_model, load_model, save_model
 from cert_mppi_ros.neural.rollout import cut_windows, split_trajectories
-from cert_mppi_ros.neural.training import PHASES, TrainConfig, fit, load_config
+from cert_mppi_ros.neural.training import (
+    PHASES,
+    TrainConfig,
+    epoch_batches,
+    evaluate_loss,
+    fit,
+    load_config,
+    state_scale,
+    validation_subset,
+)
 
 
 @pytest.fixture(scope="module")
@@ -290,3 +299,38 @@ def test_a_compiled_training_step_trains_as_the_eager_one(duffing_windows):
         )
     with pytest.raises(ConfigError, match="compile='yes' must be true or false"):
         replace(QUICK, compile="yes")
+
+
+def test_a_step_budget_and_a_validation_subset_are_seeded_and_sized(duffing_windows):
+    """steps_per_epoch and val_max_windows (issue 19): N full batches per epoch drawn with replacement, a
+    fixed seeded validation subset that fit's initial loss is measured on, the same numbers twice; unset,
+    an epoch is still one shuffled pass over every window."""
+    from dataclasses import replace
+
+    train, val, dt = duffing_windows
+    config = replace(QUICK, epochs=2, batch_size=16, steps_per_epoch=3, val_max_windows=5)
+    batches = epoch_batches(len(train), config, torch.Generator().manual_seed(0))
+    assert len(batches) == 3 and all(b.shape == (16,) for b in batches)
+    assert all(0 <= int(b.min()) and int(b.max()) < len(train) for b in batches)
+    full = epoch_batches(len(train), replace(config, steps_per_epoch=None), torch.Generator().manual_seed(0))
+    assert sorted(torch.cat(full).tolist()) == list(range(len(train)))
+    assert [len(b) for b in full[:-1]] == [16] * (len(full) - 1)
+
+    subset = validation_subset(val, config)
+    again = validation_subset(val, config)
+    assert len(subset) == 5 < len(val)
+    assert torch.equal(subset.states, again.states)
+    assert validation_subset(val, replace(config, val_max_windows=None)) is val
+    assert validation_subset(val, replace(config, val_max_windows=len(val) + 1)) is val
+
+    results = []
+    for _ in range(2):
+        model = build_model("node", "duffing", config)
+        initial = evaluate_loss(model, subset, dt, state_scale(train))["rollout"]
+        results.append(fit(model, train, val, config, dt, progress=False))
+        assert results[-1].initial_val_loss == pytest.approx(initial, rel=1e-6)
+        assert results[-1].batches_per_epoch == 3
+    assert results[0].best_val_loss == results[1].best_val_loss
+    for name, value in (("steps_per_epoch", 0), ("val_max_windows", True), ("steps_per_epoch", 2.5)):
+        with pytest.raises(ConfigError, match=f"TrainConfig.{name}={value!r} must be null or an integer"):
+            replace(QUICK, **{name: value})

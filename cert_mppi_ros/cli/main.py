@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "simulate": "cert_mppi_ros.cli.simulate",
     "dataset": "cert_mppi_ros.cli.dataset",
     "train": "cert_mppi_ros.cli.train",
+    "evaluate": "cert_mppi_ros.cli.evaluate",
     "bench": "cert_mppi_ros.cli.bench",
     "track": "cert_mppi_ros.cli.track",
     "echo": "cert_mppi_ros.cli.echo",

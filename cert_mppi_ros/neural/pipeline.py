@@ -159,3 +159,38 @@ def train_neural(
     if saved is not None:
         saved.unlink(missing_ok=True)
     return TrainedArtifact(path, result, metrics, eval_horizon, seconds)
+
+
+def evaluate_artifact(
+    path: str | Path, data: str | Path, horizon: int, stride: int | None = None, seed: int = 0
+) -> dict[str, Any]:
+    """The held-out metrics of the neural artifact ``path`` on the dataset in ``data``: open-loop windows
+    of ``horizon`` steps every ``stride`` steps (default ``horizon // 2``, as :func:`train_neural` cuts
+    them), the record of :func:`~.evaluation.evaluate_model` plus the artifact and the data it names.
+
+    It puts models trained on different data or configurations (e.g. the quick and the paper-scale ones) on
+    the same footing: the same trajectories, horizon and windows."""
+    import torch
+
+    from ..data.dataset import Dataset
+    from .evaluation import evaluate_model
+    from .models import load_model
+    from .rollout import cut_windows, load_shard
+
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ArtifactError(f"evaluate: horizon={horizon!r} must be an integer >= 1 [steps]")
+    model = load_model(path)
+    benchmark = model.metadata["benchmark"]
+    dataset = Dataset(data)
+    shard = load_shard(dataset, benchmark)
+    steps = shard.controls.shape[1]
+    if horizon > steps:
+        raise ArtifactError(
+            f"evaluate: horizon={horizon} steps is longer than the trajectories of {data} ({steps})"
+        )
+    windows = cut_windows(shard, horizon, stride or max(1, horizon // 2), dataset.dt)
+    with torch.no_grad():
+        metrics = evaluate_model(model, benchmark, windows, dataset.dt, seed=seed)
+    metrics["source"] = _data_source(dataset, data)
+    metrics["artifact"] = {"path": str(path), "model": model.metadata["model"], "benchmark": benchmark}
+    return metrics

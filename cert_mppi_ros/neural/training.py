@@ -38,7 +38,11 @@ class TrainConfig:
     length and spacing, in samples), ``val_fraction`` (trajectories held out), ``patience`` (epochs without
     a relative improvement of ``min_delta`` before stopping), ``max_trajectories`` (cap on the data read),
     ``eval_horizon`` (samples of the long-horizon metric), ``threads`` (torch CPU threads), ``compile``
-    (compile the model's RK4 training step: residual and NODE; about 45 s per batch shape, 2.35x faster).
+    (compile the model's RK4 training step: residual and NODE; about 45 s per batch shape, 2.35x faster),
+    ``steps_per_epoch`` (None: an epoch is one pass over the shuffled windows; N: an epoch is N optimizer
+    steps on full batches drawn uniformly with replacement, so ``epochs * steps_per_epoch`` is the step
+    budget whatever the data size), ``val_max_windows`` (None: validate on every held-out window; N: on a
+    fixed seeded subset of N of them).
     Models: ``hidden``, ``latent_dim``, ``lift_hidden``, ``kappa`` (sector bound), ``init_scale``
     (residual), ``omega_margin``, ``contraction_target``. Loss weights: ``*_weight``.
     """
@@ -58,6 +62,8 @@ class TrainConfig:
     eval_horizon: int = 50
     threads: int = 1
     compile: bool = False
+    steps_per_epoch: int | None = None
+    val_max_windows: int | None = None
     hidden: tuple[int, ...] = (32, 32)
     latent_dim: int = 8
     lift_hidden: tuple[int, ...] = (32,)
@@ -85,6 +91,10 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"TrainConfig.{name}={value!r} must be an integer >= 1")
+        for name in ("steps_per_epoch", "val_max_windows"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ConfigError(f"TrainConfig.{name}={value!r} must be null or an integer >= 1")
         if not isinstance(self.compile, bool):
             raise ConfigError(f"TrainConfig.compile={self.compile!r} must be true or false")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -288,6 +298,27 @@ def evaluate_loss(
     return {name: value / len(windows) for name, value in sums.items()}
 
 
+def validation_subset(val: Windows, config: TrainConfig) -> Windows:
+    """The held-out windows :func:`fit` validates on: all of them, or a fixed subset of
+    ``config.val_max_windows`` drawn with its own generator (seed ``config.seed``), in their order."""
+    if config.val_max_windows is None or len(val) <= config.val_max_windows:
+        return val
+    generator = torch.Generator().manual_seed(config.seed)
+    chosen = torch.randperm(len(val), generator=generator)[: config.val_max_windows]
+    return val.select(chosen.sort().values)
+
+
+def epoch_batches(count: int, config: TrainConfig, generator: torch.Generator) -> list[torch.Tensor]:
+    """The window indices of each optimizer step of one epoch over ``count`` training windows: a seeded
+    permutation cut into batches (the last may be short), or, with ``config.steps_per_epoch``, that many
+    full batches drawn uniformly with replacement."""
+    if config.steps_per_epoch is None:
+        order = torch.randperm(count, generator=generator)
+        return list(order.split(config.batch_size))
+    draws = torch.randint(count, (config.steps_per_epoch, config.batch_size), generator=generator)
+    return list(draws)
+
+
 def fit(
     model: Any,
     train: Windows,
@@ -326,6 +357,7 @@ def fit(
         compile_step(dt)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
+    val = validation_subset(val, config)
     weights = config.weights()
     scale = state_scale(train)
     optimizer = torch.optim.Adam(module.parameters(), lr=config.learning_rate)
@@ -370,11 +402,10 @@ def fit(
     batches = 0
     for epoch in bar:
         module.train()
-        order = torch.randperm(len(train), generator=generator)
         running, batches = 0.0, 0
-        for first in range(0, len(train), config.batch_size):
+        for indices in epoch_batches(len(train), config, generator):
             with clock("batching"):
-                batch = train.select(order[first : first + config.batch_size])
+                batch = train.select(indices)
             with clock("forward"):
                 total, rollout, _ = _losses(model, batch, dt, scale, weights)
             if not torch.isfinite(total):
