@@ -301,7 +301,7 @@ def test_a_compiled_training_step_trains_as_the_eager_one(duffing_windows):
         replace(QUICK, compile="yes")
 
 
-def test_a_step_budget_and_a_validation_subset_are_seeded_and_sized(duffing_windows):
+def test_a_step_budget_and_a_validation_subset_are_seeded_and_sized(duffing_windows, tmp_path):
     """steps_per_epoch and val_max_windows (issue 19): N full batches per epoch drawn with replacement, a
     fixed seeded validation subset that fit's initial loss is measured on, the same numbers twice; unset,
     an epoch is still one shuffled pass over every window."""
@@ -331,6 +331,12 @@ def test_a_step_budget_and_a_validation_subset_are_seeded_and_sized(duffing_wind
         assert results[-1].initial_val_loss == pytest.approx(initial, rel=1e-6)
         assert results[-1].batches_per_epoch == 3
     assert results[0].best_val_loss == results[1].best_val_loss
+    # a configured budget is unset by an explicit null (--set steps_per_epoch=null); other Nones are "not given"
+    path = tmp_path / "budget.yaml"
+    path.write_text("common: {steps_per_epoch: 7, val_max_windows: 9, batch_size: 64}\n")
+    assert load_config(path, "node").steps_per_epoch == 7
+    unset = load_config(path, "node", {"steps_per_epoch": None, "batch_size": None})
+    assert (unset.steps_per_epoch, unset.val_max_windows, unset.batch_size) == (None, 9, 64)
     for name, value in (("steps_per_epoch", 0), ("val_max_windows", True), ("steps_per_epoch", 2.5)):
         with pytest.raises(ConfigError, match=f"TrainConfig.{name}={value!r} must be null or an integer"):
             replace(QUICK, **{name: value})

@@ -75,8 +75,9 @@ def run(args: argparse.Namespace) -> int:
         scale = PAPER_TRAJECTORIES * PAPER_DURATION / (trajectories * duration)
         for batch_size in args.batch_sizes:
             overrides = {"epochs": args.epochs, "batch_size": batch_size, "seed": args.seed}
-            if args.compile:
-                overrides["compile"] = True
+            # an epoch here is one pass over every window, validated on all held-out ones, compiled only
+            # with --compile: a configured step budget or validation subset would change what is timed
+            overrides |= {"compile": args.compile, "steps_per_epoch": None, "val_max_windows": None}
             if args.threads is not None:
                 overrides["threads"] = args.threads
             base = load_config(config_path, args.kind, overrides | {"batch_size": None})

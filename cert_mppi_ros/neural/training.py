@@ -152,9 +152,15 @@ def config_from_mapping(values: dict[str, Any], source: str = "config") -> Train
     return TrainConfig(**values)
 
 
+_NULLABLE = frozenset(f.name for f in fields(TrainConfig) if f.default is None)
+
+
 def load_config(path: str | Path | None, model: str, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """Read a YAML training configuration for ``model``: its ``common`` section updated by its ``model``
-    section, then by ``overrides``. ``path=None`` gives the :class:`TrainConfig` defaults plus overrides."""
+    section, then by ``overrides``. ``path=None`` gives the :class:`TrainConfig` defaults plus overrides. An
+    override of None is "not given", except for the settings whose default is None (``max_trajectories``,
+    ``steps_per_epoch``, ``val_max_windows``), where it is the value: ``--set steps_per_epoch=null`` unsets
+    a configured step budget."""
     values: dict[str, Any] = {}
     source = "defaults"
     if path is not None:
@@ -174,7 +180,7 @@ def load_config(path: str | Path | None, model: str, overrides: dict[str, Any] |
                     f"{source}: section {section!r} must be a mapping, got {type(part).__name__}"
                 )
             values.update(part)
-    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    values.update({k: v for k, v in (overrides or {}).items() if v is not None or k in _NULLABLE})
     return config_from_mapping(values, source)
 
 
