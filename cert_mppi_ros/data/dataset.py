@@ -27,12 +27,12 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.arrays import check_positive
-from ..core.dynamics import rk4_rollout, rk4_step
 from ..core.errors import ConfigError, DatasetError
 from ..core.files import sha256_file
-from ..plants import BENCHMARKS, Duffing, KinematicBicycle, Plant, make_plant, plant_parameters
+from ..plants import BENCHMARKS, Plant, get_benchmark, make_plant, plant_parameters
 from ..plants.bicycle import FRICTION_RANGE, WIND_LIMIT
 from ..plants.duffing import AMPLITUDE_RANGE
+from ..plants.excitation import piecewise_constant
 from ..plants.scenario import DT
 
 FORMAT = "cert_mppi_ros.dataset"
@@ -95,76 +95,19 @@ class Shard(NamedTuple):
     extrinsic: np.ndarray
 
 
-def _piecewise_constant(
-    rng: np.random.Generator,
-    batch: int,
-    steps: int,
-    mean_hold_steps: float,
-    low: np.ndarray,
-    high: np.ndarray,
-) -> np.ndarray:
-    """Random piecewise-constant signals (batch, steps, len(low)), holds geometric with the given mean."""
-    width = len(low)
-    switch = rng.random((batch, steps, width)) < 1.0 / max(mean_hold_steps, 1.0)
-    switch[:, 0] = True
-    index = np.cumsum(switch, axis=1) - 1
-    values = rng.uniform(low, high, size=(batch, steps, width))
-    return np.take_along_axis(values, index, axis=1)
-
-
 def _extrinsic_schedules(spec: DatasetSpec, rng: np.random.Generator, batch: int) -> np.ndarray:
     hold = spec.switch_interval / spec.dt
-    if spec.benchmark == "bicycle":
-        low = np.array([spec.mu_range[0], -spec.wind_max])
-        high = np.array([spec.mu_range[1], spec.wind_max])
-    else:
-        low, high = np.array([spec.amplitude_range[0]]), np.array([spec.amplitude_range[1]])
-    return _piecewise_constant(rng, batch, spec.steps, hold, low, high)
+    low, high = get_benchmark(spec.benchmark).extrinsic_box(asdict(spec))
+    return piecewise_constant(rng, batch, spec.steps, hold, low, high)
 
 
 def _generate_shard(spec: DatasetSpec, plant: Plant, index: int, size: int) -> Shard:
     """Simulate ``size`` trajectories of shard ``index`` with exciting inputs (vectorized over the shard)."""
     rng = np.random.default_rng([spec.seed, index])
-    steps, dt = spec.steps, spec.dt
+    dt = spec.dt
     extrinsic = _extrinsic_schedules(spec, rng, size)
-    states = np.empty((size, steps + 1, plant.state_dim))
-    controls = np.empty((size, steps, plant.control_dim))
-    if isinstance(plant, KinematicBicycle):
-        states[:, 0] = np.stack(
-            [
-                rng.uniform(-5, 5, size),
-                rng.uniform(-5, 5, size),
-                rng.uniform(-np.pi, np.pi, size),
-                rng.uniform(2.0, 14.0, size),
-            ],
-            -1,
-        )
-        # Steering: piecewise-constant levels (mean hold 0.6 s) through a 0.15 s first-order lag;
-        # acceleration: a speed loop towards piecewise-constant target speeds, plus a dither.
-        steer_levels = _piecewise_constant(rng, size, steps, 0.6 / dt, np.array([-0.45]), np.array([0.45]))[
-            ..., 0
-        ]
-        target_speed = _piecewise_constant(rng, size, steps, 4.0 / dt, np.array([2.0]), np.array([15.0]))[
-            ..., 0
-        ]
-        dither = _piecewise_constant(rng, size, steps, 0.5 / dt, np.array([-1.5]), np.array([1.5]))[..., 0]
-        steer = np.zeros(size)
-        alpha = dt / 0.15
-        for k in range(steps):
-            steer += alpha * (steer_levels[:, k] - steer)
-            accel = 1.0 * (target_speed[:, k] - states[:, k, 3]) + dither[:, k]
-            controls[:, k] = plant.clip_control(np.stack([steer, accel], -1))
-            states[:, k + 1] = rk4_step(plant, k * dt, states[:, k], controls[:, k], extrinsic[:, k], dt)
-    else:
-        assert isinstance(plant, Duffing)
-        states[:, 0] = rng.uniform(-2.0, 2.0, size=(size, 2))
-        limit = plant.params.control_limit
-        levels = _piecewise_constant(
-            rng, size, steps, 1.0 / dt, np.array([-0.7 * limit]), np.array([0.7 * limit])
-        )
-        off = rng.random((size, 1)) < 0.15  # some unforced trajectories
-        controls[:] = np.where(off[..., None], 0.0, levels)
-        states[:] = rk4_rollout(plant, 0.0, states[:, 0], controls, extrinsic, dt)
+    excite = get_benchmark(spec.benchmark).require("excitation")
+    states, controls = excite(plant, rng, extrinsic, dt)
     if not np.isfinite(states).all():
         raise DatasetError(f"shard {index}: simulation produced non-finite states (seed {spec.seed})")
     return Shard(states.astype(np.float32), controls.astype(np.float32), extrinsic.astype(np.float32))
@@ -366,8 +309,7 @@ def dataset_command(manifest: dict, out: str) -> list[str]:
         "--shard-size",
         str(spec["shard_size"]),
     ]
-    if spec["benchmark"] == "bicycle":
-        argv += ["--mu-range", *(f"{v:g}" for v in spec["mu_range"]), "--wind-max", f"{spec['wind_max']:g}"]
-    else:
-        argv += ["--amplitude-range", *(f"{v:g}" for v in spec["amplitude_range"])]
+    for entry in get_benchmark(spec["benchmark"]).dataset_ranges:
+        value = spec[entry.name]
+        argv += [entry.option, *(f"{v:g}" for v in ([value] if entry.symmetric else value))]
     return [*argv, "--out", out]

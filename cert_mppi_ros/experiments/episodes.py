@@ -3,7 +3,8 @@
 ``task.params`` (all JSON): ``benchmark``; ``samples`` (M) and ``horizon`` (T [s]) of MPPI; ``duration``
 [s]; for Duffing ``amplitude`` (a_w, or omitted to draw it); ``models`` (a models directory, default the
 shipped models); ``target_ess`` (MPPI's effective-sample target, 0: the fixed temperature); ``trace`` (bool: also save the time series
-under ``trace_dir``). The episode's randomization is drawn from ``numpy.random.default_rng([seed, 17])``:
+under ``trace_dir``). The episode's randomization (the benchmark record's ``episode``,
+:mod:`cert_mppi_ros.plants.episodes`) is drawn from ``numpy.random.default_rng([seed, 17])``:
 
 * bicycle: friction ``mu`` U(0.8, 0.9) dropping at t = 5 s to U(0.3, 0.4), lateral wind U(0, 6) m/s,
   initial lateral offset U(-0.2, 0.2) m; the double lane change at 10 m/s;
@@ -23,41 +24,17 @@ from typing import Any
 
 import numpy as np
 
-from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES
-from ..plants.scenario import Schedule, TrackingScenario, double_lane_change_scenario, duffing_scenario
+from ..plants.benchmark import DEFAULT_HORIZON, DEFAULT_SAMPLES, get_benchmark
+from ..plants.scenario import TrackingScenario
 from .methods import certificate_status, get_method, load_method_model, models_dir_of
 from .runner import EpisodeTask
 
 
 def episode_scenario(benchmark: str, seed: int, params: dict[str, Any]) -> TrackingScenario:
-    """The randomized scenario of episode ``seed`` (see the module docstring)."""
-    rng = np.random.default_rng([seed, 17])
-    if benchmark == "bicycle":
-        mu_before, mu_after = rng.uniform(0.8, 0.9), rng.uniform(0.3, 0.4)
-        wind = rng.uniform(0.0, 6.0)
-        offset = rng.uniform(-0.2, 0.2)
-        base = double_lane_change_scenario(
-            mu_before=mu_before, mu_after=mu_after, wind=wind, duration=float(params.get("duration", 12.0))
-        )
-        return TrackingScenario(
-            benchmark="bicycle",
-            duration=base.duration,
-            extrinsic=base.extrinsic,
-            initial_state=base.initial_state + np.array([0.0, offset, 0.0, 0.0]),
-            path=base.path,
-            speed=base.speed,
-            name=f"double_lane_change_seed{seed}",
-        )
-    amplitude = float(params["amplitude"]) if "amplitude" in params else float(rng.uniform(0.0, 1.0))
-    q0 = rng.uniform(-0.5, 0.5)
-    base = duffing_scenario(amplitude_w=amplitude, duration=float(params.get("duration", 15.0)))
-    return TrackingScenario(
-        benchmark="duffing",
-        duration=base.duration,
-        extrinsic=Schedule.constant([amplitude]),
-        initial_state=np.array([q0, 0.0]),
-        name=f"duffing_seed{seed}",
-    )
+    """The randomized scenario of episode ``seed``: the benchmark record's ``episode`` (see the module
+    docstring) drawn from ``numpy.random.default_rng([seed, 17])``."""
+    episode = get_benchmark(benchmark).require("episode")
+    return episode(np.random.default_rng([seed, 17]), seed, params)
 
 
 _CONTROLLERS: dict[tuple[Any, ...], Any] = {}  # this process's built controllers (see the module docstring)

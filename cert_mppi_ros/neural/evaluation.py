@@ -4,7 +4,8 @@
 
 * ``prediction``: per-state RMSE after one step, after ``eval_horizon`` steps and averaged over the horizon,
   on the evaluation windows, for the model and (residual only) for the nominal plant at ``xi_nom``;
-* ``conditions`` (residual only): the same split by the extrinsic input over the window. Bicycle:
+* ``conditions`` (residual only): the same split by the extrinsic input over the window, as the
+  benchmark record's ``evaluation_conditions`` name them. Bicycle:
   ``low_friction`` (mu < 0.5 throughout), ``strong_wind`` (|wind| > 3 m/s throughout), ``benign``
   (mu > 0.8 and |wind| < 1 throughout). Duffing: ``strong_forcing`` (a_w > 0.6), ``weak_forcing`` (a_w < 0.2);
 * ``certificate``: CSODE -- the sector check (Assumption 1), Omega of eq. (4) (``omega``; its
@@ -23,6 +24,7 @@ from typing import Any
 import torch
 
 from ..certify.neural_lmi import l2_gain_lmi, solve_omega
+from ..plants.benchmark import get_benchmark
 from .csode import CSODE, sector_check
 from .icode import ICODE, interaction_spectrum
 from .latent import LatentODE
@@ -31,17 +33,22 @@ from .rollout import Windows, prediction_errors, rollout_continuous
 
 
 def condition_masks(benchmark: str, windows: Windows) -> dict[str, torch.Tensor]:
-    """Boolean masks (W,) of the evaluation conditions (see the module docstring)."""
+    """Boolean masks (W,) of the benchmark record's ``evaluation_conditions`` (see the module docstring):
+    a window is in a condition when every :class:`~cert_mppi_ros.plants.benchmark.Bound` holds at each step."""
     xi = windows.extrinsic
-    if benchmark == "bicycle":
-        mu, wind = xi[..., 0], xi[..., 1].abs()
-        return {
-            "low_friction": (mu < 0.5).all(1),
-            "strong_wind": (wind > 3.0).all(1),
-            "benign": ((mu > 0.8) & (wind < 1.0)).all(1),
-        }
-    amplitude = xi[..., 0]
-    return {"strong_forcing": (amplitude > 0.6).all(1), "weak_forcing": (amplitude < 0.2).all(1)}
+    masks = {}
+    for name, bounds in get_benchmark(benchmark).evaluation_conditions:
+        mask = torch.ones(xi.shape[0], dtype=torch.bool)
+        for bound in bounds:
+            value = (
+                xi[..., bound.extrinsic_index].abs() if bound.magnitude else xi[..., bound.extrinsic_index]
+            )
+            if bound.low is not None:
+                mask &= (value > bound.low).all(1)
+            if bound.high is not None:
+                mask &= (value < bound.high).all(1)
+        masks[name] = mask
+    return masks
 
 
 def _nominal_rollout(model: ResidualDynamics):

@@ -1,21 +1,52 @@
 """One record per benchmark: what the rest of the package looks up instead of branching on its name.
 
 A :class:`Benchmark` holds the plant (class and parameter type), its nominal extrinsic input xi, the
-measurement noise its odometry carries, and the MPPI settings and tracking cost it is controlled with.
+measurement noise its odometry carries, the MPPI settings and tracking cost it is controlled with, how its
+datasets and experiment episodes are randomized, and the conditions its models are evaluated under.
 :func:`get_benchmark` returns the record of a name and refuses an unknown one naming it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from ..core.errors import ConfigError
 from ..core.messages import OdometryLayout
 from .bicycle import BicycleParams, KinematicBicycle
 from .duffing import Duffing, DuffingParams
+from .episodes import double_lane_change_episode, duffing_episode
+from .excitation import bicycle_excitation, duffing_excitation
 
 DEFAULT_SAMPLES = 1500  # MPPI rollouts M (the paper's), every benchmark's default
 DEFAULT_HORIZON = 2.0  # MPPI horizon T [s] (the paper's)
+
+
+class DatasetRange(NamedTuple):
+    """How a dataset randomizes extrinsic input ``extrinsic_index``: the :class:`~cert_mppi_ros.data.dataset.DatasetSpec`
+    field (and ``cert-mppi dataset`` option) ``name`` holds an interval ``(low, high)``, or, ``symmetric``, a
+    magnitude ``v`` for ``(-v, v)``."""
+
+    name: str
+    extrinsic_index: int
+    symmetric: bool = False
+
+    @property
+    def option(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+
+class Bound(NamedTuple):
+    """One clause of an evaluation condition: ``low < xi[extrinsic_index] < high`` (of its magnitude with
+    ``magnitude``) at every step of a window; a None side is open."""
+
+    extrinsic_index: int
+    low: float | None = None
+    high: float | None = None
+    magnitude: bool = False
 
 
 @dataclass(frozen=True)
@@ -38,7 +69,13 @@ class Benchmark:
     time since its first estimate). ``mppi_samples`` M and
     ``mppi_horizon`` T [s]: MPPI's defaults. ``monitor_alternatives``: the certificate monitor's bank of
     alternative vehicles, (name, control scale (control_dim,), xi scale (extrinsic_dim,)) each
-    (:class:`cert_mppi_ros.certify.prediction_test.Alternative`).
+    (:class:`cert_mppi_ros.certify.prediction_test.Alternative`). ``dataset_ranges``: the randomized
+    extrinsic ranges of its datasets (:class:`DatasetRange`, one per extrinsic input, in option order);
+    ``excitation``: the dataset trajectories' exciting inputs (:mod:`~cert_mppi_ros.plants.excitation`);
+    ``episode``: the experiments' randomized episode (:mod:`~cert_mppi_ros.plants.episodes`);
+    ``evaluation_conditions``: named conditions on xi that the neural evaluation splits its errors by, each
+    a tuple of :class:`Bound`. A record without ``excitation`` or ``episode`` cannot generate datasets or
+    run the experiments (refused naming it).
     """
 
     name: str
@@ -61,6 +98,31 @@ class Benchmark:
     mppi_samples: int = DEFAULT_SAMPLES
     mppi_horizon: float = DEFAULT_HORIZON
     monitor_alternatives: tuple[tuple[str, tuple[float, ...], tuple[float, ...]], ...] = ()
+    dataset_ranges: tuple[DatasetRange, ...] = ()
+    excitation: (
+        Callable[[Any, np.random.Generator, np.ndarray, float], tuple[np.ndarray, np.ndarray]] | None
+    ) = None
+    episode: Callable[[np.random.Generator, int, Mapping[str, Any]], Any] | None = None
+    evaluation_conditions: tuple[tuple[str, tuple[Bound, ...]], ...] = ()
+
+    def extrinsic_box(self, ranges: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """The (low, high) bounds (extrinsic_dim,) of a dataset's extrinsic schedules from its ``ranges``
+        (the values of the :attr:`dataset_ranges` fields, e.g. a DatasetSpec's)."""
+        low, high = np.empty(self.extrinsic_dim), np.empty(self.extrinsic_dim)
+        for entry in self.dataset_ranges:
+            value = ranges[entry.name]
+            if entry.symmetric:
+                low[entry.extrinsic_index], high[entry.extrinsic_index] = -value, value
+            else:
+                low[entry.extrinsic_index], high[entry.extrinsic_index] = value[0], value[1]
+        return low, high
+
+    def require(self, field: str) -> Any:
+        """The record's ``field`` (a callable), :class:`ConfigError` naming the benchmark when it has none."""
+        value = getattr(self, field)
+        if value is None:
+            raise ConfigError(f"benchmark {self.name} has no {field} (a Benchmark record field)")
+        return value
 
     @property
     def heading_state(self) -> int | None:
@@ -104,6 +166,18 @@ class Benchmark:
         ):
             if any(not 0 <= i < dim for i in indices):
                 raise ConfigError(f"benchmark {self.name}: {field}={indices!r} must index 0..{dim - 1}")
+        if self.dataset_ranges and sorted(r.extrinsic_index for r in self.dataset_ranges) != list(
+            range(self.extrinsic_dim)
+        ):
+            raise ConfigError(
+                f"benchmark {self.name}: dataset_ranges must give each of the {self.extrinsic_dim} extrinsic "
+                f"inputs one range, got indices {[r.extrinsic_index for r in self.dataset_ranges]}"
+            )
+        for condition, bounds in self.evaluation_conditions:
+            if any(not 0 <= b.extrinsic_index < self.extrinsic_dim for b in bounds):
+                raise ConfigError(
+                    f"benchmark {self.name}: evaluation condition {condition!r} must index 0..{self.extrinsic_dim - 1}"
+                )
         for name, control_scale, extrinsic_scale in self.monitor_alternatives:
             if len(control_scale) != self.control_dim or len(extrinsic_scale) != self.extrinsic_dim:
                 raise ConfigError(
@@ -136,6 +210,14 @@ _RECORDS = (
             ("friction x0.5", (1.0, 1.0), (0.5, 1.0)),
             ("steering x0.7", (0.7, 1.0), (1.0, 1.0)),
         ),
+        dataset_ranges=(DatasetRange("mu_range", 0), DatasetRange("wind_max", 1, symmetric=True)),
+        excitation=bicycle_excitation,
+        episode=double_lane_change_episode,
+        evaluation_conditions=(
+            ("low_friction", (Bound(0, high=0.5),)),
+            ("strong_wind", (Bound(1, low=3.0, magnitude=True),)),
+            ("benign", (Bound(0, low=0.8), Bound(1, high=1.0, magnitude=True))),
+        ),
     ),
     Benchmark(
         name="duffing",  # state [q, q'], control [u], xi [a_w]
@@ -152,6 +234,13 @@ _RECORDS = (
         tracks_path=False,
         odometry=OdometryLayout(("position.x", "linear.x")),
         timed_reference=True,
+        dataset_ranges=(DatasetRange("amplitude_range", 0),),
+        excitation=duffing_excitation,
+        episode=duffing_episode,
+        evaluation_conditions=(
+            ("strong_forcing", (Bound(0, low=0.6),)),
+            ("weak_forcing", (Bound(0, high=0.2),)),
+        ),
     ),
 )
 REGISTRY: dict[str, Benchmark] = {record.name: record for record in _RECORDS}
