@@ -25,6 +25,7 @@ node:
 residual:
   hidden: [16, 16]     # the MPPI budget (docs/mppi.md) sets 2 x 16 whatever the data size
   compile: true
+  epochs: 36           # 9000 steps: every model was still improving at 3000, and its step is 3x cheaper
   init_scale: 0.01
 csode:
   hidden: [64, 64]
