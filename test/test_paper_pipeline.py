@@ -47,7 +47,11 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     bundle = json.loads((models / "icode_bicycle.json").read_text())
     assert bundle["config"]["bundle_weight"] > 0.0
     log = json.loads((out / "pipeline.json").read_text())
-    assert len(log) == 15 and all(r["status"] == "done" for r in log)
+    assert len(log) == 16 and all(r["status"] == "done" for r in log)
+    # the full pipeline's row carries the rollout-model certificate of the residual trained here
+    cert = json.loads((models / "residual_bicycle.rollout.cert.json").read_text())
+    residual = json.loads((models / "residual_bicycle.json").read_text())
+    assert cert["model_sha256"] == residual["weights"]["sha256"]
     report = (out / "experiments" / "results.md").read_text()
     assert f"--models {models}" in report and "| Koopman EDMD + ISS (ridge until feasible) |" in report
     with np.load(models / "koopman_bicycle.npz") as data:
@@ -56,7 +60,7 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert main(args) == 0
     log = json.loads((out / "pipeline.json").read_text())
-    assert [r["status"] for r in log[15:-1]] == ["skipped"] * 14 and log[-1]["status"] == "done"
+    assert [r["status"] for r in log[16:-1]] == ["skipped"] * 15 and log[-1]["status"] == "done"
     # other sizes into the same directory are refused, naming the stage and both commands
     assert main(["paper", "--out", str(out), *TINY[:-2], "--trajectories", "32", "--phases", "data"]) == 2
     err = capsys.readouterr().err

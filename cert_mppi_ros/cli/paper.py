@@ -31,7 +31,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--jobs", type=int, default=2, help="commands of a phase run at once (default 2)")
     parser.add_argument(
-        "--phases", nargs="+", default=None, help="run only these of data, fit, experiment (default all)"
+        "--phases",
+        nargs="+",
+        default=None,
+        help="run only these of data, fit, certify, experiment (default all)",
     )
     add_run_options(parser)
     parser.add_argument("--dry-run", action="store_true", help="print the stages' commands, run nothing")

@@ -13,6 +13,8 @@ phase          stages
                re-identification on the predictor, Duffing's plain fit, re-identified only if infeasible);
                NODE and ICODE residual for both benchmarks; the bicycle latent ICODE with and without
                the bundle loss (the ablation)
+``certify``    the rollout-model certificate of the bicycle residual (``residual_bicycle.rollout.cert.json``,
+               the full pipeline's row of Table I; without it that row would read "none")
 ``experiment`` ``cert-mppi experiment all`` on ``OUT/models``
 =============  =====================================================================================
 """
@@ -34,7 +36,7 @@ from ..core.errors import CertMppiError, ConfigError
 from ..core.files import atomic_write, config_dirs
 from ..plants.benchmark import BENCHMARKS
 
-PHASES = ("data", "fit", "experiment")
+PHASES = ("data", "fit", "certify", "experiment")
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,15 @@ def build_stages(out: Path, scale: PaperScale, train_config: Path) -> list[Stage
             label="icode bicycle no bundle",
         ),
     ]
+    residual = models / "residual_bicycle.json"
+    stages.append(
+        Stage(
+            "certify residual bicycle",
+            "certify",
+            ("certify", str(residual), "--write"),
+            models / "residual_bicycle.rollout.cert.json",
+        )
+    )
     argv = ("experiment", "all", "--episodes", str(scale.episodes), "--models", str(models))
     argv += ("--out", str(out / "experiments"), *scale.experiment_args)
     stages.append(Stage("experiment all", "experiment", argv, None))
