@@ -16,3 +16,5 @@ certificate_monitor:
     watch_residual: true
     latch_error: true
     autostart: true           # configure + activate at start-up; false: wait unconfigured for a lifecycle manager (<node>/change_state)
+    thread_priority: 0        # SCHED_FIFO priority of all the node's threads from activation (0: normal; docs/ros.md, "Real-time scheduling")
+    # cpu_affinity: [0]       # CPUs the threads may run on (default: unchanged)

@@ -30,3 +30,5 @@ controller:
     frame_id: odom
     command_frame_id: base_link
     rollouts_shown: 16
+    thread_priority: 0        # SCHED_FIFO priority of all the node's threads from activation (0: normal; docs/ros.md, "Real-time scheduling")
+    # cpu_affinity: [0]       # CPUs the threads may run on (default: unchanged)

@@ -13,3 +13,5 @@ estimator:
     nis_gate: 100.0           # state-innovation NIS (chi-square, 4 dof) above this: measurement rejected, predict only (WARN); 0: no gate
     reinit_after: 25          # consecutive rejected measurements (0.5 s) after which the filter re-initializes at the measurement
     autostart: true           # configure + activate at start-up; false: wait unconfigured for a lifecycle manager (<node>/change_state)
+    thread_priority: 0        # SCHED_FIFO priority of all the node's threads from activation (0: normal; docs/ros.md, "Real-time scheduling")
+    # cpu_affinity: [0]       # CPUs the threads may run on (default: unchanged)

@@ -40,3 +40,5 @@ exciter:
     command_frame_id: base_link
     reference_spacing: 1.0    # m between poses of excitation/reference
     diagnostics_period: 1.0   # s
+    thread_priority: 0        # SCHED_FIFO priority of all the node's threads from activation (0: normal; docs/ros.md, "Real-time scheduling")
+    # cpu_affinity: [0]       # CPUs the threads may run on (default: unchanged)

@@ -20,3 +20,5 @@ plant:
     frame_id: odom
     child_frame_id: base_link
     command_frame_id: base_link
+    thread_priority: 0        # SCHED_FIFO priority of all the node's threads from activation (0: normal; docs/ros.md, "Real-time scheduling")
+    # cpu_affinity: [0]       # CPUs the threads may run on (default: unchanged)

@@ -9,6 +9,7 @@ the model fails, leaves the node up with ERROR and can be retried; the default (
 from __future__ import annotations
 
 import itertools
+import os
 import shutil
 import signal
 from pathlib import Path
@@ -422,3 +423,53 @@ def test_hooks_that_raise_fail_the_transition_and_never_kill_the_node():
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def _thread_policies(pid: int) -> set[tuple[int, int]]:
+    """(policy, priority) of every thread of process ``pid``."""
+    out = set()
+    for name in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out.add((os.sched_getscheduler(int(name)), os.sched_getparam(int(name)).sched_priority))
+        except ProcessLookupError:
+            continue
+    return out
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling calls")
+def test_real_time_scheduling_applies_at_activation_and_bad_cpus_are_refused(ros, tmp_path):
+    """``thread_priority`` / ``cpu_affinity`` (docs/ros.md, "Real-time scheduling"): a managed node runs
+    configure at the normal policy and every thread at SCHED_FIFO from its activation, said on
+    ``<node>: runtime``; where the system refuses, that status WARNs with the reason and nothing changed."""
+    launch, probe = ros
+    diags = probe.subscribe(topics.DIAGNOSTICS)
+    cpu = min(os.sched_getaffinity(0))
+    proc = launch.start(
+        "estimator",
+        {"use_sim_time": True, "autostart": False, "thread_priority": 3, "cpu_affinity": [cpu]},
+    )
+    assert get_state(probe, "estimator", 60) == "unconfigured"
+    assert change_state(probe, "estimator", "configure", 60)
+    assert _thread_policies(proc.process.pid) == {(os.SCHED_OTHER, 0)}  # not before activation
+    assert "scheduling" not in status_values(_last(diags, "estimator: runtime"))
+    assert change_state(probe, "estimator", "activate", 30)
+    assert probe.spin_until(
+        lambda: "scheduling" in status_values(_last(diags, "estimator: runtime")), 10, launch.check_alive
+    )
+    values = status_values(_last(diags, "estimator: runtime"))
+    if "scheduling_error" not in values:
+        assert values["scheduling"] == f"SCHED_FIFO 3, CPUs [{cpu}]"
+        assert _thread_policies(proc.process.pid) == {(os.SCHED_FIFO, 3)}
+        tasks = os.listdir(f"/proc/{proc.process.pid}/task")
+        assert len(tasks) > 1 and all(os.sched_getaffinity(int(t)) == {cpu} for t in tasks)
+        assert status_level(_last(diags, "estimator: runtime")) == "OK"
+    else:  # no CAP_SYS_NICE here
+        assert "not applied" in values["scheduling_error"]
+        assert _thread_policies(proc.process.pid) == {(os.SCHED_OTHER, 0)}
+        assert status_level(_last(diags, "estimator: runtime")) == "WARN"
+
+    # a CPU the machine does not have: the plant refuses to start, naming the parameter
+    missing = max(os.sched_getaffinity(0)) + 1000
+    plant = launch.start("plant", {"cpu_affinity": [missing]}, name="plant_bad_cpus")
+    assert plant.process.wait(60) == 2
+    assert f"cpu_affinity=[{missing}]" in plant.log(), plant.log()[-2000:]

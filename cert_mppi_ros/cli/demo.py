@@ -61,6 +61,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="real time under load: a busy loop pinned to the last CPU from the plant's start to the end "
         "of the episode (bounded by --timeout); its CPU time is in the printout",
     )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="real-time scheduling of the loop (docs/ros.md, 'Real-time scheduling'): SCHED_FIFO priority "
+        "P for the controller, P+1 for the estimator and P+2 for the plant (rate monotonic: the faster "
+        "loop higher), from their activation; needs CAP_SYS_NICE or ulimit -r, else the run is degraded "
+        "(default 0: the normal policy)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -97,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         faults=tuple(Fault.parse(text) for text in args.fault),
         announce=True,
         cpu_hog=args.cpu_hog,
+        realtime_priority=args.realtime_priority,
     )
     summary = run_demo(config)
     print(summary["text"])

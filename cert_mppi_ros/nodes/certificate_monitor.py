@@ -81,7 +81,7 @@ from cert_mppi_ros.ros.conversions import (
 from cert_mppi_ros.ros.diagnostics import TASKS, hardware_id, status_name
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
-from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.params import SCHEDULING_SPECS, ParamSpec, declare
 from cert_mppi_ros.ros.runtime import LogThrottle, wall_timer
 
 if TYPE_CHECKING:
@@ -167,6 +167,7 @@ SPECS = (
         low=0.05,
     ),
     AUTOSTART,
+    *SCHEDULING_SPECS,  # thread_priority, cpu_affinity (docs/ros.md, "Real-time scheduling")
 )
 
 

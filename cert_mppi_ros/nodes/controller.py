@@ -83,7 +83,14 @@ from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
 from cert_mppi_ros.ros.gate import InputGate, StampSync, calls_between, is_call_step, reason_kind, step_index
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
-from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, renamed_error, vehicle_parameters
+from cert_mppi_ros.ros.params import (
+    SCHEDULING_SPECS,
+    VEHICLE_SPECS,
+    ParamSpec,
+    declare,
+    renamed_error,
+    vehicle_parameters,
+)
 from cert_mppi_ros.ros.runtime import code_hash, wall_timer
 
 if TYPE_CHECKING:
@@ -264,6 +271,7 @@ SPECS = (
     ),
     ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
     AUTOSTART,
+    *SCHEDULING_SPECS,  # thread_priority, cpu_affinity (docs/ros.md, "Real-time scheduling")
 )
 
 

@@ -64,7 +64,7 @@ from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
 from cert_mppi_ros.ros.gate import InputGate, StampSync, reason_kind
 from cert_mppi_ros.ros.lifecycle import AUTOSTART
 from cert_mppi_ros.ros.managed import ManagedNode
-from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.params import SCHEDULING_SPECS, ParamSpec, declare
 from cert_mppi_ros.ros.runtime import code_hash
 
 if TYPE_CHECKING:
@@ -158,6 +158,7 @@ SPECS = (
     ),
     ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
     AUTOSTART,
+    *SCHEDULING_SPECS,  # thread_priority, cpu_affinity (docs/ros.md, "Real-time scheduling")
 )
 
 

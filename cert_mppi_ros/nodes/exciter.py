@@ -56,7 +56,7 @@ from cert_mppi_ros.ros.conversions import (
     vector_from_array,
 )
 from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
-from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare
+from cert_mppi_ros.ros.params import SCHEDULING_SPECS, VEHICLE_SPECS, ParamSpec, declare
 from cert_mppi_ros.ros.runtime import wall_timer
 
 MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is int32
@@ -181,6 +181,7 @@ SPECS = (
     ParamSpec("command_frame_id", "base_link", "frame_id of the published commands"),
     ParamSpec("reference_spacing", 1.0, "spacing of the published reference path [m]", low=0.1, high=100.0),
     ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s]", low=0.05),
+    *SCHEDULING_SPECS,  # thread_priority, cpu_affinity (docs/ros.md, "Real-time scheduling")
 )
 
 LIMIT_FIELDS = tuple(ExcitationLimits.__dataclass_fields__)

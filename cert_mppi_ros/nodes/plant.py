@@ -57,7 +57,7 @@ from cert_mppi_ros.ros.conversions import (
 )
 from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
 from cert_mppi_ros.ros.gate import call_steps
-from cert_mppi_ros.ros.params import VEHICLE_SPECS, ParamSpec, declare, vehicle_parameters
+from cert_mppi_ros.ros.params import SCHEDULING_SPECS, VEHICLE_SPECS, ParamSpec, declare, vehicle_parameters
 from cert_mppi_ros.ros.runtime import wall_timer
 
 DESCRIPTION = """Simulate a benchmark plant (kinematic bicycle or Duffing) at the plant rate and publish its true
@@ -160,6 +160,7 @@ SPECS = (
     ParamSpec(
         "fault_control_offset", [], "fault injection: see fault_control_gain; empty: 0", array_of="double"
     ),
+    *SCHEDULING_SPECS,  # thread_priority, cpu_affinity (docs/ros.md, "Real-time scheduling")
 )
 
 

@@ -56,7 +56,7 @@ from cert_mppi_ros.data.bag import (
 )
 from cert_mppi_ros.ros import qos, topics
 from cert_mppi_ros.ros.diagnostics import TASKS, DiagnosticsReporter
-from cert_mppi_ros.ros.params import ParamSpec, declare
+from cert_mppi_ros.ros.params import SCHEDULING_SPECS, ParamSpec, declare
 from cert_mppi_ros.ros.runtime import wall_timer
 
 ROSOUT = "/rosout"
@@ -93,6 +93,7 @@ SPECS = (
     ParamSpec("discovery_period", 0.2, "how often to look for new topics and publishers [s]", low=0.01),
     ParamSpec("params_file", "", "a YAML file stored in the bag's custom_data (the run's node parameters)"),
     ParamSpec("custom_data", [], "extra 'key=value' strings stored in custom_data", array_of="string"),
+    *SCHEDULING_SPECS,  # thread_priority, cpu_affinity (docs/ros.md, "Real-time scheduling")
 )
 
 

@@ -273,3 +273,23 @@ def vehicle_parameters(values: dict) -> dict[str, float] | None:
     if not {spec.name for spec in VEHICLE_SPECS} <= own:
         return None
     return {spec.name: float(values[spec.name]) for spec in VEHICLE_SPECS}
+
+
+# Real-time scheduling (cert_mppi_ros.core.scheduling), taken by every node: applied to all the process's
+# threads once the node is running (a managed node: at its first activation, after configure has
+# compiled), reported on /diagnostics (``<node>: runtime``, WARN when refused). ros2_control's names.
+SCHEDULING_SPECS = (
+    ParamSpec(
+        "thread_priority",
+        0,
+        "SCHED_FIFO priority of the node's threads (0: the normal policy; needs CAP_SYS_NICE or ulimit -r)",
+        low=0,
+        high=99,
+    ),
+    ParamSpec(
+        "cpu_affinity",
+        (),
+        "CPUs the node's threads may run on (empty: unchanged)",
+        array_of="integer",
+    ),
+)

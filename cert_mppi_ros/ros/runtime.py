@@ -82,8 +82,15 @@ def run_node(
         managed = isinstance(node, ManagedNode)
         health = RuntimeHealth(node, specs, argv, announce=not managed)
         if managed:  # the first status comes with the first lifecycle state
+            # real-time scheduling from the first activation on: configure (which may compile, in
+            # child processes that would inherit the policy) runs at the normal policy
+            node.add_lifecycle_listener(
+                lambda: health.apply_scheduling() if node.lifecycle_state == "active" else None
+            )
             node.add_lifecycle_listener(health.publish)
             node.start_lifecycle()
+        else:
+            health.apply_scheduling()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while stopping["signal"] is None and rclpy.ok():
@@ -142,6 +149,17 @@ def _params_files(argv: Sequence[str]) -> list[str]:
     return [args[i + 1] for i, a in enumerate(args[:-1]) if a == "--params-file"]
 
 
+def _value(node: Any, name: str, default: Any) -> Any:
+    """A declared parameter's value; ``default`` for one declared without a value (an empty array)."""
+    from rclpy.exceptions import ParameterUninitializedException
+
+    try:
+        value = node.get_parameter(name).value
+    except ParameterUninitializedException:
+        return default
+    return default if value is None else value
+
+
 class RuntimeHealth:
     """The ``<node>: runtime`` status on ``/diagnostics``: callback errors and ignored parameters.
 
@@ -162,6 +180,15 @@ class RuntimeHealth:
         self.dropped_clock = 0
         self.last_error = ""
         self.last_error_wall = -1e9
+        self.scheduling: str | None = None  # set by apply_scheduling: what the threads run with
+        self.scheduling_error = ""  # why the requested scheduling was refused
+        self._requested: tuple[int, tuple[int, ...]] | None = None
+        if node.has_parameter("thread_priority"):  # refuse a bad request at start-up, not at activation
+            from cert_mppi_ros.core.scheduling import check_scheduling
+
+            self._requested = check_scheduling(
+                int(_value(node, "thread_priority", 0)), [int(c) for c in _value(node, "cpu_affinity", [])]
+            )
         self.warnings = unknown_parameters(node, specs)
         self.warnings += params_file_warnings(_params_files(argv), node.get_name(), node.get_namespace())
         for line in self.warnings:
@@ -171,6 +198,25 @@ class RuntimeHealth:
         wall_timer(node, 1.0, self.publish)
         if announce:
             self.publish()
+
+    def apply_scheduling(self) -> None:
+        """Apply the node's ``thread_priority`` / ``cpu_affinity`` (:data:`SCHEDULING_SPECS`) to all its
+        threads, once: the result is this status's ``scheduling``; a refusal its ``scheduling_error`` and a
+        warning (WARN)."""
+        if self.scheduling is not None or self._requested is None:
+            return
+        from cert_mppi_ros.core.scheduling import apply_scheduling, current_scheduling
+
+        priority, cpus = self._requested
+        report = apply_scheduling(priority, cpus)
+        self.scheduling = report.applied or current_scheduling()
+        self.scheduling_error = report.error
+        if report.error:
+            self.warnings.append(report.error)
+            self.node.get_logger().warning(report.error)
+        elif priority or cpus:
+            self.node.get_logger().info(f"scheduling: {report.applied} on {report.threads} threads")
+        self.publish()
 
     def callback_failed(self, exc: BaseException) -> None:
         """Count and report ``exc`` raised by a callback; run the node's ``on_callback_error`` hook.
@@ -205,6 +251,10 @@ class RuntimeHealth:
         values: dict[str, object] = {"callback_errors": self.errors}
         if self.dropped_clock:
             values["dropped_clock"] = self.dropped_clock
+        if self.scheduling is not None:
+            values["scheduling"] = self.scheduling
+        if self.scheduling_error:
+            values["scheduling_error"] = self.scheduling_error
         if self.last_error:
             values["last_error"] = self.last_error
         state = getattr(self.node, "lifecycle_state", None)  # managed nodes only

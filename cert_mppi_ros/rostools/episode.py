@@ -41,6 +41,10 @@ START_ORDER = ("recorder", "certificate_monitor", "estimator", "controller", "pl
 # managed nodes: started with autostart false and brought up (configure all, then activate all) by the
 # demo through their lifecycle services, as Nav2's lifecycle_manager does; the plant starts after
 MANAGED = ("certificate_monitor", "estimator", "controller")
+# the real-time priorities of the loop, rate monotonic (the 50 Hz plant and estimator above the 20 Hz
+# controller): offsets from DemoConfig.realtime_priority, whose highest value keeps the plant <= 99
+LOOP_PRIORITY_OFFSETS = {"controller": 0, "estimator": 1, "plant": 2}
+LOOP_PRIORITY_MAX = 99 - max(LOOP_PRIORITY_OFFSETS.values())
 BRING_UP_TIMEOUT = 300.0  # [s] per transition: a configure that compiles the rollouts takes seconds
 # what the other nodes publish from start-up on, matched by the recorder before the plant starts
 NODE_OUTPUTS = (
@@ -71,6 +75,8 @@ class DemoConfig:
     faults: tuple[Fault, ...] = ()
     announce: bool = False  # print the ROS_DOMAIN_ID at the start (the CLI does)
     cpu_hog: bool = False  # a busy loop on the last CPU from the plant's start to the end (rostools.load)
+    # SCHED_FIFO priority of the loop (controller P, estimator P + 1, plant P + 2); 0: the normal policy
+    realtime_priority: int = 0
 
     def __post_init__(self) -> None:
         if self.benchmark not in BENCHMARKS:
@@ -86,6 +92,12 @@ class DemoConfig:
             )
         for node, values in self.overrides.items():
             check_parameter_names(node, values, "--set")
+        if isinstance(self.realtime_priority, bool) or not (
+            isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= LOOP_PRIORITY_MAX
+        ):
+            raise ConfigError(
+                f"realtime_priority={self.realtime_priority!r} must be an integer in [0, {LOOP_PRIORITY_MAX}]"
+            )
 
 
 def node_specs(node: str) -> tuple:
@@ -151,6 +163,9 @@ def node_parameters(config: DemoConfig) -> dict[str, dict[str, Any]]:
     # time: its own timer, as on a vehicle (12 s real-time demo, this VM, quiet: timer 0.122-0.125 m
     # lateral RMSE, 2-3 stale estimates; call-grid answering 0.34-0.51 m, 61-67 stale; docs/ros.md)
     params["controller"].setdefault("mode", "lockstep" if config.mode == "lockstep" else "timer")
+    if config.realtime_priority:
+        for node, offset in LOOP_PRIORITY_OFFSETS.items():
+            params[node]["thread_priority"] = config.realtime_priority + offset  # --set still wins
     for node, values in config.overrides.items():
         params[node].update(values)
     # the monitor's prediction test checks the model the controller rolls out: the residual (calibrated
@@ -368,6 +383,8 @@ def degradation(summary: dict[str, Any]) -> list[str]:
         out.append(f"{int(float(p['deadline_misses']))} late plant ticks")
     if int(float(summary.get("plant_own_stop_steps", 0) or 0)) > 0:
         out.append(f"the plant braked on its own for {summary['plant_own_stop_steps']} steps")
+    for node, why in summary.get("scheduling_refused", {}).items():
+        out.append(f"{node}: {why}")
     for node, errors in summary.get("callback_errors", {}).items():
         if errors:
             out.append(f"{node}: {errors} callback errors")
@@ -534,12 +551,23 @@ def summarize_bag(bag: str | Path) -> dict[str, Any]:
     if "own_stop_steps" in plant_diag:
         out["plant_own_stop_steps"] = int(plant_diag["own_stop_steps"])
     runtime = {}
+    scheduling: dict[str, str] = {}
+    refused: dict[str, str] = {}
     for array in diags:
         for status in array.status:
             if status.name.endswith(": runtime"):
                 values = {kv.key: kv.value for kv in status.values}
-                runtime[status.name.split(":")[0]] = int(values.get("callback_errors", 0))
+                node = status.name.split(":")[0]
+                runtime[node] = int(values.get("callback_errors", 0))
+                if "scheduling" in values:
+                    scheduling[node] = values["scheduling"]
+                if values.get("scheduling_error"):
+                    refused[node] = values["scheduling_error"]
     out["callback_errors"] = runtime
+    if refused or any(value != "normal" for value in scheduling.values()):
+        out["scheduling"] = scheduling
+    if refused:
+        out["scheduling_refused"] = refused
     statuses = _messages(bag, topics.CERTIFICATE_STATUS)
     if statuses:
         last = statuses[-1]
@@ -590,6 +618,11 @@ def format_summary(summary: dict[str, Any]) -> str:
         lines.append(
             f"load: a busy loop on CPU {h['cpu']} burned {float(h.get('busy_s', 0)):.1f} s of CPU over "
             f"{float(h.get('wall_s', 0)):.1f} s"
+        )
+    if "scheduling" in summary:
+        lines.append(
+            "scheduling: "
+            + ", ".join(f"{node} {what}" for node, what in sorted(summary["scheduling"].items()))
         )
     m = summary.get("monitor")
     if m:
