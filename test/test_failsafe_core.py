@@ -173,8 +173,30 @@ def test_demo_verdict_and_unknown_parameter_names():
     assert verdict({**clean, "failure": "the episode did not finish"}) == "failed"
     fault = {**safe, "faults": [{"fault": "estimator:KILL@2", "ok": False}]}
     assert verdict(fault) == "failed"
+    refused = {
+        **clean,
+        "scheduling": {"controller": "normal", "plant": "SCHED_FIFO 52"},
+        "scheduling_refused": {"controller": "SCHED_FIFO 50 not applied: Operation not permitted"},
+    }
+    assert degradation(refused) == ["controller: SCHED_FIFO 50 not applied: Operation not permitted"]
+    assert verdict(refused) == "degraded"
     with pytest.raises(ConfigError, match=r"'sampels'.*did you mean 'samples'"):
         DemoConfig(overrides={"controller": {"sampels": 10}})
+    from cert_mppi_ros.rostools.episode import node_parameters
+
+    loop = node_parameters(
+        DemoConfig(mode="realtime", realtime_priority=50, overrides={"plant": {"thread_priority": 70}})
+    )
+    priorities = {node: loop[node].get("thread_priority", 0) for node in loop}
+    assert priorities == {
+        "recorder": 0,
+        "certificate_monitor": 0,
+        "estimator": 51,
+        "controller": 50,
+        "plant": 70,
+    }
+    with pytest.raises(ConfigError, match="realtime_priority=98"):
+        DemoConfig(realtime_priority=98)  # the plant would get 100
 
 
 def test_fault_specs_are_parsed_or_refused_with_the_text():
