@@ -440,7 +440,8 @@ def _thread_policies(pid: int) -> set[tuple[int, int]]:
 def test_real_time_scheduling_applies_at_activation_and_bad_cpus_are_refused(ros, tmp_path):
     """``thread_priority`` / ``cpu_affinity`` (docs/ros.md, "Real-time scheduling"): a managed node runs
     configure at the normal policy and every thread at SCHED_FIFO from its activation, said on
-    ``<node>: runtime``; where the system refuses, that status WARNs with the reason and nothing changed."""
+    ``<node>: runtime``; where the system refuses, that status WARNs with the reason and nothing changed.
+    The heap is frozen at activation."""
     launch, probe = ros
     diags = probe.subscribe(topics.DIAGNOSTICS)
     cpu = min(os.sched_getaffinity(0))
@@ -457,6 +458,7 @@ def test_real_time_scheduling_applies_at_activation_and_bad_cpus_are_refused(ros
         lambda: "scheduling" in status_values(_last(diags, "estimator: runtime")), 10, launch.check_alive
     )
     values = status_values(_last(diags, "estimator: runtime"))
+    assert int(values["frozen_objects"]) > 10_000  # the heap built by configure, out of later collections
     if "scheduling_error" not in values:
         assert values["scheduling"] == f"SCHED_FIFO 3, CPUs [{cpu}]"
         assert _thread_policies(proc.process.pid) == {(os.SCHED_FIFO, 3)}

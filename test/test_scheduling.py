@@ -110,3 +110,29 @@ def test_a_thread_that_ended_meanwhile_is_skipped():
         report = apply_scheduling(0, [cpu], threads=[gone, alive.tid])
         assert report.ok and report.threads == 1
         assert os.sched_getaffinity(alive.tid) == {cpu}
+
+
+def test_freeze_heap_collects_then_keeps_the_survivors_out_of_later_collections():
+    import gc
+
+    from cert_mppi_ros.core.scheduling import freeze_heap
+
+    class Cycle:
+        pass
+
+    survivors = [Cycle() for _ in range(1000)]
+    for a, b in zip(survivors, survivors[1:] + survivors[:1], strict=True):
+        a.next = b  # a reference cycle that stays alive
+    garbage = Cycle()
+    garbage.me = garbage
+    witness = __import__("weakref").ref(garbage)
+    del garbage
+    try:
+        frozen, elapsed = freeze_heap()
+        assert witness() is None  # the garbage cycle was collected before freezing
+        assert frozen == gc.get_freeze_count() >= len(survivors) and elapsed >= 0.0
+        assert not any(o is survivors[0] for o in gc.get_objects(2))  # out of the collected generations
+        again, _ = freeze_heap()  # a second freeze (a re-activation) starts from an unfrozen heap
+        assert again >= len(survivors)
+    finally:
+        gc.unfreeze()

@@ -140,3 +140,24 @@ def current_scheduling(tid: int = 0) -> str:
     cpus = os.sched_getaffinity(tid)
     every = set(range(os.cpu_count() or 1))
     return describe(priority, () if cpus == every else cpus)
+
+
+def freeze_heap() -> tuple[int, float]:
+    """Collect garbage once, then move every object alive to the collector's permanent generation.
+
+    A node that has just loaded (and compiled) its models holds about half a million objects; Python's
+    next full collection then walks them all, in whichever callback happens to trigger it: 380-480 ms
+    measured here, a stall of the controller 0.6 s into a real-time run. Done once before the loop, later
+    collections scan only what the loop allocates (``gc.freeze``). An earlier freeze is undone first, so
+    a node that is configured again (lifecycle) does not keep the garbage of the last configuration.
+    Returns (objects frozen, milliseconds the collection took).
+    """
+    import gc
+    import time
+
+    gc.unfreeze()
+    start = time.perf_counter()
+    gc.collect()
+    elapsed = (time.perf_counter() - start) * 1e3
+    gc.freeze()
+    return gc.get_freeze_count(), elapsed

@@ -82,15 +82,12 @@ def run_node(
         managed = isinstance(node, ManagedNode)
         health = RuntimeHealth(node, specs, argv, announce=not managed)
         if managed:  # the first status comes with the first lifecycle state
-            # real-time scheduling from the first activation on: configure (which may compile, in
-            # child processes that would inherit the policy) runs at the normal policy
-            node.add_lifecycle_listener(
-                lambda: health.apply_scheduling() if node.lifecycle_state == "active" else None
-            )
-            node.add_lifecycle_listener(health.publish)
+            # the loop starts at each activation: configure (which may compile, in child processes
+            # that would inherit a real-time policy) runs at the normal policy
+            node.add_lifecycle_listener(health.lifecycle_changed)
             node.start_lifecycle()
         else:
-            health.apply_scheduling()
+            health.enter_loop()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while stopping["signal"] is None and rclpy.ok():
@@ -182,6 +179,8 @@ class RuntimeHealth:
         self.last_error_wall = -1e9
         self.scheduling: str | None = None  # set by apply_scheduling: what the threads run with
         self.scheduling_error = ""  # why the requested scheduling was refused
+        self.frozen_objects, self.freeze_ms = 0, 0.0  # set by enter_loop
+        self._state = ""  # a managed node's lifecycle state at the last transition
         self._requested: tuple[int, tuple[int, ...]] | None = None
         if node.has_parameter("thread_priority"):  # refuse a bad request at start-up, not at activation
             from cert_mppi_ros.core.scheduling import check_scheduling
@@ -198,6 +197,27 @@ class RuntimeHealth:
         wall_timer(node, 1.0, self.publish)
         if announce:
             self.publish()
+
+    def lifecycle_changed(self) -> None:
+        """After every transition of a managed node: :meth:`enter_loop` when it became active, and the
+        status with the new state."""
+        state = self.node.lifecycle_state
+        entering = state == "active" and self._state != "active"
+        self._state = state
+        if entering:
+            self.enter_loop()  # publishes
+        else:
+            self.publish()
+
+    def enter_loop(self) -> None:
+        """Before the loop (a managed node: at each activation): freeze the heap built so far
+        (:func:`~cert_mppi_ros.core.scheduling.freeze_heap`, no full collection stalls a callback later),
+        then apply the requested scheduling."""
+        from cert_mppi_ros.core.scheduling import freeze_heap
+
+        self.frozen_objects, self.freeze_ms = freeze_heap()
+        self.apply_scheduling()
+        self.publish()
 
     def apply_scheduling(self) -> None:
         """Apply the node's ``thread_priority`` / ``cpu_affinity`` (:data:`SCHEDULING_SPECS`) to all its
@@ -216,7 +236,6 @@ class RuntimeHealth:
             self.node.get_logger().warning(report.error)
         elif priority or cpus:
             self.node.get_logger().info(f"scheduling: {report.applied} on {report.threads} threads")
-        self.publish()
 
     def callback_failed(self, exc: BaseException) -> None:
         """Count and report ``exc`` raised by a callback; run the node's ``on_callback_error`` hook.
@@ -255,6 +274,9 @@ class RuntimeHealth:
             values["scheduling"] = self.scheduling
         if self.scheduling_error:
             values["scheduling_error"] = self.scheduling_error
+        if self.frozen_objects:
+            values["frozen_objects"] = self.frozen_objects
+            values["freeze_ms"] = round(self.freeze_ms, 1)
         if self.last_error:
             values["last_error"] = self.last_error
         state = getattr(self.node, "lifecycle_state", None)  # managed nodes only
