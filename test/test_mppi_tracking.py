@@ -129,3 +129,20 @@ def test_bench_mppi_reports_ours_and_pytorch_mppi(capsys) -> None:
     assert compiled["steps"] == 2 and compiled["mode"] == "torch.compile(dynamics)"
     assert report["speedup_compiled"] == pytest.approx(compiled["median_ms"] / report["ours"]["median_ms"])
     assert {"median_le_4ms", "max_le_10ms"} <= set(report["goals"])
+
+
+def test_bench_mppi_at_a_real_time_priority_says_so_or_refuses() -> None:
+    """``--realtime-priority`` (in a child process: the policy would outlive the call in this one)."""
+    import subprocess
+    import sys
+
+    argv = [sys.executable, "-m", "cert_mppi_ros.cli.main", "bench", "mppi", "--model", "plant",
+            "--samples", "32", "--horizon", "0.1", "--steps", "2", "--warmup", "1", "--no-compile",
+            "--no-peer", "--realtime-priority", "1", "--json"]  # fmt: skip
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    if done.returncode == 0:
+        report = json.loads(done.stdout)
+        assert report["scheduling"].startswith("SCHED_FIFO 1 (") and report["ours"]["steps"] == 2
+    else:  # no CAP_SYS_NICE here: a one-line refusal naming the option
+        assert done.returncode == 2, done.stderr
+        assert "--realtime-priority 1: SCHED_FIFO 1 not applied" in done.stderr

@@ -51,6 +51,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         help="torch threads of the pytorch_mppi run (default: torch's setting at start-up, i.e. all cores)",
     )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="time both controllers at SCHED_FIFO priority P, this process and its rollout workers, from "
+        "after the build (as the controller node runs with thread_priority; docs/ros.md, 'Real-time "
+        "scheduling'): the compute without the scheduler's other tasks; refused with the reason where the "
+        "system does not allow it (default 0: the normal policy)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plot", help="write a PNG of the sorted step times here")
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
@@ -204,6 +214,16 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     controller = MppiController(model, cost, config, reference=scenario_reference(scenario))
     build_s = time.perf_counter() - start
+    scheduling = "normal"
+    if args.realtime_priority:
+        from ..core.errors import ConfigError
+        from ..core.scheduling import apply_scheduling
+
+        applied = apply_scheduling(args.realtime_priority)
+        if not applied.ok:
+            controller.close()
+            raise ConfigError(f"--realtime-priority {args.realtime_priority}: {applied.error}")
+        scheduling = f"{applied.applied} ({applied.threads} threads)"
     with controller:
         wall, cpu = _drive(
             controller.command, scenario, args.warmup + args.steps, lambda: controller.worker_cpu_s
@@ -221,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
         },
         "threads": torch.get_num_threads(),
         "workers": config.workers,
+        "scheduling": scheduling,
         "compiled": config.compile,
         "build_s": build_s,
         "ours": _stats(ours),
@@ -283,7 +304,7 @@ def run(args: argparse.Namespace) -> int:
         f"ICODE-MPPI control step, M={config.samples}, T={config.horizon:g} s at dt={config.dt:g} s "
         f"({config.steps} steps), model {args.model}, {config.integrator}, {config.dtype}, "
         f"{'compiled' if config.compile else 'eager'}, torch threads {report['threads']}, "
-        f"{config.workers} rollout process(es):"
+        f"{config.workers} rollout process(es), scheduling {scheduling}:"
     )
     print(
         f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, min {s['min_ms']:.2f} ms, "

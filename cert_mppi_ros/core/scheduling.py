@@ -7,8 +7,10 @@ control thread. Here the setting is applied to *every* thread of the process tha
 called (the executor's thread and the middleware's receive threads); threads created later inherit it.
 
 ``SCHED_RESET_ON_FORK`` is not used: it would also keep threads created later (the DDS threads of a
-new subscription) at normal priority. A child *process* (a compiler worker) does inherit the policy,
-which is why the nodes apply it at activation, after their configure has compiled what it compiles.
+new subscription) at normal priority. A child *process* started later (a compiler worker) inherits the
+policy, which is why the nodes apply it at activation, after their configure has compiled what it
+compiles; the ``multiprocessing`` children alive at that moment (the MPPI rollout workers of
+``workers > 1``) are given it with the process.
 
 Needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (``ulimit -r``; on a ROS
 machine usually ``/etc/security/limits.d``). Without it :func:`apply_scheduling` changes nothing and
@@ -76,18 +78,31 @@ def check_scheduling(priority: int, cpus: Iterable[int]) -> tuple[int, tuple[int
     return priority, tuple(sorted(set(cpus)))
 
 
-def process_threads() -> list[int]:
-    """The thread ids of this process (``/proc/self/task``; just this thread where that is missing)."""
+def process_threads(pid: int | None = None) -> list[int]:
+    """The thread ids of process ``pid`` (default: this one; ``/proc/<pid>/task``). Where that is
+    missing: this thread only (0), or the process's main thread (``pid``)."""
     try:
-        return sorted(int(name) for name in os.listdir("/proc/self/task"))
+        return sorted(int(name) for name in os.listdir(f"/proc/{'self' if pid is None else pid}/task"))
     except OSError:
-        return [0]
+        return [0 if pid is None else pid]
+
+
+def family_threads() -> list[int]:
+    """The threads of this process and of its ``multiprocessing`` children (the MPPI rollout workers)."""
+    import multiprocessing
+
+    tids = process_threads()
+    for child in multiprocessing.active_children():
+        if child.pid is not None:
+            tids += process_threads(child.pid)
+    return tids
 
 
 def apply_scheduling(
     priority: int, cpus: Iterable[int] = (), threads: Iterable[int] | None = None
 ) -> SchedulingReport:
-    """Give every thread of this process (or ``threads``) SCHED_FIFO ``priority`` and the CPU set ``cpus``.
+    """Give every thread of this process and its worker processes (:func:`family_threads`; or
+    ``threads``) SCHED_FIFO ``priority`` and the CPU set ``cpus``.
 
     ``priority`` 0 keeps the normal policy; empty ``cpus`` keeps the CPU set. Raises
     :class:`ConfigError` for an invalid request; a request the system refuses (no permission, no such
@@ -99,7 +114,7 @@ def apply_scheduling(
         return SchedulingReport(requested, requested, 0)
     if priority and not hasattr(os, "sched_setscheduler"):
         return SchedulingReport(requested, "", 0, "this platform has no SCHED_FIFO (Linux only)")
-    tids = process_threads() if threads is None else list(threads)
+    tids = family_threads() if threads is None else list(threads)
     changed = 0
     previous: list[tuple[int, int, int, set[int] | None]] = []
     try:
