@@ -380,6 +380,17 @@ def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, caps
     ]
     assert (tmp_path / "x" / "monitor" / "delay_vs_false_alarms.png").stat().st_size > 0
     assert '"false_alarm_rate"' in capsys.readouterr().out
+    # --report-only evaluates the recorded traces again (here: the same calibration, the same summary) and
+    # runs nothing; an episode without a trace is refused, not run
+    written = (tmp_path / "x" / "monitor" / "summary.json").read_text()
+    (tmp_path / "x" / "monitor" / "summary.json").unlink()
+    again = [*common, "--fault-episodes", "1", "--first-seed", "7", "--report-only"]
+    assert main([*again, "--episodes", "2"]) == 0
+    assert (tmp_path / "x" / "monitor" / "summary.json").read_text() == written
+    capsys.readouterr()
+    assert main([*again, "--episodes", "3"]) == 2
+    assert "--report-only: 1 of the 8 episodes have no trace" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "monitor" / "traces" / "nominal_seed9.npz").exists()
     assert main([*common, "--episodes", "2", "--first-seed", str(monitor.CALIBRATION_SEED0)]) == 2
     assert "first-seed=1000000" in capsys.readouterr().err
 

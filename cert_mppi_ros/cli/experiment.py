@@ -54,7 +54,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--report-only",
         action="store_true",
         help="run nothing: write the report from the episodes of these tasks already in OUT/episodes.csv "
-        "(e.g. while or after a long run; the report says how many of its tasks are done)",
+        "(e.g. while or after a long run; the report says how many of its tasks are done); monitor: "
+        "evaluate the recorded traces (e.g. with another --calibration), refused while any is missing",
     )
     parser.set_defaults(func=run)
 

@@ -52,7 +52,20 @@ def run_monitor_experiment(args: argparse.Namespace) -> int:
         )
     episodes = {"nominal": list(range(first, first + args.episodes))}
     episodes |= {kind: list(range(first, first + fault_episodes)) for kind in monitor.FAULTS}
-    monitor.run_episodes(episodes, out, params, args.workers, args.backend)
+    if getattr(args, "report_only", False):  # evaluate the traces there are (e.g. another calibration)
+        missing = [
+            f"{kind} seed {seed}"
+            for kind, seeds in episodes.items()
+            for seed in seeds
+            if not monitor.trace_path(out / "traces", kind, seed).is_file()
+        ]
+        if missing:
+            raise ConfigError(
+                f"--report-only: {len(missing)} of the {sum(map(len, episodes.values()))} episodes have no "
+                f"trace in {out / 'traces'} (first: {missing[0]}); run without --report-only"
+            )
+    else:
+        monitor.run_episodes(episodes, out, params, args.workers, args.backend)
     alphas = sorted(float(a) for a in calibration.thresholds)
     summary: dict[str, Any] = {
         "calibration": os.path.relpath(calibration_file),
