@@ -82,8 +82,9 @@ def run_node(
         managed = isinstance(node, ManagedNode)
         health = RuntimeHealth(node, specs, argv, announce=not managed)
         if managed:  # the first status comes with the first lifecycle state
-            # the loop starts at each activation: configure (which may compile, in child processes
-            # that would inherit a real-time policy) runs at the normal policy
+            # the heap is frozen after configure, the scheduling applied at activation: configure
+            # (which may compile, in child processes that would inherit a real-time policy) runs at
+            # the normal policy
             node.add_lifecycle_listener(health.lifecycle_changed)
             node.start_lifecycle()
         else:
@@ -199,25 +200,29 @@ class RuntimeHealth:
             self.publish()
 
     def lifecycle_changed(self) -> None:
-        """After every transition of a managed node: :meth:`enter_loop` when it became active, and the
-        status with the new state."""
+        """After every transition of a managed node: the heap freeze once configure has built everything
+        (into ``inactive``, not from ``active``), before activation creates the subscriptions, so that no
+        input waits on it; the scheduling at activation; then the status with the new state."""
         state = self.node.lifecycle_state
-        entering = state == "active" and self._state != "active"
-        self._state = state
-        if entering:
-            self.enter_loop()  # publishes
-        else:
-            self.publish()
+        previous, self._state = self._state, state
+        if state == "inactive" and previous != "active":
+            self.freeze_heap()
+        if state == "active" and previous != "active":
+            self.apply_scheduling()
+        self.publish()
 
     def enter_loop(self) -> None:
-        """Before the loop (a managed node: at each activation): freeze the heap built so far
-        (:func:`~cert_mppi_ros.core.scheduling.freeze_heap`, no full collection stalls a callback later),
-        then apply the requested scheduling."""
+        """An unmanaged node's start: the heap freeze, then the scheduling."""
+        self.freeze_heap()
+        self.apply_scheduling()
+        self.publish()
+
+    def freeze_heap(self) -> None:
+        """:func:`~cert_mppi_ros.core.scheduling.freeze_heap`: no full collection of what start-up built
+        stalls a callback later."""
         from cert_mppi_ros.core.scheduling import freeze_heap
 
         self.frozen_objects, self.freeze_ms = freeze_heap()
-        self.apply_scheduling()
-        self.publish()
 
     def apply_scheduling(self) -> None:
         """Apply the node's ``thread_priority`` / ``cpu_affinity`` (:data:`SCHEDULING_SPECS`) to all its
