@@ -197,6 +197,39 @@ def test_fixed_seed_gives_identical_commands() -> None:
     assert not np.array_equal(first, other)
 
 
+@pytest.mark.parametrize("covariance", ["diagonal", "full"])
+def test_perturbations_drawn_ahead_give_the_commands_drawn_in_the_step(covariance: str) -> None:
+    """prefetch_noise draws the next step's perturbations in a background thread after the rollouts; the
+    commands, costs and sampled controls are those of drawing them in the step, bit for bit, also across
+    reset() and reseed() (which drop the draw made ahead)."""
+    x0 = np.array([0.0, 0.5, 0.0, 10.0])
+    xi = np.array([0.5, 3.0])
+    overrides: dict[str, object] = {"seed": 3}
+    if covariance == "full":
+        overrides["noise_covariance"] = ((0.04, 0.03), (0.03, 1.0))
+
+    def run(controller: MppiController) -> list[np.ndarray]:
+        out, x = [], x0.copy()
+        for i in range(8):
+            if i == 3:
+                controller.reset()
+            if i == 6:
+                controller.reseed(9)
+            result = controller.solve(0.05 * i, x, xi, _straight_reference(x, controller.steps))
+            out += [result.command, result.costs.numpy().copy(), result.sampled_controls.numpy().copy()]
+            x = x + 0.05 * make_plant("bicycle").derivative(0.0, x[None], result.command[None], xi[None])[0]
+        return out
+
+    ahead = _bicycle(prefetch_noise=True, **overrides)
+    inside = _bicycle(prefetch_noise=False, **overrides)
+    assert ahead._prefetch is not None and inside._prefetch is None
+    for a, b in zip(run(ahead), run(inside), strict=True):
+        np.testing.assert_array_equal(a, b)
+    ahead.close()
+    with pytest.raises(ConfigError, match="prefetch_noise='yes'"):
+        default_config("bicycle", prefetch_noise="yes")
+
+
 def test_nonfinite_input_gives_the_safe_command_and_a_flag() -> None:
     controller = _bicycle(safe_command=(0.0, -2.0))
     x0 = np.array([0.0, 0.0, 0.0, 10.0])
@@ -370,6 +403,12 @@ def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
     assert pooled._pool.processes == []  # closed by the context manager
     with MppiController(make_plant("duffing"), cost, dataclasses.replace(config, seed=11)) as twin:
         for a, b in zip(reseeded, run(twin), strict=True):
+            np.testing.assert_array_equal(a, b)
+    # the workers draw their next perturbations after replying (prefetch_noise): the same draws
+    with MppiController(
+        make_plant("duffing"), cost, dataclasses.replace(config, prefetch_noise=False)
+    ) as inside:
+        for a, b in zip(first, run(inside), strict=True):
             np.testing.assert_array_equal(a, b)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -129,6 +130,21 @@ def test_bench_mppi_reports_ours_and_pytorch_mppi(capsys) -> None:
     assert compiled["steps"] == 2 and compiled["mode"] == "torch.compile(dynamics)"
     assert report["speedup_compiled"] == pytest.approx(compiled["median_ms"] / report["ours"]["median_ms"])
     assert {"median_le_4ms", "max_le_10ms"} <= set(report["goals"])
+    assert report["prefetch_noise"] is True and report["period_ms"] == 0
+
+
+def test_bench_mppi_paces_its_steps_and_can_draw_inside_the_step(capsys) -> None:
+    argv = ["bench", "mppi", "--model", "plant", "--samples", "64", "--horizon", "0.2", "--steps", "3",
+            "--warmup", "1", "--no-compile", "--no-peer", "--json"]  # fmt: skip
+    start = time.perf_counter()
+    code, out, err = _run_cli(capsys, [*argv, "--period-ms", "150", "--no-prefetch"])
+    elapsed = time.perf_counter() - start
+    assert code == 0, err
+    report = json.loads(out)
+    assert report["prefetch_noise"] is False and report["period_ms"] == 150
+    assert elapsed >= 4 * 0.15  # 1 warm-up + 3 timed steps, one every 150 ms
+    code, out, err = _run_cli(capsys, [*argv, "--period-ms", "-1"])
+    assert code != 0 and "--period-ms -1" in err
 
 
 def test_bench_mppi_at_a_real_time_priority_says_so_or_refuses() -> None:

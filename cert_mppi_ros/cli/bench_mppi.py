@@ -61,6 +61,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "scheduling'): the compute without the scheduler's other tasks; refused with the reason where the "
         "system does not allow it (default 0: the normal policy)",
     )
+    parser.add_argument(
+        "--period-ms",
+        type=float,
+        default=0.0,
+        help="start a control step every PERIOD ms, as the controller node's timer does (50 at 20 Hz), "
+        "instead of back to back; the time between steps is where the next perturbations are drawn "
+        "(default 0: back to back)",
+    )
+    parser.add_argument(
+        "--no-prefetch",
+        action="store_true",
+        help="draw each step's perturbations inside the step (MppiConfig.prefetch_noise=False)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plot", help="write a PNG of the sorted step times here")
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
@@ -81,8 +94,9 @@ def _stats(ms):
     }
 
 
-def _drive(command, scenario, steps: int, workers_cpu=None):
-    """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz on the true plant.
+def _drive(command, scenario, steps: int, workers_cpu=None, period_s: float = 0.0):
+    """Call ``command(t, x, xi)`` ``steps`` times at 20 Hz of plant time on the true plant, one call every
+    ``period_s`` seconds of wall time (0: back to back).
 
     Returns wall-clock ms per call and CPU ms per call on the critical path: this process's CPU time or,
     with worker processes running beside it, the slowest worker's if larger (``workers_cpu()`` gives their
@@ -109,6 +123,8 @@ def _drive(command, scenario, steps: int, workers_cpu=None):
         cpu.append(max(time.process_time() - start_cpu, slowest_worker) * 1e3)
         for j in range(5):  # hold u for 50 ms of plant time
             state = rk4_step(plant, t + 0.01 * j, state[None], u[None], xi[None], 0.01)[0]
+        if period_s > 0:
+            time.sleep(max(0.0, start + period_s - time.perf_counter()))
     return wall, cpu
 
 
@@ -195,6 +211,10 @@ def run(args: argparse.Namespace) -> int:
     from ..plants.scenario import double_lane_change_scenario
 
     peer_threads = args.peer_threads or torch.get_num_threads()  # before our controller sets its threads
+    if not args.period_ms >= 0:
+        from ..core.errors import ConfigError
+
+        raise ConfigError(f"--period-ms {args.period_ms}: must be >= 0")
     scenario = double_lane_change_scenario()
     model = load_rollout_model(args.model, "bicycle", args.model_file).model
     overrides: dict[str, object] = dict(
@@ -206,6 +226,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         workers=args.workers,
         keep_samples=0,
+        prefetch_noise=not args.no_prefetch,
     )
     if args.integrator:
         overrides["integrator"] = args.integrator
@@ -226,7 +247,11 @@ def run(args: argparse.Namespace) -> int:
         scheduling = f"{applied.applied} ({applied.threads} threads)"
     with controller:
         wall, cpu = _drive(
-            controller.command, scenario, args.warmup + args.steps, lambda: controller.worker_cpu_s
+            controller.command,
+            scenario,
+            args.warmup + args.steps,
+            lambda: controller.worker_cpu_s,
+            args.period_ms / 1e3,
         )
     ours, ours_cpu = wall[args.warmup :], cpu[args.warmup :]
     report: dict[str, Any] = {
@@ -243,6 +268,8 @@ def run(args: argparse.Namespace) -> int:
         "workers": config.workers,
         "scheduling": scheduling,
         "compiled": config.compile,
+        "prefetch_noise": config.prefetch_noise,
+        "period_ms": args.period_ms,
         "build_s": build_s,
         "ours": _stats(ours),
         "ours_cpu": _stats(ours_cpu),
@@ -304,7 +331,9 @@ def run(args: argparse.Namespace) -> int:
         f"ICODE-MPPI control step, M={config.samples}, T={config.horizon:g} s at dt={config.dt:g} s "
         f"({config.steps} steps), model {args.model}, {config.integrator}, {config.dtype}, "
         f"{'compiled' if config.compile else 'eager'}, torch threads {report['threads']}, "
-        f"{config.workers} rollout process(es), scheduling {scheduling}:"
+        f"{config.workers} rollout process(es), scheduling {scheduling}, "
+        f"{'perturbations drawn ahead' if config.prefetch_noise else 'perturbations drawn in the step'}, "
+        f"{f'a step every {args.period_ms:g} ms' if args.period_ms > 0 else 'steps back to back'}:"
     )
     print(
         f"  median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms, min {s['min_ms']:.2f} ms, "

@@ -76,6 +76,11 @@ class MppiConfig:
         generator, so the same seed gives the same commands for the same W (and different ones for another
         W).
     keep_samples : how many sampled state trajectories to keep for inspection (0..M; -1 = all).
+    prefetch_noise : draw the next control step's perturbations as soon as this step's rollouts are done,
+        in a background thread (block 0) and in each worker process after its reply, so the draw overlaps
+        the weighting and the time between control steps instead of delaying the next command (as Nav2's
+        MPPI draws its noise in a thread). The draws and their order are those of a synchronous draw: the
+        same seed gives bit-identical commands either way.
     """
 
     noise_covariance: tuple[tuple[float, ...], ...]
@@ -97,6 +102,7 @@ class MppiConfig:
     threads: int | None = None
     workers: int = 1
     keep_samples: int = -1
+    prefetch_noise: bool = True
 
     def __post_init__(self) -> None:
         if (
@@ -171,6 +177,8 @@ class MppiConfig:
                 f"threads={self.threads} with workers={workers}: every rollout process uses one torch thread; "
                 "set threads to None or 1"
             )
+        if not isinstance(self.prefetch_noise, bool | np.bool_):
+            raise ConfigError(f"prefetch_noise={self.prefetch_noise!r} must be a bool")
         if not isinstance(self.seed, int | np.integer) or isinstance(self.seed, bool):
             raise ConfigError(f"seed={self.seed!r} must be an integer")
         keep = self.keep_samples

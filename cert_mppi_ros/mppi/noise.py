@@ -72,12 +72,22 @@ class GaussianNoise:
         self.generator.manual_seed(self.seed)
 
     def sample(self, out: torch.Tensor) -> torch.Tensor:
-        """Fill ``out`` (H, m, B) with fresh perturbations and return it."""
+        """Fill ``out`` (H, m, B) with fresh perturbations and return it (:meth:`draw`, then :meth:`shape`)."""
+        self.draw(out)
+        return self.shape(out)
+
+    def draw(self, out: torch.Tensor) -> None:
+        """The generator's next standard normals: into ``out`` (H, m, B) for a diagonal ``Sigma_u``, else into
+        a private buffer. One serial kernel (no intra-op parallel region), so it can run in a background
+        thread without starting a second OpenMP team beside the rollouts' (``MppiConfig.prefetch_noise``)."""
+        target = out if self._standard is None else self._standard
+        torch.randn(target.shape, generator=self.generator, dtype=self.dtype, out=target)
+
+    def shape(self, out: torch.Tensor) -> torch.Tensor:
+        """Turn the standard normals of the last :meth:`draw` into perturbations ``L z`` in ``out``."""
         if self._standard is None:
-            torch.randn(out.shape, generator=self.generator, dtype=self.dtype, out=out)
             out.mul_(self.std)
         else:
-            torch.randn(self._standard.shape, generator=self.generator, dtype=self.dtype, out=self._standard)
             torch.matmul(self.chol, self._standard, out=out)
         if self.zero_first:
             out[:, :, 0].zero_()

@@ -42,7 +42,7 @@ from ..core.arrays import check_shape
 from ..core.errors import ConfigError, ShapeError
 from .config import CostConfig, MppiConfig
 from .predictors import make_predictor, rollout
-from .rollouts import RolloutBlock, SharedBuffers, evaluate_rollouts, make_chunk, make_step
+from .rollouts import NoisePrefetch, RolloutBlock, SharedBuffers, evaluate_rollouts, make_chunk, make_step
 from .workers import WorkerPool
 
 STATUS_OK = "ok"
@@ -275,6 +275,7 @@ class MppiController:
         if W > 1:
             self.buffers.share_memory_()
         self._block = RolloutBlock(model, cost, config, self.buffers, 0)
+        self._prefetch = NoisePrefetch(self._block) if config.prefetch_noise else None
         if W > 1:
             self._pool = WorkerPool(model, cost, config, self.buffers)
             self._finalizer = weakref.finalize(self, WorkerPool.close, self._pool)
@@ -291,6 +292,8 @@ class MppiController:
         self.last_result: MppiResult | None = None
         self.last_state: np.ndarray | None = None
         self.last_extrinsic: np.ndarray | None = None
+        if self._prefetch is not None:
+            self._prefetch.wait()
         self._block.reseed(self.config.seed)
         self._reseed_workers: int | None = self.config.seed  # sent with the next step
 
@@ -302,6 +305,8 @@ class MppiController:
 
     def close(self) -> None:
         """Stop the worker processes, if any (idempotent); the controller cannot solve afterwards."""
+        if self._prefetch is not None:
+            self._prefetch.close()
         if self._pool is not None:
             self._finalizer()
             self.worker_error = "controller closed"
@@ -397,7 +402,7 @@ class MppiController:
             b.times.copy_(self._offsets + time)
             b.nominal.copy_(self.nominal)
             if self._pool is None:
-                self._block.run()
+                self._run_block()
             else:
                 error = self._run_blocks()
                 if error is not None:
@@ -442,6 +447,15 @@ class MppiController:
         self.last_result = result
         return result
 
+    def _run_block(self) -> None:
+        """Block 0 here; then its next perturbations are drawn in the background (``prefetch_noise``)."""
+        if self._prefetch is None:
+            self._block.run()
+            return
+        self._prefetch.wait()
+        self._block.run()
+        self._prefetch.start()
+
     def _run_blocks(self) -> str | None:
         """Block 0 here while the workers run theirs; the first worker error, or None."""
         assert self._pool is not None
@@ -450,7 +464,7 @@ class MppiController:
             return error
         self._reseed_workers = None
         try:
-            self._block.run()
+            self._run_block()
         finally:
             error = self._pool.wait(timeout=max(1.0, 50 * self.config.horizon))
         return error

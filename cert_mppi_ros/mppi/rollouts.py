@@ -18,6 +18,7 @@ Next to it: :mod:`.compile` (the step chunk traced and compiled with Inductor) a
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -280,23 +281,36 @@ class RolloutBlock:
             buffers.controls[index],
             buffers.states[index],
         )
+        self._noise_drawn = False  # the proposals hold the next step's perturbations (draw_next)
         self.compiled = False
         if config.compile:
             self._compile()
 
     def reseed(self, seed: int) -> None:
-        """Restart the generator as the block of a controller seeded with ``seed``."""
+        """Restart the generator as the block of a controller seeded with ``seed`` (perturbations drawn
+        ahead by :meth:`draw_next` are dropped)."""
         self.noise.seed = block_seed(seed, self.index, self.blocks)
         self.noise.reset()
+        self._noise_drawn = False
+
+    def draw_next(self) -> None:
+        """Draw the standard normals of the next :meth:`run` now (between control steps, off the critical
+        path; the generator's next draws, exactly as :meth:`run` would draw them itself)."""
+        if not self._noise_drawn:
+            with torch.no_grad():
+                self.noise.draw(self._proposals)
+            self._noise_drawn = True
 
     def run(self, reseed: int | None = None) -> None:
         """Roll this block out for the current inputs (no autograd); ``reseed`` first restarts the
-        generator (:meth:`reseed`)."""
+        generator (:meth:`reseed`). Uses the perturbations of :meth:`draw_next` if drawn, else draws them."""
         b, i = self.buffers, self.index
         with torch.no_grad():
             if reseed is not None:
                 self.reseed(reseed)
-            self.noise.sample(self._proposals)
+            self.draw_next()
+            self._noise_drawn = False
+            self.noise.shape(self._proposals)
             self._proposals.add_(b.nominal[:, :, None])
             self._state0.copy_(b.state0[:, None])
             self._previous.copy_(b.previous[:, None])
@@ -332,6 +346,39 @@ class RolloutBlock:
         """Replace the eager chunk by its compiled form (:func:`~.compile.compile_chunk`)."""
         self._chunk = compile_chunk(self._chunk, self._dummy_chunk_args(), self.dtype)
         self.compiled = True
+
+
+class NoisePrefetch:
+    """Draws a block's next perturbations (:meth:`RolloutBlock.draw_next`) in a background thread.
+
+    :meth:`start` once the block's rollouts are done; :meth:`wait` before the block is run or reseeded
+    again. One thread, started at the first :meth:`start` (it inherits the scheduling policy and CPU
+    affinity of the thread that starts it); the draw releases the GIL.
+    """
+
+    def __init__(self, block: RolloutBlock) -> None:
+        self.block = block
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: Future | None = None
+
+    def start(self) -> None:
+        self.wait()
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mppi-noise")
+        self._pending = self._executor.submit(self.block.draw_next)
+
+    def wait(self) -> None:
+        """Block until the draw in flight, if any, is done (re-raising its error)."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
+
+    def close(self) -> None:
+        """Finish the draw in flight and stop the thread (idempotent)."""
+        self.wait()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
 
 def _midpoint_extrinsic(predictor: Predictor, k: int) -> np.ndarray:

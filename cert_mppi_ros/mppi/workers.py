@@ -51,6 +51,8 @@ def _worker_main(
             start = time.thread_time()
             block.run(reseed=None if message is False else int(message))
             conn.send(("ok", time.thread_time() - start))  # CPU seconds of this block's rollouts
+            if config.prefetch_noise:
+                block.draw_next()  # while the calling process weighs the samples and the caller waits
         except BaseException:
             conn.send(("error", traceback.format_exc(limit=3)))
 
