@@ -310,6 +310,8 @@ def test_compiled_step_matches_the_eager_one(model: object) -> None:
             integrator="euler" if hasattr(model, "derivative") else "discrete",
         )
         controller = MppiController(model, default_cost("duffing"), config)
+        # torch 2.13: the compiled chunk is called at its entry, past AOT autograd's wrappers
+        assert controller._block.direct_call == compile_
         x, out = np.array([0.5, 0.0]), []
         for i in range(3):
             t = 0.05 * i
@@ -318,6 +320,28 @@ def test_compiled_step_matches_the_eager_one(model: object) -> None:
         return np.array(out)
 
     np.testing.assert_allclose(commands(True), commands(False), rtol=1e-4, atol=1e-4)
+
+
+def test_the_direct_entry_is_refused_when_the_wrappers_are_not_as_expected() -> None:
+    from cert_mppi_ros.mppi.compile import _same_results, direct_entry
+
+    def plain(x: torch.Tensor) -> tuple[torch.Tensor]:
+        return (x + 1,)
+
+    assert direct_entry(plain, 1) is None  # no Dynamo wrapper around it
+
+    def fresh() -> list[torch.Tensor]:
+        return [torch.zeros(3)]
+
+    assert _same_results(plain, plain, fresh)
+    assert not _same_results(lambda x: (x + 2,), plain, fresh)  # another result
+    assert not _same_results(lambda x: (x + 1, x), plain, fresh)  # another number of outputs
+
+    def writes(x: torch.Tensor) -> tuple[torch.Tensor]:
+        x.add_(1)
+        return (x.clone(),)
+
+    assert not _same_results(writes, lambda x: (x + 1,), fresh)  # the same output, but it wrote its input
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit internals used by Inductor

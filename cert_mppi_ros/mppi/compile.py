@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -28,6 +29,51 @@ def compile_cache_enabled() -> bool:
     if value not in ("0", "1"):
         raise ConfigError(f"{COMPILE_CACHE_ENV}={value!r} must be 0 or 1")
     return value == "1"
+
+
+def direct_entry(compiled: Callable, arity: int) -> Callable | None:
+    """The compiled graph's own entry, called without AOT autograd's runtime wrappers, or None.
+
+    ``torch._inductor.compile`` returns Dynamo's disable wrapper around AOT autograd's ``forward``, which
+    prepends the frozen parameters, goes through the runtime wrapper and the freezing wrapper (which drops
+    the frozen parameters again) to ``CompiledFxGraph.current_callable``: about 4.5 us of Python a call,
+    0.2 ms per control step at 50 calls (measured here: 14.8 -> 10.3 us per call of a 16-rollout chunk).
+    For an inference graph those layers only reorder the arguments, so the entry is called with the
+    arguments they would pass it. The layers are internals of torch (2.13 here): when they are not found
+    as expected, this returns None and the chunk goes through ``compiled`` itself. Either way
+    :func:`compile_chunk` checks the function it returns against the eager chunk.
+    """
+    try:
+        outer = inspect.getclosurevars(compiled.__wrapped__).nonlocals  # type: ignore[attr-defined]
+        params = list(outer["params_buffers_flat"])
+        inner = inspect.getclosurevars(outer["compiled_fn"]).nonlocals["_inner_compiled_fn"]
+        names = inspect.getclosurevars(inner).nonlocals
+        graph, keep = names["optimized_function"], list(names["preserved_arg_indices"])
+        offsets, last = list(names["unwrapped_args_offsets"]), int(names["max_offset_idx"])
+        entry = graph.current_callable
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return None
+    if not callable(entry) or any(offsets) or last != len(params) - 1:
+        return None
+    total = len(params) + arity
+    if keep != list(range(len(params), total)):  # the inputs must be exactly the chunk's arguments
+        return None
+
+    def call(*chunk_args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return entry(list(chunk_args))  # the entry consumes (clears) its list
+
+    call.direct_entry = True  # type: ignore[attr-defined]
+    return call
+
+
+def _same_results(candidate: Callable, reference: Callable, fresh: Callable[[], list[torch.Tensor]]) -> bool:
+    """Whether ``candidate`` returns and writes (into its arguments) bit for bit what ``reference`` does."""
+    mine, theirs = fresh(), fresh()
+    got, want = candidate(*mine), reference(*theirs)
+    if not isinstance(got, list | tuple) or len(got) != len(want):
+        return False
+    pairs = [*zip(got, want, strict=True), *zip(mine, theirs, strict=True)]
+    return all(torch.equal(a, b) for a, b in pairs)
 
 
 def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype) -> Callable:
@@ -71,6 +117,9 @@ def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype)
             context = tracing(TracingContext(fake_mode)) if cache else nullcontext()
             with inductor_config.patch(options), context:
                 compiled = inductor_compile(graph, fresh())
+            direct = direct_entry(compiled, len(args))
+            if direct is not None and _same_results(direct, compiled, fresh):
+                compiled = direct
             eager_args, compiled_args = fresh(), fresh()
             expected = chunk(*eager_args)
             got = compiled(*compiled_args)

@@ -33,7 +33,7 @@ from .noise import GaussianNoise, block_seed
 from .predictors import Predictor, make_predictor
 
 StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
-CHUNK_STEPS = 2  # rollout steps per call of the (compiled) chunk: fewer calls, a longer compilation
+CHUNK_STEPS = 4  # rollout steps per call of the (compiled) chunk: fewer calls, a longer compilation
 
 
 def make_step(
@@ -283,6 +283,7 @@ class RolloutBlock:
         )
         self._noise_drawn = False  # the proposals hold the next step's perturbations (draw_next)
         self.compiled = False
+        self.direct_call = False  # compiled chunk called at its entry (compile.direct_entry)
         if config.compile:
             self._compile()
 
@@ -346,6 +347,7 @@ class RolloutBlock:
         """Replace the eager chunk by its compiled form (:func:`~.compile.compile_chunk`)."""
         self._chunk = compile_chunk(self._chunk, self._dummy_chunk_args(), self.dtype)
         self.compiled = True
+        self.direct_call = bool(getattr(self._chunk, "direct_entry", False))
 
 
 class NoisePrefetch:
