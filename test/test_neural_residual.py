@@ -225,6 +225,12 @@ def test_the_controllers_mppi_samples_within_its_vehicles_limits():
     assert list(mppi.mppi.config.control_high) == pytest.approx([0.3, 2.0])
     command = mppi.command(0.0, np.array([0.0, 2.0, 0.5, 10.0]), np.array([0.9, 0.0]))
     assert abs(command[0]) <= 0.3 + 1e-9 and command[1] <= 2.0 + 1e-9
+    assert mppi.mppi.config.prefetch_noise is True  # the node's default: draws between its timer's steps
+    inside = NodeMppi(values | {"prefetch_noise": False}, plant, double_lane_change_scenario())
+    assert inside.mppi.config.prefetch_noise is False
+    np.testing.assert_array_equal(
+        inside.command(0.0, np.array([0.0, 2.0, 0.5, 10.0]), np.array([0.9, 0.0])), command
+    )
 
 
 def test_a_model_trained_on_delayed_commands_needs_the_same_actuation_delay():

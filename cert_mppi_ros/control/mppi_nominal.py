@@ -82,6 +82,7 @@ class NodeMppi:
             threads=int(values["threads"]) if values["threads"] > 0 else None,
             compile=bool(values["compile"]),
             workers=int(values["workers"]),
+            prefetch_noise=bool(values.get("prefetch_noise", True)),
             target_ess=float(values.get("target_ess", 0.0)),
             # the vehicle's own limits (the controller's plant; a model for other ones was refused)
             control_low=tuple(float(v) for v in plant.control_low),

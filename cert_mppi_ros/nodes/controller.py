@@ -180,6 +180,12 @@ SPECS = (
         high=64,
     ),
     ParamSpec(
+        "prefetch_noise",
+        True,
+        "draw the next MPPI step's perturbations between steps, off the command's latency (the same "
+        "draws as drawing them in the step)",
+    ),
+    ParamSpec(
         "mode",
         "timer",
         "timer: a command every 1/control_rate s of the node's clock from the newest estimate; lockstep: "
