@@ -350,6 +350,31 @@ def test_the_oracle_snr_of_a_constant_yaw_rate_error_by_hand():
     assert oracle_snr({**trace, "effect": np.zeros((300, 4))}, [0.1, 0.1, 0.02, 0.1]) == 0.0
 
 
+def test_the_oracle_delay_of_a_constant_yaw_rate_error_by_hand():
+    """The same error: SNR after n samples from the onset is (r dt / sigma) sqrt(n (n^2 - 1) / 12), so the
+    oracle's delay is (n - 1) dt for the smallest n with SNR >= z_{1-alpha}; a weaker effect takes longer,
+    none never arrives."""
+    from scipy.stats import norm
+
+    from cert_mppi_ros.experiments.monitor import oracle_delay
+
+    times = np.arange(300) * DT
+    std = [0.1, 0.1, 0.02, 0.1]
+    for rate, alpha in ((0.05, 0.01), (0.05, 0.1), (0.01, 0.01)):
+        effect = np.zeros((300, 4))
+        effect[100:, 2] = rate
+        trace = {"times": times, "effect": effect, "onset": np.array(2.0)}
+        n = np.arange(1, 201)
+        snr = rate * DT / 0.02 * np.sqrt(n * (n * n - 1) / 12)
+        first = int(n[np.argmax(snr >= norm.ppf(1 - alpha))])
+        assert oracle_delay(trace, std, alpha) == pytest.approx((first - 1) * DT, abs=1e-9)
+    strong = {"times": times, "effect": np.where(np.arange(300)[:, None] >= 100, 0.05, 0.0) * np.eye(4)[2]}
+    weak = {"times": times, "effect": strong["effect"] / 5}
+    onset = {"onset": np.array(2.0)}
+    assert oracle_delay({**strong, **onset}, std, 0.01) < oracle_delay({**weak, **onset}, std, 0.01)
+    assert oracle_delay({**strong, "effect": np.zeros((300, 4)), **onset}, std, 0.01) == math.inf
+
+
 @pytest.mark.slow
 def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, capsys):
     """`cert-mppi experiment monitor` on a tiny calibration: episodes from --first-seed, the summary with
@@ -374,6 +399,7 @@ def test_the_monitor_experiment_runs_end_to_end_from_a_first_seed(tmp_path, caps
     summary = json.loads((tmp_path / "x" / "monitor" / "summary.json").read_text())
     assert summary["by_alpha"]["0.5"]["nominal"]["episodes"] == 2
     assert summary["oracle"]["other_vehicle"]["median_snr"] > 0  # the only onset inside 2 s episodes
+    assert 0.0 <= summary["oracle"]["other_vehicle"]["delay_le_1s_rate"] <= 1.0
     assert sorted(p.name for p in (tmp_path / "x" / "monitor" / "traces").glob("nominal_*")) == [
         "nominal_seed7.npz",
         "nominal_seed8.npz",

@@ -250,6 +250,32 @@ def oracle_snr(
     return math.sqrt(total)
 
 
+def oracle_delay(
+    trace: dict[str, np.ndarray], noise_std: Sequence[float], alpha: float, channels: Sequence[int] = (2, 3)
+) -> float:
+    """The earliest delay [s] after the onset at which the oracle of :func:`oracle_snr`, run on the
+    measurements from the onset up to then, reaches ``SNR = z_{1-alpha}``: where even a test that knows the
+    onset and the exact effect, and is allowed one look, detects with probability 1/2 at false-alarm rate
+    alpha. A sequential test that must also find the onset is later. ``inf`` when the episode ends first."""
+    from scipy.stats import norm
+
+    times, effect = trace["times"], trace["effect"]
+    after = times >= float(trace["onset"]) - 1e-9
+    if after.sum() < 2:
+        return math.inf
+    dt = float(np.median(np.diff(times)))
+    count = np.arange(1, int(after.sum()) + 1)
+    energy = np.zeros(len(count))
+    for c in channels:
+        drift = np.cumsum(effect[after, c]) * dt
+        # sum over the first n samples of (D - mean_n D)^2, for every n at once
+        energy += (np.cumsum(drift**2) - np.cumsum(drift) ** 2 / count) / float(noise_std[c]) ** 2
+    reached = np.flatnonzero(np.sqrt(np.maximum(energy, 0.0)) >= float(norm.ppf(1.0 - alpha)))
+    if reached.size == 0:
+        return math.inf
+    return float(times[after][reached[0]] - float(trace["onset"]))
+
+
 def rollout_region(models_dir: Path) -> Any:
     """The region of the rollout model's certificate (``residual_bicycle.rollout.cert.json``)."""
     from ..certify.rollout_model import load_rollout_certificate

@@ -130,19 +130,26 @@ def oracle_detection(calibration: Any, trace_dir: Path, episodes: dict[str, list
     from scipy.stats import norm
 
     z = float(norm.ppf(1.0 - calibration.alpha))
+    std, alpha = calibration.measurement_std, calibration.alpha
     out: dict[str, Any] = {}
     for kind in monitor.FAULTS:
-        snrs = [
-            monitor.oracle_snr(monitor.load_trace(trace_dir, kind, seed), calibration.measurement_std)
-            for seed in episodes.get(kind, [])
-        ]
+        traces = [monitor.load_trace(trace_dir, kind, seed) for seed in episodes.get(kind, [])]
+        snrs = [monitor.oracle_snr(trace, std) for trace in traces]
         if snrs and max(snrs) > 0:
+            delays = np.array([monitor.oracle_delay(trace, std, alpha) for trace in traces])
             out[kind] = {
                 "episodes": len(snrs),
                 "median_snr": float(np.median(snrs)),
                 "detection_rate": float(np.mean(norm.cdf(np.asarray(snrs) - z))),
+                # inf (never reached) sorts last; JSON gets null for it
+                "median_delay_s": _finite_or_none(float(np.median(delays))),
+                "delay_le_1s_rate": float(np.mean(delays <= 1.0)),
             }
     return out
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def markdown_table(row: dict[str, Any], alpha: float) -> str:
@@ -226,13 +233,23 @@ def markdown(summary: dict[str, Any], figure: Path, command: list[str]) -> str:
             "noise and no model error (`monitor.oracle_snr`; faults reported truthfully have no effect at the "
             "reported xi and are left out):",
             "",
-            "| fault | episodes | oracle median SNR | oracle expected detection rate |",
-            "|---|---|---|---|",
+            "| fault | episodes | oracle median SNR | oracle expected detection rate | "
+            "oracle median delay s | oracle within 1 s |",
+            "|---|---|---|---|---|---|",
         ]
         for kind, row in summary["oracle"].items():
+            delay = row.get("median_delay_s")
+            delay_text = "never" if delay is None else f"{delay:.2f}"
             parts.append(
-                f"| {kind} | {row['episodes']} | {row['median_snr']:.1f} | {row['detection_rate']:.3f} |"
+                f"| {kind} | {row['episodes']} | {row['median_snr']:.1f} | {row['detection_rate']:.3f} | "
+                f"{delay_text} | {row.get('delay_le_1s_rate', float('nan')):.2f} |"
             )
+        parts += [
+            "",
+            "The oracle's delay: the earliest time after the onset at which its SNR on the measurements so far "
+            "reaches z_{1-alpha}, where it detects with probability 1/2 knowing the onset "
+            "(`monitor.oracle_delay`); no monitor that must also find the onset does better.",
+        ]
     parts += ["", f"![delay against false alarms]({figure.name})", ""]
     return "\n".join(parts)
 
