@@ -201,13 +201,17 @@ def test_input_burst_is_counted_as_skipped_steps_and_degrades(ros):
     assert degraded and degraded[-1].level == b"\x01", "a burst must be visible as WARN"
     answered = len(commands)
     skipped = max(int(status_values(s).get("skipped_steps", 0)) for s in _status(diags))
-    # 1000 inputs hold 400 control steps (the 20 Hz grid on the 50 Hz inputs): each up to the last answered
-    # one was answered or counted as skipped; the burst's tail beyond it may be lost in the queue (more of
-    # it on a loaded machine), and nothing can count what never arrived
-    last = max(t for t in (stamp_to_ns(m.header.stamp) for _, m in commands) if t < start + 1000 * STEP)
-    due = int(round((last - start) / STEP) / 2.5) + 1  # control steps up to the last answered one
+    # 1000 inputs hold 400 control steps (the 20 Hz grid on the 50 Hz inputs): each from the first to the
+    # last answered one was answered or counted as skipped. The burst's head before the first and its tail
+    # after the last may be lost in the queues (the publisher's history overwrites what the subscriber has
+    # not taken yet; more of it on a loaded machine), and nothing can count what never arrived.
+    burst = [
+        t for t in (stamp_to_ns(m.header.stamp) for _, m in commands) if start <= t < start + 1000 * STEP
+    ]
+    first, last = min(burst), max(burst)
+    due = int(round((last - first) / STEP) / 2.5) + 1  # control steps from the first answered to the last
     assert due >= 100, (due, answered, skipped)  # the controller worked through much of the burst
-    assert answered + skipped >= due - 5, (answered, skipped, due)
+    assert answered + skipped >= due - 5, (answered, skipped, due, (first - start) // STEP)
 
 
 def test_a_whole_number_sets_a_float_parameter():
