@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch.fx.experimental.proxy_tensor import make_fx
 
@@ -99,13 +100,25 @@ def test_a_graph_with_too_many_weights_is_left_unchanged() -> None:
         torch.testing.assert_close(graph(x), deep(x))
 
 
-def test_koopman_lifting_picks_its_monomials_as_columns() -> None:
-    """A Koopman step (the dictionary's constant-index gathers and slices, then the small output map):
-    after the rewrite no index_select or slice of a column value is left, and the step is unchanged."""
+def _inner_stacks(graph: torch.fx.GraphModule) -> list[str]:
+    """Stacks that feed anything but the graph's output: a value re-stacked into a row-major (B, F) buffer
+    inside the step (its strided reads keep Inductor's loops scalar)."""
+    return [
+        node.name
+        for node in graph.graph.nodes
+        if node.target is aten.stack.default and any(user.op != "output" for user in node.users)
+    ]
+
+
+@pytest.mark.parametrize("artifact", ["koopman_bicycle.npz", "koopman_bicycle_pose.npz"])
+def test_koopman_lifting_picks_its_monomials_as_columns(artifact: str) -> None:
+    """A Koopman step (the dictionary's constant-index gathers and slices, its [cos, sin] of the heading,
+    then the output map; the pose-frame model's bilinear regressors [z, q, q (x) z] with the clamped
+    controls): after the rewrite no index_select, GEMM or inner stack is left, and the step is unchanged."""
     from cert_mppi_ros.core.files import shipped_model
     from cert_mppi_ros.koopman.model import KoopmanModel
 
-    model = KoopmanModel.load(shipped_model("koopman_bicycle.npz"))
+    model = KoopmanModel.load(shipped_model(artifact))
     generator = torch.Generator().manual_seed(4)
     B = 23
     state = torch.randn(B, 4, dtype=torch.float64, generator=generator) * torch.tensor([30.0, 5.0, 1.0, 3.0])
@@ -121,5 +134,7 @@ def test_koopman_lifting_picks_its_monomials_as_columns() -> None:
         assert _count(graph, aten.index_select.default) > 0
         columnize(graph)
         assert _count(graph, aten.index_select.default) == 0
+        assert _count(graph, aten.mm.default, aten.addmm.default) == 0
+        assert _inner_stacks(graph) == []
         got = graph(state, control, extrinsic)
     torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-10)

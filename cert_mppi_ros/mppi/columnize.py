@@ -44,6 +44,7 @@ _UNARY = {
     aten.detach.default,
     aten.alias.default,
     aten.clone.default,
+    aten.pow.Tensor_Scalar,
 }
 _BINARY = {
     aten.add.Tensor,
@@ -118,17 +119,26 @@ def _shape(node: Any) -> tuple[int, ...] | None:
     return tuple(int(s) for s in value.shape) if isinstance(value, torch.Tensor) else None
 
 
-def _expandable(gm: fx.GraphModule, node: fx.Node, max_features: int, max_weights: int) -> int:
-    """Entries of the constant weight of a small dense layer ``node`` (addmm/mm), or 0."""
+# A narrow layer (at most max_features outputs) may read up to this many times max_features inputs when its
+# input already is columns: a bilinear Koopman model's regressors [z, q, q (x) z] (60 of them) mapped to the
+# 4 states. Its input is never picked out of a plain (B, F) tensor (strided reads: a 64-wide GEMM output
+# stays a GEMM operand).
+WIDE_INPUT_FACTOR = 8
+
+
+def _expandable(
+    gm: fx.GraphModule, node: fx.Node, max_features: int, max_weights: int, wide: bool = False
+) -> int:
+    """Entries of the constant weight of a small dense layer ``node`` (addmm/mm), or 0; ``wide`` admits
+    up to ``WIDE_INPUT_FACTOR * max_features`` inputs for at most ``max_features`` outputs."""
     if node.op != "call_function" or node.target not in (aten.addmm.default, aten.mm.default):
         return 0
     weight = _constant_value(gm, node.args[2] if node.target is aten.addmm.default else node.args[1])
-    if (
-        weight is None
-        or weight.dim() != 2
-        or max(weight.shape) > max_features
-        or weight.numel() > max_weights
-    ):
+    if weight is None or weight.dim() != 2 or weight.numel() > max_weights:
+        return 0
+    inputs, outputs = weight.shape
+    input_limit = WIDE_INPUT_FACTOR * max_features if wide else max_features
+    if outputs > max_features or inputs > input_limit:
         return 0
     return int(weight.numel())
 
@@ -141,6 +151,7 @@ class _Rewrite:
         self.new = fx.Graph()
         self.env: dict[fx.Node, Any] = {}
         self.expanded = 0
+        self.wide_budget = 0
         self._stacked: dict[int, fx.Node] = {}
 
     def call(self, target: Any, *args: Any) -> fx.Node:
@@ -211,7 +222,25 @@ def _stack(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]
         and len(parts) <= rw.max_features
     ):
         return Columns(list(parts), (len(parts),), batches.pop())
-    return None
+    # Columns of one shape stacked along a trailing dimension (a dictionary's [cos, sin] of (B, 1) angle
+    # picks): still columns, in row-major order over the new shape. Left to the copy, the stack is a
+    # row-major (B, ...) buffer whose strided reads keep Inductor from vectorizing the whole step.
+    if not parts or not all(isinstance(p, Columns) and not p.rows for p in parts):
+        return None
+    first = parts[0]
+    if any(p.shape != first.shape or p.batch != first.batch for p in parts):
+        return None
+    rank = len(first.shape) + 1  # of each part, batch included
+    dim = args[1] + rank + 1 if args[1] < 0 else args[1]
+    if not 1 <= dim <= rank or len(parts) * len(first.items) > rw.max_features:
+        return None
+    k = dim - 1  # position of the new dimension in the non-batch shape
+    shape = (*first.shape[:k], len(parts), *first.shape[k:])
+    items = [
+        parts[index[k]].at((*index[:k], *index[k + 1 :]))
+        for index in itertools.product(*(range(s) for s in shape))
+    ]
+    return Columns(items, shape, first.batch)
 
 
 def _cat(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
@@ -234,9 +263,14 @@ def _dense(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]
     )
     weight = _constant_value(rw.gm, w_node)
     bias = None if bias_node is None else _constant_value(rw.gm, bias_node)
+    small = _expandable(rw.gm, node, rw.max_features, rw.max_weights)
+    wide = 0
+    if not small and isinstance(rw.env[x_node], Columns):
+        wide = _expandable(rw.gm, node, rw.max_features, rw.max_weights, wide=True)
+        wide = wide if wide <= rw.wide_budget else 0
     if not (
         weight is not None
-        and _expandable(rw.gm, node, rw.max_features, rw.max_weights)
+        and (small or wide)
         and (bias_node is None or (bias is not None and bias.numel() == weight.shape[1]))
         and len(node.args) <= 3
         and not node.kwargs
@@ -259,6 +293,7 @@ def _dense(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]
             acc = rw.call(aten.mul.Tensor, x.items[0], 0.0)
         items.append(rw.call(aten.add.Tensor, acc, b) if b != 0.0 else acc)
     rw.expanded += 1
+    rw.wide_budget -= wide
     return Columns(items, (weight.shape[1],), x.batch)
 
 
@@ -323,10 +358,33 @@ def _view(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any])
 
 
 def _unsqueeze(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
-    c = _columns_in_order(values)
-    if c is not None and args[1] in (-1, len(c.shape) + 1):
-        return Columns(c.items, (*c.shape, 1), c.batch)
-    return None
+    """A new size-1 dimension anywhere after the batch (of columns, or of a small (B, F) value's selects:
+    the ``q[:, :, None] * z[:, None, :]`` of a bilinear Koopman model's coupling features)."""
+    c = rw.as_columns(args[0], values[0]) if not isinstance(values[0], Columns) else values[0]
+    if c is None or c.rows:
+        return None
+    rank = len(c.shape) + 1  # with the batch
+    dim = args[1] + rank + 1 if args[1] < 0 else args[1]
+    if not 1 <= dim <= rank:
+        return None
+    return Columns(c.items, (*c.shape[: dim - 1], 1, *c.shape[dim - 1 :]), c.batch)
+
+
+def _clamp_tensor(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
+    """``clamp(x, low, high)`` with constant tensor bounds (a model's input box), column by column."""
+    if len(args) != 3 or node.kwargs:
+        return None
+    x = values[0] if isinstance(values[0], Columns) else rw.as_columns(args[0], values[0])
+    low, high = (_constant_value(rw.gm, a) for a in args[1:])
+    if x is None or x.rows or low is None or high is None:
+        return None
+    try:
+        low, high = (torch.broadcast_to(b, x.shape) for b in (low, high))
+    except RuntimeError:
+        return None
+    index = list(itertools.product(*(range(s) for s in x.shape)))
+    items = [rw.call(aten.clamp.default, x.at(i), float(low[i]), float(high[i])) for i in index]
+    return Columns(items, x.shape, x.batch)
 
 
 def _sum(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]) -> Any:
@@ -402,6 +460,7 @@ def _slice(rw: _Rewrite, node: fx.Node, args: tuple[Any, ...], values: list[Any]
 
 
 HANDLERS: dict[Any, Handler] = {
+    aten.clamp.Tensor: _clamp_tensor,
     aten.stack.default: _stack,
     aten.cat.default: _cat,
     aten.addmm.default: _dense,
@@ -431,12 +490,16 @@ def columnize(
     latent model integrated with RK4: several copies of its networks per step) is left unchanged. Wider
     networks stay GEMMs: measured on the 2 x 64 vanilla NODE (RK4), expanding its 5 -> 64 and 64 -> 4
     layers around the 64 x 64 GEMM doubled the rollout time (79.5 vs 39.8 ms per control step) and
-    compiled 3x longer. Each ATen target is rewritten by its entry of :data:`HANDLERS`.
+    compiled 3x longer. A narrow layer (at most ``max_features`` outputs) whose input is already held as
+    columns may read up to ``WIDE_INPUT_FACTOR * max_features`` of them (a bilinear Koopman model's 60
+    regressors), within what ``max_total`` leaves. Each ATen target is rewritten by its entry of
+    :data:`HANDLERS`.
     """
     total = sum(_expandable(gm, node, max_features, max_weights) for node in gm.graph.nodes)
     if total > max_total:
         return 0
     rw = _Rewrite(gm, max_features, max_weights)
+    rw.wide_budget = max_total - total  # wide layers only expand within what the small ones left
     new, env = rw.new, rw.env
     for node in gm.graph.nodes:
         if node.op == "placeholder":
