@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path as FilePath
 
 import numpy as np
@@ -119,23 +120,27 @@ class ReferencePath:
             -1,
         )
 
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, ...]:
+        """Start points, components and squared lengths of the P - 1 segments (each (P-1,)), computed once."""
+        dx, dy = np.diff(self.x), np.diff(self.y)
+        return self.x[:-1], self.y[:-1], dx, dy, dx * dx + dy * dy
+
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closest-point projection of (B, 2) points: arc length s (B,) and signed lateral error (B,) [m].
 
         The lateral error is positive when the point lies to the left of the path direction.
         """
         points = np.atleast_2d(np.asarray(points, dtype=float))
-        p0 = np.stack([self.x[:-1], self.y[:-1]], -1)  # (P-1, 2)
-        seg = np.stack([np.diff(self.x), np.diff(self.y)], -1)
-        seg_len2 = np.einsum("ij,ij->i", seg, seg)
-        rel = points[:, None, :] - p0[None]  # (B, P-1, 2)
-        t = np.clip(np.einsum("bij,ij->bi", rel, seg) / seg_len2, 0.0, 1.0)
-        closest = p0[None] + t[..., None] * seg[None]
-        dist2 = np.sum((points[:, None, :] - closest) ** 2, -1)
+        x0, y0, dx, dy, seg_len2 = self._segments
+        rx, ry = points[:, :1] - x0, points[:, 1:2] - y0  # (B, P-1)
+        t = np.clip((rx * dx + ry * dy) / seg_len2, 0.0, 1.0)
+        ex, ey = rx - t * dx, ry - t * dy
+        dist2 = ex * ex + ey * ey
         idx = np.argmin(dist2, axis=1)
         rows = np.arange(len(points))
         s = self.s[idx] + t[rows, idx] * np.sqrt(seg_len2[idx])
-        cross = seg[idx, 0] * rel[rows, idx, 1] - seg[idx, 1] * rel[rows, idx, 0]
+        cross = dx[idx] * ry[rows, idx] - dy[idx] * rx[rows, idx]
         return s, np.sign(cross) * np.sqrt(dist2[rows, idx])
 
     def project_local(self, point: np.ndarray, s_from: float, s_to: float) -> tuple[float, float]:

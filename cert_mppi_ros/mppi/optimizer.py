@@ -107,20 +107,23 @@ class MppiResult:
 def mppi_weights(costs: torch.Tensor, temperature: float) -> tuple[torch.Tensor, float, float, float]:
     """Normalized weights ``exp(-(J - min J) / lambda_T)`` (M,) of eq. (9), non-finite costs weighted 0.
 
-    Returns ``(weights, sigma_J^2, min J, effective sample count)``; with no finite cost the weights are
-    all zero and the three numbers NaN, 'inf' and 0.
+    Returns ``(weights, sigma_J^2, min J, effective sample count)``, the weights in ``costs``' dtype; with
+    no finite cost the weights are all zero and the three numbers NaN, 'inf' and 0. Computed in float64
+    numpy (CPU costs): a dozen passes over 1500 costs cost ~50 us there against ~110 us as torch ops.
     """
-    finite = torch.isfinite(costs)
+    values = costs.detach().cpu().numpy().astype(np.float64)
+    finite = np.isfinite(values)
     count = int(finite.sum())
     if count == 0:
         return torch.zeros_like(costs), math.nan, math.inf, 0.0
-    clean = torch.where(finite, costs, torch.full_like(costs, math.inf))
-    beta = clean.min()
-    weights = torch.exp((beta - clean) / temperature)
-    weights = weights / weights.sum()
-    finite_costs = costs[finite] if count < costs.numel() else costs
-    variance = float(finite_costs.double().var(unbiased=False)) if count > 1 else 0.0
-    return weights, variance, float(beta), float(1.0 / (weights.double() ** 2).sum())
+    finite_costs = values if count == values.size else values[finite]
+    beta = float(finite_costs.min())
+    clean = values if count == values.size else np.where(finite, values, np.inf)
+    weights = np.exp((beta - clean) / temperature)
+    weights /= weights.sum()
+    variance = float(finite_costs.var()) if count > 1 else 0.0
+    effective = float(1.0 / np.dot(weights, weights))
+    return torch.from_numpy(weights).to(device=costs.device, dtype=costs.dtype), variance, beta, effective
 
 
 def effective_sample_size(costs: np.ndarray, temperature: float) -> float:
