@@ -12,6 +12,7 @@ certificate_monitor:
     reverify_period: 1.0
     rollout_model: ''
     status_period: 1.0
+    thread_priority: 0
     use_sim_time: true
     violations: 3
     watch_residual: true
@@ -32,9 +33,9 @@ controller:
     max_age: 1.0
     max_tracking_error: 2.0
     mode: lockstep
+    model: residual
     model_path: ''
     plant_rate: 50.0
-    predictor: residual
     reference_speed: 10.0
     require_certificate: true
     rollouts_shown: 16
@@ -44,6 +45,8 @@ controller:
     stale_timeout: 0.4
     startup_grace: 30.0
     steer_limit: 0.5
+    stop_hold_time: 0.5
+    thread_priority: 0
     use_sim_time: true
     wheelbase: 2.5
 estimator:
@@ -59,6 +62,7 @@ estimator:
     period_tolerance: 0.5
     plant_rate: 50.0
     reinit_after: 25
+    thread_priority: 0
     use_sim_time: true
 plant:
   ros__parameters:
@@ -79,6 +83,7 @@ plant:
     speed: 10.0
     start_delay: 1.5
     steer_limit: 0.5
+    thread_priority: 0
     wait_for:
     - /plant/odom_measured:2
     - /plant/extrinsic:3
@@ -94,3 +99,4 @@ recorder:
     flush_period: 0.5
     fsync: false
     output: bags/reference_duffing
+    thread_priority: 0

@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - reference_bicycle.mcap
   duration:
-    nanoseconds: 65404857316
+    nanoseconds: 27531653540
   starting_time:
-    nanoseconds_since_epoch: 1797865845636496880
-  message_count: 1833
+    nanoseconds_since_epoch: 1798189942533759500
+  message_count: 1575
   topics_with_message_count:
   - topic_metadata:
       name: /diagnostics
@@ -165,7 +165,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 441
+    message_count: 208
   - topic_metadata:
       name: /rosout
       type: rcl_interfaces/msg/Log
@@ -262,7 +262,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_e28ce254ca8abc06abf92773b74602cdbf116ed34fbaf294fb9f81da9f318eac
-    message_count: 21
+    message_count: 20
   - topic_metadata:
       name: /estimator/odom
       type: nav_msgs/msg/Odometry
@@ -350,7 +350,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
-    message_count: 22
+    message_count: 12
   - topic_metadata:
       name: /controller/command
       type: geometry_msgs/msg/Vector3Stamped
@@ -416,7 +416,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
-    message_count: 16
+    message_count: 2
   - topic_metadata:
       name: /reference/path
       type: nav_msgs/msg/Path
@@ -554,36 +554,39 @@ rosbag2_bagfile_information:
   files:
   - path: reference_bicycle.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797865845636496880
+      nanoseconds_since_epoch: 1798189942533759500
     duration:
-      nanoseconds: 65404857316
-    message_count: 1833
+      nanoseconds: 27531653540
+    message_count: 1575
   custom_data:
     cert_mppi_ros.params: "certificate_monitor:\n  ros__parameters:\n    autostart:\
       \ false\n    benchmark: bicycle\n    info_models: []\n    latch_error: true\n\
       \    max_gated: 5\n    max_resets: 3\n    models: []\n    reset_window: 5.0\n\
       \    residual_timeout: 2.0\n    reverify_period: 1.0\n    rollout_model: ''\n\
-      \    status_period: 1.0\n    use_sim_time: true\n    violations: 3\n    watch_residual:\
-      \ true\n    window: 50\ncontroller:\n  ros__parameters:\n    accel_max: 3.0\n\
-      \    accel_min: -4.0\n    algorithm: mppi\n    autostart: false\n    benchmark:\
-      \ bicycle\n    brake_accel: -2.0\n    command_frame_id: base_link\n    compile:\
-      \ true\n    control_rate: 20.0\n    frame_id: odom\n    horizon: 2.0\n    max_age:\
-      \ 1.0\n    max_tracking_error: 2.0\n    mode: lockstep\n    model_path: ''\n\
-      \    plant_rate: 50.0\n    predictor: residual\n    reference_speed: 10.0\n\
-      \    require_certificate: true\n    rollouts_shown: 16\n    safe_speed_scale:\
-      \ 0.5\n    samples: 1500\n    seed: 0\n    stale_timeout: 0.4\n    startup_grace:\
-      \ 30.0\n    steer_limit: 0.5\n    use_sim_time: true\n    wheelbase: 2.5\nestimator:\n\
+      \    status_period: 1.0\n    thread_priority: 0\n    use_sim_time: true\n  \
+      \  violations: 3\n    watch_residual: true\n    window: 50\ncontroller:\n  ros__parameters:\n\
+      \    accel_max: 3.0\n    accel_min: -4.0\n    algorithm: mppi\n    autostart:\
+      \ false\n    benchmark: bicycle\n    brake_accel: -2.0\n    command_frame_id:\
+      \ base_link\n    compile: true\n    control_rate: 20.0\n    frame_id: odom\n\
+      \    horizon: 2.0\n    max_age: 1.0\n    max_tracking_error: 2.0\n    mode:\
+      \ lockstep\n    model: residual\n    model_path: ''\n    plant_rate: 50.0\n\
+      \    reference_speed: 10.0\n    require_certificate: true\n    rollouts_shown:\
+      \ 16\n    safe_speed_scale: 0.5\n    samples: 1500\n    seed: 0\n    stale_timeout:\
+      \ 0.4\n    startup_grace: 30.0\n    steer_limit: 0.5\n    stop_hold_time: 0.5\n\
+      \    thread_priority: 0\n    use_sim_time: true\n    wheelbase: 2.5\nestimator:\n\
       \  ros__parameters:\n    autostart: false\n    benchmark: bicycle\n    child_frame_id:\
       \ base_link\n    frame_id: odom\n    max_age: 1.0\n    max_gap: 0.05\n    model_path:\
       \ ''\n    nis_gate: 100.0\n    period_tolerance: 0.5\n    plant_rate: 50.0\n\
-      \    reinit_after: 25\n    use_sim_time: true\nplant:\n  ros__parameters:\n\
-      \    accel_max: 3.0\n    accel_min: -4.0\n    benchmark: bicycle\n    child_frame_id:\
-      \ base_link\n    command_frame_id: base_link\n    control_rate: 20.0\n    drop_time:\
-      \ 5.0\n    duration: 3.0\n    frame_id: odom\n    mode: lockstep\n    mu_after:\
-      \ 0.3\n    mu_before: 0.9\n    rate: 50.0\n    seed: 0\n    speed: 10.0\n  \
-      \  start_delay: 1.5\n    steer_limit: 0.5\n    wait_for:\n    - /plant/odom_measured:2\n\
+      \    reinit_after: 25\n    thread_priority: 0\n    use_sim_time: true\nplant:\n\
+      \  ros__parameters:\n    accel_max: 3.0\n    accel_min: -4.0\n    benchmark:\
+      \ bicycle\n    child_frame_id: base_link\n    command_frame_id: base_link\n\
+      \    control_rate: 20.0\n    drop_time: 5.0\n    duration: 3.0\n    frame_id:\
+      \ odom\n    mode: lockstep\n    mu_after: 0.3\n    mu_before: 0.9\n    rate:\
+      \ 50.0\n    seed: 0\n    speed: 10.0\n    start_delay: 1.5\n    steer_limit:\
+      \ 0.5\n    thread_priority: 0\n    wait_for:\n    - /plant/odom_measured:2\n\
       \    - /plant/extrinsic:3\n    - /plant/control_applied:2\n    - /plant/odom_true:1\n\
       \    - /clock:4\n    - /reference/path:2\n    wheelbase: 2.5\n    wind: 3.0\n\
       recorder:\n  ros__parameters:\n    compression: zstd\n    flush_period: 0.5\n\
-      \    fsync: false\n    output: bags/reference_bicycle\n"
+      \    fsync: false\n    output: bags/reference_bicycle\n    thread_priority:\
+      \ 0\n"
   ros_distro: jazzy

@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - reference_duffing.mcap
   duration:
-    nanoseconds: 46056162617
+    nanoseconds: 38074238749
   starting_time:
-    nanoseconds_since_epoch: 1797865916941433139
-  message_count: 1656
+    nanoseconds_since_epoch: 1798189973509094207
+  message_count: 1589
   topics_with_message_count:
   - topic_metadata:
       name: /diagnostics
@@ -165,7 +165,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 329
+    message_count: 275
   - topic_metadata:
       name: /rosout
       type: rcl_interfaces/msg/Log
@@ -330,28 +330,6 @@ rosbag2_bagfile_information:
       type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
     message_count: 151
   - topic_metadata:
-      name: /certificate/status
-      type: diagnostic_msgs/msg/DiagnosticStatus
-      serialization_format: cdr
-      offered_qos_profiles:
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: transient_local
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
-      type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
-    message_count: 20
-  - topic_metadata:
       name: /controller/command
       type: geometry_msgs/msg/Vector3Stamped
       serialization_format: cdr
@@ -416,7 +394,29 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
-    message_count: 16
+    message_count: 12
+  - topic_metadata:
+      name: /certificate/status
+      type: diagnostic_msgs/msg/DiagnosticStatus
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: transient_local
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
+    message_count: 11
   - topic_metadata:
       name: /plant/odom_true
       type: nav_msgs/msg/Odometry
@@ -554,36 +554,39 @@ rosbag2_bagfile_information:
   files:
   - path: reference_duffing.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797865916941433139
+      nanoseconds_since_epoch: 1798189973509094207
     duration:
-      nanoseconds: 46056162617
-    message_count: 1656
+      nanoseconds: 38074238749
+    message_count: 1589
   custom_data:
     cert_mppi_ros.params: "certificate_monitor:\n  ros__parameters:\n    autostart:\
       \ false\n    benchmark: duffing\n    info_models: []\n    latch_error: true\n\
       \    max_gated: 5\n    max_resets: 3\n    models: []\n    reset_window: 5.0\n\
       \    residual_timeout: 2.0\n    reverify_period: 1.0\n    rollout_model: ''\n\
-      \    status_period: 1.0\n    use_sim_time: true\n    violations: 3\n    watch_residual:\
-      \ true\n    window: 50\ncontroller:\n  ros__parameters:\n    accel_max: 3.0\n\
-      \    accel_min: -4.0\n    algorithm: mppi\n    autostart: false\n    benchmark:\
-      \ duffing\n    brake_accel: -2.0\n    command_frame_id: base_link\n    compile:\
-      \ true\n    control_rate: 20.0\n    frame_id: odom\n    horizon: 2.0\n    max_age:\
-      \ 1.0\n    max_tracking_error: 2.0\n    mode: lockstep\n    model_path: ''\n\
-      \    plant_rate: 50.0\n    predictor: residual\n    reference_speed: 10.0\n\
-      \    require_certificate: true\n    rollouts_shown: 16\n    safe_speed_scale:\
-      \ 0.5\n    samples: 1500\n    seed: 0\n    stale_timeout: 0.4\n    startup_grace:\
-      \ 30.0\n    steer_limit: 0.5\n    use_sim_time: true\n    wheelbase: 2.5\nestimator:\n\
+      \    status_period: 1.0\n    thread_priority: 0\n    use_sim_time: true\n  \
+      \  violations: 3\n    watch_residual: true\n    window: 50\ncontroller:\n  ros__parameters:\n\
+      \    accel_max: 3.0\n    accel_min: -4.0\n    algorithm: mppi\n    autostart:\
+      \ false\n    benchmark: duffing\n    brake_accel: -2.0\n    command_frame_id:\
+      \ base_link\n    compile: true\n    control_rate: 20.0\n    frame_id: odom\n\
+      \    horizon: 2.0\n    max_age: 1.0\n    max_tracking_error: 2.0\n    mode:\
+      \ lockstep\n    model: residual\n    model_path: ''\n    plant_rate: 50.0\n\
+      \    reference_speed: 10.0\n    require_certificate: true\n    rollouts_shown:\
+      \ 16\n    safe_speed_scale: 0.5\n    samples: 1500\n    seed: 0\n    stale_timeout:\
+      \ 0.4\n    startup_grace: 30.0\n    steer_limit: 0.5\n    stop_hold_time: 0.5\n\
+      \    thread_priority: 0\n    use_sim_time: true\n    wheelbase: 2.5\nestimator:\n\
       \  ros__parameters:\n    autostart: false\n    benchmark: duffing\n    child_frame_id:\
       \ base_link\n    frame_id: odom\n    max_age: 1.0\n    max_gap: 0.05\n    model_path:\
       \ ''\n    nis_gate: 100.0\n    period_tolerance: 0.5\n    plant_rate: 50.0\n\
-      \    reinit_after: 25\n    use_sim_time: true\nplant:\n  ros__parameters:\n\
-      \    accel_max: 3.0\n    accel_min: -4.0\n    benchmark: duffing\n    child_frame_id:\
-      \ base_link\n    command_frame_id: base_link\n    control_rate: 20.0\n    drop_time:\
-      \ 5.0\n    duration: 3.0\n    frame_id: odom\n    mode: lockstep\n    mu_after:\
-      \ 0.3\n    mu_before: 0.9\n    rate: 50.0\n    seed: 0\n    speed: 10.0\n  \
-      \  start_delay: 1.5\n    steer_limit: 0.5\n    wait_for:\n    - /plant/odom_measured:2\n\
+      \    reinit_after: 25\n    thread_priority: 0\n    use_sim_time: true\nplant:\n\
+      \  ros__parameters:\n    accel_max: 3.0\n    accel_min: -4.0\n    benchmark:\
+      \ duffing\n    child_frame_id: base_link\n    command_frame_id: base_link\n\
+      \    control_rate: 20.0\n    drop_time: 5.0\n    duration: 3.0\n    frame_id:\
+      \ odom\n    mode: lockstep\n    mu_after: 0.3\n    mu_before: 0.9\n    rate:\
+      \ 50.0\n    seed: 0\n    speed: 10.0\n    start_delay: 1.5\n    steer_limit:\
+      \ 0.5\n    thread_priority: 0\n    wait_for:\n    - /plant/odom_measured:2\n\
       \    - /plant/extrinsic:3\n    - /plant/control_applied:2\n    - /plant/odom_true:1\n\
       \    - /clock:4\n    - /reference/path:2\n    wheelbase: 2.5\n    wind: 3.0\n\
       recorder:\n  ros__parameters:\n    compression: zstd\n    flush_period: 0.5\n\
-      \    fsync: false\n    output: bags/reference_duffing\n"
+      \    fsync: false\n    output: bags/reference_duffing\n    thread_priority:\
+      \ 0\n"
   ros_distro: jazzy
