@@ -181,8 +181,15 @@ def test_input_burst_is_counted_as_skipped_steps_and_degrades(ros):
     _publish_path(probe)
     _wait_inputs(probe)
     start = time.time_ns() - 25 * 10**9  # 20 s of recorded inputs, all in the past (none "future")
-    for k in range(1000):  # 20 s of inputs in a burst, far more than the queue holds
-        _send(probe, start + k * STEP, [0.01 * k, 0.0, 0.0, 10.0])
+    # The first input set is answered before the burst, so every step the controller answers later is
+    # counted against it. The burst (20 s of inputs at once, far more than the queues hold) has a hole of
+    # 2 s (40 control steps) that no queue can fill: whether the queues lose part of the burst or, with a
+    # controller fast enough to keep up, none of it, steps are lost that the controller must count.
+    _send(probe, start, [0.0, 0.0, 0.0, 10.0])
+    assert probe.spin_until(lambda: len(commands) > 0, 10, launch.check_alive), "no answer to the first input"
+    for k in range(1, 1000):
+        if not 400 <= k < 500:
+            _send(probe, start + k * STEP, [0.01 * k, 0.0, 0.0, 10.0])
     assert probe.spin_until(
         lambda: any(int(status_values(s).get("skipped_steps", 0)) > 0 for s in _status(diags)),
         20,
@@ -202,15 +209,17 @@ def test_input_burst_is_counted_as_skipped_steps_and_degrades(ros):
     answered = len(commands)
     skipped = max(int(status_values(s).get("skipped_steps", 0)) for s in _status(diags))
     # 1000 inputs hold 400 control steps (the 20 Hz grid on the 50 Hz inputs): each from the first to the
-    # last answered one was answered or counted as skipped. The burst's head before the first and its tail
-    # after the last may be lost in the queues (the publisher's history overwrites what the subscriber has
-    # not taken yet; more of it on a loaded machine), and nothing can count what never arrived.
+    # last answered one was answered or counted as skipped (the hole's 40 among them). The burst's tail
+    # after the last answered one may be lost in the queues (the publisher's history overwrites what the
+    # subscriber has not taken yet; more of it on a loaded machine), and nothing can count what never
+    # arrived.
     burst = [
         t for t in (stamp_to_ns(m.header.stamp) for _, m in commands) if start <= t < start + 1000 * STEP
     ]
     first, last = min(burst), max(burst)
     due = int(round((last - first) / STEP) / 2.5) + 1  # control steps from the first answered to the last
     assert due >= 100, (due, answered, skipped)  # the controller worked through much of the burst
+    assert skipped >= 40, (skipped, answered, due)  # at least the hole
     assert answered + skipped >= due - 5, (answered, skipped, due, (first - start) // STEP)
 
 
