@@ -345,6 +345,31 @@ def test_the_direct_entry_is_refused_when_the_wrappers_are_not_as_expected() -> 
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit internals used by Inductor
+def test_the_inline_exp_tanh_is_accurate_and_only_active_in_its_block() -> None:
+    """compile.inline_exp_tanh: Inductor's vectorized tanh through ATen's inline exp_u20 stays within 1e-6 of
+    tanh over [-12, 12] in float32 (saturation included), and the code generator is restored after."""
+    from torch._inductor import compile as inductor_compile
+    from torch._inductor.codegen.cpp import CppVecOverrides
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    from cert_mppi_ros.mppi.compile import inline_exp_tanh
+
+    original = CppVecOverrides.__dict__["tanh"]
+    x = torch.linspace(-12.0, 12.0, 40_001)
+    graph = make_fx(lambda v: (torch.tanh(v),))(x)
+    options = {"cpp.use_decompose_tanh": True, "fx_graph_cache": False}  # compiled here, not loaded
+    with inline_exp_tanh() as active, torch._inductor.config.patch(options):
+        assert active  # torch 2.13: the code generator's tanh was found and replaced
+        assert "exp_u20()" in CppVecOverrides.tanh("tmp0")
+        compiled = inductor_compile(graph, [x])
+    assert CppVecOverrides.__dict__["tanh"] is original
+    (got,) = compiled(x)
+    error = (got.double() - torch.tanh(x.double())).abs().max().item()
+    assert error <= 1e-6, error  # 1.8e-7 measured (AVX-512); float32's spacing at 1 is 6e-8
+    assert got.abs().max().item() <= 1.0
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit internals used by Inductor
 def test_a_second_compile_of_the_same_chunk_is_served_by_the_cache(tmp_path, monkeypatch) -> None:
     """CERT_MPPI_COMPILE_CACHE: the same graph compiled again loads from Inductor's FX graph cache (a hit)
     and computes the same commands bit for bit; 0 bypasses the cache; another value is refused."""
@@ -403,6 +428,9 @@ def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
         first = run(pooled)
         result = pooled.last_result
         assert result is not None and result.ok
+        # gathered from both blocks when read: the first 6 rollouts, all from x
+        assert result.sampled_states.shape == (6, 11, 2)
+        np.testing.assert_allclose(result.sampled_states[:, 0].numpy(), np.tile([0.5, 0.0], (6, 1)), atol=1e-6)
         dt = config.dt
         for j in (0, 5, 31, 32, 40, 63):  # both blocks
             controls = result.sampled_controls[j]

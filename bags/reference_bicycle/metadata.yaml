@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - reference_bicycle.mcap
   duration:
-    nanoseconds: 27531653540
+    nanoseconds: 42361981274
   starting_time:
-    nanoseconds_since_epoch: 1798189942533759500
-  message_count: 1575
+    nanoseconds_since_epoch: 1798203811336544638
+  message_count: 1673
   topics_with_message_count:
   - topic_metadata:
       name: /diagnostics
@@ -165,7 +165,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 208
+    message_count: 304
   - topic_metadata:
       name: /rosout
       type: rcl_interfaces/msg/Log
@@ -330,28 +330,6 @@ rosbag2_bagfile_information:
       type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
     message_count: 151
   - topic_metadata:
-      name: /certificate/status
-      type: diagnostic_msgs/msg/DiagnosticStatus
-      serialization_format: cdr
-      offered_qos_profiles:
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: transient_local
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
-      type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
-    message_count: 12
-  - topic_metadata:
       name: /controller/command
       type: geometry_msgs/msg/Vector3Stamped
       serialization_format: cdr
@@ -418,8 +396,8 @@ rosbag2_bagfile_information:
       type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
     message_count: 2
   - topic_metadata:
-      name: /reference/path
-      type: nav_msgs/msg/Path
+      name: /certificate/status
+      type: diagnostic_msgs/msg/DiagnosticStatus
       serialization_format: cdr
       offered_qos_profiles:
       - history: unknown
@@ -437,8 +415,8 @@ rosbag2_bagfile_information:
           sec: 9223372036
           nsec: 854775807
         avoid_ros_namespace_conventions: false
-      type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
-    message_count: 1
+      type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
+    message_count: 14
   - topic_metadata:
       name: /plant/odom_true
       type: nav_msgs/msg/Odometry
@@ -528,6 +506,28 @@ rosbag2_bagfile_information:
       type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
     message_count: 151
   - topic_metadata:
+      name: /reference/path
+      type: nav_msgs/msg/Path
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: transient_local
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
+    message_count: 1
+  - topic_metadata:
       name: /clock
       type: rosgraph_msgs/msg/Clock
       serialization_format: cdr
@@ -554,10 +554,10 @@ rosbag2_bagfile_information:
   files:
   - path: reference_bicycle.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798189942533759500
+      nanoseconds_since_epoch: 1798203811336544638
     duration:
-      nanoseconds: 27531653540
-    message_count: 1575
+      nanoseconds: 42361981274
+    message_count: 1673
   custom_data:
     cert_mppi_ros.params: "certificate_monitor:\n  ros__parameters:\n    autostart:\
       \ false\n    benchmark: bicycle\n    info_models: []\n    latch_error: true\n\

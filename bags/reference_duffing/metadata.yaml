@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - reference_duffing.mcap
   duration:
-    nanoseconds: 38074238749
+    nanoseconds: 36028187025
   starting_time:
-    nanoseconds_since_epoch: 1798189973509094207
-  message_count: 1589
+    nanoseconds_since_epoch: 1798203856943970692
+  message_count: 1570
   topics_with_message_count:
   - topic_metadata:
       name: /diagnostics
@@ -165,7 +165,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 275
+    message_count: 263
   - topic_metadata:
       name: /rosout
       type: rcl_interfaces/msg/Log
@@ -264,6 +264,72 @@ rosbag2_bagfile_information:
       type_description_hash: RIHS01_e28ce254ca8abc06abf92773b74602cdbf116ed34fbaf294fb9f81da9f318eac
     message_count: 21
   - topic_metadata:
+      name: /controller/command
+      type: geometry_msgs/msg/Vector3Stamped
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
+    message_count: 62
+  - topic_metadata:
+      name: /controller/cmd_vel
+      type: geometry_msgs/msg/TwistStamped
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64
+    message_count: 0
+  - topic_metadata:
+      name: /controller/optimal_path
+      type: nav_msgs/msg/Path
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
+    message_count: 3
+  - topic_metadata:
       name: /estimator/odom
       type: nav_msgs/msg/Odometry
       serialization_format: cdr
@@ -330,72 +396,6 @@ rosbag2_bagfile_information:
       type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
     message_count: 151
   - topic_metadata:
-      name: /controller/command
-      type: geometry_msgs/msg/Vector3Stamped
-      serialization_format: cdr
-      offered_qos_profiles:
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: volatile
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
-      type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
-    message_count: 62
-  - topic_metadata:
-      name: /controller/cmd_vel
-      type: geometry_msgs/msg/TwistStamped
-      serialization_format: cdr
-      offered_qos_profiles:
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: volatile
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
-      type_description_hash: RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64
-    message_count: 0
-  - topic_metadata:
-      name: /controller/optimal_path
-      type: nav_msgs/msg/Path
-      serialization_format: cdr
-      offered_qos_profiles:
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: volatile
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
-      type_description_hash: RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b
-    message_count: 12
-  - topic_metadata:
       name: /certificate/status
       type: diagnostic_msgs/msg/DiagnosticStatus
       serialization_format: cdr
@@ -416,7 +416,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f8a7d2724ed47bf0e4
-    message_count: 11
+    message_count: 13
   - topic_metadata:
       name: /plant/odom_true
       type: nav_msgs/msg/Odometry
@@ -554,10 +554,10 @@ rosbag2_bagfile_information:
   files:
   - path: reference_duffing.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798189973509094207
+      nanoseconds_since_epoch: 1798203856943970692
     duration:
-      nanoseconds: 38074238749
-    message_count: 1589
+      nanoseconds: 36028187025
+    message_count: 1570
   custom_data:
     cert_mppi_ros.params: "certificate_monitor:\n  ros__parameters:\n    autostart:\
       \ false\n    benchmark: duffing\n    info_models: []\n    latch_error: true\n\

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import inspect
 import os
-from collections.abc import Callable
-from contextlib import nullcontext
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
 
 import torch
 
@@ -13,6 +13,9 @@ from ..core.errors import ConfigError
 from .columnize import columnize
 
 COMPILE_CACHE_ENV = "CERT_MPPI_COMPILE_CACHE"
+# Inductor's vectorized tanh with use_decompose_tanh, its exp() (a call of Sleef's expf_u10) replaced by the
+# inline exp_u20 of ATen's Vectorized types (every ISA has it; Vectorized<double> maps it to exp()).
+INLINE_TANH = "decltype({x})(2) / (decltype({x})(1) + (decltype({x})(-2) * {x}).exp_u20()) - decltype({x})(1)"
 
 
 def compile_cache_enabled() -> bool:
@@ -29,6 +32,37 @@ def compile_cache_enabled() -> bool:
     if value not in ("0", "1"):
         raise ConfigError(f"{COMPILE_CACHE_ENV}={value!r} must be 0 or 1")
     return value == "1"
+
+
+@contextmanager
+def inline_exp_tanh() -> Iterator[bool]:
+    """While active, Inductor's C++ code computes a vectorized tanh as ``2 / (1 + exp(-2 x)) - 1`` with ATen's
+    inline ``exp_u20`` (relative error ~1e-6 in float32) instead of a call of Sleef's ``expf16_u10``; yields
+    whether the code generator could be changed.
+
+    A call clobbers every vector register, so the 32 calls of a rollout step of the 2 x 16 residual
+    spill and reload its activations around each one; inline, the compiler schedules the whole step.
+    Measured, one 4-step chunk of 1500 rollouts, with contracted multiply-adds (``compile_chunk``):
+    20-30 % faster (docs/mppi.md). It replaces ``CppVecOverrides.tanh``, an internal of torch (2.13
+    here), only for the duration of the block; where it is not found, nothing is replaced (the chunk
+    compiles with Sleef's exp, slower but equal within float tolerance) and this yields False.
+    """
+    try:
+        from torch._inductor.codegen.cpp import CppVecOverrides
+
+        original = CppVecOverrides.__dict__["tanh"]
+    except (ImportError, KeyError):
+        yield False
+        return
+
+    def tanh(x: str) -> str:
+        return INLINE_TANH.format(x=x)
+
+    CppVecOverrides.tanh = staticmethod(tanh)
+    try:
+        yield True
+    finally:
+        CppVecOverrides.tanh = original
 
 
 def direct_entry(compiled: Callable, arity: int) -> Callable | None:
@@ -87,8 +121,10 @@ def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype)
     the network, the plant and the cost fuse into a few vectorized loops (no GEMM calls, activations
     in registers: 9.2 -> 5.5 ms per block of 750 rollouts with the 2 x 16 residual); freezing folds
     the remaining weights into constants; the exp-based tanh is several times faster than Inductor's
-    vectorized one; the C++ wrapper calls the kernels without a Python statement per kernel and
-    buffer (~18 us a step). The compiled chunk is checked against the eager
+    vectorized one, and faster again with an inline exp (:func:`inline_exp_tanh`); multiply-adds are
+    contracted to FMA instructions (``-ffp-contract=fast``: one rounding instead of two, so results
+    differ from the eager chunk's by float rounding); the C++ wrapper calls the kernels without a Python
+    statement per kernel and buffer (~18 us a step). The compiled chunk is checked against the eager
     one, and fed its own outputs, before it is used.
     """
     try:
@@ -113,9 +149,17 @@ def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype)
             cache = compile_cache_enabled()
             fake_mode = FakeTensorMode(allow_non_fake_inputs=True, shape_env=ShapeEnv() if cache else None)
             FakeTensorProp(graph, mode=fake_mode).propagate(*fresh())
-            options = {"cpp.use_decompose_tanh": True, "freezing": True, "cpp_wrapper": True}
+            options = {
+                "cpp.use_decompose_tanh": True,
+                "cpp.enable_floating_point_contract_flag": "fast",
+                # one loop for all the steps of a chunk (the default, 64 nodes per fused kernel, cut it
+                # into a loop per step with its values in buffers allocated at every call)
+                "max_fusion_size": 4096,
+                "freezing": True,
+                "cpp_wrapper": True,
+            }
             context = tracing(TracingContext(fake_mode)) if cache else nullcontext()
-            with inductor_config.patch(options), context:
+            with inductor_config.patch(options), context, inline_exp_tanh():
                 compiled = inductor_compile(graph, fresh())
             direct = direct_entry(compiled, len(args))
             if direct is not None and _same_results(direct, compiled, fresh):

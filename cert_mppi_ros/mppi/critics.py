@@ -12,7 +12,10 @@ Weights are diagonal. Each ``__call__`` is a pure function of tensors (no branch
 fused into the compiled rollout step.
 
 Layout: the rollout keeps batches column-wise, states (n, M) and controls (m, M) ("one column per
-rollout"), so that every state component is a contiguous row the compiler can vectorize.
+rollout"), so that every state component is a contiguous row the compiler can vectorize. The weighted sums
+over the few rows are written as additions (:func:`weighted_square_sum`), not as a ``sum(0)`` reduction:
+compiled, a reduction ends Inductor's loop over the rollouts, so a chunk of steps ran as one loop per
+step with its values passed through buffers allocated at every call (docs/mppi.md).
 """
 
 from __future__ import annotations
@@ -24,6 +27,15 @@ import torch
 from .config import CostConfig
 
 TWO_PI = 2.0 * math.pi
+
+
+def weighted_square_sum(error: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``sum_i w_i e_i^2`` (M,) over the rows of ``error`` (r, M) with weights (r, 1), as r - 1 additions."""
+    terms = error * error * weights
+    total = terms[0]
+    for row in range(1, terms.shape[0]):
+        total = total + terms[row]
+    return total
 
 
 class _StateError:
@@ -50,8 +62,7 @@ class TrackingCritic(_StateError):
         self.weights = (torch.tensor(cost.state_weights, dtype=dtype) * dt)[:, None]
 
     def __call__(self, cost: torch.Tensor, state: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-        error = self.error(state, reference)
-        return cost + (error * error * self.weights).sum(0)
+        return cost + weighted_square_sum(self.error(state, reference), self.weights)
 
 
 class ControlCritic:
@@ -68,7 +79,7 @@ class ControlCritic:
     def __call__(self, cost: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
         if self.reference is not None:
             control = control - self.reference
-        return cost + (control * control * self.weights).sum(0)
+        return cost + weighted_square_sum(control, self.weights)
 
 
 class TerminalCritic(_StateError):
@@ -79,8 +90,7 @@ class TerminalCritic(_StateError):
         self.weights = torch.tensor(cost.terminal_weights, dtype=dtype)[:, None]
 
     def __call__(self, cost: torch.Tensor, state: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-        error = self.error(state, reference)
-        return cost + (error * error * self.weights).sum(0)
+        return cost + weighted_square_sum(self.error(state, reference), self.weights)
 
 
 class PerturbationCritic:

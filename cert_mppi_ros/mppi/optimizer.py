@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -82,7 +83,9 @@ class MppiResult:
     ``temperature`` the lambda_T of the weights (the configured one, or the one of ``target_ess``).
     ``optimal_controls`` (H, m) is a copy; ``costs`` (M,), ``weights`` (M,), ``sampled_controls``
     (M, H, m) and ``sampled_states`` (K, H+1, n) are views of the controller's buffers, overwritten by the
-    next call (copy them to keep them). ``reference`` is the (H+1, n) reference used.
+    next call (copy them to keep them). With rollout workers the two sampled arrays are gathered from the
+    blocks' buffers when first read (a copy of 1.2 MB per step that most callers never look at).
+    ``reference`` is the (H+1, n) reference used.
     """
 
     command: np.ndarray
@@ -95,13 +98,22 @@ class MppiResult:
     optimal_controls: torch.Tensor
     costs: torch.Tensor
     weights: torch.Tensor
-    sampled_controls: torch.Tensor
-    sampled_states: torch.Tensor
     reference: torch.Tensor
+    samples: Callable[[str], torch.Tensor] = dataclasses.field(repr=False, compare=False)
 
     @property
     def ok(self) -> bool:
         return self.status == STATUS_OK
+
+    @property
+    def sampled_controls(self) -> torch.Tensor:
+        """Saturated sampled controls (M, H, m)."""
+        return self.samples("controls")
+
+    @property
+    def sampled_states(self) -> torch.Tensor:
+        """Kept sampled states (K, H+1, n)."""
+        return self.samples("states")
 
 
 def mppi_weights(costs: torch.Tensor, temperature: float) -> tuple[torch.Tensor, float, float, float]:
@@ -277,6 +289,7 @@ class MppiController:
         self.worker_error: str | None = None
         if W > 1:
             self.buffers.share_memory_()
+        self._read_samples = self._sample_reader()
         self._block = RolloutBlock(model, cost, config, self.buffers, 0)
         self._prefetch = NoisePrefetch(self._block) if config.prefetch_noise else None
         if W > 1:
@@ -443,9 +456,8 @@ class MppiController:
             optimal_controls=self.nominal.clone(),
             costs=costs,
             weights=weights,
-            sampled_controls=self._sampled_controls().permute(2, 0, 1),
-            sampled_states=self._sampled_states(),
             reference=b.reference,
+            samples=self._read_samples,
         )
         self.last_result = result
         return result
@@ -471,6 +483,21 @@ class MppiController:
         finally:
             error = self._pool.wait(timeout=max(1.0, 50 * self.config.horizon))
         return error
+
+    def _sample_reader(self) -> Callable[[str], torch.Tensor]:
+        """``read('controls')`` (M, H, m) or ``read('states')`` (K, H+1, n) from the buffers as they are
+        when called; holds the controller weakly (a result does not keep it, or its workers, alive)."""
+        owner = weakref.ref(self)
+
+        def read(which: str) -> torch.Tensor:
+            controller = owner()
+            if controller is None:
+                raise ConfigError("the sampled rollouts of an MppiResult are gone with its controller")
+            if which == "controls":
+                return controller._sampled_controls().permute(2, 0, 1)
+            return controller._sampled_states()
+
+        return read
 
     def _sampled_controls(self) -> torch.Tensor:
         """Saturated controls (H, m, M) (a view with one block, a copy with several)."""
@@ -512,9 +539,8 @@ class MppiController:
             optimal_controls=self.nominal.clone(),
             costs=costs if costs is not None else torch.full((M,), math.inf, dtype=self.dtype),
             weights=weights if weights is not None else torch.zeros(M, dtype=self.dtype),
-            sampled_controls=self._sampled_controls().permute(2, 0, 1),
-            sampled_states=self._sampled_states(),
             reference=torch.as_tensor(reference, dtype=self.dtype),
+            samples=self._read_samples,
         )
         self.last_result = result
         return result
