@@ -37,13 +37,13 @@ def compile_cache_enabled() -> bool:
 @contextmanager
 def inline_exp_tanh() -> Iterator[bool]:
     """While active, Inductor's C++ code computes a vectorized tanh as ``2 / (1 + exp(-2 x)) - 1`` with ATen's
-    inline ``exp_u20`` (relative error ~1e-6 in float32) instead of a call of Sleef's ``expf16_u10``; yields
-    whether the code generator could be changed.
+    inline ``exp_u20`` (tanh within 1.8e-7 of float64's over [-12, 12]) instead of a call of Sleef's
+    ``expf16_u10``; yields whether the code generator could be changed.
 
     A call clobbers every vector register, so the 32 calls of a rollout step of the 2 x 16 residual
     spill and reload its activations around each one; inline, the compiler schedules the whole step.
     Measured, one 4-step chunk of 1500 rollouts, with contracted multiply-adds (``compile_chunk``):
-    20-30 % faster (docs/mppi.md). It replaces ``CppVecOverrides.tanh``, an internal of torch (2.13
+    15-21 % faster (docs/mppi.md). It replaces ``CppVecOverrides.tanh``, an internal of torch (2.13
     here), only for the duration of the block; where it is not found, nothing is replaced (the chunk
     compiles with Sleef's exp, slower but equal within float tolerance) and this yields False.
     """
