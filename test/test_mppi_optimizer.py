@@ -430,7 +430,9 @@ def test_worker_processes_compute_the_in_process_costs_and_reproduce() -> None:
         assert result is not None and result.ok
         # gathered from both blocks when read: the first 6 rollouts, all from x
         assert result.sampled_states.shape == (6, 11, 2)
-        np.testing.assert_allclose(result.sampled_states[:, 0].numpy(), np.tile([0.5, 0.0], (6, 1)), atol=1e-6)
+        np.testing.assert_allclose(
+            result.sampled_states[:, 0].numpy(), np.tile([0.5, 0.0], (6, 1)), atol=1e-6
+        )
         dt = config.dt
         for j in (0, 5, 31, 32, 40, 63):  # both blocks
             controls = result.sampled_controls[j]

@@ -383,3 +383,73 @@ def test_a_path_publisher_that_appears_after_the_controller_is_heard(ros, durabi
             published = True
         probe.spin(0.5)
     assert heard(), f"the controller never took the {durability} path: {_status(diags)[-1].message}"
+
+
+def test_the_stall_deferral_outlasts_a_missed_timer_that_fires_at_once(monkeypatch):
+    """In-process, on a fake wall clock: after a stall, rcl's next watchdog tick can come at once (a timer
+    that missed periods is rescheduled to its next period boundary), before the middleware has handed over
+    the estimates that queued up. That tick must not stop the vehicle; the decision waits
+    max(3 watchdog periods, 0.1 s), and inputs that really stopped still stop it after that."""
+    import types
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from cert_mppi_ros.nodes import controller as controller_module
+
+    clock = [1000.0]
+    monkeypatch.setattr(
+        controller_module,
+        "wallclock",
+        types.SimpleNamespace(monotonic=lambda: clock[0], perf_counter=time.perf_counter),
+    )
+    args = ["controller", "--ros-args", "-p", "algorithm:=pure_pursuit", "-p", "startup_grace:=0.1"]
+    rclpy.init(
+        args=args,
+        domain_id=domain_id_for(offset=next(_offsets) * 7),
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
+    try:
+        node = controller_module.ControllerNode()
+        assert node.start_lifecycle()
+        stops: list[float] = []
+        original = node.publish_command
+
+        def publish_command(stamp, command, state=None, stopping=False):
+            if stopping:
+                stops.append(clock[0])
+            original(stamp, command, state, stopping)
+
+        node.publish_command = publish_command
+
+        def estimate() -> None:
+            node.on_estimate(odometry_from_state(np.array([0.0, 0.0, 0.0, 5.0]), time.time_ns(), "bicycle"))
+
+        def watchdog_at(t: float) -> None:
+            clock[0] = 1000.0 + t
+            node.watchdog()
+
+        for k in range(10):  # inputs and watchdog ticks at 50 Hz
+            watchdog_at(0.02 * k)
+            estimate()
+        assert not stops
+        watchdog_at(1.2)  # the process stalled for 1 s: counted, deferred
+        assert node.stalls == 1 and not stops
+        watchdog_at(1.201)  # the missed timer's next tick, at once: still deferred
+        watchdog_at(1.25)
+        assert not stops, "a stop before the queued inputs were taken"
+        estimate()  # the queued estimates arrive, then none: ticks at 50 Hz
+        for k in range(1, 25):
+            watchdog_at(1.25 + 0.02 * k)  # up to 1.73 s: 0.48 s without input
+            assert not stops or clock[0] > 1001.25 + 0.4, f"a stop at {clock[0] - 1000:.2f} s"
+        assert node.stalls == 1
+        assert stops and stops[0] <= 1001.25 + 0.4 + 0.021, "no stop within stale_timeout + a period"
+        # a process late on every tick is no stall each time: the stop still comes
+        stops.clear()
+        for t in (2.0, 2.15, 2.3, 2.45):
+            watchdog_at(t)
+        assert stops, "a process late on every tick never stopped"
+        node.finish_lifecycle()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()

@@ -22,7 +22,8 @@ activate subscribes and starts the timers; deactivate publishes one stop command
 
 Watchdogs (wall clock, every ``watchdog_period``): no estimate (lockstep: no complete input set) for
 ``stale_timeout`` s -> stop (brake to zero speed and hold), the reason naming the input that is missing;
-a tick that comes late (this process stalled) defers that decision once; no ``certificate/status`` for
+a tick that comes late (this process stalled) defers that decision by max(3 ``watchdog_period``, 0.1 s),
+never twice in a row; no ``certificate/status`` for
 ``certificate_timeout`` s after one was received (or at all, with ``require_certificate``) -> the
 certificate counts as unknown -> safe mode. Degradation (inputs dropped as stale, deadline misses, skipped
 control steps, incomplete input sets, stalls, callback errors) in the last ``degraded_window`` s makes the
@@ -359,7 +360,8 @@ class ControllerNode(ManagedNode):
         self.compute = ComputeStats()
         self.last_watchdog: float | None = None  # wall time of the last watchdog tick
         self.stalls = 0  # watchdog ticks that came late: this process was not running
-        self.deferred = False  # the last tick deferred its stale decision (a stall)
+        self.deferred = False  # the stale decision is deferred after a stall, until defer_until [s wall]
+        self.defer_until = 0.0
         self.visuals_due = 0  # nominal steps since the last optimal path / rollouts were published
         self.visual_cost = 0.0  # what publishing them last cost [s] (decays while skipped: retried)
         self.visuals_skipped = 0  # due but left out: they would have taken the step past its budget
@@ -786,18 +788,23 @@ class ControllerNode(ManagedNode):
     def watchdog(self) -> None:
         now = wallclock.monotonic()
         v = self.values
-        # this process itself stalled (a long step, the GC, the OS): messages that arrived meanwhile are
-        # still queued behind this tick, so their absence is no evidence of stale inputs. Count it and
-        # decide on the next tick, after the queued inputs were taken; never twice in a row (a process
-        # that is late on every tick still stops on stale inputs, one watchdog period later).
+        # this process itself stalled (a long step, the GC, the OS, SIGSTOP): messages that arrived
+        # meanwhile are still queued behind this tick, or not even handed over yet by the middleware's
+        # threads, which resume with this one; their absence is no evidence of stale inputs. Count it and
+        # defer the decision for ``threshold`` s (the next tick of a missed timer can come at once, before
+        # any queued input was taken); never twice in a row (a process that is late on every tick still
+        # stops on stale inputs, one watchdog period later).
+        threshold = max(3.0 * v["watchdog_period"], 0.1)
         late = now - self.last_watchdog if self.last_watchdog is not None else 0.0
         self.last_watchdog = now
-        if late > max(3.0 * v["watchdog_period"], 0.1) and not self.deferred:
+        if late > threshold and not self.deferred:
             self.stalls += 1
-            self.deferred = True
+            self.deferred, self.defer_until = True, now + threshold
             self.events.add("controller stalls")
             self.diag.update(stalls=self.stalls, last_stall_ms=round(late * 1e3, 1))
             return
+        if self.deferred and now < self.defer_until:
+            return  # still taking the inputs that queued up during the stall
         self.deferred = False
         # the certificate heartbeat: a monitor that stops republishing is a certificate nobody checks
         sup = self.supervisor
