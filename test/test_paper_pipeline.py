@@ -13,6 +13,9 @@ from cert_mppi_ros.experiments.pipeline import PaperScale, build_stages, find_tr
 
 # 16 trajectories: the paper configuration holds out 1/16 of them for validation
 TINY = ["--trajectories", "16", "--test-trajectories", "3", "--duration", "4", "--epochs", "1"]
+# a few eager optimizer steps: the paper's budget (250 compiled steps of 1024 windows per epoch) cost 50-150 s
+# per training stage at this size; compiled training is tested in test_neural_models
+TINY_TRAINING = ["--train-set", "steps_per_epoch=4", "--train-set", "compile=false"]
 TINY_EXPERIMENT = ["--episodes", "1", "--samples", "32", "--horizon", "0.2", "--bicycle-duration", "2"]
 TINY_EXPERIMENT += ["--duffing-duration", "2", "--amplitudes", "0", "1", "--workers", "1"]
 
@@ -32,7 +35,7 @@ def test_every_stage_is_a_valid_cert_mppi_command(tmp_path):
 @pytest.mark.slow
 def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     out = tmp_path / "paper"
-    args = ["paper", "--out", str(out), *TINY, *TINY_EXPERIMENT, "--jobs", "2"]
+    args = ["paper", "--out", str(out), *TINY, *TINY_TRAINING, *TINY_EXPERIMENT, "--jobs", "2"]
     assert main(args) == 0
     models = out / "models"
     # every method of the experiments, and every ablation variant, finds its artifact in OUT/models
@@ -43,6 +46,8 @@ def test_paper_run_trains_every_method_and_resumes(tmp_path, capsys):
     no_bundle = json.loads((models / "ablation" / "icode_bicycle.json").read_text())
     assert no_bundle["config"]["bundle_weight"] == 0.0
     assert "--set" in no_bundle["training"]["command"]
+    assert "steps_per_epoch=4" in no_bundle["training"]["command"]
+    assert no_bundle["config"]["steps_per_epoch"] == 4 and no_bundle["config"]["compile"] is False
     assert no_bundle["training"]["data"]["spec"]["trajectories"] == 16
     bundle = json.loads((models / "icode_bicycle.json").read_text())
     assert bundle["config"]["bundle_weight"] > 0.0
@@ -91,6 +96,8 @@ def test_a_failing_stage_stops_the_pipeline_and_names_its_log(tmp_path, capsys):
         (["--jobs", "0"], "jobs=0"),
         (["--train-config", "nope.yaml"], "train-config='nope.yaml'"),
         (["--phases", "nope"], "phases ['nope']"),
+        (["--train-set", "steps_per_epoch"], "--train-set 'steps_per_epoch': expected KEY=VALUE"),
+        (["--train-set", "no_such_option=1"], "no_such_option"),
     ],
 )
 def test_bad_paper_arguments_exit_2(tmp_path, capsys, argv, message):

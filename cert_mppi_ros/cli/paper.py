@@ -29,6 +29,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--epochs", type=int, default=None, help="override the training configuration's epochs"
     )
+    parser.add_argument(
+        "--train-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a training option in every training stage (passed on as `train --set`), e.g. "
+        "--train-set steps_per_epoch=10 --train-set compile=false for a quick end-to-end check",
+    )
     parser.add_argument("--jobs", type=int, default=2, help="commands of a phase run at once (default 2)")
     parser.add_argument(
         "--phases",
@@ -46,6 +54,13 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..experiments.pipeline import PHASES, PaperScale, build_stages, find_train_config, run_stages
+    from ..neural.training import load_config
+    from .train_neural import parse_assignments
+
+    train_config = find_train_config(args.train_config)
+    overrides = parse_assignments(args.train_set, "--train-set")  # malformed or unknown: refused before any stage runs
+    for kind in ("node", "residual", "icode"):
+        load_config(train_config, kind, overrides)
 
     scale = PaperScale(
         trajectories=args.trajectories,
@@ -53,10 +68,11 @@ def run(args: argparse.Namespace) -> int:
         duration=args.duration,
         episodes=args.episodes,
         epochs=args.epochs,
+        train_overrides=tuple(args.train_set),
         experiment_args=tuple(run_options_argv(args)),
     )
     out = Path(args.out).resolve()
-    stages = build_stages(out, scale, find_train_config(args.train_config))
+    stages = build_stages(out, scale, train_config)
     if args.dry_run:
         for stage in stages:
             done = stage.artifact is not None and stage.artifact.exists()

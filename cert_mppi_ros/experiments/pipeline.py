@@ -54,13 +54,15 @@ class Stage:
 
 @dataclass(frozen=True)
 class PaperScale:
-    """The sizes of a run (defaults: the paper's). ``epochs`` overrides the training configuration's."""
+    """The sizes of a run (defaults: the paper's). ``epochs`` overrides the training configuration's, as do
+    ``train_overrides`` (``KEY=VALUE`` items, passed to every training stage as ``--set``)."""
 
     trajectories: int = 8000
     test_trajectories: int = 500
     duration: float = 30.0
     episodes: int = 500
     epochs: int | None = None
+    train_overrides: tuple[str, ...] = ()
     experiment_args: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -119,6 +121,8 @@ def build_stages(out: Path, scale: PaperScale, train_config: Path) -> list[Stage
         argv += ("--config", str(train_config), *flags, "--quiet")
         if scale.epochs is not None:
             argv += ("--epochs", str(scale.epochs))
+        for item in scale.train_overrides:
+            argv += ("--set", item)
         name = label or f"{kind} {benchmark}"
         return Stage(name, "fit", argv, directory / f"{kind}_{benchmark}.json")
 
