@@ -1,17 +1,39 @@
 #!/usr/bin/env bash
 # Set everything up, then run the whole test suite (ruff, mypy, then pytest). Extra args go to pytest.
-# pytest runs in TEST_WORKERS processes (default 2, pytest-xdist; 0: one process): every test that starts
-# ROS processes runs in one of them, in file order (test/conftest.py), the others take the rest.
+# pytest runs as two processes at once (TEST_PARTS=2, the default; 1: one process): the tests that start
+# ROS processes, in file order, in the foreground, and the others at nice 19 in the background (their
+# output follows), so the ROS tests' wall-clock nodes get the cores whenever they want them
+# (CERT_MPPI_TEST_PART in test/conftest.py). The exit status is the first failing part's.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 scripts/setup.sh
 .venv/bin/ruff check cert_mppi_ros test scripts
 .venv/bin/mypy
-workers="${TEST_WORKERS:-2}"
-case "$workers" in
-  ''|*[!0-9]*) echo "TEST_WORKERS=$workers: expected a number of processes (0: no xdist)" >&2; exit 2 ;;
+parts="${TEST_PARTS:-2}"
+case "$parts" in
+  1) exec .venv/bin/python -m pytest -q --durations=15 "$@" test ;;
+  2) ;;
+  *) echo "TEST_PARTS=$parts: expected 1 or 2" >&2; exit 2 ;;
 esac
-parallel=()
-[ "$workers" -gt 0 ] && parallel=(-n "$workers" --dist loadgroup)
-exec .venv/bin/python -m pytest -q --durations=15 "${parallel[@]}" "$@" test
+scratch="$(mktemp -d)"
+trap 'rm -rf "$scratch"' EXIT
+mkdir "$scratch/ros" "$scratch/compute"
+CERT_MPPI_TEST_PART=compute nice -n 19 .venv/bin/python -m pytest -q --durations=15 -p no:cacheprovider \
+  --basetemp="$scratch/compute" "$@" test > "$scratch/compute.log" 2>&1 &
+compute_pid=$!
+set +e
+CERT_MPPI_TEST_PART=ros .venv/bin/python -m pytest -q --durations=15 --basetemp="$scratch/ros" "$@" test
+ros=$?
+wait "$compute_pid"
+compute=$?
+set -e
+echo
+echo "== the tests without ROS processes (run alongside, at nice 19) =="
+cat "$scratch/compute.log"
+# 5: a part had no test to run (e.g. -m "not ros"); both empty is an error
+if [ "$ros" -eq 5 ] && [ "$compute" -eq 5 ]; then exit 5; fi
+for status in "$ros" "$compute"; do
+  if [ "$status" -ne 0 ] && [ "$status" -ne 5 ]; then exit "$status"; fi
+done
+exit 0

@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -13,12 +15,25 @@ except ImportError:  # pragma: no cover - torch is a hard dependency, but the co
     pass
 
 
-def pytest_collection_modifyitems(config, items):
-    """With pytest-xdist (``-n 2 --dist loadgroup``): every test that starts ROS processes runs in one
-    worker, in file order, as without xdist (their domain ids and timing assume one ROS test at a time);
-    the other worker takes the rest."""
-    import pytest
+def _starts_ros(item) -> bool:
+    return item.get_closest_marker("ros") is not None or item.path.name.startswith("test_ros_")
 
-    for item in items:
-        if item.get_closest_marker("ros") is not None or item.path.name.startswith("test_ros_"):
-            item.add_marker(pytest.mark.xdist_group("ros"))
+
+PARTS = ("ros", "compute")
+
+
+@pytest.hookimpl(trylast=True)  # after -m / -k have deselected what they do
+def pytest_collection_modifyitems(config, items):
+    """``CERT_MPPI_TEST_PART=ros``: only the tests that start ROS processes (marked ``ros`` or in a
+    ``test_ros_*`` file); ``compute``: only the others. scripts/test.sh runs the two parts at once, the
+    compute part at nice 19, so the ROS tests' wall-clock nodes get the cores whenever they want them."""
+    part = os.environ.get("CERT_MPPI_TEST_PART", "")
+    if not part:
+        return
+    if part not in PARTS:
+        raise pytest.UsageError(f"CERT_MPPI_TEST_PART={part!r}: expected one of {PARTS} (or unset: all)")
+    keep = [item for item in items if _starts_ros(item) == (part == "ros")]
+    dropped = [item for item in items if _starts_ros(item) != (part == "ros")]
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+    items[:] = keep
