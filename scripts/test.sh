@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # Set everything up, then run the whole test suite (ruff, mypy, then pytest). Extra args go to pytest.
-# pytest runs as two processes at once (TEST_PARTS=2, the default; 1: one process): the tests that start
-# ROS processes, in file order, in the foreground, and the others at nice 19 in the background (their
-# output follows), so the ROS tests' wall-clock nodes get the cores whenever they want them
-# (CERT_MPPI_TEST_PART in test/conftest.py). The exit status is the first failing part's.
+# TEST_PARTS=2 (opt-in) runs pytest as two processes at once: the tests that start ROS processes, in file
+# order, in the foreground, and the others at nice 19 in the background (their output follows; the exit
+# status is the first failing part's; CERT_MPPI_TEST_PART in test/conftest.py). Measured 2026-12-25 on the
+# 2-core EPYC VM, fresh clone: 14.3 min instead of about 20, but a wall-clock fault test
+# (estimator:KILL@2) saw a 1 s machine stall under the other part's load and failed, so CI (TEST_PARTS=1,
+# the default) runs one process.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 scripts/setup.sh
 .venv/bin/ruff check cert_mppi_ros test scripts
 .venv/bin/mypy
-parts="${TEST_PARTS:-2}"
+parts="${TEST_PARTS:-1}"
 case "$parts" in
   1) exec .venv/bin/python -m pytest -q --durations=15 "$@" test ;;
   2) ;;

@@ -25,8 +25,8 @@ PARTS = ("ros", "compute")
 @pytest.hookimpl(trylast=True)  # after -m / -k have deselected what they do
 def pytest_collection_modifyitems(config, items):
     """``CERT_MPPI_TEST_PART=ros``: only the tests that start ROS processes (marked ``ros`` or in a
-    ``test_ros_*`` file); ``compute``: only the others. scripts/test.sh runs the two parts at once, the
-    compute part at nice 19, so the ROS tests' wall-clock nodes get the cores whenever they want them."""
+    ``test_ros_*`` file); ``compute``: only the others. ``TEST_PARTS=2 scripts/test.sh`` runs the two parts
+    at once, the compute part at nice 19 (opt-in: see scripts/test.sh for what it measured)."""
     part = os.environ.get("CERT_MPPI_TEST_PART", "")
     if not part:
         return
