@@ -58,9 +58,8 @@ def run(args: argparse.Namespace) -> int:
     from .train_neural import parse_assignments
 
     train_config = find_train_config(args.train_config)
-    overrides = parse_assignments(
-        args.train_set, "--train-set"
-    )  # malformed or unknown: refused before any stage runs
+    # a malformed or unknown training option is refused before any stage runs
+    overrides = parse_assignments(args.train_set, "--train-set")
     for kind in ("node", "residual", "icode"):
         load_config(train_config, kind, overrides)
 

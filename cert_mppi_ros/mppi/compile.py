@@ -155,7 +155,7 @@ def compile_chunk(chunk: Callable, args: list[torch.Tensor], dtype: torch.dtype)
                 # one loop for all the steps of a chunk (the default, 64 nodes per fused kernel, cut it
                 # into a loop per step with its values in buffers allocated at every call)
                 "max_fusion_size": 4096,
-                "freezing": os.environ.get("XFREEZE", "1") == "1",
+                "freezing": True,
                 "cpp_wrapper": True,
             }
             context = tracing(TracingContext(fake_mode)) if cache else nullcontext()
